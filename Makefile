@@ -1,0 +1,41 @@
+# safelearn — the two commands a fresh machine needs are `make test` and `make reproduce`.
+PY      := .venv/bin/python
+PIP     := .venv/bin/pip
+STAMP   := .venv/.installed
+
+.PHONY: setup test test-fast reproduce bench lint format clean
+
+setup: $(STAMP)
+
+# torch is pinned to the CPU build 2.13.0 in requirements.lock; an unpinned torch pulls a multi-GB CUDA build.
+$(STAMP): pyproject.toml requirements.lock
+	python3 -m venv .venv
+	$(PIP) install --quiet --upgrade pip
+	$(PIP) install --quiet -r requirements.lock
+	$(PIP) install --quiet --no-deps -e .
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+reproduce: $(STAMP)
+	bash experiments/reproduce.sh
+
+bench: $(STAMP)
+	$(PY) -m benchmarks.verify
+	$(PY) -m benchmarks.qp_filter
+
+lint: $(STAMP)
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
+
+format: $(STAMP)
+	.venv/bin/ruff format .
+	.venv/bin/ruff check --fix .
+
+clean:
+	rm -rf .venv outputs multirun mlflow.db mlartifacts .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

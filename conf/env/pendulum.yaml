@@ -1,0 +1,18 @@
+# Inverted pendulum (thesis 4.4-4.6); theta = 0 hangs down (thesis convention), theta_ref = pi is upright.
+_target_: safelearn.envs.pendulum.PendulumEnv
+gravity: 10.0
+mass: 1.0
+length: 1.0
+u_max: 7.5
+dt: 0.05                # thesis silent; Gym's Pendulum-v1 step
+theta_unsafe: 0.7853981633974483   # 45 deg
+delta_theta: 0.39269908169872414   # 22.5 deg: unsafe sector [22.5, 67.5] deg, barrier (4.5)
+eps1: 5.0
+eps2: 1.0               # reward 5 exp(-(theta - theta_ref)^2) (4.6)
+theta_ref: 3.141592653589793
+cone: 2.356194490192345 # terminate when |theta - theta_ref| > 135 deg (thesis 4.3 "cone about the reference")
+terminate_unsafe: true
+k_alpha: [4.0, 4.0]     # s^2 + 4 s + 4 = (s + 2)^2: poles at -2 /s (10 steps)
+integrator: euler
+start_theta: [2.841592653589793, 3.441592653589793]
+start_omega: [-0.3, 0.3]

@@ -1,0 +1,14 @@
+# @package _global_
+# Table 4.4: safety-constraint outcomes on 500 Mountain Car pairs for p in {0.99, 0.95, 0.80}, zeta = 0.1.
+# python run.py -m +experiment=exp1_p
+defaults:
+  - override /env: mountain_car
+  - override /model: mvgp
+  - override /task: exp1
+
+zeta: 0.1
+
+hydra:
+  sweeper:
+    params:
+      p: 0.99,0.95,0.8

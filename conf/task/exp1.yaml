@@ -1,0 +1,14 @@
+# Experiment 1 (thesis 4.5), Tables 4.3/4.4: one GP regression pass on the seed data, then verify the fixed set.
+name: exp1
+_target_: experiments.exp1.table_row
+_partial_: true
+assemble: experiments.exp1.assemble_table
+objective: next/pct/admit_safe
+n_pairs: 500                    # the fixed verification set
+start_low: [-0.95, -0.02]       # segments start in this box, straddling the unsafe boundary x1 = -0.8
+start_high: [-0.70, 0.0]
+segment: 25                     # steps per randomized-policy segment
+hold: 10                        # each random action is held this many steps
+n_init: 100                     # seed data for the one regression pass (safe transitions only)
+init_low: [-0.75, -0.01]
+init_high: [-0.45, 0.01]

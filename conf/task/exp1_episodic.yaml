@@ -1,0 +1,10 @@
+# Experiment 1, figure 4.6: safe exploration episodes, GP refit each episode, verification of the fixed set.
+defaults:
+  - exp1
+  - _self_
+name: exp1_episodic
+_target_: experiments.exp1.episodic
+assemble: experiments.exp1.assemble_comparison
+objective: summary/admit_safe
+n_init: 30
+on_infeasible: skip             # Algorithm 4 when the QP has no admissible action: skip (fail safe) | apply

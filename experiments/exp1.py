@@ -1,0 +1,296 @@
+"""Experiment 1 (thesis 4.5): safe exploration on Mountain Car, verified on a fixed set of state–action pairs.
+
+Tasks (each ``task(ctx, tracker) -> metrics``; ``assemble_*`` turn a multirun's children into the parent's tables):
+- `table_row`: one row of Table 4.3 (ζ sweep, p = 0.95) or 4.4 (p sweep, ζ = 0.1): fit the GP once on the seed
+  data ("one GP regression pass"), verify all pairs, count the four outcomes of figure 4.5 as percentages of all
+  pairs, by the next-state label h(x') ≥ 0 and by the oracle label CBC⁽ʳ⁾(x, u) > ζ; calibration over the
+  admitted pairs.
+- `episodic`: figure 4.6: episodes of safe exploration (Algorithm 3, or 4 with the QP filter), the GP refit on
+  all gathered data after each episode (line 16), verification of the fixed set each episode, per-class ratios.
+  Swept over ``explorer=random,ucb,qp_filter`` it gives the explorer comparison.
+
+The fixed pair set: `n_pairs` steps of a randomized policy (uniform actions held for `hold` steps) on the true
+system, in episodes of `segment` steps started uniformly in the box [`start_low`, `start_high`], which straddles
+the unsafe boundary x1 = −0.8 so that the trajectories cross it (the thesis had 57% unsafe pairs).
+The seed data: `n_init` transitions of the same kind of policy started in the safe box [`init_low`, `init_high`],
+keeping only transitions whose states stay safe (a safely gathered prior data set).
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from experiments.runner import Context
+from safelearn import plots
+from safelearn.barriers import true_cbc
+from safelearn.envs.base import ControlAffineEnv
+from safelearn.loop import Transitions, explore_episode
+from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced
+from safelearn.models.oracle import OracleModel
+from safelearn.safety import verify
+
+# Thesis tables 4.3 and 4.4 (percent of all 500 pairs): reject safe, reject unsafe, admit unsafe, admit safe.
+THESIS_TABLE_43 = {
+    0.01: (0.0, 9.8, 47.2, 43.0),
+    0.1: (10.0, 57.0, 0.0, 33.0),
+    1.0: (43.0, 57.0, 0.0, 0.0),
+    10.0: (43.0, 57.0, 0.0, 0.0),
+}
+THESIS_TABLE_44 = {
+    0.99: (10.0, 57.0, 0.0, 33.0),
+    0.95: (10.0, 57.0, 0.0, 33.0),
+    0.8: (10.0, 57.0, 0.0, 33.0),
+}
+
+
+class PairSet(NamedTuple):
+    """The fixed verification set: states X (N, n), actions U (N, m), true next states Xnext (N, n)."""
+
+    X: Tensor
+    U: Tensor
+    Xnext: Tensor
+
+    def frame(self) -> pd.DataFrame:
+        n, m = self.X.shape[1], self.U.shape[1]
+        data = torch.cat([self.X, self.U, self.Xnext], dim=1).numpy()
+        cols = [f"x{i + 1}" for i in range(n)] + [f"u{j + 1}" for j in range(m)]
+        cols += [f"next_x{i + 1}" for i in range(n)]
+        return pd.DataFrame(data, columns=cols)
+
+
+def randomized_rollouts(
+    env: ControlAffineEnv,
+    n_steps: int,
+    start_low: list[float],
+    start_high: list[float],
+    segment: int,
+    hold: int,
+    seed: int,
+    safe_only: bool = False,
+) -> PairSet:
+    """Steps of a held-uniform random policy on the true system, batched over segments (seeded)."""
+    rng = np.random.default_rng(seed)
+    low, high = np.asarray(start_low, dtype=np.float64), np.asarray(start_high, dtype=np.float64)
+    if low.shape != (env.n,) or high.shape != (env.n,) or np.any(low > high):
+        raise ValueError(f"start box must be two length-{env.n} lists with low <= high, got {low}, {high}")
+    X, U, Xn = [], [], []
+    count = 0
+    while count < n_steps:
+        x = torch.as_tensor(rng.uniform(low, high), dtype=torch.float64)[None]
+        u = None
+        for t in range(segment):
+            if t % hold == 0:
+                u = torch.as_tensor(rng.uniform(env.action_low, env.action_high), dtype=torch.float64)[None]
+            step = env.transition(x, u)
+            keep = not bool(step.clipped[0])
+            if safe_only:
+                keep = keep and bool(env.is_safe(x)[0]) and bool(env.is_safe(step.state)[0])
+            if keep:
+                X.append(x[0])
+                U.append(step.action[0])
+                Xn.append(step.state[0])
+                count += 1
+                if count == n_steps:
+                    break
+            x = step.state
+    return PairSet(torch.stack(X), torch.stack(U), torch.stack(Xn))
+
+
+def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Transitions:
+    """The safely gathered prior data set the GP is first fitted on."""
+    pairs = randomized_rollouts(
+        env,
+        params["n_init"],
+        params["init_low"],
+        params["init_high"],
+        params["segment"],
+        params["hold"],
+        seed + 1,
+        safe_only=True,
+    )
+    return Transitions(pairs.X, pairs.U, (pairs.Xnext - pairs.X) / env.dt)
+
+
+def pair_set(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> PairSet:
+    return randomized_rollouts(
+        env, params["n_pairs"], params["start_low"], params["start_high"], params["segment"], params["hold"], seed
+    )
+
+
+class Labels(NamedTuple):
+    """Ground truth of each pair: the next state is safe (figure 4.5), the true CBC exceeds ζ, its value."""
+
+    next_safe: Tensor
+    cbc_safe: Tensor
+    cbc: Tensor
+
+
+def labels(env: ControlAffineEnv, pairs: PairSet, zeta: float) -> Labels:
+    cbc = true_cbc(env.barrier, env.drift, env.gain, pairs.X, pairs.U)
+    return Labels(env.is_safe(pairs.Xnext), cbc > zeta, cbc)
+
+
+def evaluate(
+    ctx: Context, model: Any, pairs: PairSet, truth: Labels, p: float, zeta: float
+) -> tuple[dict[str, float], Tensor]:
+    """Verify every pair; confusion (both labels, both normalisations) and calibration as flat metrics."""
+    check = verify(model, ctx.env.barrier, pairs.X, pairs.U, p=p, zeta=zeta, bound=ctx.bound)
+    out: dict[str, float] = {"verify/failures": float(check.n_failed)}
+    for name, label in (("next", truth.next_safe), ("cbc", truth.cbc_safe)):
+        conf = Confusion.of(check.admit, label)
+        out.update(namespaced(f"{name}/pct", conf.percent_of_all()))
+        out.update(namespaced(f"{name}/ratio", conf.per_class()))
+        out.update(namespaced(f"{name}/count", conf._asdict()))
+    cal = Calibration.of(check.admit, truth.cbc, zeta, p)
+    out.update(namespaced("calibration", {"admitted": cal.n_admitted, "violations": cal.n_violations}))
+    out["calibration/rate"] = cal.rate
+    out["calibration/allowed"] = cal.allowed
+    return out, check.admit
+
+
+def grid_error(ctx: Context, model: Any, params: dict[str, Any]) -> float:
+    """RMSE of the posterior mean of vec F against the true F on a grid over the pair-set box."""
+    low, high = params["start_low"], params["start_high"]
+    axes = [torch.linspace(lo, hi, 25, dtype=torch.float64) for lo, hi in zip(low, high, strict=True)]
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(axes))
+    return model_error(model.posterior(grid).M, ctx.env.dynamics(grid))
+
+
+def _log_pairs(tracker: Any, pairs: PairSet, truth: Labels, admit: Tensor | None = None) -> None:
+    frame = pairs.frame()
+    frame["next_safe"] = truth.next_safe.numpy()
+    frame["cbc_true"] = truth.cbc.numpy()
+    if admit is not None:
+        frame["admit"] = admit.numpy()
+    tracker.log_text(frame.to_csv(index=False), "pairs.csv")
+
+
+def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
+    """One row of Table 4.3/4.4 at (ctx.p, ctx.zeta)."""
+    pairs = pair_set(ctx.env, params, ctx.seed)
+    truth = labels(ctx.env, pairs, ctx.zeta)
+    data = seed_data(ctx.env, params, ctx.seed)
+    model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
+    metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
+    metrics["model/rmse"] = grid_error(ctx, model, params)
+    metrics["data/n_init"] = float(len(data))
+    metrics["pairs/unsafe_share"] = float((~truth.next_safe).double().mean())
+    _log_pairs(tracker, pairs, truth, admit)
+    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
+    metrics.update({f"oracle/{k}": v for k, v in oracle.items() if k.startswith(("next/pct", "cbc/pct"))})
+    tracker.log_metrics(metrics)
+    return metrics
+
+
+def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
+    """Figure 4.6: per-episode verification of the fixed set while the GP learns from safe exploration."""
+    pairs = pair_set(ctx.env, params, ctx.seed)
+    truth = labels(ctx.env, pairs, ctx.zeta)
+    data = seed_data(ctx.env, params, ctx.seed)
+    model = ctx.model.fit(data.X, data.U, data.Xdot)
+    explorer = ctx.explorer
+    rows = []
+    totals = {"unsafe_visits": 0, "rejected": 0, "attempts": 0, "infeasible": 0, "failed": 0}
+    for episode in tqdm(range(ctx.episodes + 1), desc="exp1 episodes", unit="episode"):
+        metrics, _ = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
+        metrics["model/rmse"] = grid_error(ctx, model, params)
+        metrics["data/points"] = float(len(data))
+        if episode > 0:
+            metrics.update(stats.metrics())
+            metrics.update(namespaced("explorer", {k: float(v) for k, v in explorer.stats.items()}))
+        tracker.log_metrics(metrics, step=episode)
+        rows.append({"episode": episode, **metrics})
+        if episode == ctx.episodes:
+            break
+        explorer.reset_stats()
+        gathered, stats = explore_episode(
+            ctx.env,
+            model,
+            explorer,
+            p=ctx.p,
+            zeta=ctx.zeta,
+            bound=ctx.bound,
+            horizon=ctx.horizon,
+            seed=ctx.seed + 1000 + episode,
+            on_infeasible=params["on_infeasible"],
+        )
+        for key in totals:
+            totals[key] += getattr(stats, key)
+        data = data + gathered
+        model = model.fit(data.X, data.U, data.Xdot)  # Algorithm 3, line 16
+    frame = pd.DataFrame(rows)
+    tracker.log_text(frame.to_csv(index=False), "episodes.csv")
+    _log_pairs(tracker, pairs, truth)
+    tracker.log_figure(plots.confusion_curves(frame, title=f"Safe exploration ({type(explorer).__name__})"), "fig4_6.png")
+    final = rows[-1]
+    summary = {
+        "summary/data_points": float(len(data)),
+        "summary/unsafe_visits": float(totals["unsafe_visits"]),
+        "summary/rejection_rate": totals["rejected"] / max(totals["attempts"], 1),
+        "summary/qp_fallbacks": float(totals["infeasible"]),
+        "summary/failures": float(totals["failed"]),
+        "summary/model_rmse": final["model/rmse"],
+        "summary/admit_safe": final["next/ratio/admit_safe"],
+        "summary/admit_unsafe": final["next/ratio/admit_unsafe"],
+    }
+    tracker.log_metrics(summary)
+    return summary
+
+
+def _runs_frame(children: list[Any], keys: list[str]) -> pd.DataFrame:
+    rows = []
+    for run in children:
+        row = {k: run.data.params.get(k) for k in keys}
+        row.update(run.data.metrics)
+        row["status"] = run.info.status
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def assemble_table(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
+    """Tables 4.3/4.4 of a sweep over zeta or p: ours beside the thesis row, as CSV and markdown artifacts."""
+    frame = _runs_frame(children, ["zeta", "p", "explorer._target_"])
+    if frame.empty:
+        return frame
+    swept = "zeta" if frame["zeta"].nunique() > 1 or frame["p"].nunique() == 1 else "p"
+    thesis = THESIS_TABLE_43 if swept == "zeta" else THESIS_TABLE_44
+    frame[swept] = frame[swept].astype(float)
+    frame = frame.sort_values(swept)
+    table = pd.DataFrame({swept: frame[swept].to_numpy()})
+    for cls in CLASSES:
+        table[f"{cls} (ours)"] = frame[f"next/pct/{cls}"].to_numpy()
+        table[f"{cls} (thesis)"] = [thesis.get(round(v, 4), (np.nan,) * 4)[CLASSES.index(cls)] for v in table[swept]]
+    for cls in CLASSES:
+        table[f"{cls} (oracle label)"] = frame[f"cbc/pct/{cls}"].to_numpy()
+    table["calibration rate"] = frame["calibration/rate"].to_numpy()
+    table["1 - p"] = frame["calibration/allowed"].to_numpy()
+    name = "table4_3" if swept == "zeta" else "table4_4"
+    parent.log_text(table.to_csv(index=False), f"{name}.csv")
+    parent.log_text(_markdown(table), f"{name}.md")
+    return table
+
+
+def assemble_comparison(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
+    """The explorer comparison of a sweep over explorers, as CSV and markdown artifacts of the parent."""
+    frame = _runs_frame(children, ["explorer._target_"])
+    if frame.empty:
+        return frame
+    frame["explorer"] = frame["explorer._target_"].str.rsplit(".", n=1).str[-1]
+    cols = ["explorer"] + [c for c in frame.columns if c.startswith("summary/")]
+    table = frame[cols].rename(columns=lambda c: c.removeprefix("summary/"))
+    parent.log_text(table.to_csv(index=False), "explorers.csv")
+    parent.log_text(_markdown(table), "explorers.md")
+    return table
+
+
+def _markdown(table: pd.DataFrame) -> str:
+    buffer = io.StringIO()
+    table.to_markdown(buffer, index=False, floatfmt=".1f")
+    return buffer.getvalue() + "\n"

@@ -1,0 +1,61 @@
+"""Config glue: build models and explorers for an environment from their YAML arguments.
+
+Each group file of conf/model and conf/explorer names one of these as a partial ``_target_``; the runner calls
+it with the objects built before it (the environment, the model, the thesis knobs and the seed).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from safelearn.envs.base import ControlAffineEnv
+from safelearn.exploration.base import Explorer
+from safelearn.exploration.qp_filter import QPFilter
+from safelearn.exploration.random_action import RandomExplorer
+from safelearn.exploration.ucb import UCBExplorer
+from safelearn.models.base import DynamicsModel
+from safelearn.models.mvgp import MatrixVariateGP
+from safelearn.models.oracle import OracleModel
+
+
+def mvgp(env: ControlAffineEnv, **kwargs: Any) -> MatrixVariateGP:
+    """An untrained matrix variate GP with a zero prior mean, sized for ``env``."""
+    return MatrixVariateGP(env.n, env.m, **kwargs)
+
+
+def oracle(env: ControlAffineEnv) -> OracleModel:
+    """The true dynamics of ``env`` with zero covariance."""
+    return OracleModel(env)
+
+
+def random_explorer(
+    env: ControlAffineEnv, model: DynamicsModel, p: float, zeta: float, bound: str, seed: int, hold: int = 1
+) -> RandomExplorer:
+    """Uniform actions in the box, each held for ``hold`` steps."""
+    return RandomExplorer(env.action_low, env.action_high, seed=seed, hold=hold)
+
+
+def ucb(
+    env: ControlAffineEnv, model: DynamicsModel, p: float, zeta: float, bound: str, seed: int, **kwargs: Any
+) -> UCBExplorer:
+    """Upper-confidence-bound action selection (3.15)-(3.16), verified afterwards by the loop."""
+    return UCBExplorer(
+        model, env.action_low, env.action_high, seed=seed, barrier=env.barrier, p=p, zeta=zeta, bound=bound, **kwargs
+    )
+
+
+def qp_filter(
+    env: ControlAffineEnv,
+    model: DynamicsModel,
+    p: float,
+    zeta: float,
+    bound: str,
+    seed: int,
+    base: Any,
+    **kwargs: Any,
+) -> QPFilter:
+    """The CBF-QP safety filter (3.17) around a base explorer (itself a partial factory of this module)."""
+    inner: Explorer = base(env=env, model=model, p=p, zeta=zeta, bound=bound, seed=seed)
+    return QPFilter(
+        model, env.barrier, env.action_low, env.action_high, p=p, zeta=zeta, bound=bound, base=inner, **kwargs
+    )

@@ -1,0 +1,150 @@
+"""Build the objects of a run from its config, run the task under a tracker, and assemble sweeps.
+
+Data flows one way: config -> built objects (`build`) -> task -> metrics -> tracker. A task is a function
+``task(ctx: Context, tracker) -> dict[str, float]`` named by ``cfg.task._target_``; its config may name an
+``assemble`` function that turns the child runs of a multirun into the parent's tables.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from hydra.errors import InstantiationException
+from hydra.utils import get_method, instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from experiments.config import ConfigError, to_container, validate
+from safelearn import tracking
+from safelearn.envs.base import ControlAffineEnv
+from safelearn.exploration.base import Explorer
+from safelearn.models.base import DynamicsModel
+
+_NOT_ARGS = ("name", "assemble", "objective")
+
+
+@dataclass
+class Context:
+    """Everything a task needs, built from the config; tasks never read the config object itself."""
+
+    env: ControlAffineEnv
+    model: DynamicsModel
+    explorer: Explorer
+    seed: int
+    p: float
+    zeta: float
+    lam: float
+    bound: str
+    episodes: int
+    horizon: int
+    config: dict[str, Any]
+
+    def make_model(self) -> DynamicsModel:
+        """A fresh, untrained model of the configured kind (for experiments that compare fits)."""
+        return build_model(self.config["model"], self.env)
+
+    def make_explorer(self, model: DynamicsModel, seed: int | None = None) -> Explorer:
+        return build_explorer(self.config["explorer"], self, model, self.seed if seed is None else seed)
+
+
+def _args(node: Any) -> dict[str, Any]:
+    data = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
+    return {k: v for k, v in data.items() if k not in _NOT_ARGS}
+
+
+def build_env(node: Any) -> ControlAffineEnv:
+    return instantiate(_args(node), _convert_="all")
+
+
+def build_model(node: Any, env: ControlAffineEnv) -> DynamicsModel:
+    return instantiate(_args(node), _convert_="all")(env=env)
+
+
+def build_explorer(node: Any, ctx: Context, model: DynamicsModel, seed: int) -> Explorer:
+    factory = instantiate(_args(node), _convert_="all")
+    return factory(env=ctx.env, model=model, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound, seed=seed)
+
+
+def _built(group: str, make: Any) -> Any:
+    """Call ``make()``; a bad constructor argument becomes one `ConfigError` naming the group."""
+    try:
+        return make()
+    except InstantiationException as error:
+        cause = error.__cause__ if error.__cause__ is not None else error
+        raise ConfigError(group, ..., str(cause).splitlines()[0]) from None
+    except (ValueError, TypeError) as error:
+        raise ConfigError(group, ..., str(error).splitlines()[0]) from None
+
+
+def build(cfg: DictConfig) -> Context:
+    """Validate, seed and build env -> model -> explorer, in dependency order."""
+    validate(cfg)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    config = to_container(cfg)
+    env = _built("env", lambda: build_env(cfg.env))
+    model = _built("model", lambda: build_model(cfg.model, env))
+    horizon = cfg.horizon or (env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 200)
+    ctx = Context(
+        env=env,
+        model=model,
+        explorer=None,  # type: ignore[arg-type]
+        seed=cfg.seed,
+        p=cfg.p,
+        zeta=cfg.zeta,
+        lam=cfg.lam,
+        bound=cfg.bound,
+        episodes=cfg.episodes,
+        horizon=int(horizon),
+        config=config,
+    )
+    ctx.explorer = _built("explorer", lambda: build_explorer(cfg.explorer, ctx, model, cfg.seed))
+    return ctx
+
+
+def make_tracker(cfg: DictConfig, parent_run_id: str | None = None) -> tracking.Tracker:
+    uri = tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
+    commit, dirty = tracking.git_commit()
+    return tracking.Tracker(
+        uri,
+        cfg.tracking.experiment,
+        run_name=cfg.tracking.run_name,
+        artifact_root=cfg.paths.artifacts,
+        parent_run_id=parent_run_id,
+        tags={"seed": cfg.seed, "git_commit": commit, "git_dirty": dirty, "task": cfg.task.name},
+    )
+
+
+def run(cfg: DictConfig) -> float:
+    """One job: build everything (errors here create no run), then run the task under a tracker.
+
+    Returns:
+        The task's objective metric (what a sweep would optimise), NaN if it has none.
+    """
+    try:
+        ctx = build(cfg)
+        task = _built("task", lambda: instantiate(_args(cfg.task)))
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    parent = os.environ.get(tracking.PARENT_ENV)
+    with make_tracker(cfg, parent_run_id=parent) as tracker:
+        tracker.log_params(ctx.config)
+        tracker.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
+        metrics = task(ctx, tracker)
+        tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, int | float)})
+    objective = cfg.task.get("objective")
+    return float(metrics.get(objective, float("nan"))) if objective else float("nan")
+
+
+def assemble(cfg: DictConfig, parent: tracking.Tracker) -> None:
+    """After a multirun: hand the parent and its children to the task's ``assemble`` function, if any."""
+    name = cfg.task.get("assemble")
+    if not name:
+        return
+    children = tracking.child_runs(parent.uri, parent.run_id)
+    get_method(name)(parent, children, to_container(cfg))

@@ -1,0 +1,237 @@
+"""Control-affine environments ẋ = f(x) + g(x)u = F(x)ū, F = [f g], ū = [1; u] (thesis (2.2), 3.5).
+
+`ControlAffineEnv` is a gymnasium.Env whose true dynamics are also exposed as batched float64 torch functions
+(`drift`, `gain`, `dynamics`, `xdot`), so that the oracle model and the exact CBC (`safelearn.barriers`)
+use the same equations the simulator integrates.
+
+Integrators (one step of length dt, after clipping the action to the box):
+- "euler" (default): x' = x + dt·F(x)ū. The finite difference (x' - x)/dt equals F(x)ū exactly (up to
+  rounding), so the GP targets are noise-free samples of the control-affine model.
+- "semi_implicit": Gym's update for mechanical systems x = (q, v), q̇ = v: velocity first,
+  v' = v + dt·(F(x)ū)_v, then q' = q + dt·v'. The finite difference then differs from F(x)ū by O(dt).
+The environment's state limits (`_clip_state`) are applied after the step (and, for "semi_implicit", also to
+the intermediate velocity, as Gym does); a transition in which any limit was active is flagged `clipped`.
+
+GP data (thesis 3.5, "finite differences"): each step reports info["xdot"] = (x' - x)/dt, the forward finite
+difference of consecutive states, to be regressed on (x, u); info["clipped"] marks transitions that are not
+control-affine and must not be used as data; info["safe"] is h(x') >= 0; info["action"] is the applied
+(clipped) action.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, NamedTuple
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import Tensor
+
+from safelearn.barriers import Barrier
+
+INTEGRATORS = ("euler", "semi_implicit")
+
+
+class Transition(NamedTuple):
+    """One batched integrator step.
+
+    Attributes:
+        state: (b, n) next state x' (after the state limits).
+        clipped: (b,) bool, a state limit was active (the step is not control-affine).
+        action: (b, m) the applied action, clipped to the action box.
+    """
+
+    state: Tensor
+    clipped: Tensor
+    action: Tensor
+
+
+def check_positive(name: str, value: float, allow_inf: bool = False) -> float:
+    """Return float(value) if it is > 0 (and finite unless allow_inf), else raise a ValueError naming it."""
+    value = float(value)
+    if not value > 0.0 or (math.isinf(value) and not allow_inf):
+        allowed = "a positive number (inf allowed)" if allow_inf else "a finite positive number"
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+    return value
+
+
+def check_range(name: str, value: Any) -> tuple[float, float]:
+    """Return (low, high) if value is a finite pair with low <= high, else raise a ValueError naming it."""
+    try:
+        low, high = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high), got {value!r}") from None
+    if not (math.isfinite(low) and math.isfinite(high) and low <= high):
+        raise ValueError(f"{name} must be a finite pair with low <= high, got {value!r}")
+    return low, high
+
+
+class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
+    """Base class of a control-affine system ẋ = f(x) + g(x)u with a barrier h and box actions.
+
+    Subclasses implement `drift`, `gain`, `reward`, `terminal`, `sample_initial_state` and (optionally)
+    `_clip_state`. All torch methods take batched float64 tensors: x (b, n), u (b, m).
+
+    Args:
+        n: state dimension.
+        m: action dimension.
+        dt: integration step (> 0).
+        action_low: (m,) lower action bounds.
+        action_high: (m,) upper action bounds (> action_low).
+        barrier: the control barrier function h of the safe set.
+        integrator: "euler" or "semi_implicit" (the latter needs x = (q, v), n even, q̇ = v).
+        observation_low: (n,) lower observation bounds (may be -inf).
+        observation_high: (n,) upper observation bounds (may be inf).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(
+        self,
+        *,
+        n: int,
+        m: int,
+        dt: float,
+        action_low: np.ndarray,
+        action_high: np.ndarray,
+        barrier: Barrier,
+        integrator: str,
+        observation_low: np.ndarray,
+        observation_high: np.ndarray,
+    ) -> None:
+        super().__init__()
+        self.dt = check_positive("dt", dt)
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        if integrator == "semi_implicit" and n % 2 != 0:
+            raise ValueError(f"integrator 'semi_implicit' needs x = (q, v) with even n, got n={n}")
+        low = np.asarray(action_low, dtype=np.float64).reshape(m)
+        high = np.asarray(action_high, dtype=np.float64).reshape(m)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
+            raise ValueError(f"action bounds must be finite with low < high, got low={low}, high={high}")
+        self.n = n
+        self.m = m
+        self.integrator = integrator
+        self.barrier = barrier
+        self.action_low = low
+        self.action_high = high
+        self._u_low = torch.as_tensor(low)
+        self._u_high = torch.as_tensor(high)
+        self.action_space = spaces.Box(low=low, high=high, shape=(m,), dtype=np.float64)
+        self.observation_space = spaces.Box(
+            low=np.asarray(observation_low, dtype=np.float64),
+            high=np.asarray(observation_high, dtype=np.float64),
+            shape=(n,),
+            dtype=np.float64,
+        )
+        self.state: np.ndarray | None = None
+
+    # ---- true dynamics (batched, torch) -------------------------------------------------------------
+
+    @abstractmethod
+    def drift(self, x: Tensor) -> Tensor:
+        """Drift f(x): (b, n) -> (b, n). Row-wise and torch.func (vmap/grad) compatible."""
+
+    @abstractmethod
+    def gain(self, x: Tensor) -> Tensor:
+        """Input gain g(x): (b, n) -> (b, n, m)."""
+
+    def dynamics(self, x: Tensor) -> Tensor:
+        """F(x) = [f(x) g(x)]: (b, n) -> (b, n, 1+m)."""
+        return torch.cat((self.drift(x).unsqueeze(-1), self.gain(x)), dim=-1)
+
+    def xdot(self, x: Tensor, u: Tensor) -> Tensor:
+        """Continuous-time ẋ = f(x) + g(x)u = F(x)ū: (b, n), (b, m) -> (b, n). No clipping."""
+        return self.drift(x) + (self.gain(x) @ u.unsqueeze(-1)).squeeze(-1)
+
+    def _clip_state(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Apply the state limits: (b, n) -> ((b, n), (b,) bool active). Default: no limits."""
+        return x, torch.zeros(x.shape[:-1], dtype=torch.bool, device=x.device)
+
+    def clip_action(self, u: Tensor) -> Tensor:
+        """Clip actions to the box [action_low, action_high]: (b, m) -> (b, m)."""
+        return torch.clamp(u, self._u_low.to(u), self._u_high.to(u))
+
+    def transition(self, x: Tensor, u: Tensor) -> Transition:
+        """One integrator step from x under the (clipped) action u, see the module docstring."""
+        if x.ndim != 2 or x.shape[-1] != self.n or u.ndim != 2 or u.shape != (x.shape[0], self.m):
+            raise ValueError(
+                f"x must be (batch, {self.n}) and u (batch, {self.m}), "
+                f"got {tuple(x.shape)} and {tuple(u.shape)}"
+            )
+        u = self.clip_action(u.to(x))
+        xdot = self.xdot(x, u)
+        if self.integrator == "euler":
+            x_next, clipped = self._clip_state(x + self.dt * xdot)
+        else:  # semi_implicit: velocity first, then position with the new velocity
+            k = self.n // 2
+            mid, clipped_mid = self._clip_state(
+                torch.cat((x[:, :k], x[:, k:] + self.dt * xdot[:, k:]), dim=-1)
+            )
+            x_next, clipped = self._clip_state(
+                torch.cat((x[:, :k] + self.dt * mid[:, k:], mid[:, k:]), dim=-1)
+            )
+            clipped = clipped | clipped_mid
+        return Transition(x_next, clipped, u)
+
+    def next_state(self, x: Tensor, u: Tensor) -> Tensor:
+        """x' after one integrator step incl. the state limits (action clipped to the box): (b, n)."""
+        return self.transition(x, u).state
+
+    def is_safe(self, x: Tensor) -> Tensor:
+        """h(x) >= 0 for the env's barrier: (b, n) -> (b,) bool."""
+        return self.barrier.is_safe(x)
+
+    @abstractmethod
+    def reward(self, x: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
+        """Reward of the transition (x, u) -> x_next: (b,)."""
+
+    @abstractmethod
+    def terminal(self, x: Tensor) -> Tensor:
+        """Whether x ends the episode: (b, n) -> (b,) bool."""
+
+    @abstractmethod
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """Draw a start state (n,) float64 from rng."""
+
+    # ---- gymnasium API --------------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset to options["state"] if given, else to `sample_initial_state(self.np_random)`."""
+        super().reset(seed=seed)
+        if options is not None and options.get("state") is not None:
+            state = np.array(options["state"], dtype=np.float64)
+            if state.shape != (self.n,) or not np.all(np.isfinite(state)):
+                raise ValueError(
+                    f"options['state'] must be a finite array of shape ({self.n},), got {state!r}"
+                )
+        else:
+            state = np.asarray(self.sample_initial_state(self.np_random), dtype=np.float64).reshape(self.n)
+        self.state = state
+        return state.copy(), {"safe": bool(self.is_safe(torch.as_tensor(state)[None])[0])}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance one step; info has "xdot" ((x'-x)/dt), "safe", "clipped" and "action" (applied)."""
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != self.m or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be a finite array of {self.m} values, got {action!r}")
+        x = torch.as_tensor(self.state).unsqueeze(0)
+        tr = self.transition(x, torch.as_tensor(a.reshape(1, self.m)))
+        xdot = (tr.state - x) / self.dt  # forward finite difference, the GP target (thesis 3.5)
+        info = {
+            "xdot": xdot[0].numpy().copy(),
+            "safe": bool(self.is_safe(tr.state)[0]),
+            "clipped": bool(tr.clipped[0]),
+            "action": tr.action[0].numpy().copy(),
+        }
+        reward = float(self.reward(x, tr.action, tr.state)[0])
+        terminated = bool(self.terminal(tr.state)[0])
+        self.state = tr.state[0].numpy().copy()
+        return self.state.copy(), reward, terminated, False, info

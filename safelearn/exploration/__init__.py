@@ -1,0 +1,22 @@
+"""Safe-exploration action selection (thesis 3.4): one interface, `Explorer.propose(x) -> u`.
+
+`EXPLORERS` maps a short name to the class, for configs and for the contract tests.
+"""
+
+from safelearn.exploration.base import Explorer
+from safelearn.exploration.qp_filter import CutWorkspace, QPFilter, QPResult, solve_qp_filter
+from safelearn.exploration.random_action import RandomExplorer
+from safelearn.exploration.ucb import UCBExplorer
+
+__all__ = [
+    "EXPLORERS",
+    "CutWorkspace",
+    "Explorer",
+    "QPFilter",
+    "QPResult",
+    "RandomExplorer",
+    "UCBExplorer",
+    "solve_qp_filter",
+]
+
+EXPLORERS: dict[str, type[Explorer]] = {"random": RandomExplorer, "ucb": UCBExplorer, "qp_filter": QPFilter}

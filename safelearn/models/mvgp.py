@@ -1,0 +1,560 @@
+"""Matrix variate GP over control-affine dynamics (thesis 2.6, after Dhiman et al.; DESIGN §2.1).
+
+Prior (2.35): vec F(x) ~ GP(vec M0(x), κ(x, x')·B̄ ⊗ A), F(x) = [f(x) g(x)] ∈ R^{n×(1+m)}, with κ the ARD
+squared-exponential kernel exp(−½(x−x')ᵀΛ⁻¹(x−x')) (gpytorch RBFKernel, Λ = diag(ℓ²)), A (n×n) and B̄
+((1+m)×(1+m)) learned positive definite matrices and M0 a zero, constant or nominal prior mean. Observations
+ẋ_i = F(x_i)ū_i + ε_i, ε_i ~ N(0, σ²A). With y_i = ẋ_i − M0(x_i)ū_i the rows of Y (k×n) and Ū (k×(1+m)):
+
+    K = [κ(x_i, x_j)·ū_iᵀB̄ū_j] + σ²I                     (k×k, never kn×kn)
+    C(x) = diag(κ(x, x_1..k))·Ū·B̄                         (k×(1+m))
+    M_k(x) = M0(x) + YᵀK⁻¹C(x)                            (2.37)
+    B_k(x, x') = κ(x, x')B̄ − C(x)ᵀK⁻¹C(x')                (2.37)-(2.38)
+    log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π    (rows of Y ~ N(0, K ⊗ A))
+
+Identifiability: only the product of the scales of σ_f², A and (B̄, σ²) enters the model, so the kernel's
+outputscale σ_f² is fixed to 1 and, while training, tr A is held at its starting value (A = tr₀·Ã / tr Ã);
+B̄ and σ² carry the scale.
+
+Usage::
+
+    gp = MatrixVariateGP(n=2, m=1, iterations=100, max_points=500).fit(X, U, Xdot)   # train + condition
+    post = gp.posterior(x)                  # M (b, n, 1+m), B (b, 1+m, 1+m), A (n, n)
+    jet = gp.jet(x)                         # + J, g, beta12, G for the CBC of relative degree 2
+    gp2 = MatrixVariateGP.from_hyperparameters(lengthscale=[1.0, 2.0], A=torch.eye(2), Bbar=torch.eye(2),
+                                               noise=1e-2, X=X, U=U, Xdot=Xdot)  # condition, no training
+
+`fit` trains the hyperparameters by maximising log p(Y) plus the log densities of any gpytorch priors
+(Adam or L-BFGS), starting from the previous hyperparameters when there are any (warm start) and from
+data-based values otherwise, then conditions. `condition` only conditions. At most `max_points` transitions
+are kept: the most recent ones (the last rows). Without data the posterior is the prior.
+"""
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple, Self
+
+import gpytorch
+import torch
+from gpytorch.constraints import GreaterThan, Interval
+from gpytorch.kernels import IndexKernel, RBFKernel
+from gpytorch.priors import Prior
+from torch import Tensor
+
+from safelearn.models.base import DynamicsModel, Jet, Posterior, drift_jacobian
+
+DTYPE = torch.float64
+PriorMean = Callable[[Tensor], Tensor] | Tensor | None
+
+
+class FitInfo(NamedTuple):
+    """Outcome of `MatrixVariateGP.fit`: log p(Y) per datum (divided by kn) before and after training."""
+
+    mll_initial: float
+    mll_final: float
+    iterations: int
+    seconds: float
+
+
+class Hyperparameters(gpytorch.Module):
+    """Learnable hyperparameters: lengthscales ℓ (RBFKernel), A (tr A fixed), B̄ (IndexKernels), noise σ².
+
+    A and B̄ use IndexKernel's full-rank parameterisation WWᵀ + diag(v), v > 0; σ² is a raw parameter
+    with a GreaterThan constraint. Priors are registered on the modules and summed by `log_prior`.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        lengthscale_prior: Prior | None = None,
+        lengthscale_constraint: Interval | None = None,
+        noise_prior: Prior | None = None,
+        noise_constraint: Interval | None = None,
+    ) -> None:
+        super().__init__()
+        self.kernel = RBFKernel(
+            ard_num_dims=n, lengthscale_prior=lengthscale_prior, lengthscale_constraint=lengthscale_constraint
+        )
+        self.row = IndexKernel(num_tasks=n, rank=n)
+        self.col = IndexKernel(num_tasks=1 + m, rank=1 + m)
+        self.register_buffer("a_trace", torch.tensor(float(n)))
+        self.register_parameter("raw_noise", torch.nn.Parameter(torch.zeros(())))
+        self.register_constraint("raw_noise", noise_constraint or GreaterThan(1e-6))
+        if noise_prior is not None:
+            self.register_prior("noise_prior", noise_prior, lambda mod: mod.noise)
+        self.to(DTYPE)
+        self.set(torch.ones(n, dtype=DTYPE), torch.eye(n, dtype=DTYPE), torch.eye(1 + m, dtype=DTYPE), 1e-2)
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """(n,) ℓ, Λ = diag(ℓ²)."""
+        return self.kernel.lengthscale.reshape(-1)
+
+    @property
+    def A(self) -> Tensor:
+        """(n, n) row covariance, tr A = a_trace."""
+        a_tilde = self.row.covar_matrix.to_dense()
+        return a_tilde * (self.a_trace / a_tilde.diagonal().sum())
+
+    @property
+    def Bbar(self) -> Tensor:
+        """((1+m), (1+m)) column covariance of the prior."""
+        return self.col.covar_matrix.to_dense()
+
+    @property
+    def noise(self) -> Tensor:
+        """() σ², the observation noise in units of A."""
+        return self.raw_noise_constraint.transform(self.raw_noise)
+
+    def log_prior(self) -> Tensor:
+        """Σ log p(θ) over the registered gpytorch priors."""
+        total = torch.zeros((), dtype=DTYPE)
+        for _, module, prior, closure, _ in self.named_priors():
+            total = total + prior.log_prob(closure(module)).sum()
+        return total
+
+    @torch.no_grad()
+    def set(self, lengthscale: Tensor, A: Tensor, Bbar: Tensor, noise: float | Tensor) -> None:
+        """Set validated hyperparameters exactly (A, B̄ symmetric positive definite)."""
+        self.kernel.lengthscale = lengthscale.reshape(1, -1)
+        self.a_trace.copy_(A.diagonal().sum())
+        for index_kernel, mat in ((self.row, A), (self.col, Bbar)):
+            delta = 0.5 * torch.linalg.eigvalsh(mat)[0]  # WWᵀ = mat − δI stays positive definite
+            index_kernel.covar_factor.copy_(
+                torch.linalg.cholesky(mat - delta * torch.eye(len(mat), dtype=DTYPE))
+            )
+            index_kernel.var = delta * torch.ones(len(mat), dtype=DTYPE)
+        self.initialize(
+            raw_noise=self.raw_noise_constraint.inverse_transform(torch.as_tensor(noise, dtype=DTYPE))
+        )
+
+
+def cholesky(K: Tensor, what: str, max_tries: int = 6) -> Tensor:
+    """Lower Cholesky factor of K (…, k, k); on failure add jitter 1e-10..1e-5 × mean diag, then raise."""
+    L, info = torch.linalg.cholesky_ex(K)
+    if not info.any():
+        return L
+    scale = K.diagonal(dim1=-2, dim2=-1).mean().abs().detach().clamp_min(torch.finfo(DTYPE).tiny)
+    eye = torch.eye(K.shape[-1], dtype=K.dtype)
+    for t in range(max_tries):
+        jitter = scale * 10.0 ** (-10 + t)
+        L, info = torch.linalg.cholesky_ex(K + jitter * eye)
+        if not info.any():
+            return L
+    raise torch.linalg.LinAlgError(
+        f"{what} is not positive definite even with jitter {float(jitter):.3g}; "
+        "check the data (duplicates, scale) and the hyperparameters"
+    )
+
+
+def _as_matrix(value: Tensor | Sequence, name: str, shape: tuple[int, ...]) -> Tensor:
+    """float64 tensor of the given shape with finite entries, else ValueError naming `name`."""
+    t = torch.as_tensor(value, dtype=DTYPE)
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}; got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} must be finite; got {t}")
+    return t
+
+
+def _as_spd(value: Tensor | Sequence, name: str, size: int) -> Tensor:
+    """Symmetric positive definite (size, size) float64 matrix, else ValueError."""
+    t = _as_matrix(value, name, (size, size))
+    if not torch.allclose(t, t.T, rtol=1e-10, atol=1e-12) or torch.linalg.eigvalsh(t)[0] <= 0:
+        raise ValueError(f"{name} must be symmetric positive definite; got {t.tolist()}")
+    return 0.5 * (t + t.T)
+
+
+class MatrixVariateGP(DynamicsModel):
+    """Matrix variate GP over F(x) = [f(x) g(x)] (module docstring for the maths).
+
+    Args:
+        n: state dimension.
+        m: action dimension.
+        prior_mean: M0 — None (zero), a constant (n, 1+m) tensor, or a torch-differentiable callable
+            (b, n) -> (b, n, 1+m) (its drift Jacobian enters `Jet.J`).
+        iterations: optimiser iterations per `fit` (0: condition only).
+        optimizer: "adam" or "lbfgs" (torch.optim; L-BFGS uses a strong Wolfe line search).
+        lr: learning rate (Adam) or initial step (L-BFGS).
+        max_points: keep at most this many (the most recent) transitions; None keeps all.
+        warm_start: start `fit` from the current hyperparameters once the model has been fitted or given
+            hyperparameters; otherwise (and on the first fit) initialise from the data.
+        lengthscale_prior, noise_prior: optional gpytorch priors on ℓ and σ².
+        lengthscale_constraint, noise_constraint: gpytorch constraints (defaults Positive, GreaterThan(1e-6)).
+        chunk_elements: batches are processed in chunks of about this many floats per (b, ·, k) buffer.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        prior_mean: PriorMean = None,
+        *,
+        iterations: int = 100,
+        optimizer: str = "adam",
+        lr: float = 0.05,
+        max_points: int | None = None,
+        warm_start: bool = True,
+        lengthscale_prior: Prior | None = None,
+        noise_prior: Prior | None = None,
+        lengthscale_constraint: Interval | None = None,
+        noise_constraint: Interval | None = None,
+        chunk_elements: int = 2**23,
+    ) -> None:
+        for name, value, low in (("n", n, 1), ("m", m, 1), ("iterations", iterations, 0)):
+            if not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}; got {value!r}")
+        if optimizer not in ("adam", "lbfgs"):
+            raise ValueError(f"optimizer must be 'adam' or 'lbfgs'; got {optimizer!r}")
+        if not (lr > 0 and math.isfinite(lr)):
+            raise ValueError(f"lr must be positive and finite; got {lr!r}")
+        if max_points is not None and (not isinstance(max_points, int) or max_points < 1):
+            raise ValueError(f"max_points must be None or an int >= 1; got {max_points!r}")
+        if isinstance(prior_mean, Tensor):
+            prior_mean = _as_matrix(prior_mean, "prior_mean", (n, 1 + m))
+        elif prior_mean is not None and not callable(prior_mean):
+            raise ValueError(f"prior_mean must be None, an (n, 1+m) tensor or a callable; got {prior_mean!r}")
+        self.n, self.m = n, m
+        self.prior_mean = prior_mean
+        self.iterations, self.optimizer, self.lr = iterations, optimizer, lr
+        self.max_points, self.warm_start, self.chunk_elements = max_points, warm_start, chunk_elements
+        self.hyper = Hyperparameters(
+            n, m, lengthscale_prior, lengthscale_constraint, noise_prior, noise_constraint
+        )
+        self.has_hyperparameters = False
+        self.fit_info: FitInfo | None = None
+        self.X_train = torch.zeros(0, n, dtype=DTYPE)
+        self.U_train = torch.zeros(0, m, dtype=DTYPE)
+        self.Xdot_train = torch.zeros(0, n, dtype=DTYPE)
+        self._refresh()
+
+    # ----------------------------------------------------------------------------------------------- building
+    @classmethod
+    def from_hyperparameters(
+        cls,
+        lengthscale: Tensor | Sequence[float],
+        A: Tensor | Sequence,
+        Bbar: Tensor | Sequence,
+        noise: float,
+        prior_mean: PriorMean = None,
+        X: Tensor | None = None,
+        U: Tensor | None = None,
+        Xdot: Tensor | None = None,
+        **kwargs,
+    ) -> Self:
+        """A model with the given hyperparameters (n = len(A), m = len(Bbar) − 1), conditioned on the data if
+        given (no training); further keyword arguments go to the constructor."""
+        n = torch.as_tensor(A).shape[0]
+        m = torch.as_tensor(Bbar).shape[0] - 1
+        model = cls(n, m, prior_mean, **kwargs)
+        model.set_hyperparameters(lengthscale, A, Bbar, noise)
+        if X is not None or U is not None or Xdot is not None:
+            model.condition(X, U, Xdot)
+        return model
+
+    def set_hyperparameters(
+        self,
+        lengthscale: Tensor | Sequence[float],
+        A: Tensor | Sequence,
+        Bbar: Tensor | Sequence,
+        noise: float,
+    ) -> Self:
+        """Set ℓ (n,) > 0, A (n, n) and B̄ (1+m, 1+m) symmetric positive definite, σ² > 0; re-condition."""
+        ell = _as_matrix(lengthscale, "lengthscale", (self.n,))
+        if (ell <= 0).any():
+            raise ValueError(f"lengthscale must be positive; got {ell.tolist()}")
+        A = _as_spd(A, "A", self.n)
+        Bbar = _as_spd(Bbar, "Bbar", 1 + self.m)
+        lower = float(self.hyper.raw_noise_constraint.lower_bound)
+        if not (math.isfinite(noise) and noise > lower):
+            raise ValueError(f"noise must be finite and > {lower:g} (the noise constraint); got {noise!r}")
+        self.hyper.set(ell, A, Bbar, noise)
+        self.has_hyperparameters = True
+        self._refresh()
+        return self
+
+    def fit(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
+        """Train the hyperparameters on (X (k, n), U (k, m), Xdot (k, n)) by log p(Y) + log priors, then
+        condition. Records `fit_info`."""
+        X, U, Xdot = self._check_data(X, U, Xdot)
+        if not (self.warm_start and self.has_hyperparameters):
+            self._initialise_from_data(X, U, Xdot)
+        start = time.perf_counter()
+        Ubar, Y = self._targets(X, U, Xdot)
+        scale = 1.0 / (X.shape[0] * self.n)
+        with torch.no_grad():
+            mll_initial = float(self._log_marginal_likelihood(X, Ubar, Y)) * scale
+        best = (mll_initial + float(self.hyper.log_prior()) * scale, self._state())
+        params = [p for p in self.hyper.parameters() if p.requires_grad]
+
+        def closure() -> Tensor:
+            nonlocal best
+            opt.zero_grad()
+            objective = (self._log_marginal_likelihood(X, Ubar, Y) + self.hyper.log_prior()) * scale
+            if torch.isfinite(objective) and float(objective) > best[0]:
+                best = (float(objective), self._state())
+            (-objective).backward()
+            return -objective
+
+        if self.iterations > 0 and self.optimizer == "adam":
+            opt = torch.optim.Adam(params, lr=self.lr)
+            for _ in range(self.iterations):
+                opt.step(closure)
+        elif self.iterations > 0:
+            opt = torch.optim.LBFGS(
+                params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
+            )
+            opt.step(closure)
+        self.hyper.load_state_dict(best[1])
+        self.has_hyperparameters = True
+        self.condition(X, U, Xdot)
+        mll_final = float(self.log_marginal_likelihood()) * scale
+        self.fit_info = FitInfo(mll_initial, mll_final, self.iterations, time.perf_counter() - start)
+        return self
+
+    def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
+        """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training)."""
+        self.X_train, self.U_train, self.Xdot_train = self._check_data(X, U, Xdot)
+        self._refresh()
+        return self
+
+    # ------------------------------------------------------------------------------------------- properties
+    @property
+    def num_points(self) -> int:
+        """Number k of transitions conditioned on."""
+        return self.X_train.shape[0]
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """(n,) ARD lengthscales ℓ."""
+        return self._ell.clone()
+
+    @property
+    def A(self) -> Tensor:
+        """(n, n) row covariance A."""
+        return self._A.clone()
+
+    @property
+    def Bbar(self) -> Tensor:
+        """(1+m, 1+m) prior column covariance B̄."""
+        return self._Bbar.clone()
+
+    @property
+    def noise(self) -> float:
+        """Observation noise σ² (noise covariance σ²A)."""
+        return self._noise
+
+    outputscale: float = 1.0  # σ_f², fixed (identifiability)
+
+    # ------------------------------------------------------------------------------------------ likelihood
+    def log_marginal_likelihood(self) -> Tensor:
+        """log p(Y) of the conditioned data at the current hyperparameters (a 0-d tensor)."""
+        if self.num_points == 0:
+            raise ValueError("log_marginal_likelihood needs data: call fit or condition first")
+        with torch.no_grad():
+            return self._log_marginal_likelihood(self.X_train, *self._targets(*self._data()))
+
+    def _log_marginal_likelihood(self, X: Tensor, Ubar: Tensor, Y: Tensor) -> Tensor:
+        """−½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π, differentiable in θ."""
+        k, n = Y.shape
+        L = cholesky(self._gram(X, Ubar), "the k×k Gram matrix K")
+        L_A = cholesky(self.hyper.A, "A")
+        Z = torch.linalg.solve_triangular(L, Y, upper=False)  # (k, n), ZᵀZ = YᵀK⁻¹Y
+        quad = torch.linalg.solve_triangular(L_A, Z.T, upper=False).square().sum()  # tr(A⁻¹YᵀK⁻¹Y)
+        logdet_K = 2.0 * L.diagonal().log().sum()
+        logdet_A = 2.0 * L_A.diagonal().log().sum()
+        return -0.5 * (n * logdet_K + k * logdet_A + quad) - 0.5 * k * n * math.log(2 * math.pi)
+
+    def _gram(self, X: Tensor, Ubar: Tensor) -> Tensor:
+        """K = κ(X, X) ∘ (Ū B̄ Ūᵀ) + σ²I, (k, k)."""
+        K = self.hyper.kernel.forward(X, X) * (Ubar @ self.hyper.Bbar @ Ubar.T)
+        return K + self.hyper.noise * torch.eye(X.shape[0], dtype=DTYPE)
+
+    # ------------------------------------------------------------------------------------------ posterior
+    def posterior(self, x: Tensor) -> Posterior:
+        """M_k(x) (b, n, 1+m) and B_k(x, x) (b, 1+m, 1+m), (2.37)-(2.38), for states x (b, n)."""
+        x = self._check_states(x, "x")
+        c, k = 1 + self.m, self.num_points
+        Ms, Bs = [], []
+        for xc in torch.split(x, self._chunk(c)):
+            out = self._kx(xc) @ self._HP_post  # (b, c·k + n·c)
+            V = out[:, : c * k].unflatten(1, (c, k))  # (b, c, k): L⁻¹C(x) column by column
+            Bs.append(self._Bbar - V @ V.mT)
+            Ms.append(self._prior_mean(xc) + out[:, c * k :].unflatten(1, (self.n, c)))
+        return Posterior(torch.cat(Ms), torch.cat(Bs), self._A.clone())
+
+    def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """B_k(x1_i, x2_j) = κ(x1_i, x2_j)B̄ − C(x1_i)ᵀK⁻¹C(x2_j), shape (q1, q2, 1+m, 1+m)."""
+        x1, x2 = self._check_states(x1, "x1"), self._check_states(x2, "x2")
+        c, k = 1 + self.m, self.num_points
+        V1, V2 = ((self._kx(z) @ self._HP_post[:, : c * k]).unflatten(1, (c, k)) for z in (x1, x2))
+        kappa = self._kernel((x1 - self._center) / self._ell, (x2 - self._center) / self._ell)  # (q1, q2)
+        return kappa[:, :, None, None] * self._Bbar - torch.einsum("pjk,qlk->pqjl", V1, V2)
+
+    def jet(self, x: Tensor) -> Jet:
+        """Posterior moments and their derivatives at x (b, n), DESIGN §2.3, vectorised over the batch.
+
+        With s = κ(x, x_1..k)∘w, w = ŪB̄e0, D_d = ∂(C(x)e0)/∂x_d = −s∘(x_d − X_d)/ℓ_d² and L the Cholesky
+        factor of K: B = B̄ − (L⁻¹C)ᵀ(L⁻¹C), G = −(L⁻¹D)ᵀ(L⁻¹C), g = Ge0,
+        beta12 = B̄₀₀Λ⁻¹ − (L⁻¹D)ᵀ(L⁻¹D), J = ∂(M0 e0)/∂x + YᵀK⁻¹D.
+        """
+        x = self._check_states(x, "x")
+        n, c, k = self.n, 1 + self.m, self.num_points
+        ell2 = self._ell.square()
+        parts: list[list[Tensor]] = [[] for _ in Jet._fields]
+        for xb in torch.split(x, self._chunk(c + n)):
+            b, xc = xb.shape[0], xb - self._center  # centred states: fewer digits lost in x_d − X_d
+            out = self._kx(xb) @ self._HP_jet  # (b, (c+n)·k + n·c + n + n²)
+            V = out[:, : (c + n) * k].unflatten(1, (c + n, k))
+            Vc, V0, VX = V[:, :c], V[:, 0], V[:, c:]  # L⁻¹C(x), L⁻¹s, L⁻¹(s∘X_d)
+            VD = (VX - xc[:, :, None] * V0[:, None, :]) / ell2[None, :, None]  # (b, n, k) L⁻¹D_d
+            G = -(VD @ Vc.mT)  # (b, n, c)
+            rest = out[:, (c + n) * k :]
+            sa = rest[:, n * c : n * c + n]  # (b, n) Σ_i s_i α_ia
+            saX = rest[:, n * c + n :].unflatten(1, (n, n))  # (b, n, n) Σ_i s_i α_ia X_id
+            J = self._prior_jacobian(xb) + (saX - sa[:, :, None] * xc[:, None, :]) / ell2[None, None, :]
+            chunk = Jet(
+                M=self._prior_mean(xb) + rest[:, : n * c].unflatten(1, (n, c)),
+                B=self._Bbar - Vc @ Vc.mT,
+                A=self._A,
+                J=J,
+                g=G[:, :, 0],
+                beta12=torch.diag(self._Bbar[0, 0] / ell2).expand(b, n, n) - VD @ VD.mT,
+                G=G,
+            )
+            for store, value in zip(parts, chunk, strict=True):
+                store.append(value)
+        return Jet(
+            *(
+                p[0].clone() if name == "A" else torch.cat(p)
+                for name, p in zip(Jet._fields, parts, strict=True)
+            )
+        )
+
+    # ------------------------------------------------------------------------------------------ internals
+    @torch.no_grad()
+    def _refresh(self) -> None:
+        """Recompute every cache from the data and hyperparameters (the one place where they are refreshed).
+
+        With V_j(x) = L⁻¹ diag(w_j) κ(x, X) linear in κ(x, X), every batched quantity is one GEMM
+        κ(x, X) @ H with H = [diag(w_j) L⁻ᵀ]_j, w_j ∈ {Ū B̄ e_j} ∪ {w∘X_d}, plus the mean blocks α ⊗ W.
+        """
+        h = self.hyper
+        self._ell, self._A, self._Bbar = h.lengthscale.clone(), h.A.clone(), h.Bbar.clone()
+        self._noise = float(h.noise)
+        n, c, k = self.n, 1 + self.m, self.num_points
+        if k == 0:  # the prior: every feature block is empty
+            self._center = torch.zeros(n, dtype=DTYPE)
+            self._Xs = torch.zeros(0, n, dtype=DTYPE)
+            self._HP_post = torch.zeros(0, n * c, dtype=DTYPE)
+            self._HP_jet = torch.zeros(0, n * c + n + n * n, dtype=DTYPE)
+            return
+        X, U, Xdot = self._data()
+        Ubar, Y = self._targets(X, U, Xdot)
+        self._center = X.mean(0)
+        Xc = X - self._center
+        self._Xs = Xc / self._ell
+        L = cholesky(self._gram(X, Ubar), "the k×k Gram matrix K")
+        Linv = torch.linalg.solve_triangular(L, torch.eye(k, dtype=DTYPE), upper=False)
+        alpha = torch.cholesky_solve(Y, L)  # (k, n) K⁻¹Y
+        W = Ubar @ self._Bbar  # (k, c)
+        w = W[:, 0]
+        scales = torch.cat([W, w[:, None] * Xc], dim=1)  # (k, c + n)
+        H = (scales.T[:, :, None] * Linv.T[None]).permute(1, 0, 2).reshape(k, (c + n) * k)
+        mean_blocks = (alpha[:, :, None] * W[:, None, :]).reshape(k, n * c)  # M_k − M0 = κ(x, X) @ this
+        wa = w[:, None] * alpha  # (k, n)
+        waX = (wa[:, :, None] * Xc[:, None, :]).reshape(k, n * n)
+        self._HP_post = torch.cat([H[:, : c * k], mean_blocks], dim=1)
+        self._HP_jet = torch.cat([H, mean_blocks, wa, waX], dim=1)
+
+    def _chunk(self, blocks: int) -> int:
+        """States per chunk so that a (b, blocks, k) buffer holds about `chunk_elements` floats."""
+        return max(1, self.chunk_elements // max(1, blocks * self.num_points))
+
+    def _kx(self, x: Tensor) -> Tensor:
+        """κ(x, X_train), (b, k)."""
+        return self._kernel((x - self._center) / self._ell, self._Xs)
+
+    @staticmethod
+    def _kernel(x1s: Tensor, x2s: Tensor) -> Tensor:
+        """exp(−½‖x1s_i − x2s_j‖²) on lengthscale-scaled inputs (the RBFKernel of `hyper`), (q1, q2)."""
+        sq = x1s.square().sum(1)[:, None] + x2s.square().sum(1)[None, :] - 2.0 * x1s @ x2s.T
+        return torch.exp(-0.5 * sq.clamp_min(0.0))
+
+    def _prior_mean(self, x: Tensor) -> Tensor:
+        """M0(x), (b, n, 1+m)."""
+        shape = (x.shape[0], self.n, 1 + self.m)
+        if self.prior_mean is None:
+            return x.new_zeros(shape)
+        if isinstance(self.prior_mean, Tensor):
+            return self.prior_mean.expand(shape).clone()
+        out = self.prior_mean(x)
+        if tuple(out.shape) != shape:
+            raise ValueError(f"prior_mean(x) must have shape {shape}; got {tuple(out.shape)}")
+        return out.to(DTYPE)
+
+    def _prior_jacobian(self, x: Tensor) -> Tensor:
+        """∂(M0(x)e0)/∂x, (b, n, n)."""
+        if self.prior_mean is None or isinstance(self.prior_mean, Tensor):
+            return x.new_zeros(x.shape[0], self.n, self.n)
+        with torch.enable_grad():
+            return drift_jacobian(lambda z: self.prior_mean(z)[:, :, 0], x).detach()
+
+    def _targets(self, X: Tensor, U: Tensor, Xdot: Tensor) -> tuple[Tensor, Tensor]:
+        """Ū (k, 1+m) and Y = Ẋ − M0(X)ū row-wise (k, n)."""
+        Ubar = torch.cat([torch.ones_like(U[:, :1]), U], dim=1)
+        with torch.no_grad():
+            Y = Xdot - (self._prior_mean(X) @ Ubar[:, :, None]).squeeze(-1)
+        return Ubar, Y
+
+    def _data(self) -> tuple[Tensor, Tensor, Tensor]:
+        return self.X_train, self.U_train, self.Xdot_train
+
+    def _state(self) -> dict[str, Tensor]:
+        return {key: value.detach().clone() for key, value in self.hyper.state_dict().items()}
+
+    @torch.no_grad()
+    def _initialise_from_data(self, X: Tensor, U: Tensor, Xdot: Tensor) -> None:
+        """ℓ = per-dimension spread of X; B̄ = I / mean ‖ū‖² (so ūᵀB̄ū ≈ 1); A = YᵀY/k; σ² = 1e-2."""
+        k = X.shape[0]
+        spread = X.std(0) if k > 1 else torch.ones(self.n, dtype=DTYPE)
+        ell = torch.where(spread > 1e-8, spread, torch.ones_like(spread))
+        Ubar, Y = self._targets(X, U, Xdot)
+        Bbar = torch.eye(1 + self.m, dtype=DTYPE) / Ubar.square().sum(1).mean()
+        A = Y.T @ Y / k
+        A = A + (1e-3 * A.diagonal().mean() + 1e-8) * torch.eye(self.n, dtype=DTYPE)
+        lower = float(self.hyper.raw_noise_constraint.lower_bound)
+        self.hyper.set(ell, A, Bbar, max(1e-2, 10.0 * lower))
+        self.has_hyperparameters = True
+
+    def _check_data(self, X: Tensor, U: Tensor, Xdot: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """float64 (k, n), (k, m), (k, n) finite data with k >= 1, capped to the last `max_points` rows."""
+        arrays = []
+        for name, value, width in (("X", X, self.n), ("U", U, self.m), ("Xdot", Xdot, self.n)):
+            if value is None:
+                raise ValueError(f"{name} is required")
+            t = torch.as_tensor(value, dtype=DTYPE)
+            if t.ndim != 2 or t.shape[1] != width:
+                raise ValueError(f"{name} must have shape (k, {width}); got {tuple(t.shape)}")
+            if t.shape[0] == 0:
+                raise ValueError(f"{name} is empty: at least one transition is needed")
+            if not torch.isfinite(t).all():
+                raise ValueError(
+                    f"{name} must be finite; it has {int((~torch.isfinite(t)).sum())} non-finite entries"
+                )
+            arrays.append(t)
+        if len({t.shape[0] for t in arrays}) != 1:
+            raise ValueError(
+                f"X, U, Xdot must have the same number of rows; got {[t.shape[0] for t in arrays]}"
+            )
+        if self.max_points is not None:
+            arrays = [t[-self.max_points :] for t in arrays]
+        return arrays[0], arrays[1], arrays[2]
+
+    def _check_states(self, x: Tensor, name: str) -> Tensor:
+        """float64 (b, n) states (non-finite entries propagate to NaN moments, which callers reject)."""
+        t = torch.as_tensor(x, dtype=DTYPE)
+        if t.ndim != 2 or t.shape[1] != self.n:
+            raise ValueError(f"{name} must have shape (batch, {self.n}); got {tuple(t.shape)}")
+        return t

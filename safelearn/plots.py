@@ -1,0 +1,76 @@
+"""Matplotlib figures of the experiments, built as `Figure` objects (no pyplot state, no display needed)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+_STYLE = {
+    "admit_safe": ("tab:green", "-"),
+    "reject_safe": ("tab:orange", "--"),
+    "admit_unsafe": ("tab:red", "-"),
+    "reject_unsafe": ("tab:blue", "--"),
+}
+
+
+def confusion_curves(frame: pd.DataFrame, title: str, label: str = "next") -> Figure:
+    """Figure 4.6: per-class admit/reject ratios of the fixed pair set over exploration episodes."""
+    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    ax = fig.subplots()
+    for cls, (color, style) in _STYLE.items():
+        ax.plot(frame["episode"], 100 * frame[f"{label}/ratio/{cls}"], style, color=color, marker="o", label=cls)
+    ax.set_xlabel("episode (GP refit after each)")
+    ax.set_ylabel("share of class [%]")
+    ax.set_ylim(-3, 103)
+    ax.set_title(title)
+    ax.legend(loc="center right", fontsize="small")
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def sweep_bars(table: pd.DataFrame, swept: str, title: str) -> Figure:
+    """Tables 4.3/4.4 as grouped bars: ours (solid) beside the thesis (hatched), percent of all pairs."""
+    classes = list(_STYLE)
+    values = table[swept].to_numpy()
+    fig = Figure(figsize=(3.2 * len(values), 3.6), layout="constrained")
+    axes = fig.subplots(1, len(values), sharey=True)
+    axes = np.atleast_1d(axes)
+    x = np.arange(len(classes))
+    for ax, (_, row) in zip(axes, table.iterrows(), strict=True):
+        ours = [row[f"{c} (ours)"] for c in classes]
+        thesis = [row[f"{c} (thesis)"] for c in classes]
+        colors = [_STYLE[c][0] for c in classes]
+        ax.bar(x - 0.2, ours, 0.4, color=colors, label="ours")
+        ax.bar(x + 0.2, thesis, 0.4, color=colors, alpha=0.35, hatch="//", label="thesis")
+        ax.set_xticks(x, [c.replace("_", "\n") for c in classes], fontsize="small")
+        ax.set_title(f"{swept} = {row[swept]:g}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("share of all pairs [%]")
+    axes[0].legend(fontsize="small")
+    fig.suptitle(title)
+    return fig
+
+
+def trajectories(
+    times: Sequence[np.ndarray],
+    values: Sequence[np.ndarray],
+    labels: Sequence[str],
+    unsafe: tuple[float, float],
+    ylabel: str,
+    title: str,
+) -> Figure:
+    """State trajectories with the unsafe region shaded (e.g. x1 < -0.8 for Mountain Car)."""
+    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    ax = fig.subplots()
+    ax.axhspan(*unsafe, color="tab:red", alpha=0.15, label="unsafe region")
+    for t, v, lab in zip(times, values, labels, strict=True):
+        ax.plot(t, v, label=lab, lw=1.2)
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize="small")
+    ax.grid(alpha=0.3)
+    return fig

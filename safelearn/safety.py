@@ -1,0 +1,428 @@
+"""Moments of the control barrier condition CBC⁽ʳ⁾ and the chance constraint (3.7), batched.
+
+Under the matrix normal belief vec F(x) ~ N(vec M, B ⊗ A) of a :class:`~safelearn.models.base.DynamicsModel`,
+the control barrier condition of a :class:`~safelearn.barriers.Barrier` h with gains k_alpha = (k1[, k2]),
+
+    r = 1:  CBC⁽¹⁾(x, u) = ∇hᵀF(x)ū + k1·h(x)                                   (Gaussian)
+    r = 2:  CBC⁽²⁾(x, u) = ∇ₓ(L_f h)ᵀF(x)ū + k1·h(x) + k2·L_f h(x),  L_f h = ∇hᵀF(x)e0   (not Gaussian)
+
+is a random variable whose mean is affine and whose variance is quadratic in ū = [1; u]:
+
+    E[CBC⁽ʳ⁾] = cᵀū,   Var[CBC⁽ʳ⁾] = ūᵀQū,   Q = LLᵀ ⪰ 0               (DESIGN §2.2-§2.3, thesis (3.6))
+
+Both are exact (no sampling, no linearisation). For r = 2 write CBC⁽²⁾ = wᵀū with the random vector
+w_j = pᵀF e_j + δ_{j0}(k1·h + k2·L_f h), p = ∇ₓ(L_f h); then c = E[w] and Q = Cov(w), computed by Isserlis'
+theorem from the jointly Gaussian (p, F e_0..m, L_f h). So one (c, Q, L) per state serves every action; each
+action then costs O((1+m)²). The chance constraint (3.7) is a second-order cone in u:
+
+    c⁽ʳ⁾(x, u) = κ·‖Lᵀū‖ + ζ − cᵀū,   admit (x, u)  ⇔  c⁽ʳ⁾(x, u) < 0                        (3.7)
+
+with κ = √(p/(1−p)) (Cantelli, thesis (3.6): a valid bound for any r) or κ = Φ⁻¹(p) (``bound="gaussian"``:
+the exact quantile for r = 1, where CBC⁽¹⁾ is Gaussian; for r = 2 CBC⁽²⁾ is not Gaussian and the Gaussian
+factor is only a heuristic with no guarantee).
+
+Fail safe: a NaN or inf anywhere (in the model's jet, the barrier, c, Q, the action) or a failed
+factorisation of Q makes the pair's constraint +inf, so it is rejected, and ``verify`` counts it in
+``Verification.n_failed``. Relative degree r > 2 raises ``NotImplementedError``.
+
+Public functions (inputs: a model, a barrier, states x (b, n) or (n,), actions u (b, m) or (m,); a single state
+is broadcast against many actions and vice versa; everything is float64 torch; outputs are batched (b,)):
+
+    cbc_form(model, barrier, x) -> CBCForm(c (b, 1+m), Q (b, 1+m, 1+m), L (b, 1+m, 1+m), ok (b,) bool)
+    cbc_moments(model, barrier, x, u) -> (mean (b,), var (b,))            NaN where the form is not ok
+    confidence_factor(p, bound="cantelli") -> float                       √(p/(1−p)) or Φ⁻¹(p)
+    chance_constraint(form, u, p, zeta, bound="cantelli") -> (b,)         (3.7); +inf where not computable
+    verify(model, barrier, x, u, p, zeta, bound="cantelli") -> Verification(admit, c, mean, var, n_failed)
+
+Example:
+    >>> from safelearn.safety import cbc_moments, verify
+    >>> x = torch.tensor([[-0.5, 0.0], [-0.7, -0.02]], dtype=torch.float64)   # (b, n)
+    >>> u = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)                # (b, m)
+    >>> mean, var = cbc_moments(model, barrier, x, u)          # E, Var of CBC⁽ʳ⁾(x_i, u_i), each (b,)
+    >>> res = verify(model, barrier, x, u, p=0.95, zeta=0.1)   # res.admit (b,) bool, res.c (b,) = (3.7)
+"""
+
+from statistics import NormalDist
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from safelearn.barriers import Barrier
+from safelearn.models.base import DynamicsModel
+
+BOUNDS = ("cantelli", "gaussian")
+
+
+class CBCForm(NamedTuple):
+    """The moments of CBC⁽ʳ⁾ at a batch of states as a form in ū = [1; u].
+
+    Attributes:
+        c: (b, 1+m) E[CBC⁽ʳ⁾(x, u)] = c · ū.
+        Q: (b, 1+m, 1+m) Var[CBC⁽ʳ⁾(x, u)] = ūᵀQū, projected onto the PSD cone.
+        L: (b, 1+m, 1+m) a factor with Q = LLᵀ.
+        ok: (b,) bool; False where anything was non-finite or the factorisation failed (then reject).
+    """
+
+    c: Tensor
+    Q: Tensor
+    L: Tensor
+    ok: Tensor
+
+
+class Verification(NamedTuple):
+    """Result of :func:`verify` for b state-action pairs.
+
+    Attributes:
+        admit: (b,) bool, c⁽ʳ⁾(x, u) < 0 and finite.
+        c: (b,) the chance constraint (3.7); +inf where it could not be computed.
+        mean: (b,) E[CBC⁽ʳ⁾(x, u)]; NaN where it could not be computed.
+        var: (b,) Var[CBC⁽ʳ⁾(x, u)]; NaN where it could not be computed.
+        n_failed: number of pairs rejected because something was non-finite or failed.
+    """
+
+    admit: Tensor
+    c: Tensor
+    mean: Tensor
+    var: Tensor
+    n_failed: int
+
+
+def cbc_form(model: DynamicsModel, barrier: Barrier, x: Tensor) -> CBCForm:
+    """(c, Q, L) of CBC⁽ʳ⁾ at states x, r = barrier.relative_degree ∈ {1, 2} (DESIGN §2.2-§2.3).
+
+    r = 1: c = Mᵀ∇h + k1·h·e0, Q = (∇hᵀA∇h)·B.
+    r = 2: c_j = E[w_j], Q_jk = Cov(w_j, w_k) with w_j = pᵀq_j + δ_{j0}(k1·h + k2·L_f h), q_j = F(x)e_j,
+    p = ∇ₓ(L_f h), by Isserlis' theorem for the jointly Gaussian (p, q_0..m, L_f h):
+
+        E[pᵀq_j]             = μ_pᵀμ_j + tr P_j,                  P_j = Cov(p, q_j) = B_0j·HA + G_j(Aa)ᵀ
+        Cov(pᵀq_j, pᵀq_k)    = B_jk·μ_pᵀAμ_p + μ_pᵀP_jᵀμ_k + μ_jᵀP_kμ_p + μ_jᵀΣ_pμ_k
+                               + B_jk·tr(Σ_pA) + tr(P_kP_j)
+        Cov(pᵀq_j, L_f h)    = B_j0·μ_pᵀAa + μ_jᵀCov(p, L_f h)
+
+    with a = ∇h, H = ∇²h, μ_j = M e_j, μ_p = H M e0 + Jᵀa, Σ_p = β·HAH + (HAa)gᵀ + g(HAa)ᵀ + (aᵀAa)·β12,
+    Cov(p, L_f h) = β·HAa + (aᵀAa)·g, Var(L_f h) = (aᵀAa)·β, β = B_00 (Jet of the model).
+    Q is symmetrised and projected onto the PSD cone (eigenvalues clamped at 0), and L = V·diag(√λ).
+
+    Args:
+        model: the dynamics belief (n, m).
+        barrier: a barrier of relative degree 1 or 2 with k_alpha of length r.
+        x: (b, n) states, or (n,) for one state.
+
+    Returns:
+        CBCForm with c (b, 1+m), Q (b, 1+m, 1+m), L (b, 1+m, 1+m), ok (b,).
+
+    Raises:
+        ValueError: x of the wrong shape, or k_alpha not of length r.
+        NotImplementedError: relative degree other than 1 or 2.
+    """
+    r, k_alpha = _check_barrier(barrier)
+    x = _as_states(x, model.n)
+    h = barrier.h(x)  # (b,)
+    a = barrier.grad(x)  # (b, n)
+    if r == 1:
+        c, Q, ok = _form_r1(model, x, h, a, k_alpha)
+    else:
+        c, Q, ok = _form_r2(model, x, h, a, barrier.hess(x), k_alpha)
+    return _project_psd(c, Q, ok)
+
+
+def cbc_moments(model: DynamicsModel, barrier: Barrier, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and variance of CBC⁽ʳ⁾(x_i, u_i): E = cᵀū, Var = ūᵀQū = ‖Lᵀū‖² (see :func:`cbc_form`).
+
+    Args:
+        model: the dynamics belief (n, m).
+        barrier: relative degree 1 or 2.
+        x: (b, n) states or (n,); a single state is broadcast against many actions.
+        u: (b, m) actions or (m,); a single action is broadcast against many states.
+
+    Returns:
+        mean (b,) and var (b,), NaN where the form is not ok or the action is not finite.
+    """
+    x, u = _as_pair(model, x, u)
+    form = cbc_form(model, barrier, x)
+    mean, var, _ = _evaluate(form, u)
+    return mean, var
+
+
+def confidence_factor(p: float, bound: str = "cantelli") -> float:
+    """The factor κ of the chance constraint (3.6)-(3.7).
+
+    Args:
+        p: confidence level in (0, 1).
+        bound: "cantelli" for κ = √(p/(1−p)) (thesis (3.6), valid for any distribution), or "gaussian" for
+            κ = Φ⁻¹(p) (exact for r = 1, where CBC⁽¹⁾ is Gaussian; only a heuristic for r = 2).
+
+    Returns:
+        κ as a float.
+
+    Raises:
+        ValueError: p outside (0, 1) or an unknown bound.
+    """
+    p = _check_p(p)
+    if bound == "cantelli":
+        return (p / (1.0 - p)) ** 0.5
+    if bound == "gaussian":
+        return NormalDist().inv_cdf(p)
+    raise ValueError(f"bound must be one of {BOUNDS}; got {bound!r}")
+
+
+def chance_constraint(
+    form: CBCForm, u: Tensor, p: float, zeta: float, bound: str = "cantelli"
+) -> Tensor:
+    """c⁽ʳ⁾(x, u) = κ·‖Lᵀū‖ + ζ − cᵀū, thesis (3.7); the pair is admitted iff this is < 0.
+
+    Args:
+        form: CBCForm of batch b (or 1, broadcast against the actions).
+        u: (b, m) actions or (m,) (broadcast against the states).
+        p: confidence level in (0, 1).
+        zeta: margin ζ >= 0.
+        bound: "cantelli" or "gaussian" (see :func:`confidence_factor`).
+
+    Returns:
+        (b,) constraint values; +inf where the form is not ok or anything is non-finite.
+    """
+    kappa = confidence_factor(p, bound)
+    zeta = _check_zeta(zeta)
+    m = form.c.shape[-1] - 1
+    u = _as_actions(u, m)
+    form, u = _broadcast(form, u)
+    _, _, c = _evaluate(form, u, kappa, zeta)
+    return c
+
+
+def verify(
+    model: DynamicsModel,
+    barrier: Barrier,
+    x: Tensor,
+    u: Tensor,
+    p: float,
+    zeta: float,
+    bound: str = "cantelli",
+) -> Verification:
+    """Verify state-action pairs against the chance constraint (3.7): admit iff c⁽ʳ⁾(x, u) < 0 (finite).
+
+    The form (c, Q, L) is built once per distinct state row; a single state (x of shape (n,) or (1, n)) is
+    broadcast against many actions, a single action against many states.
+
+    Args:
+        model: the dynamics belief (n, m).
+        barrier: relative degree 1 or 2.
+        x: (b, n) states or (n,).
+        u: (b, m) actions or (m,).
+        p: confidence level in (0, 1).
+        zeta: margin ζ >= 0.
+        bound: "cantelli" (thesis (3.6)) or "gaussian" (exact for r = 1 only).
+
+    Returns:
+        Verification(admit (b,), c (b,), mean (b,), var (b,), n_failed).
+    """
+    kappa = confidence_factor(p, bound)
+    zeta = _check_zeta(zeta)
+    x, u = _as_pair(model, x, u)
+    form, u = _broadcast(cbc_form(model, barrier, x), u)
+    mean, var, c = _evaluate(form, u, kappa, zeta)
+    failed = torch.isinf(c)
+    return Verification(admit=c < 0, c=c, mean=mean, var=var, n_failed=int(failed.sum()))
+
+
+# ----------------------------------------------------------------------------------------------- internals
+
+
+def _form_r1(
+    model: DynamicsModel, x: Tensor, h: Tensor, a: Tensor, k_alpha: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """DESIGN §2.2: c = Mᵀa + k1·h·e0, Q = (aᵀAa)·B; returns c (b, 1+m), Q (b, 1+m, 1+m), ok (b,)."""
+    post = model.posterior(x)
+    M, B, A = post.M, _sym(post.B), _sym(post.A)
+    ok = _finite_rows(h, a, M, B) & bool(torch.isfinite(A).all())
+    c = torch.einsum("bij,bi->bj", M, a)  # (b, 1+m)
+    c[:, 0] += k_alpha[0] * h
+    aAa = torch.einsum("bi,ij,bj->b", a, A, a)
+    Q = aAa[:, None, None] * B
+    return c, Q, ok
+
+
+def _form_r2(
+    model: DynamicsModel, x: Tensor, h: Tensor, a: Tensor, H: Tensor, k_alpha: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """DESIGN §2.3 as a form: c = E[w], Q = Cov(w) (see :func:`cbc_form`); shapes as in _form_r1."""
+    jet = model.jet(x)
+    M, B, A, J, g, beta12, G = jet.M, _sym(jet.B), _sym(jet.A), jet.J, jet.g, _sym(jet.beta12), jet.G
+    ok = _finite_rows(h, a, H, M, B, J, g, beta12, G) & bool(torch.isfinite(A).all())
+    k1, k2 = k_alpha[0], k_alpha[1]
+    H = _sym(H)
+    beta = B[:, 0, 0]  # (b,)
+    b0 = B[:, 0, :]  # (b, 1+m)  B_0j
+    f = M[:, :, 0]  # (b, n)    posterior drift mean
+    Aa = a @ A  # (b, n)
+    aAa = (a * Aa).sum(-1)  # (b,)
+    HA = H @ A  # (b, n, n)
+    HAa = torch.einsum("bij,bj->bi", H, Aa)  # (b, n)
+    mu_p = torch.einsum("bij,bj->bi", H, f) + torch.einsum("bji,bj->bi", J, a)  # (b, n)  H M e0 + Jᵀa
+    Sigma_p = (
+        beta[:, None, None] * (HA @ H)
+        + HAa[:, :, None] * g[:, None, :]
+        + g[:, :, None] * HAa[:, None, :]
+        + aAa[:, None, None] * beta12
+    )  # (b, n, n)
+    Cpl = beta[:, None] * HAa + aAa[:, None] * g  # (b, n)  Cov(p, L_f h)
+    z = torch.einsum("bdj,bd->bj", G, Aa)  # (b, 1+m)  (Aa)ᵀG_j
+    trHA = torch.diagonal(HA, dim1=-2, dim2=-1).sum(-1)  # (b,)
+
+    # Mean: E[pᵀq_j] = μ_pᵀμ_j + tr P_j,  tr P_j = B_0j tr(HA) + (Aa)ᵀG_j.
+    c = torch.einsum("bij,bi->bj", M, mu_p) + b0 * trHA[:, None] + z  # (b, 1+m)
+    c[:, 0] += k1 * h + k2 * (a * f).sum(-1)
+
+    # Covariance of the products pᵀq_j (Isserlis).
+    pAp = torch.einsum("bi,ij,bj->b", mu_p, A, mu_p)  # μ_pᵀAμ_p
+    trSA = torch.einsum("bij,ji->b", Sigma_p, A)  # tr(Σ_p A)
+    Q = (pAp + trSA)[:, None, None] * B
+    # μ_pᵀP_jᵀμ_k with P_jμ_p = B_0j·HAμ_p + G_j·(aᵀAμ_p): V[:, j] = P_jμ_p, term VᵀM plus its transpose.
+    V = torch.einsum("bij,bj->bi", HA, mu_p)[:, :, None] * b0[:, None, :] + G * (Aa * mu_p).sum(-1)[:, None, None]
+    VtM = V.mT @ M  # (b, 1+m, 1+m)
+    Q = Q + VtM + VtM.mT + M.mT @ Sigma_p @ M
+    # tr(P_kP_j) = B_0jB_0k tr(HAHA) + B_0k rⱼ + B_0j r_k + z_j z_k,  r = Gᵀ(HA)ᵀAa.
+    trHAHA = (HA * HA.mT).sum((-2, -1))  # (b,)
+    rvec = torch.einsum("bdj,bd->bj", G, torch.einsum("bid,bi->bd", HA, Aa))  # (b, 1+m)
+    Q = Q + trHAHA[:, None, None] * (b0[:, :, None] * b0[:, None, :])
+    Q = Q + rvec[:, :, None] * b0[:, None, :] + b0[:, :, None] * rvec[:, None, :] + z[:, :, None] * z[:, None, :]
+    # The k2·L_f h term enters w_0 only: Cov(pᵀq_j, L_f h) = B_j0·μ_pᵀAa + μ_jᵀCov(p, L_f h).
+    y = b0 * (mu_p * Aa).sum(-1)[:, None] + torch.einsum("bij,bi->bj", M, Cpl)  # (b, 1+m)
+    Q = Q.clone()
+    Q[:, :, 0] += k2 * y
+    Q[:, 0, :] += k2 * y
+    Q[:, 0, 0] += k2**2 * aAa * beta
+    return c, Q, ok
+
+
+def _project_psd(c: Tensor, Q: Tensor, ok: Tensor) -> CBCForm:
+    """Symmetrise Q, project onto the PSD cone (eigh, clamp λ >= 0) and factor Q = LLᵀ, L = V diag(√λ).
+
+    Rows that are not ok, non-finite, or whose eigendecomposition fails come back with ok False.
+    """
+    ok = ok & torch.isfinite(c).all(-1) & torch.isfinite(Q).flatten(1).all(-1)
+    Qs = torch.where(ok[:, None, None], _sym(Q), torch.zeros_like(Q))  # keep NaN away from LAPACK
+    try:
+        lam, vec = torch.linalg.eigh(Qs)
+    except (RuntimeError, ValueError):  # torch.linalg.LinAlgError is a RuntimeError; find the failing rows
+        lam, vec, row_ok = _eigh_rowwise(Qs)
+        ok = ok & row_ok
+    ok = ok & torch.isfinite(lam).all(-1) & torch.isfinite(vec).flatten(1).all(-1)
+    lam = torch.where(ok[:, None], lam.clamp(min=0.0), torch.zeros_like(lam))
+    L = vec * lam.sqrt()[:, None, :]
+    L = torch.where(ok[:, None, None], L, torch.zeros_like(L))
+    Qp = L @ L.mT
+    return CBCForm(c=c, Q=Qp, L=L, ok=ok)
+
+
+def _eigh_rowwise(Q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Fallback after a failed batched eigh: decompose row by row, marking the rows that fail."""
+    b, d = Q.shape[0], Q.shape[-1]
+    lam = torch.zeros(b, d, dtype=Q.dtype)
+    vec = torch.zeros(b, d, d, dtype=Q.dtype)
+    row_ok = torch.zeros(b, dtype=torch.bool)
+    for i in range(b):
+        try:
+            lam[i], vec[i] = torch.linalg.eigh(Q[i])
+            row_ok[i] = True
+        except (RuntimeError, ValueError):
+            pass
+    return lam, vec, row_ok
+
+
+def _evaluate(
+    form: CBCForm, u: Tensor, kappa: float = 0.0, zeta: float = 0.0
+) -> tuple[Tensor, Tensor, Tensor]:
+    """mean = cᵀū, var = ‖Lᵀū‖², c⁽ʳ⁾ = κ√var + ζ − mean (3.7); NaN / NaN / +inf where not computable."""
+    ubar = torch.cat([torch.ones_like(u[:, :1]), u], dim=1)  # (b, 1+m)
+    mean = (form.c * ubar).sum(-1)
+    Ltu = torch.einsum("bji,bj->bi", form.L, ubar)  # (b, 1+m)
+    var = (Ltu * Ltu).sum(-1)
+    c = kappa * var.sqrt() + zeta - mean
+    ok = form.ok & torch.isfinite(ubar).all(-1) & torch.isfinite(c)
+    nan = torch.full_like(mean, float("nan"))
+    return (
+        torch.where(ok, mean, nan),
+        torch.where(ok, var, nan),
+        torch.where(ok, c, torch.full_like(c, float("inf"))),
+    )
+
+
+def _check_barrier(barrier: Barrier) -> tuple[int, Tensor]:
+    r = int(barrier.relative_degree)
+    if r not in (1, 2):
+        raise NotImplementedError(
+            f"CBC moments are implemented for relative degree 1 and 2; barrier has relative_degree={r}"
+        )
+    k_alpha = torch.as_tensor(barrier.k_alpha, dtype=torch.float64).reshape(-1)
+    if k_alpha.numel() != r:
+        raise ValueError(f"barrier.k_alpha must have length relative_degree={r}; got {k_alpha.tolist()}")
+    return r, k_alpha
+
+
+def _check_p(p: float) -> float:
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 < float(p) < 1.0:
+        raise ValueError(f"p must be a probability in the open interval (0, 1); got {p!r}")
+    return float(p)
+
+
+def _check_zeta(zeta: float) -> float:
+    if isinstance(zeta, bool) or not isinstance(zeta, (int, float)) or not 0.0 <= float(zeta) < float("inf"):
+        raise ValueError(f"zeta must be a finite number >= 0; got {zeta!r}")
+    return float(zeta)
+
+
+def _as_states(x: Tensor, n: int) -> Tensor:
+    """(b, n) or (n,) -> (b, n) float64."""
+    x = torch.as_tensor(x, dtype=torch.float64)
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or x.shape[1] != n or x.shape[0] == 0:
+        raise ValueError(f"x must have shape (batch, n={n}) or (n,) with batch >= 1; got {tuple(x.shape)}")
+    return x
+
+
+def _as_actions(u: Tensor, m: int) -> Tensor:
+    """(b, m) or (m,) -> (b, m) float64."""
+    u = torch.as_tensor(u, dtype=torch.float64)
+    if u.ndim == 1 and u.shape[0] == m:
+        u = u[None]
+    if u.ndim != 2 or u.shape[1] != m or u.shape[0] == 0:
+        raise ValueError(f"u must have shape (batch, m={m}) or (m,) with batch >= 1; got {tuple(u.shape)}")
+    return u
+
+
+def _as_pair(model: DynamicsModel, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    x, u = _as_states(x, model.n), _as_actions(u, model.m)
+    bx, bu = x.shape[0], u.shape[0]
+    if bx != bu and 1 not in (bx, bu):
+        raise ValueError(
+            f"x and u must have the same batch size or one of them batch 1; got x {tuple(x.shape)}, "
+            f"u {tuple(u.shape)}"
+        )
+    return x, u
+
+
+def _broadcast(form: CBCForm, u: Tensor) -> tuple[CBCForm, Tensor]:
+    """Broadcast a form of batch 1 against many actions, or one action against a batch of forms."""
+    bf, bu = form.c.shape[0], u.shape[0]
+    if bf == bu:
+        return form, u
+    if bf == 1:
+        return CBCForm(*(t.expand(bu, *t.shape[1:]) for t in form)), u
+    if bu == 1:
+        return form, u.expand(bf, -1)
+    raise ValueError(f"form batch {bf} and u batch {bu} differ and neither is 1")
+
+
+def _sym(S: Tensor) -> Tensor:
+    return 0.5 * (S + S.mT)
+
+
+def _finite_rows(*tensors: Tensor) -> Tensor:
+    """(b,) True where every batched tensor's row is finite."""
+    ok = torch.isfinite(tensors[0]).reshape(tensors[0].shape[0], -1).all(-1)
+    for t in tensors[1:]:
+        ok = ok & torch.isfinite(t).reshape(t.shape[0], -1).all(-1)
+    return ok

@@ -1,0 +1,282 @@
+"""Experiment tracking: the only module of safelearn that imports mlflow.
+
+A `Tracker` records one run: the resolved config (flattened params, and the YAML as an artifact), the git commit
+and the seed as tags, metrics buffered in memory and written with ``log_batch``, and artifacts (text, tables,
+figures). Used as a context manager it always ends the run: FINISHED on success, FAILED when the body raises,
+KILLED on Ctrl-C, so no run is left RUNNING.
+
+Store resolution (`resolve_tracking_uri`): an explicit ``uri`` (``tracking.uri=...``), else the environment
+variable ``MLFLOW_TRACKING_URI``, else an embedded sqlite store ``mlflow.db`` in the project directory. A tracking
+server (``http://host:5000``) or a database URI works the same way.
+
+A multirun is one parent run with one child per job: the launching process creates the store and the parent
+(`start_parent`), and passes the parent's id to the jobs through the environment variable ``SAFELEARN_PARENT_RUN``
+(`PARENT_ENV`), which every joblib/submitit worker inherits. Children carry the ``mlflow.parentRunId`` tag.
+
+`MemoryTracker` has the same interface and keeps everything in memory, for tests and library use without a store.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import mlflow
+from mlflow.entities import Metric, Param, RunTag
+from mlflow.tracking import MlflowClient
+
+PARENT_ENV = "SAFELEARN_PARENT_RUN"
+_MAX_METRICS_PER_BATCH = 1000
+_MAX_PARAMS_PER_BATCH = 100
+_MAX_PARAM_LENGTH = 6000
+
+
+def resolve_tracking_uri(uri: str | None, default_db: str | Path) -> str:
+    """The store to use: explicit ``uri``, else $MLFLOW_TRACKING_URI, else ``sqlite:///<default_db>``."""
+    if uri:
+        return str(uri)
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    if env:
+        return env
+    return f"sqlite:///{Path(default_db).resolve()}"
+
+
+def git_commit(cwd: str | Path | None = None) -> tuple[str, bool]:
+    """The current git commit and whether the work tree has uncommitted changes (``("unknown", False)`` if none)."""
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        return sha, bool(dirty)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown", False
+
+
+def flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    """Flatten a nested mapping into ``{"a.b.c": "value"}`` strings, as MLflow params are strings."""
+    out: dict[str, str] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{name}."))
+        else:
+            text = json.dumps(value) if isinstance(value, list | tuple) else str(value)
+            out[name] = text[:_MAX_PARAM_LENGTH]
+    return out
+
+
+class MemoryTracker:
+    """A tracker that keeps params, tags, metrics and artifacts in memory (tests, notebooks)."""
+
+    def __init__(self) -> None:
+        self.params: dict[str, str] = {}
+        self.tags: dict[str, str] = {}
+        self.metrics: dict[str, list[tuple[int, float]]] = {}
+        self.artifacts: dict[str, Any] = {}
+        self.status = "RUNNING"
+        self.run_id = "memory"
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        self.params.update(flatten(params))
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        self.tags.update({k: str(v) for k, v in tags.items()})
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int = 0) -> None:
+        for key, value in metrics.items():
+            self.metrics.setdefault(key, []).append((int(step), float(value)))
+
+    def log_text(self, text: str, artifact_file: str) -> None:
+        self.artifacts[artifact_file] = text
+
+    def log_figure(self, figure: Any, artifact_file: str) -> None:
+        self.artifacts[artifact_file] = figure
+
+    def log_artifact(self, local_path: str | Path, artifact_path: str | None = None) -> None:
+        self.artifacts[str(Path(artifact_path or "") / Path(local_path).name)] = Path(local_path)
+
+    def flush(self) -> None:
+        """Nothing is buffered."""
+
+    def end(self, status: str = "FINISHED") -> None:
+        self.status = status
+
+    def __enter__(self) -> MemoryTracker:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
+        self.end(_status_for(exc_type))
+
+
+def _status_for(exc_type: type[BaseException] | None) -> str:
+    if exc_type is None:
+        return "FINISHED"
+    return "KILLED" if issubclass(exc_type, KeyboardInterrupt) else "FAILED"
+
+
+class Tracker:
+    """One MLflow run, written through `MlflowClient` with buffered metrics (`log_batch`).
+
+    Args:
+        uri: tracking URI (see `resolve_tracking_uri`).
+        experiment: MLflow experiment name; created on first use.
+        run_name: the run's display name.
+        artifact_root: where a new experiment stores artifacts when the store is a local sqlite file
+            (``<root>/<experiment>``); ignored for servers, which own their artifact stores.
+        parent_run_id: make this run a child of that run (multirun jobs).
+        tags: extra tags.
+        flush_every: buffered metric count that triggers a write.
+    """
+
+    def __init__(
+        self,
+        uri: str,
+        experiment: str,
+        run_name: str | None = None,
+        artifact_root: str | Path | None = None,
+        parent_run_id: str | None = None,
+        tags: Mapping[str, Any] | None = None,
+        flush_every: int = 1000,
+    ) -> None:
+        self.uri = uri
+        self.client = MlflowClient(tracking_uri=uri)
+        self.experiment_id = ensure_experiment(self.client, experiment, uri, artifact_root)
+        all_tags = {k: str(v) for k, v in (tags or {}).items()}
+        if parent_run_id:
+            all_tags["mlflow.parentRunId"] = parent_run_id
+        run = self.client.create_run(self.experiment_id, run_name=run_name, tags=all_tags)
+        self.run_id: str = run.info.run_id
+        self.status = "RUNNING"
+        self._buffer: list[Metric] = []
+        self._flush_every = flush_every
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        items = [Param(k, v) for k, v in flatten(params).items()]
+        for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):
+            self.client.log_batch(self.run_id, params=items[i : i + _MAX_PARAMS_PER_BATCH])
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        items = [RunTag(k, str(v)) for k, v in tags.items()]
+        for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):
+            self.client.log_batch(self.run_id, tags=items[i : i + _MAX_PARAMS_PER_BATCH])
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int = 0) -> None:
+        """Buffer metrics (NaN and inf are kept: MLflow stores them); written by `flush`."""
+        now = int(time.time() * 1000)
+        self._buffer.extend(Metric(k, float(v), now, int(step)) for k, v in metrics.items())
+        if len(self._buffer) >= self._flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        while self._buffer:
+            chunk, self._buffer = (
+                self._buffer[:_MAX_METRICS_PER_BATCH],
+                self._buffer[_MAX_METRICS_PER_BATCH:],
+            )
+            self.client.log_batch(self.run_id, metrics=chunk)
+
+    def log_text(self, text: str, artifact_file: str) -> None:
+        self.client.log_text(self.run_id, text, artifact_file)
+
+    def log_figure(self, figure: Any, artifact_file: str) -> None:
+        self.client.log_figure(self.run_id, figure, artifact_file)
+
+    def log_artifact(self, local_path: str | Path, artifact_path: str | None = None) -> None:
+        self.client.log_artifact(self.run_id, str(local_path), artifact_path)
+
+    def end(self, status: str = "FINISHED") -> None:
+        """Flush and terminate the run (idempotent)."""
+        if self.status != "RUNNING":
+            return
+        try:
+            self.flush()
+        finally:
+            self.client.set_terminated(self.run_id, status=status)
+            self.status = status
+
+    def __enter__(self) -> Tracker:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
+        self.end(_status_for(exc_type))
+
+
+def ensure_experiment(
+    client: MlflowClient, name: str, uri: str, artifact_root: str | Path | None = None
+) -> str:
+    """The id of experiment ``name``, created (with a local artifact location for sqlite stores) if missing."""
+    found = client.get_experiment_by_name(name)
+    if found is not None:
+        return found.experiment_id
+    location = None
+    if artifact_root is not None and uri.startswith("sqlite:"):
+        location = (Path(artifact_root).resolve() / name).as_uri()
+    try:
+        return client.create_experiment(name, artifact_location=location)
+    except mlflow.exceptions.MlflowException:
+        # Another process created it between our lookup and create.
+        found = client.get_experiment_by_name(name)
+        if found is None:
+            raise
+        return found.experiment_id
+
+
+def start_parent(
+    uri: str,
+    experiment: str,
+    run_name: str,
+    artifact_root: str | Path | None,
+    tags: Mapping[str, Any],
+) -> Tracker:
+    """Create the store and the parent run of a multirun in the launching process; export its id to jobs."""
+    parent = Tracker(uri, experiment, run_name=run_name, artifact_root=artifact_root, tags=tags)
+    os.environ[PARENT_ENV] = parent.run_id
+    return parent
+
+
+def child_runs(uri: str, parent_run_id: str) -> list[Any]:
+    """The child runs of a parent run, oldest first."""
+    client = MlflowClient(tracking_uri=uri)
+    parent = client.get_run(parent_run_id)
+    runs = client.search_runs(
+        [parent.info.experiment_id],
+        filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}'",
+        order_by=["attributes.start_time ASC"],
+        max_results=10_000,
+    )
+    return list(runs)
+
+
+def iter_runs(uri: str, experiment: str, filter_string: str = "") -> Iterator[Any]:
+    """All runs of an experiment matching ``filter_string``, newest first (for report generation)."""
+    client = MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        return iter(())
+    return iter(
+        client.search_runs(
+            [found.experiment_id],
+            filter_string=filter_string,
+            order_by=["attributes.start_time DESC"],
+            max_results=10_000,
+        )
+    )
+
+
+def download_artifact(uri: str, run_id: str, path: str, dst: str | Path) -> Path:
+    """Download one artifact of a run into ``dst`` and return its local path."""
+    client = MlflowClient(tracking_uri=uri)
+    return Path(client.download_artifacts(run_id, path, str(dst)))

@@ -1,0 +1,304 @@
+"""Tests of safelearn.barriers: derivatives, ECBF gains, and the exact CBC against the true dynamics."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor
+
+from safelearn.barriers import AngularSectorBarrier, Barrier, HalfSpaceBarrier, check_k_alpha, true_cbc
+from safelearn.envs import ControlAffineEnv, MountainCarEnv, PendulumEnv
+
+BARRIERS: dict[str, Callable[[], Barrier]] = {
+    "halfspace_mc": lambda: HalfSpaceBarrier(normal=(1.0, 0.0), offset=-0.8, k_alpha=(1.0, 2.0)),
+    "halfspace_3d": lambda: HalfSpaceBarrier(
+        normal=(0.3, -1.2, 2.0), offset=0.5, k_alpha=(2.0,), relative_degree=1
+    ),
+    "sector_pendulum": lambda: AngularSectorBarrier(
+        index=0, center=math.pi / 4, half_width=math.pi / 8, k_alpha=(4, 4)
+    ),
+    "sector_3d": lambda: AngularSectorBarrier(
+        index=2, center=1.0, half_width=0.5, k_alpha=(1.0,), relative_degree=1
+    ),
+}
+DIMS = {"halfspace_mc": 2, "halfspace_3d": 3, "sector_pendulum": 2, "sector_3d": 3}
+
+
+def random_states(n: int, batch: int = 12, seed: int = 0, scale: float = 3.0) -> Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(batch, n, generator=gen, dtype=torch.float64) * 2 - 1) * scale
+
+
+@pytest.mark.parametrize("key", sorted(BARRIERS))
+def test_grad_and_hess_match_autograd(key: str) -> None:
+    barrier = BARRIERS[key]()
+    x = random_states(DIMS[key])
+    h, a, hess = barrier.h(x), barrier.grad(x), barrier.hess(x)
+    assert h.shape == (12,) and a.shape == x.shape and hess.shape == (12, x.shape[1], x.shape[1])
+    assert h.dtype == a.dtype == hess.dtype == torch.float64
+    for i in range(x.shape[0]):
+        xi = x[i].clone().requires_grad_(True)
+        (ag,) = torch.autograd.grad(barrier.h(xi.unsqueeze(0))[0], xi)
+        ah = torch.autograd.functional.hessian(lambda z: barrier.h(z.unsqueeze(0))[0], x[i])
+        torch.testing.assert_close(a[i], ag, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(hess[i], ah, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("key", sorted(BARRIERS))
+def test_is_safe_is_h_nonnegative(key: str) -> None:
+    barrier = BARRIERS[key]()
+    x = random_states(DIMS[key], batch=200, seed=1)
+    safe = barrier.is_safe(x)
+    assert safe.dtype == torch.bool
+    assert torch.equal(safe, barrier.h(x) >= 0)
+    assert safe.any() and (~safe).any()
+
+
+def test_barrier_values() -> None:
+    mc = BARRIERS["halfspace_mc"]()
+    torch.testing.assert_close(
+        mc.h(torch.tensor([[-0.5, 3.0]], dtype=torch.float64)), torch.tensor([0.3]).double()
+    )
+    pend = BARRIERS["sector_pendulum"]()
+    theta = torch.tensor([math.pi / 4, math.pi / 8, 3 * math.pi / 8, math.pi], dtype=torch.float64)
+    h = pend.h(torch.stack((theta, torch.zeros_like(theta)), dim=-1))
+    expected = torch.tensor(
+        [math.cos(math.pi / 8) - 1.0, 0.0, 0.0, math.cos(math.pi / 8) + math.cos(math.pi / 4)],
+        dtype=torch.float64,
+    )
+    torch.testing.assert_close(h, expected, rtol=0, atol=1e-15)
+
+
+def test_barrier_attributes() -> None:
+    barrier = BARRIERS["sector_pendulum"]()
+    assert barrier.relative_degree == 2
+    assert barrier.k_alpha.dtype == torch.float64 and barrier.k_alpha.tolist() == [4.0, 4.0]
+
+
+@pytest.mark.parametrize(
+    ("factory", "match"),
+    [
+        (lambda: HalfSpaceBarrier((1.0, 0.0), -0.8, (-1.0, 2.0)), "Hurwitz"),
+        (lambda: HalfSpaceBarrier((1.0, 0.0), -0.8, (1.0,)), "length"),
+        (lambda: HalfSpaceBarrier((0.0, 0.0), -0.8, (1.0, 2.0)), "normal"),
+        (lambda: HalfSpaceBarrier((1.0, math.nan), -0.8, (1.0, 2.0)), "normal"),
+        (lambda: HalfSpaceBarrier((1.0, 0.0), math.inf, (1.0, 2.0)), "offset"),
+        (lambda: HalfSpaceBarrier((1.0, 0.0), 0.0, (1.0,), relative_degree=0), "relative_degree"),
+        (lambda: AngularSectorBarrier(-1, 0.0, 0.5, (1.0, 2.0)), "index"),
+        (lambda: AngularSectorBarrier(0, 0.0, 0.0, (1.0, 2.0)), "half_width"),
+        (lambda: AngularSectorBarrier(0, 0.0, math.pi, (1.0, 2.0)), "half_width"),
+        (lambda: AngularSectorBarrier(0, math.nan, 0.5, (1.0, 2.0)), "center"),
+    ],
+)
+def test_bad_barrier_args(factory: Callable[[], Barrier], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        factory()
+
+
+def test_barrier_rejects_wrong_state_shape() -> None:
+    with pytest.raises(ValueError, match="x must"):
+        BARRIERS["halfspace_mc"]().h(torch.zeros(4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="x must"):
+        BARRIERS["sector_3d"]().grad(torch.zeros(4, 2, dtype=torch.float64))
+
+
+# ---- k_alpha ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k_alpha", [(1.0, 2.0), (4.0, 4.0), (0.5,), (6.0, 11.0, 6.0), (1.0, 3.0, 3.0)])
+def test_check_k_alpha_accepts_hurwitz(k_alpha: tuple[float, ...]) -> None:
+    check_k_alpha(k_alpha)
+    check_k_alpha(torch.tensor(k_alpha), relative_degree=len(k_alpha))
+
+
+@pytest.mark.parametrize(
+    ("k_alpha", "relative_degree", "match"),
+    [
+        ((-1.0, 2.0), 2, "Hurwitz"),
+        ((1.0, -2.0), 2, "Hurwitz"),
+        ((1.0, 0.0), 2, "Hurwitz"),  # roots ±i: marginal, rejected
+        ((0.0,), 1, "Hurwitz"),
+        ((1.0, 1.0, 1.0), 3, "Hurwitz"),  # (s + 1)(s² + 1)
+        ((1.0, 2.0, 3.0), 2, "length"),
+        ((1.0, math.nan), 2, "finite"),
+        ((1.0, math.inf), None, "finite"),
+        ((), None, "non-empty"),
+        (((1.0, 2.0),), None, "1-D"),
+    ],
+)
+def test_check_k_alpha_rejects(k_alpha: tuple, relative_degree: int | None, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        check_k_alpha(k_alpha, relative_degree)
+
+
+def test_check_k_alpha_agrees_with_roots() -> None:
+    rng = np.random.default_rng(0)
+    n_accepted = 0
+    for _ in range(400):
+        r = int(rng.integers(1, 5))
+        k = rng.uniform(-1.0, 6.0, size=r)
+        max_real = np.roots(np.concatenate(([1.0], k[::-1]))).real.max()
+        if abs(max_real) < 1e-6:
+            continue
+        try:
+            check_k_alpha(k, r)
+            accepted = True
+        except ValueError:
+            accepted = False
+        assert accepted == (max_real < 0), (k, max_real)
+        n_accepted += accepted
+    assert 50 < n_accepted < 350
+
+
+# ---- true_cbc -----------------------------------------------------------------------------------------
+
+
+def rk4_trajectory(env: ControlAffineEnv, x0: Tensor, u: Tensor, dt: float, steps: int) -> Tensor:
+    """Integrate the continuous dynamics ẋ = f + g u (constant u) with RK4: returns (steps+1, b, n)."""
+    out = [x0]
+    x = x0
+    for _ in range(steps):
+        k1 = env.xdot(x, u)
+        k2 = env.xdot(x + 0.5 * dt * k1, u)
+        k3 = env.xdot(x + 0.5 * dt * k2, u)
+        k4 = env.xdot(x + dt * k3, u)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(x)
+    return torch.stack(out)
+
+
+def env_states(env: ControlAffineEnv, batch: int, seed: int) -> tuple[Tensor, Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    if isinstance(env, MountainCarEnv):
+        x = torch.stack(
+            (
+                torch.rand(batch, generator=gen, dtype=torch.float64) * 1.6 - 1.1,
+                (torch.rand(batch, generator=gen, dtype=torch.float64) * 2 - 1) * 0.07,
+            ),
+            dim=-1,
+        )
+    else:
+        x = (torch.rand(batch, 2, generator=gen, dtype=torch.float64) * 2 - 1) * torch.tensor([3.0, 4.0])
+    u = (torch.rand(batch, env.m, generator=gen, dtype=torch.float64) * 2 - 1) * torch.as_tensor(
+        env.action_high
+    )
+    return x, u
+
+
+SYSTEMS: dict[str, Callable[[], ControlAffineEnv]] = {
+    "mountain_car": MountainCarEnv,
+    "mountain_car_thesis_alpha": lambda: MountainCarEnv(alpha=3.0),
+    "pendulum": PendulumEnv,
+}
+# barriers of relative degree 1 on the velocity, so that L_g h != 0
+VELOCITY_BARRIERS: dict[str, Callable[[], Barrier]] = {
+    "mountain_car": lambda: HalfSpaceBarrier(
+        normal=(0.0, 1.0), offset=-0.05, k_alpha=(0.5,), relative_degree=1
+    ),
+    "mountain_car_thesis_alpha": lambda: HalfSpaceBarrier((0.0, 1.0), -0.05, (0.5,), relative_degree=1),
+    "pendulum": lambda: AngularSectorBarrier(
+        index=1, center=0.0, half_width=2.0, k_alpha=(3.0,), relative_degree=1
+    ),
+}
+
+
+def finite_difference_derivatives(
+    barrier: Barrier, env: ControlAffineEnv, x: Tensor, u: Tensor, dt: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """h, ḣ, ḧ at t = 0 by 5-point central differences along the RK4 trajectory through x (constant u).
+
+    The trajectory is integrated forwards and backwards in time with 10 RK4 substeps per difference step;
+    the stencils (truncation error O(dt⁴)) are
+    ḣ ≈ (-h(2dt) + 8h(dt) - 8h(-dt) + h(-2dt)) / (12 dt),
+    ḧ ≈ (-h(2dt) + 16h(dt) - 30h(0) + 16h(-dt) - h(-2dt)) / (12 dt²).
+    """
+    forward = rk4_trajectory(env, x, u, dt / 10, 20)  # x(t), t = 0, dt/10, ..., 2dt
+    backward = rk4_trajectory(env, x, u, -dt / 10, 20)
+    hp1, hp2 = barrier.h(forward[10]), barrier.h(forward[20])
+    hm1, hm2 = barrier.h(backward[10]), barrier.h(backward[20])
+    h0 = barrier.h(x)
+    hdot = (-hp2 + 8 * hp1 - 8 * hm1 + hm2) / (12 * dt)
+    hddot = (-hp2 + 16 * hp1 - 30 * h0 + 16 * hm1 - hm2) / (12 * dt**2)
+    return h0, hdot, hddot
+
+
+@pytest.mark.parametrize("system", sorted(SYSTEMS))
+def test_true_cbc_r2_matches_finite_difference_of_trajectory(system: str) -> None:
+    env = SYSTEMS[system]()
+    barrier = env.barrier
+    assert barrier.relative_degree == 2
+    x, u = env_states(env, batch=8, seed=3)
+    dt = 1e-3
+    h, hdot, hddot = finite_difference_derivatives(barrier, env, x, u, dt)
+    k1, k2 = barrier.k_alpha
+    expected = hddot + k2 * hdot + k1 * h
+    cbc = true_cbc(barrier, env.drift, env.gain, x, u)
+    assert cbc.shape == (8,) and cbc.dtype == torch.float64
+    scale = hddot.abs().max() + (k2 * hdot).abs().max() + (k1 * h).abs().max()
+    torch.testing.assert_close(cbc, expected, rtol=0, atol=1e-8 * float(scale))
+    # the second derivative alone (it is small for Mountain Car, where k_1 h dominates the sum)
+    torch.testing.assert_close(cbc - k1 * h - k2 * hdot, hddot, rtol=0, atol=1e-6 * float(hddot.abs().max()))
+    # the input term matters: with u = 0 the condition changes wherever L_g L_f h != 0
+    assert not torch.allclose(true_cbc(barrier, env.drift, env.gain, x, torch.zeros_like(u)), cbc)
+
+
+@pytest.mark.parametrize("system", sorted(SYSTEMS))
+def test_true_cbc_r1_matches_lie_derivative_and_finite_difference(system: str) -> None:
+    env = SYSTEMS[system]()
+    barrier = VELOCITY_BARRIERS[system]()
+    x, u = env_states(env, batch=8, seed=4)
+    cbc = true_cbc(barrier, env.drift, env.gain, x, u)
+    by_hand = (barrier.grad(x) * env.xdot(x, u)).sum(-1) + barrier.k_alpha[0] * barrier.h(x)
+    torch.testing.assert_close(cbc, by_hand, rtol=1e-12, atol=1e-15)
+    h, hdot, _ = finite_difference_derivatives(barrier, env, x, u, 1e-3)
+    expected = hdot + barrier.k_alpha[0] * h
+    torch.testing.assert_close(cbc, expected, rtol=0, atol=1e-8 * float(expected.abs().max()))
+
+
+def test_true_cbc_closed_forms() -> None:
+    """CBC⁽²⁾ written out by hand for both systems (DESIGN §2.3 with the true F)."""
+    mc = MountainCarEnv()
+    x, u = env_states(mc, batch=6, seed=5)
+    x1, x2 = x[:, 0], x[:, 1]
+    expected = -0.0025 * torch.cos(3 * x1) + 0.0015 * u[:, 0] + 1.0 * (x1 + 0.8) + 2.0 * x2
+    torch.testing.assert_close(
+        true_cbc(mc.barrier, mc.drift, mc.gain, x, u), expected, rtol=1e-12, atol=1e-15
+    )
+
+    pend = PendulumEnv()
+    x, u = env_states(pend, batch=6, seed=6)
+    theta, omega = x[:, 0], x[:, 1]
+    s, c = torch.sin(theta - math.pi / 4), torch.cos(theta - math.pi / 4)
+    h = math.cos(math.pi / 8) - c
+    lf_h = s * omega
+    lf2_h = c * omega**2 - s * 10.0 * torch.sin(theta)
+    expected = lf2_h + s * u[:, 0] + 4.0 * h + 4.0 * lf_h
+    torch.testing.assert_close(
+        true_cbc(pend.barrier, pend.drift, pend.gain, x, u), expected, rtol=1e-12, atol=1e-13
+    )
+
+
+def test_true_cbc_batch_is_per_sample() -> None:
+    env = PendulumEnv()
+    x, u = env_states(env, batch=5, seed=7)
+    cbc = true_cbc(env.barrier, env.drift, env.gain, x, u)
+    for i in range(5):
+        single = true_cbc(env.barrier, env.drift, env.gain, x[i : i + 1], u[i : i + 1])
+        torch.testing.assert_close(single[0], cbc[i], rtol=1e-14, atol=1e-15)
+
+
+def test_true_cbc_rejects_unsupported_and_inconsistent() -> None:
+    env = MountainCarEnv()
+    x, u = env_states(env, batch=3, seed=8)
+    third = HalfSpaceBarrier((1.0, 0.0), -0.8, (1.0, 3.0, 3.0), relative_degree=3)
+    with pytest.raises(NotImplementedError, match="r = 3"):
+        true_cbc(third, env.drift, env.gain, x, u)
+    velocity_as_r2 = HalfSpaceBarrier((0.0, 1.0), -0.05, (1.0, 2.0), relative_degree=2)
+    with pytest.raises(ValueError, match="L_g h"):
+        true_cbc(velocity_as_r2, env.drift, env.gain, x, u)
+    with pytest.raises(ValueError, match="batch"):
+        true_cbc(env.barrier, env.drift, env.gain, x, u[:2])
