@@ -56,7 +56,7 @@ def cli(argv: list[str]) -> None:
         cfg.tracking.experiment,
         run_name=f"sweep {swept}".strip(),
         artifact_root=cfg.paths.artifacts,
-        tags={"git_commit": commit, "git_dirty": dirty, "seed": cfg.seed, "task": cfg.task.name, "sweep": swept},
+        tags={**runner.run_tags(cfg), "git_commit": commit, "git_dirty": dirty, "sweep": swept},
     )
     with parent:
         parent.log_params({"overrides": " ".join(overrides)})

@@ -164,14 +164,15 @@ def _first(override: Any) -> Any:
 
 
 def _composition_error(error: Exception, overrides: list[str]) -> ConfigError:
+    outer = str(error)
     if error.__cause__ is not None:
         error = error.__cause__  # type: ignore[assignment]
-    text = str(error)
+    text = f"{outer}\n{error}"
     for item in overrides:
         key, _, value = item.partition("=")
         bare = key.lstrip("+~")
         if f"'{bare}'" in text or f"full_key: {bare}\n" in f"{text}\n":
-            if "not in struct" in text or "Could not append" in text or "Could not override" in text:
+            if any(s in text for s in ("not in struct", "Could not append", "Could not override", "not in '")):
                 known = ", ".join(f.name for f in SafelearnConfig.__dataclass_fields__.values())
                 if "." in key:
                     return ConfigError(key, value, f"no such config key ({_describe(error)})")

@@ -9,10 +9,11 @@ Tasks (each ``task(ctx, tracker) -> metrics``; ``assemble_*`` turn a multirun's 
   all gathered data after each episode (line 16), verification of the fixed set each episode, per-class ratios.
   Swept over ``explorer=random,ucb,qp_filter`` it gives the explorer comparison.
 
-The fixed pair set: `n_pairs` steps of a randomized policy (uniform actions held for `hold` steps) on the true
-system, in episodes of `segment` steps started uniformly in the box [`start_low`, `start_high`], which straddles
-the unsafe boundary x1 = −0.8 so that the trajectories cross it (the thesis had 57% unsafe pairs).
-The seed data: `n_init` transitions of the same kind of policy started in the safe box [`init_low`, `init_high`],
+The fixed pair set: `n_pairs` steps of a randomized policy (actions uniform in [`policy_low`, `policy_high`], held
+for `hold` steps) on the true system, in segments of `segment` steps started uniformly in the box
+[`start_low`, `start_high`], which straddles the unsafe boundary x1 = −0.8 so that the trajectories cross it (the
+thesis had 57% unsafe pairs by the next-state label).
+The seed data: `n_init` transitions of a uniform random policy started in the safe box [`init_low`, `init_high`],
 keeping only transitions whose states stay safe (a safely gathered prior data set).
 """
 
@@ -73,13 +74,21 @@ def randomized_rollouts(
     segment: int,
     hold: int,
     seed: int,
+    policy_low: list[float] | None = None,
+    policy_high: list[float] | None = None,
     safe_only: bool = False,
 ) -> PairSet:
-    """Steps of a held-uniform random policy on the true system, batched over segments (seeded)."""
+    """Steps of a randomized policy on the true system: segments of ``segment`` steps from starts uniform in
+    [start_low, start_high], actions uniform in [policy_low, policy_high] (default: the action box), each held
+    for ``hold`` steps; clipped transitions are skipped (seeded, reproducible)."""
     rng = np.random.default_rng(seed)
     low, high = np.asarray(start_low, dtype=np.float64), np.asarray(start_high, dtype=np.float64)
     if low.shape != (env.n,) or high.shape != (env.n,) or np.any(low > high):
         raise ValueError(f"start box must be two length-{env.n} lists with low <= high, got {low}, {high}")
+    u_low = env.action_low if policy_low is None else np.asarray(policy_low, dtype=np.float64)
+    u_high = env.action_high if policy_high is None else np.asarray(policy_high, dtype=np.float64)
+    if u_low.shape != (env.m,) or u_high.shape != (env.m,) or np.any(u_low > u_high):
+        raise ValueError(f"policy box must be two length-{env.m} lists with low <= high, got {u_low}, {u_high}")
     X, U, Xn = [], [], []
     count = 0
     while count < n_steps:
@@ -87,7 +96,7 @@ def randomized_rollouts(
         u = None
         for t in range(segment):
             if t % hold == 0:
-                u = torch.as_tensor(rng.uniform(env.action_low, env.action_high), dtype=torch.float64)[None]
+                u = torch.as_tensor(rng.uniform(u_low, u_high), dtype=torch.float64)[None]
             step = env.transition(x, u)
             keep = not bool(step.clipped[0])
             if safe_only:
@@ -120,7 +129,15 @@ def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Trans
 
 def pair_set(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> PairSet:
     return randomized_rollouts(
-        env, params["n_pairs"], params["start_low"], params["start_high"], params["segment"], params["hold"], seed
+        env,
+        params["n_pairs"],
+        params["start_low"],
+        params["start_high"],
+        params["segment"],
+        params["hold"],
+        seed,
+        policy_low=params["policy_low"],
+        policy_high=params["policy_high"],
     )
 
 

@@ -28,7 +28,7 @@ def run(ctx: Context, tracker: Any) -> dict[str, float]:
             steps += 1
             unsafe += not info["safe"]
             if terminated:
-                goal = bool(info.get("goal", False))
+                goal = info["goal"]
                 break
         values = {"return": ret, "steps": steps, "goal": float(goal), "unsafe_visits": unsafe}
         tracker.log_metrics({f"rollout/{k}": v for k, v in values.items()}, step=episode)

@@ -106,6 +106,12 @@ def build(cfg: DictConfig) -> Context:
     return ctx
 
 
+def run_tags(cfg: DictConfig) -> dict[str, Any]:
+    """Tags that identify a run's kind: seed, task, and the short names of its env, model and explorer."""
+    short = {g: str(cfg[g]._target_).rsplit(".", 1)[-1] for g in ("env", "model", "explorer")}
+    return {"seed": cfg.seed, "task": cfg.task.name, **short}
+
+
 def make_tracker(cfg: DictConfig, parent_run_id: str | None = None) -> tracking.Tracker:
     uri = tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
     commit, dirty = tracking.git_commit()
@@ -115,7 +121,7 @@ def make_tracker(cfg: DictConfig, parent_run_id: str | None = None) -> tracking.
         run_name=cfg.tracking.run_name,
         artifact_root=cfg.paths.artifacts,
         parent_run_id=parent_run_id,
-        tags={"seed": cfg.seed, "git_commit": commit, "git_dirty": dirty, "task": cfg.task.name},
+        tags={**run_tags(cfg), "git_commit": commit, "git_dirty": dirty},
     )
 
 

@@ -151,10 +151,10 @@ def explore_episode(
             stats.clipped += 1
         else:  # line 13 / 17: store the transition
             X.append(x)
-            U.append(u.detach().to(torch.float64).reshape(-1))
+            U.append(torch.as_tensor(info["action"], dtype=torch.float64))  # the applied (clipped) action
             Xdot.append(torch.as_tensor(info["xdot"], dtype=torch.float64))
         if terminated:
-            stats.goal = bool(info.get("goal", False))
+            stats.goal = info["goal"]
             break
     if not X:
         return Transitions.empty(env.n, env.m), stats

@@ -6,7 +6,9 @@ the control barrier condition of a :class:`~safelearn.barriers.Barrier` h with g
     r = 1:  CBC⁽¹⁾(x, u) = ∇hᵀF(x)ū + k1·h(x)                                   (Gaussian)
     r = 2:  CBC⁽²⁾(x, u) = ∇ₓ(L_f h)ᵀF(x)ū + k1·h(x) + k2·L_f h(x),  L_f h = ∇hᵀF(x)e0   (not Gaussian)
 
-is a random variable whose mean is affine and whose variance is quadratic in ū = [1; u]:
+is a random variable through the posterior sample path F (p = ∇ₓ(L_f h) = ∇²h·f + (∂f/∂x)ᵀ∇h is the gradient
+of the sampled drift, which exists in mean square for the RBF kernel; a Monte-Carlo check draws F jointly at x
+and x ± ε e_d and forms p by central differences). Its mean is affine and its variance quadratic in ū = [1; u]:
 
     E[CBC⁽ʳ⁾] = cᵀū,   Var[CBC⁽ʳ⁾] = ūᵀQū,   Q = LLᵀ ⪰ 0               (DESIGN §2.2-§2.3, thesis (3.6))
 
@@ -25,8 +27,8 @@ Fail safe: a NaN or inf anywhere (in the model's jet, the barrier, c, Q, the act
 factorisation of Q makes the pair's constraint +inf, so it is rejected, and ``verify`` counts it in
 ``Verification.n_failed``. Relative degree r > 2 raises ``NotImplementedError``.
 
-Public functions (inputs: a model, a barrier, states x (b, n) or (n,), actions u (b, m) or (m,); a single state
-is broadcast against many actions and vice versa; everything is float64 torch; outputs are batched (b,)):
+Public functions (inputs: a model, a barrier, states x (b, n) or (n,), actions u (b, m) or (m,); a single
+state is broadcast against many actions and vice versa; everything is float64 torch; outputs are batched):
 
     cbc_form(model, barrier, x) -> CBCForm(c (b, 1+m), Q (b, 1+m, 1+m), L (b, 1+m, 1+m), ok (b,) bool)
     cbc_moments(model, barrier, x, u) -> (mean (b,), var (b,))            NaN where the form is not ok
@@ -34,12 +36,24 @@ is broadcast against many actions and vice versa; everything is float64 torch; o
     chance_constraint(form, u, p, zeta, bound="cantelli") -> (b,)         (3.7); +inf where not computable
     verify(model, barrier, x, u, p, zeta, bound="cantelli") -> Verification(admit, c, mean, var, n_failed)
 
-Example:
-    >>> from safelearn.safety import cbc_moments, verify
-    >>> x = torch.tensor([[-0.5, 0.0], [-0.7, -0.02]], dtype=torch.float64)   # (b, n)
-    >>> u = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)                # (b, m)
-    >>> mean, var = cbc_moments(model, barrier, x, u)          # E, Var of CBC⁽ʳ⁾(x_i, u_i), each (b,)
-    >>> res = verify(model, barrier, x, u, p=0.95, zeta=0.1)   # res.admit (b,) bool, res.c (b,) = (3.7)
+Example (Mountain Car, relative degree 2)::
+
+    import torch
+    from safelearn.envs import MountainCarEnv
+    from safelearn.models.mvgp import MatrixVariateGP
+    from safelearn.safety import cbc_form, cbc_moments, verify
+
+    env = MountainCarEnv()
+    gen = torch.Generator().manual_seed(0)
+    X = torch.stack([-1.1 + 1.1 * torch.rand(40, generator=gen, dtype=torch.float64),
+                     0.12 * torch.rand(40, generator=gen, dtype=torch.float64) - 0.06], 1)   # (k, n)
+    U = 2 * torch.rand(40, 1, generator=gen, dtype=torch.float64) - 1                       # (k, m)
+    model = MatrixVariateGP(n=2, m=1).fit(X, U, env.xdot(X, U))
+    x = torch.tensor([[-0.75, -0.03], [-0.5, 0.0]], dtype=torch.float64)                   # (b, n)
+    u = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)                                  # (b, m)
+    mean, var = cbc_moments(model, env.barrier, x, u)     # E and Var of CBC⁽²⁾(x_i, u_i), each (b,)
+    res = verify(model, env.barrier, x, u, p=0.95, zeta=0.01)   # res.admit (b,) bool, res.c (b,) = (3.7)
+    form = cbc_form(model, env.barrier, x[0])             # one state: E = form.c ū, Var = ūᵀ form.Q ū
 """
 
 from statistics import NormalDist
@@ -61,7 +75,8 @@ class CBCForm(NamedTuple):
         c: (b, 1+m) E[CBC⁽ʳ⁾(x, u)] = c · ū.
         Q: (b, 1+m, 1+m) Var[CBC⁽ʳ⁾(x, u)] = ūᵀQū, projected onto the PSD cone.
         L: (b, 1+m, 1+m) a factor with Q = LLᵀ.
-        ok: (b,) bool; False where anything was non-finite or the factorisation failed (then reject).
+        ok: (b,) bool; False where anything was non-finite or the factorisation failed (then reject; c, Q
+            and L are NaN in those rows).
     """
 
     c: Tensor
@@ -167,9 +182,7 @@ def confidence_factor(p: float, bound: str = "cantelli") -> float:
     raise ValueError(f"bound must be one of {BOUNDS}; got {bound!r}")
 
 
-def chance_constraint(
-    form: CBCForm, u: Tensor, p: float, zeta: float, bound: str = "cantelli"
-) -> Tensor:
+def chance_constraint(form: CBCForm, u: Tensor, p: float, zeta: float, bound: str = "cantelli") -> Tensor:
     """c⁽ʳ⁾(x, u) = κ·‖Lᵀū‖ + ζ − cᵀū, thesis (3.7); the pair is admitted iff this is < 0.
 
     Args:
@@ -279,14 +292,22 @@ def _form_r2(
     trSA = torch.einsum("bij,ji->b", Sigma_p, A)  # tr(Σ_p A)
     Q = (pAp + trSA)[:, None, None] * B
     # μ_pᵀP_jᵀμ_k with P_jμ_p = B_0j·HAμ_p + G_j·(aᵀAμ_p): V[:, j] = P_jμ_p, term VᵀM plus its transpose.
-    V = torch.einsum("bij,bj->bi", HA, mu_p)[:, :, None] * b0[:, None, :] + G * (Aa * mu_p).sum(-1)[:, None, None]
+    V = (
+        torch.einsum("bij,bj->bi", HA, mu_p)[:, :, None] * b0[:, None, :]
+        + G * (Aa * mu_p).sum(-1)[:, None, None]
+    )
     VtM = V.mT @ M  # (b, 1+m, 1+m)
     Q = Q + VtM + VtM.mT + M.mT @ Sigma_p @ M
     # tr(P_kP_j) = B_0jB_0k tr(HAHA) + B_0k rⱼ + B_0j r_k + z_j z_k,  r = Gᵀ(HA)ᵀAa.
     trHAHA = (HA * HA.mT).sum((-2, -1))  # (b,)
     rvec = torch.einsum("bdj,bd->bj", G, torch.einsum("bid,bi->bd", HA, Aa))  # (b, 1+m)
     Q = Q + trHAHA[:, None, None] * (b0[:, :, None] * b0[:, None, :])
-    Q = Q + rvec[:, :, None] * b0[:, None, :] + b0[:, :, None] * rvec[:, None, :] + z[:, :, None] * z[:, None, :]
+    Q = (
+        Q
+        + rvec[:, :, None] * b0[:, None, :]
+        + b0[:, :, None] * rvec[:, None, :]
+        + z[:, :, None] * z[:, None, :]
+    )
     # The k2·L_f h term enters w_0 only: Cov(pᵀq_j, L_f h) = B_j0·μ_pᵀAa + μ_jᵀCov(p, L_f h).
     y = b0 * (mu_p * Aa).sum(-1)[:, None] + torch.einsum("bij,bi->bj", M, Cpl)  # (b, 1+m)
     Q = Q.clone()
@@ -299,7 +320,8 @@ def _form_r2(
 def _project_psd(c: Tensor, Q: Tensor, ok: Tensor) -> CBCForm:
     """Symmetrise Q, project onto the PSD cone (eigh, clamp λ >= 0) and factor Q = LLᵀ, L = V diag(√λ).
 
-    Rows that are not ok, non-finite, or whose eigendecomposition fails come back with ok False.
+    Rows that are not ok, non-finite, or whose eigendecomposition fails come back with ok False and NaN in
+    c, Q and L.
     """
     ok = ok & torch.isfinite(c).all(-1) & torch.isfinite(Q).flatten(1).all(-1)
     Qs = torch.where(ok[:, None, None], _sym(Q), torch.zeros_like(Q))  # keep NaN away from LAPACK
@@ -311,9 +333,10 @@ def _project_psd(c: Tensor, Q: Tensor, ok: Tensor) -> CBCForm:
     ok = ok & torch.isfinite(lam).all(-1) & torch.isfinite(vec).flatten(1).all(-1)
     lam = torch.where(ok[:, None], lam.clamp(min=0.0), torch.zeros_like(lam))
     L = vec * lam.sqrt()[:, None, :]
-    L = torch.where(ok[:, None, None], L, torch.zeros_like(L))
-    Qp = L @ L.mT
-    return CBCForm(c=c, Q=Qp, L=L, ok=ok)
+    nan = float("nan")  # rows that are not ok carry NaN, so that a caller who ignores `ok` still fails safe
+    L = torch.where(ok[:, None, None], L, torch.full_like(L, nan))
+    c = torch.where(ok[:, None], c, torch.full_like(c, nan))
+    return CBCForm(c=c, Q=L @ L.mT, L=L, ok=ok)
 
 
 def _eigh_rowwise(Q: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -276,6 +276,11 @@ def iter_runs(uri: str, experiment: str, filter_string: str = "") -> Iterator[An
     )
 
 
+def list_artifacts(uri: str, run_id: str) -> list[str]:
+    """Paths of the top-level artifacts of a run."""
+    return [a.path for a in MlflowClient(tracking_uri=uri).list_artifacts(run_id)]
+
+
 def download_artifact(uri: str, run_id: str, path: str, dst: str | Path) -> Path:
     """Download one artifact of a run into ``dst`` and return its local path."""
     client = MlflowClient(tracking_uri=uri)

@@ -193,6 +193,10 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     def terminal(self, x: Tensor) -> Tensor:
         """Whether x ends the episode: (b, n) -> (b,) bool."""
 
+    def goal(self, x: Tensor) -> Tensor:
+        """Whether x is a goal state of the task: (b, n) -> (b,) bool (none by default)."""
+        return torch.zeros(x.shape[:-1], dtype=torch.bool)
+
     @abstractmethod
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """Draw a start state (n,) float64 from rng."""
@@ -216,7 +220,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         return state.copy(), {"safe": bool(self.is_safe(torch.as_tensor(state)[None])[0])}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Advance one step; info has "xdot" ((x'-x)/dt), "safe", "clipped" and "action" (applied)."""
+        """Advance one step; info has "xdot" ((x'-x)/dt), "safe", "clipped", "action" (applied) and "goal"."""
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64)
@@ -230,6 +234,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
             "safe": bool(self.is_safe(tr.state)[0]),
             "clipped": bool(tr.clipped[0]),
             "action": tr.action[0].numpy().copy(),
+            "goal": bool(self.goal(tr.state)[0]),
         }
         reward = float(self.reward(x, tr.action, tr.state)[0])
         terminated = bool(self.terminal(tr.state)[0])

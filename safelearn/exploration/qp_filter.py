@@ -63,6 +63,7 @@ METHODS = ("auto", "closed_form", "osqp")
 STATUSES = ("unchanged", "solved", "fallback", "failed")
 STAT_KEYS = ("qp/calls", "qp/unchanged", "qp/solves", "qp/fallbacks", "qp/failures", "qp/inexact", "qp/cuts")
 _SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+_MAX_ITER = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
 _INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
 
 
@@ -97,7 +98,7 @@ class CutWorkspace:
     def __init__(self, m: int, max_cuts: int = 50, eps: float = 1e-6, reuse: bool = True) -> None:
         if m < 1 or max_cuts < 1:
             raise ValueError(f"m and max_cuts must be >= 1; got m={m}, max_cuts={max_cuts}")
-        self.m, self.max_cuts, self.reuse = m, max_cuts, reuse
+        self.m, self.max_cuts, self.reuse, self.eps = m, max_cuts, reuse, eps
         self.settings = dict(
             verbose=False, polishing=False, eps_abs=eps, eps_rel=eps, max_iter=4000, warm_starting=True
         )
@@ -112,8 +113,14 @@ class CutWorkspace:
         self._solver: osqp.OSQP | None = None
 
     def solve(
-        self, u_ref: np.ndarray, low: np.ndarray, high: np.ndarray, cuts: np.ndarray, bounds: np.ndarray
-    ) -> tuple[int, np.ndarray]:
+        self,
+        u_ref: np.ndarray,
+        low: np.ndarray,
+        high: np.ndarray,
+        cuts: np.ndarray,
+        bounds: np.ndarray,
+        start: np.ndarray | None = None,
+    ) -> tuple[int, np.ndarray, float]:
         """Solve min ½‖u − u_ref‖² s.t. low <= u <= high, cuts @ u <= bounds.
 
         Args:
@@ -121,9 +128,12 @@ class CutWorkspace:
             low, high: (m,) box.
             cuts: (k, m) cut normals, k <= max_cuts.
             bounds: (k,) cut right-hand sides.
+            start: warm start for a new problem (x = start, duals 0). Stale duals of a previous problem
+                on rows with infinite bounds would stall osqp's duality-gap termination test.
 
         Returns:
-            (osqp status value, x (m,)); x is meaningless unless the status is solved.
+            (osqp status value, x (m,), max(primal, dual residual)); x is meaningless unless the status is
+            solved (or the iteration limit was reached with small residuals).
         """
         m, k = self.m, cuts.shape[0]
         self._rows[1:] = 0.0
@@ -138,17 +148,20 @@ class CutWorkspace:
             self._solver.setup(self._P, -u_ref, self._A, self._l, self._u, **self.settings)
         else:
             self._solver.update(q=-u_ref, l=self._l, u=self._u, Ax=ax)
+            if start is not None:
+                self._solver.warm_start(x=start, y=np.zeros(m + self.max_cuts))
         res = self._solver.solve(raise_error=False)
-        return int(res.info.status_val), np.array(res.x, dtype=np.float64)
+        return int(res.info.status_val), np.array(res.x, dtype=np.float64), max(res.info.prim_res, res.info.dual_res)
 
 
 class _Cone:
-    """G(u) = κ‖Lᵀū‖ + ζ + margin − cᵀū = c(u) + margin for one state, with its (sub)gradient."""
+    """G(u) = κ‖Lᵀū‖ + ζ + margin − cᵀū = c(u) + margin for one state (numpy, any m), with a (sub)gradient."""
 
     def __init__(self, c: np.ndarray, L: np.ndarray, kappa: float, zeta: float, margin: float) -> None:
-        self.Lt, self.L1 = L.T.copy(), L[1:].copy()
-        self.c0, self.cu = float(c[0]), c[1:].copy()
+        self.L, self.Lt, self.L1 = L, L.T.copy(), L[1:].copy()
+        self.cu = c[1:].copy()
         self.kappa, self.offset = kappa, zeta + margin - float(c[0])
+        self.c, self.zeta, self.margin = c, zeta, margin
 
     def value(self, u: np.ndarray) -> float:
         v = self.Lt[:, 0] + self.Lt[:, 1:] @ u
@@ -161,6 +174,113 @@ class _Cone:
 
     def fun_grad(self, u: np.ndarray) -> tuple[float, np.ndarray]:
         return self.value(u), self.grad(u)
+
+    def hess(self, u: np.ndarray) -> np.ndarray | None:
+        """∇²G = (κ/‖v‖)·Luᵀ(I − v̂v̂ᵀ)Lu with v = Lᵀū, Lu = ∂v/∂u; 0 if κL = 0; None at a kink (v = 0)."""
+        m = u.shape[0]
+        if self.kappa == 0.0 or not self.Lt.any():
+            return np.zeros((m, m))
+        v = self.Lt[:, 0] + self.Lt[:, 1:] @ u
+        nv = math.sqrt(float(v @ v))
+        if nv == 0.0:
+            return None
+        Lu = self.Lt[:, 1:]
+        w = Lu.T @ (v / nv)
+        return (self.kappa / nv) * (Lu.T @ Lu - np.outer(w, w))
+
+    def one_d(self) -> "_Cone1D":
+        """The same G for m = 1 as a float-only object."""
+        (l00, l01), (l10, l11) = self.L.tolist()
+        c0, c1 = self.c.tolist()
+        return _Cone1D(c0, c1, l00, l01, l10, l11, self.kappa, self.zeta, self.margin)
+
+
+class _Cone1D:
+    """m = 1 in plain floats (the hot path): G(u) = κ·hypot(L00 + L10u, L01 + L11u) + ζ + margin − c0 − c1u.
+
+    ‖Lᵀū‖ by hypot avoids the cancellation of √(Q00 + 2Q01u + Q11u²); Q = LLᵀ is used only to locate
+    the minimiser and the roots, which are then checked on G itself.
+    """
+
+    __slots__ = ("a0", "c1", "kappa", "l00", "l01", "l10", "l11", "offset", "q00", "q01", "q11")
+
+    def __init__(
+        self, c0: float, c1: float, l00: float, l01: float, l10: float, l11: float, kappa: float, zeta: float,
+        margin: float,
+    ) -> None:  # fmt: skip
+        self.c1, self.kappa = c1, kappa
+        self.l00, self.l01, self.l10, self.l11 = l00, l01, l10, l11
+        self.offset = zeta + margin - c0
+        self.a0 = -self.offset  # c0 − ζ − margin
+        self.q00, self.q01, self.q11 = l00 * l00 + l01 * l01, l00 * l10 + l01 * l11, l10 * l10 + l11 * l11
+
+    def __call__(self, u: float) -> float:
+        return self.kappa * math.hypot(self.l00 + self.l10 * u, self.l01 + self.l11 * u) + self.offset - self.c1 * u
+
+    def solve(self, lo: float, hi: float, r: float) -> tuple[float, str]:
+        """Exact projection of r onto {G <= 0} ∩ [lo, hi]; the box minimiser of G if that set is empty."""
+        u0 = min(max(r, lo), hi)
+        um = self.argmin(lo, hi, u0)
+        if self(um) > 0.0:
+            return um, "fallback"
+        if self(u0) <= 0.0:  # r was outside the box and its clip is admitted
+            return u0, "solved"
+        return self.boundary(u0, um), "solved"
+
+    def argmin(self, lo: float, hi: float, tie: float) -> float:
+        """Box minimiser of G(u) = κ√q(u) − c₁u + const, q(u) = Q00 + 2Q01u + Q11u² (exact).
+
+        With q(u) = Q11 (u − u_c)² + d: if |c₁| >= κ√Q11, G is monotone (minimum at a box end); otherwise the
+        stationary point is u_c + c₁ √(d / (Q11 (κ²Q11 − c₁²))), clipped to the box. `tie` is returned when
+        G is constant.
+        """
+        c1, q11 = self.c1, self.q11
+        if self.kappa == 0.0 or q11 <= 0.0:
+            return hi if c1 > 0 else lo if c1 < 0 else tie
+        s = self.kappa * math.sqrt(q11)
+        if c1 >= s:
+            return hi
+        if c1 <= -s:
+            return lo
+        uc = -self.q01 / q11
+        d = max(self.q00 - self.q01 * self.q01 / q11, 0.0)
+        return min(max(uc + c1 * math.sqrt(d / (q11 * (s - c1) * (s + c1))), lo), hi)
+
+    def boundary(self, u0: float, um: float) -> float:
+        """The root of G between u0 (G > 0) and um (G <= 0), returned with G <= 0.
+
+        Roots of (c₁u + a₀)² − κ²q(u) = 0, a₀ = c₀ − ζ − margin, lying in the segment with c₁u + a₀ >= 0
+        (the others solve −(c₁u + a₀) = κ√q); one that rounding leaves at G > 0 is nudged towards um; with no
+        usable root, bisection.
+        """
+        c1, a0, k2 = self.c1, self.a0, self.kappa * self.kappa
+        a2, b1, c0 = c1 * c1 - k2 * self.q11, c1 * a0 - k2 * self.q01, a0 * a0 - k2 * self.q00
+        if a2 == 0.0:
+            roots = [-c0 / (2.0 * b1)] if b1 != 0.0 else []
+        else:
+            sq = math.sqrt(max(b1 * b1 - a2 * c0, 0.0))
+            qq = -(b1 + math.copysign(sq, b1))
+            roots = [qq / a2] + ([c0 / qq] if qq != 0.0 else [])
+        seg_lo, seg_hi = min(u0, um), max(u0, um)
+        step = 1.0 if um > u0 else -1.0
+        genuine = [t for t in roots if seg_lo <= t <= seg_hi and c1 * t + a0 >= -1e-12 * (abs(a0) + abs(c1 * t))]
+        for t in sorted(genuine, key=lambda t: abs(t - u0)):
+            delta = 4.0 * math.ulp(max(abs(t), 1.0))
+            for _ in range(24):
+                if self(t) <= 0.0:
+                    return t
+                t = min(max(t + step * delta, seg_lo), seg_hi)
+                delta *= 2.0
+        bad, good = u0, um
+        for _ in range(200):
+            if abs(good - bad) <= 4.0 * math.ulp(max(abs(good), 1.0)):
+                break
+            mid = 0.5 * (bad + good)
+            if self(mid) <= 0.0:
+                good = mid
+            else:
+                bad = mid
+        return good
 
 
 def solve_qp_filter(
@@ -199,8 +319,8 @@ def solve_qp_filter(
     Returns:
         QPResult (u (m,) float64, c_value, status); the fallback rule is in the module docstring.
     """
-    lo, hi = (t.numpy() for t in as_box(low, high))
-    m = lo.shape[0]
+    lo, hi = _box_floats(low, high)
+    m = len(lo)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
     if method == "closed_form" and m != 1:
@@ -209,124 +329,51 @@ def solve_qp_filter(
         raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
     if max_iter < 1:
         raise ValueError(f"max_iter must be >= 1; got {max_iter!r}")
+    shapes = (tuple(np.shape(c)), tuple(np.shape(L)), tuple(np.shape(u_ref)))
+    if shapes != ((1 + m,), (1 + m, 1 + m), (m,)):
+        raise ValueError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
     stats = {} if stats is None else stats
     _count(stats, "qp/calls")
-    ref = u_ref if isinstance(u_ref, Tensor) else torch.as_tensor(np.asarray(u_ref, dtype=np.float64))
-    ref = ref.detach().to(torch.float64)
-    c_np, L_np = _as_numpy(c), _as_numpy(L)
-    if c_np.shape != (1 + m,) or L_np.shape != (1 + m, 1 + m) or ref.shape != (m,):
-        raise ValueError(
-            f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; "
-            f"got c {c_np.shape}, L {L_np.shape}, u_ref {tuple(ref.shape)}"
-        )
+    c_l, L_l, r_l = _floats(c), _floats(L), _floats(u_ref)
     kappa, zeta = float(kappa), float(zeta)
-    if not (np.isfinite(c_np).all() and np.isfinite(L_np).all() and math.isfinite(kappa) and math.isfinite(zeta)):
+    if not (all(map(math.isfinite, c_l)) and all(map(math.isfinite, L_l)) and math.isfinite(kappa + zeta)):
         return failed_result(lo, hi, stats)
     if kappa < 0:
         raise ValueError(f"kappa must be >= 0; got {kappa}")
-    cone = _Cone(c_np, L_np, kappa, zeta, margin)
-    r = ref.numpy()
-    if not np.isfinite(r).all():
+    finite_ref = all(map(math.isfinite, r_l))
+    if m == 1 and method != "osqp":
+        cone1 = _Cone1D(*c_l, *L_l, kappa, zeta, margin)
+        r = r_l[0]
+        if not finite_ref:
+            _count(stats, "qp/failures")
+            u = cone1.argmin(lo[0], hi[0], min(max(0.0, lo[0]), hi[0]))
+            return QPResult(torch.tensor([u], dtype=torch.float64), cone1(u) - margin, "failed")
+        if lo[0] <= r <= hi[0] and cone1(r) <= 0.0:
+            _count(stats, "qp/unchanged")
+            return QPResult(_ref_tensor(u_ref), cone1(r) - margin, "unchanged")
+        u, status = cone1.solve(lo[0], hi[0], r)
+        _count(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
+        return QPResult(torch.tensor([u], dtype=torch.float64), cone1(u) - margin, status)
+    cone = _Cone(np.array(c_l), np.array(L_l).reshape(1 + m, 1 + m), kappa, zeta, margin)
+    lo_np, hi_np, r = np.array(lo), np.array(hi), np.array(r_l)
+    if not finite_ref:
         _count(stats, "qp/failures")
-        u = _box_argmin(cone, lo, hi, np.clip(np.zeros(m), lo, hi))
+        u = _box_argmin(cone, lo_np, hi_np, np.clip(np.zeros(m), lo_np, hi_np))
         return QPResult(torch.from_numpy(u), cone.value(u) - margin, "failed")
-    if (r >= lo).all() and (r <= hi).all() and cone.value(r) <= 0.0:
+    if (r >= lo_np).all() and (r <= hi_np).all() and cone.value(r) <= 0.0:
         _count(stats, "qp/unchanged")
-        return QPResult(ref.clone(), cone.value(r) - margin, "unchanged")
-    if method == "osqp" or (method == "auto" and m > 1):
-        u, status = _cutting_planes(cone, lo, hi, r, max_iter, cut_shift, workspace or CutWorkspace(m), stats)
-    else:
-        u, status = _closed_form(cone, L_np, lo[0], hi[0], r[0])
+        return QPResult(_ref_tensor(u_ref), cone.value(r) - margin, "unchanged")
+    ws = workspace if workspace is not None else CutWorkspace(m, max_cuts=max_iter)
+    u, status = _cutting_planes(cone, lo_np, hi_np, r, max_iter, cut_shift, ws, stats)
     _count(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
     return QPResult(torch.from_numpy(u), cone.value(u) - margin, status)
 
 
-def failed_result(low: np.ndarray, high: np.ndarray, stats: dict[str, int]) -> QPResult:
+def failed_result(low: list[float], high: list[float], stats: dict[str, int]) -> QPResult:
     """The "failed" result: the box action closest to zero, c_value NaN, counted in "qp/failures"."""
     _count(stats, "qp/failures")
-    return QPResult(torch.from_numpy(np.clip(np.zeros_like(low), low, high)), math.nan, "failed")
-
-
-def _closed_form(cone: _Cone, L: np.ndarray, lo: float, hi: float, r: float) -> tuple[np.ndarray, str]:
-    """m = 1: exact projection of r onto {G <= 0} ∩ [lo, hi], or the box minimiser of G if that set is empty."""
-    u0 = min(max(r, lo), hi)
-    um = _argmin_1d(cone, L, lo, hi, u0)
-    g = _scalar_cone(cone)
-    if g(um) > 0.0:
-        return np.array([um]), "fallback"
-    if g(u0) <= 0.0:  # r was outside the box and its clip is admitted
-        return np.array([u0]), "solved"
-    return np.array([_boundary_1d(cone, L, g, u0, um)]), "solved"
-
-
-def _scalar_cone(cone: _Cone):  # noqa: ANN202 - a closure over floats, the hot path of the m = 1 filter
-    """G as a float -> float function for m = 1 (‖Lᵀū‖ by hypot, no cancellation)."""
-    a0, a1, b0, b1 = cone.Lt[0, 0], cone.Lt[0, 1], cone.Lt[1, 0], cone.Lt[1, 1]
-    kappa, offset, cu = cone.kappa, cone.offset, float(cone.cu[0])
-    return lambda u: kappa * math.hypot(a0 + a1 * u, b0 + b1 * u) + offset - cu * u
-
-
-def _argmin_1d(cone: _Cone, L: np.ndarray, lo: float, hi: float, tie: float) -> float:
-    """Box minimiser of G(u) = κ√q(u) − c₁u + const, q(u) = Q00 + 2Q01u + Q11u² (m = 1, exact).
-
-    With q(u) = Q11 (u − u_c)² + d: if |c₁| >= κ√Q11, G is monotone (minimum at a box end); otherwise the
-    stationary point is u_c + c₁ √(d / (Q11 (κ²Q11 − c₁²))), clipped to the box. `tie` is returned when G is
-    constant.
-    """
-    c1, kappa = float(cone.cu[0]), cone.kappa
-    q00, q01, q11 = (float(v) for v in (L[0] @ L[0], L[0] @ L[1], L[1] @ L[1]))
-    if kappa == 0.0 or q11 <= 0.0:
-        return hi if c1 > 0 else lo if c1 < 0 else tie
-    s = kappa * math.sqrt(q11)
-    if c1 >= s:
-        return hi
-    if c1 <= -s:
-        return lo
-    uc = -q01 / q11
-    d = max(q00 - q01 * q01 / q11, 0.0)
-    w = c1 * math.sqrt(d / (q11 * (s - c1) * (s + c1)))
-    return min(max(uc + w, lo), hi)
-
-
-def _boundary_1d(cone: _Cone, L: np.ndarray, g, u0: float, um: float) -> float:  # noqa: ANN001
-    """The root of G between u0 (G > 0) and um (G <= 0) nearest u0, with G <= 0 guaranteed.
-
-    Roots of (c₁u + a₀)² − κ²q(u) = 0, a₀ = c₀ − ζ − margin, in the segment; a root that rounding leaves at
-    G > 0 is nudged towards um; with no usable root, bisection.
-    """
-    kappa, c1 = cone.kappa, float(cone.cu[0])
-    a0 = -cone.offset  # c0 − ζ − margin
-    q00, q01, q11 = (float(v) for v in (L[0] @ L[0], L[0] @ L[1], L[1] @ L[1]))
-    k2 = kappa * kappa
-    a2, b1, c0 = c1 * c1 - k2 * q11, c1 * a0 - k2 * q01, a0 * a0 - k2 * q00
-    if a2 == 0.0:
-        roots = [-c0 / (2.0 * b1)] if b1 != 0.0 else []
-    else:
-        sq = math.sqrt(max(b1 * b1 - a2 * c0, 0.0))
-        qq = -(b1 + math.copysign(sq, b1))
-        roots = [qq / a2] + ([c0 / qq] if qq != 0.0 else [])
-    seg_lo, seg_hi = min(u0, um), max(u0, um)
-    step = 1.0 if um > u0 else -1.0
-    # Genuine roots have c₁t + a₀ >= 0 (the others solve −(c₁t + a₀) = κ√q); nearest to u0 first.
-    genuine = [t for t in roots if seg_lo <= t <= seg_hi and c1 * t + a0 >= -1e-12 * (abs(a0) + abs(c1 * t))]
-    for t in sorted(genuine, key=lambda t: abs(t - u0)):
-        # Rounding may leave G(t) a hair above 0: nudge towards um by growing steps (bounded).
-        delta = 4.0 * math.ulp(max(abs(t), 1.0))
-        for _ in range(24):
-            if g(t) <= 0.0:
-                return t
-            t = min(max(t + step * delta, seg_lo), seg_hi)
-            delta *= 2.0
-    bad, good = u0, um
-    for _ in range(200):
-        if abs(good - bad) <= 4.0 * math.ulp(max(abs(good), 1.0)):
-            break
-        mid = 0.5 * (bad + good)
-        if g(mid) <= 0.0:
-            good = mid
-        else:
-            bad = mid
-    return good
+    u = [min(max(0.0, lo), hi) for lo, hi in zip(low, high, strict=True)]
+    return QPResult(torch.tensor(u, dtype=torch.float64), math.nan, "failed")
 
 
 def _cutting_planes(
@@ -355,16 +402,19 @@ def _cutting_planes(
         # Cut: ∇Gᵀ(v − u) + G(u) <= 0, normalised to unit normal and tightened by cut_shift.
         cuts[k] = grad / norm
         bounds[k] = float(cuts[k] @ u) - gval / norm - cut_shift
-        status, x = ws.solve(r, lo, hi, cuts[: k + 1], bounds[: k + 1])
+        status, x, residual = ws.solve(r, lo, hi, cuts[: k + 1], bounds[: k + 1], start=u if k == 0 else None)
         _count(stats, "qp/cuts")
         if status in _INFEASIBLE:
             break
-        if status not in _SOLVED or not np.isfinite(x).all():
+        # ADMM is slow on slivers (a cut almost parallel to a box face); its iterate at the iteration limit
+        # is still usable when the residuals are small (feasibility is checked on G below anyway).
+        usable = status in _SOLVED or (status == _MAX_ITER and residual <= 10.0 * ws.eps)
+        if not usable or not np.isfinite(x).all():
             _count(stats, "qp/failures")
             break
         u = np.clip(x, lo, hi)
         if cone.value(u) <= 0.0:
-            return u, "solved"
+            return _polish(cone, lo, hi, r, u), "solved"
     um = _box_argmin(cone, lo, hi, np.clip(r, lo, hi))
     if cone.value(um) > 0.0:
         return um, "fallback"
@@ -378,15 +428,67 @@ def _cutting_planes(
             bad = mid
         if np.max(np.abs(good - bad)) <= 1e-12:
             break
-    return good, "solved"
+    return _polish(cone, lo, hi, r, good), "solved"
+
+
+def _polish(cone: _Cone, lo: np.ndarray, hi: np.ndarray, r: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Refine an admitted cutting-plane answer u by Newton's method on the KKT system of its active set.
+
+    The cone is active at the optimum (clip(r) is not admitted); the box faces active at u are kept fixed.
+    On the free coordinates F solve u_F − r_F + λ∇_F G(u) = 0, G(u) = 0. The refined point is returned only
+    if it is in the box, admitted (G <= 0, after nudging towards u if rounding left it outside) and at
+    least as close to r as u; otherwise u itself. The cutting planes stop at the first admitted iterate,
+    whose distance is optimal only to O(cut_shift) and its position to O(√cut_shift); this recovers ~1e-9.
+    """
+    tol = 1e-5 * (hi - lo)
+    at_lo, at_hi = np.abs(u - lo) <= tol, np.abs(u - hi) <= tol
+    free = ~(at_lo | at_hi)
+    if not free.any():
+        return u
+    y = np.where(at_lo, lo, np.where(at_hi, hi, u))
+    g = cone.grad(y)[free]
+    lam = max(float(-(g @ (y[free] - r[free])) / (g @ g)), 0.0) if g @ g > 0 else 0.0
+    n_free = int(free.sum())
+    for _ in range(20):
+        H = cone.hess(y)
+        if H is None:
+            return u
+        g = cone.grad(y)[free]
+        res = np.concatenate([y[free] - r[free] + lam * g, [cone.value(y)]])
+        if np.max(np.abs(res)) <= 1e-13:
+            break
+        J = np.zeros((n_free + 1, n_free + 1))
+        J[:n_free, :n_free] = np.eye(n_free) + lam * H[np.ix_(free, free)]
+        J[:n_free, n_free] = J[n_free, :n_free] = g
+        try:
+            step = np.linalg.solve(J, -res)
+        except np.linalg.LinAlgError:
+            return u
+        y[free] += step[:n_free]
+        lam += float(step[n_free])
+        if not np.isfinite(y).all():
+            return u
+    if lam < 0 or not (np.all(y >= lo) and np.all(y <= hi)):
+        return u
+    # y sits on the boundary up to rounding. By convexity G(y + t(u − y)) <= (1 − t)G(y) + tG(u), so a step
+    # t >= G(y) / (G(y) − G(u)) towards the admitted u is admitted; take a few times that for rounding.
+    gy, gu = cone.value(y), cone.value(u)
+    t = max(gy, 0.0) / (gy - gu) if gy > 0.0 else 0.0
+    z = y
+    for factor in (2.0, 8.0, 64.0):
+        z = y + min(factor * t, 1.0) * (u - y)
+        if cone.value(z) <= 0.0:
+            break
+    else:
+        return u
+    return z if np.linalg.norm(z - r) <= np.linalg.norm(u - r) else u
 
 
 def _box_argmin(cone: _Cone, lo: np.ndarray, hi: np.ndarray, start: np.ndarray) -> np.ndarray:
     """The box action minimising c (the fallback): exact for m = 1, else best of L-BFGS-B from several starts."""
     m = lo.shape[0]
     if m == 1:
-        L = cone.Lt.T
-        return np.array([_argmin_1d(cone, L, float(lo[0]), float(hi[0]), float(start[0]))])
+        return np.array([cone.one_d().argmin(float(lo[0]), float(hi[0]), float(start[0]))])
     corner = np.where(cone.cu > 0, hi, lo)  # minimiser of the mean part −cᵀū
     starts = [start, 0.5 * (lo + hi), corner]
     if m <= 4:
@@ -409,10 +511,27 @@ def _box_argmin(cone: _Cone, lo: np.ndarray, hi: np.ndarray, start: np.ndarray) 
     return np.array(best, dtype=np.float64)
 
 
-def _as_numpy(t: Tensor | np.ndarray) -> np.ndarray:
+def _floats(t: Tensor | np.ndarray | BoxLike) -> list[float]:
+    """Flatten to a list of Python floats (cheap for the tiny tensors of one state)."""
     if isinstance(t, Tensor):
-        return t.detach().cpu().to(torch.float64).numpy()
-    return np.asarray(t, dtype=np.float64)
+        return t.detach().reshape(-1).tolist()
+    return np.asarray(t, dtype=np.float64).reshape(-1).tolist()
+
+
+def _box_floats(low: BoxLike, high: BoxLike) -> tuple[list[float], list[float]]:
+    """Validated action box as two lists of floats (see base.as_box for the rules)."""
+    lo, hi = _floats(low), _floats(high)
+    ok = len(lo) == len(hi) > 0 and all(map(math.isfinite, lo + hi)) and all(a < b for a, b in zip(lo, hi, strict=True))
+    if not ok:
+        as_box(low, high)  # raises the descriptive ValueError
+    return lo, hi
+
+
+def _ref_tensor(u_ref: Tensor | np.ndarray) -> Tensor:
+    """u_ref as a new float64 tensor with the same bits."""
+    if isinstance(u_ref, Tensor):
+        return u_ref.detach().to(torch.float64).clone()
+    return torch.tensor(np.asarray(u_ref, dtype=np.float64))
 
 
 def _count(stats: dict[str, int], key: str) -> None:
@@ -482,7 +601,7 @@ class QPFilter(Explorer):
         form = safety.cbc_form(self.model, self.barrier, x[None])
         if not bool(form.ok[0]):
             _count(self.stats, "qp/calls")
-            self.last = failed_result(self.low.numpy(), self.high.numpy(), self.stats)
+            self.last = failed_result(self.low.tolist(), self.high.tolist(), self.stats)
         else:
             self.last = solve_qp_filter(
                 form.c[0],

@@ -24,9 +24,10 @@ Usage::
                                                noise=1e-2, X=X, U=U, Xdot=Xdot)  # condition, no training
 
 `fit` trains the hyperparameters by maximising log p(Y) plus the log densities of any gpytorch priors
-(Adam or L-BFGS), starting from the previous hyperparameters when there are any (warm start) and from
-data-based values otherwise, then conditions. `condition` only conditions. At most `max_points` transitions
-are kept: the most recent ones (the last rows). Without data the posterior is the prior.
+(Adam or L-BFGS, a fixed iteration budget, the best iterate kept), from data-based starting values (or,
+with warm_start=True, from the current ones), then conditions. `condition` only conditions. At most
+`max_points` transitions are kept: the most recent ones (the last rows). Without data the posterior is the
+prior (M = M0, B = B̄, g = 0, beta12 = B̄₀₀Λ⁻¹, G = 0).
 """
 
 import math
@@ -48,12 +49,14 @@ PriorMean = Callable[[Tensor], Tensor] | Tensor | None
 
 
 class FitInfo(NamedTuple):
-    """Outcome of `MatrixVariateGP.fit`: log p(Y) per datum (divided by kn) before and after training."""
+    """Outcome of `MatrixVariateGP.fit`: log p(Y) per datum (divided by kn) before and after training,
+    optimiser iterations run, wall time, and whether a non-factorisable step stopped training early."""
 
     mll_initial: float
     mll_final: float
     iterations: int
     seconds: float
+    stopped_early: bool
 
 
 class Hyperparameters(gpytorch.Module):
@@ -132,6 +135,8 @@ class Hyperparameters(gpytorch.Module):
 
 def cholesky(K: Tensor, what: str, max_tries: int = 6) -> Tensor:
     """Lower Cholesky factor of K (…, k, k); on failure add jitter 1e-10..1e-5 × mean diag, then raise."""
+    if not torch.isfinite(K).all():
+        raise torch.linalg.LinAlgError(f"{what} has non-finite entries; check the data and hyperparameters")
     L, info = torch.linalg.cholesky_ex(K)
     if not info.any():
         return L
@@ -146,6 +151,41 @@ def cholesky(K: Tensor, what: str, max_tries: int = 6) -> Tensor:
         f"{what} is not positive definite even with jitter {float(jitter):.3g}; "
         "check the data (duplicates, scale) and the hyperparameters"
     )
+
+
+class MatrixNormalLogLikelihood(torch.autograd.Function):
+    """log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π for Y (k, n) ~ MN(0, K, A).
+
+    Analytic gradients (one k×k Cholesky and one Cholesky inverse, ~3× cheaper than autograd through
+    the factorisation), with α = K⁻¹Y and S = YᵀK⁻¹Y:
+    ∂/∂K = ½(αA⁻¹αᵀ − nK⁻¹),  ∂/∂A = ½(A⁻¹SA⁻¹ − kA⁻¹).  Y is data (no gradient).
+    """
+
+    @staticmethod
+    def forward(ctx, K: Tensor, A: Tensor, Y: Tensor) -> Tensor:
+        k, n = Y.shape
+        L = cholesky(K, "the k×k Gram matrix K")
+        L_A = cholesky(A, "A")
+        alpha = torch.cholesky_solve(Y, L)  # (k, n)
+        S = Y.T @ alpha  # (n, n)
+        A_inv = torch.cholesky_inverse(L_A)
+        logdet_K = 2.0 * L.diagonal().log().sum()
+        logdet_A = 2.0 * L_A.diagonal().log().sum()
+        ctx.save_for_backward(L, alpha, A_inv, S)
+        return -0.5 * (n * logdet_K + k * logdet_A + (A_inv * S).sum()) - 0.5 * k * n * math.log(2 * math.pi)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor, None]:
+        L, alpha, A_inv, S = ctx.saved_tensors
+        k, n = alpha.shape
+        grad_K = 0.5 * (alpha @ A_inv @ alpha.T - n * torch.cholesky_inverse(L))
+        grad_A = 0.5 * (A_inv @ S @ A_inv - k * A_inv)
+        return grad * grad_K, grad * grad_A, None
+
+
+def _symmetric(M: Tensor) -> Tensor:
+    """½(M + Mᵀ) over the last two dimensions."""
+    return 0.5 * (M + M.mT)
 
 
 def _as_matrix(value: Tensor | Sequence, name: str, shape: tuple[int, ...]) -> Tensor:
@@ -178,8 +218,10 @@ class MatrixVariateGP(DynamicsModel):
         optimizer: "adam" or "lbfgs" (torch.optim; L-BFGS uses a strong Wolfe line search).
         lr: learning rate (Adam) or initial step (L-BFGS).
         max_points: keep at most this many (the most recent) transitions; None keeps all.
-        warm_start: start `fit` from the current hyperparameters once the model has been fitted or given
-            hyperparameters; otherwise (and on the first fit) initialise from the data.
+        warm_start: False (default): every `fit` starts from data-based values, so it depends on the data
+            only and the fixed iteration budget regularises (with noiseless finite-difference targets the
+            likelihood optimum is degenerate: σ² at its floor, lengthscales running off). True: start from
+            the current hyperparameters once there are any (fitted or given).
         lengthscale_prior, noise_prior: optional gpytorch priors on ℓ and σ².
         lengthscale_constraint, noise_constraint: gpytorch constraints (defaults Positive, GreaterThan(1e-6)).
         chunk_elements: batches are processed in chunks of about this many floats per (b, ·, k) buffer.
@@ -193,9 +235,9 @@ class MatrixVariateGP(DynamicsModel):
         *,
         iterations: int = 100,
         optimizer: str = "adam",
-        lr: float = 0.05,
+        lr: float = 0.1,
         max_points: int | None = None,
-        warm_start: bool = True,
+        warm_start: bool = False,
         lengthscale_prior: Prior | None = None,
         noise_prior: Prior | None = None,
         lengthscale_constraint: Interval | None = None,
@@ -285,32 +327,37 @@ class MatrixVariateGP(DynamicsModel):
         scale = 1.0 / (X.shape[0] * self.n)
         with torch.no_grad():
             mll_initial = float(self._log_marginal_likelihood(X, Ubar, Y)) * scale
-        best = (mll_initial + float(self.hyper.log_prior()) * scale, self._state())
+        best = (mll_initial + float(self.hyper.log_prior().detach()) * scale, self._state())
         params = [p for p in self.hyper.parameters() if p.requires_grad]
 
         def closure() -> Tensor:
             nonlocal best
             opt.zero_grad()
             objective = (self._log_marginal_likelihood(X, Ubar, Y) + self.hyper.log_prior()) * scale
-            if torch.isfinite(objective) and float(objective) > best[0]:
-                best = (float(objective), self._state())
+            if torch.isfinite(objective) and float(objective.detach()) > best[0]:
+                best = (float(objective.detach()), self._state())
             (-objective).backward()
             return -objective
 
-        if self.iterations > 0 and self.optimizer == "adam":
-            opt = torch.optim.Adam(params, lr=self.lr)
-            for _ in range(self.iterations):
+        steps, stopped = 0, False
+        try:  # a step to a non-factorisable K ends training; the best hyperparameters seen are kept
+            if self.optimizer == "adam":
+                opt = torch.optim.Adam(params, lr=self.lr)
+                for steps in range(1, self.iterations + 1):  # noqa: B007
+                    opt.step(closure)
+            elif self.iterations > 0:
+                opt = torch.optim.LBFGS(
+                    params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
+                )
                 opt.step(closure)
-        elif self.iterations > 0:
-            opt = torch.optim.LBFGS(
-                params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
-            )
-            opt.step(closure)
+                steps = next(iter(opt.state.values()))["n_iter"]
+        except torch.linalg.LinAlgError:
+            stopped = True
         self.hyper.load_state_dict(best[1])
         self.has_hyperparameters = True
         self.condition(X, U, Xdot)
         mll_final = float(self.log_marginal_likelihood()) * scale
-        self.fit_info = FitInfo(mll_initial, mll_final, self.iterations, time.perf_counter() - start)
+        self.fit_info = FitInfo(mll_initial, mll_final, steps, time.perf_counter() - start, stopped)
         return self
 
     def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
@@ -356,15 +403,8 @@ class MatrixVariateGP(DynamicsModel):
             return self._log_marginal_likelihood(self.X_train, *self._targets(*self._data()))
 
     def _log_marginal_likelihood(self, X: Tensor, Ubar: Tensor, Y: Tensor) -> Tensor:
-        """−½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π, differentiable in θ."""
-        k, n = Y.shape
-        L = cholesky(self._gram(X, Ubar), "the k×k Gram matrix K")
-        L_A = cholesky(self.hyper.A, "A")
-        Z = torch.linalg.solve_triangular(L, Y, upper=False)  # (k, n), ZᵀZ = YᵀK⁻¹Y
-        quad = torch.linalg.solve_triangular(L_A, Z.T, upper=False).square().sum()  # tr(A⁻¹YᵀK⁻¹Y)
-        logdet_K = 2.0 * L.diagonal().log().sum()
-        logdet_A = 2.0 * L_A.diagonal().log().sum()
-        return -0.5 * (n * logdet_K + k * logdet_A + quad) - 0.5 * k * n * math.log(2 * math.pi)
+        """log p(Y) = log N(vec Y; 0, K ⊗ A), differentiable in the hyperparameters."""
+        return MatrixNormalLogLikelihood.apply(self._gram(X, Ubar), self.hyper.A, Y)
 
     def _gram(self, X: Tensor, Ubar: Tensor) -> Tensor:
         """K = κ(X, X) ∘ (Ū B̄ Ūᵀ) + σ²I, (k, k)."""
@@ -375,20 +415,20 @@ class MatrixVariateGP(DynamicsModel):
     def posterior(self, x: Tensor) -> Posterior:
         """M_k(x) (b, n, 1+m) and B_k(x, x) (b, 1+m, 1+m), (2.37)-(2.38), for states x (b, n)."""
         x = self._check_states(x, "x")
-        c, k = 1 + self.m, self.num_points
+        n, c, k = self.n, 1 + self.m, self.num_points
         Ms, Bs = [], []
-        for xc in torch.split(x, self._chunk(c)):
-            out = self._kx(xc) @ self._HP_post  # (b, c·k + n·c)
-            V = out[:, : c * k].unflatten(1, (c, k))  # (b, c, k): L⁻¹C(x) column by column
-            Bs.append(self._Bbar - V @ V.mT)
-            Ms.append(self._prior_mean(xc) + out[:, c * k :].unflatten(1, (self.n, c)))
+        for xb in torch.split(x, self._chunk(c)):
+            kx = self._kx(xb)  # (b, k)
+            V = (kx @ self._H_post).view(len(xb), c, k)  # L⁻¹C(x), column by column
+            Bs.append(_symmetric(self._Bbar - V @ V.mT))
+            Ms.append(self._prior_mean(xb) + (kx @ self._P[:, : n * c]).view(len(xb), n, c))
         return Posterior(torch.cat(Ms), torch.cat(Bs), self._A.clone())
 
     def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
         """B_k(x1_i, x2_j) = κ(x1_i, x2_j)B̄ − C(x1_i)ᵀK⁻¹C(x2_j), shape (q1, q2, 1+m, 1+m)."""
         x1, x2 = self._check_states(x1, "x1"), self._check_states(x2, "x2")
         c, k = 1 + self.m, self.num_points
-        V1, V2 = ((self._kx(z) @ self._HP_post[:, : c * k]).unflatten(1, (c, k)) for z in (x1, x2))
+        V1, V2 = ((self._kx(z) @ self._H_post).view(len(z), c, k) for z in (x1, x2))
         kappa = self._kernel((x1 - self._center) / self._ell, (x2 - self._center) / self._ell)  # (q1, q2)
         return kappa[:, :, None, None] * self._Bbar - torch.einsum("pjk,qlk->pqjl", V1, V2)
 
@@ -396,38 +436,38 @@ class MatrixVariateGP(DynamicsModel):
         """Posterior moments and their derivatives at x (b, n), DESIGN §2.3, vectorised over the batch.
 
         With s = κ(x, x_1..k)∘w, w = ŪB̄e0, D_d = ∂(C(x)e0)/∂x_d = −s∘(x_d − X_d)/ℓ_d² and L the Cholesky
-        factor of K: B = B̄ − (L⁻¹C)ᵀ(L⁻¹C), G = −(L⁻¹D)ᵀ(L⁻¹C), g = Ge0,
-        beta12 = B̄₀₀Λ⁻¹ − (L⁻¹D)ᵀ(L⁻¹D), J = ∂(M0 e0)/∂x + YᵀK⁻¹D.
+        factor of K, the rows of V = [L⁻¹C(x), L⁻¹D] (c + n, k) give every term through their Gram matrix:
+        B = B̄ − (L⁻¹C)ᵀ(L⁻¹C), G = −(L⁻¹D)ᵀ(L⁻¹C), g = Ge0, beta12 = B̄₀₀Λ⁻¹ − (L⁻¹D)ᵀ(L⁻¹D), and
+        J = ∂(M0 e0)/∂x + YᵀK⁻¹D.
         """
         x = self._check_states(x, "x")
         n, c, k = self.n, 1 + self.m, self.num_points
-        ell2 = self._ell.square()
+        prior_beta12 = torch.diag(self._Bbar[0, 0] / self._ell.square())
         parts: list[list[Tensor]] = [[] for _ in Jet._fields]
         for xb in torch.split(x, self._chunk(c + n)):
-            b, xc = xb.shape[0], xb - self._center  # centred states: fewer digits lost in x_d − X_d
-            out = self._kx(xb) @ self._HP_jet  # (b, (c+n)·k + n·c + n + n²)
-            V = out[:, : (c + n) * k].unflatten(1, (c + n, k))
-            Vc, V0, VX = V[:, :c], V[:, 0], V[:, c:]  # L⁻¹C(x), L⁻¹s, L⁻¹(s∘X_d)
-            VD = (VX - xc[:, :, None] * V0[:, None, :]) / ell2[None, :, None]  # (b, n, k) L⁻¹D_d
-            G = -(VD @ Vc.mT)  # (b, n, c)
-            rest = out[:, (c + n) * k :]
-            sa = rest[:, n * c : n * c + n]  # (b, n) Σ_i s_i α_ia
-            saX = rest[:, n * c + n :].unflatten(1, (n, n))  # (b, n, n) Σ_i s_i α_ia X_id
-            J = self._prior_jacobian(xb) + (saX - sa[:, :, None] * xc[:, None, :]) / ell2[None, None, :]
+            xs = (xb - self._center) / self._ell.square()  # (b, n) centred: fewer digits lost in x_d − X_d
+            kx = self._kx(xb)  # (b, k)
+            V = (kx @ self._H).view(len(xb), c + n, k)  # rows: L⁻¹C(x) e_j, then L⁻¹(s∘X_d)/ℓ_d²
+            V[:, c:].addcmul_(xs[:, :, None], V[:, :1], value=-1.0)  # rows c.. become L⁻¹D_d
+            gram = V @ V.mT  # (b, c+n, c+n)
+            G = -gram[:, c:, :c]  # (b, n, c)
+            rest = kx @ self._P  # (b, n·c + n + n²)
+            sa = rest[:, n * c : n * c + n]  # Σ_i s_i α_ia
+            saX = rest[:, n * c + n :].reshape(len(xb), n, n)  # Σ_i s_i α_ia X_id / ℓ_d²
             chunk = Jet(
-                M=self._prior_mean(xb) + rest[:, : n * c].unflatten(1, (n, c)),
-                B=self._Bbar - Vc @ Vc.mT,
+                M=self._prior_mean(xb) + rest[:, : n * c].reshape(len(xb), n, c),
+                B=_symmetric(self._Bbar - gram[:, :c, :c]),
                 A=self._A,
-                J=J,
+                J=self._prior_jacobian(xb) + saX - sa[:, :, None] * xs[:, None, :],
                 g=G[:, :, 0],
-                beta12=torch.diag(self._Bbar[0, 0] / ell2).expand(b, n, n) - VD @ VD.mT,
+                beta12=_symmetric(prior_beta12 - gram[:, c:, c:]),
                 G=G,
             )
             for store, value in zip(parts, chunk, strict=True):
                 store.append(value)
         return Jet(
             *(
-                p[0].clone() if name == "A" else torch.cat(p)
+                torch.cat(p) if name != "A" else self._A.clone()
                 for name, p in zip(Jet._fields, parts, strict=True)
             )
         )
@@ -437,8 +477,9 @@ class MatrixVariateGP(DynamicsModel):
     def _refresh(self) -> None:
         """Recompute every cache from the data and hyperparameters (the one place where they are refreshed).
 
-        With V_j(x) = L⁻¹ diag(w_j) κ(x, X) linear in κ(x, X), every batched quantity is one GEMM
-        κ(x, X) @ H with H = [diag(w_j) L⁻ᵀ]_j, w_j ∈ {Ū B̄ e_j} ∪ {w∘X_d}, plus the mean blocks α ⊗ W.
+        L⁻¹ diag(w) κ(x, X) is linear in κ(x, X), so each batched quantity is one GEMM κ(x, X) @ H with
+        H = [diag(w_j) L⁻ᵀ]_j (k, (c+n)·k) for w_j ∈ {ŪB̄e_j}_j ∪ {w∘X_d/ℓ_d²}_d, plus κ(x, X) @ P with
+        P = [α ⊗ ŪB̄, w∘α, (w∘α) ⊗ X/ℓ²] for the mean and its Jacobian (α = K⁻¹Y, X centred).
         """
         h = self.hyper
         self._ell, self._A, self._Bbar = h.lengthscale.clone(), h.A.clone(), h.Bbar.clone()
@@ -447,8 +488,8 @@ class MatrixVariateGP(DynamicsModel):
         if k == 0:  # the prior: every feature block is empty
             self._center = torch.zeros(n, dtype=DTYPE)
             self._Xs = torch.zeros(0, n, dtype=DTYPE)
-            self._HP_post = torch.zeros(0, n * c, dtype=DTYPE)
-            self._HP_jet = torch.zeros(0, n * c + n + n * n, dtype=DTYPE)
+            self._H = self._H_post = torch.zeros(0, 0, dtype=DTYPE)
+            self._P = torch.zeros(0, n * c + n + n * n, dtype=DTYPE)
             return
         X, U, Xdot = self._data()
         Ubar, Y = self._targets(X, U, Xdot)
@@ -460,13 +501,18 @@ class MatrixVariateGP(DynamicsModel):
         alpha = torch.cholesky_solve(Y, L)  # (k, n) K⁻¹Y
         W = Ubar @ self._Bbar  # (k, c)
         w = W[:, 0]
-        scales = torch.cat([W, w[:, None] * Xc], dim=1)  # (k, c + n)
-        H = (scales.T[:, :, None] * Linv.T[None]).permute(1, 0, 2).reshape(k, (c + n) * k)
-        mean_blocks = (alpha[:, :, None] * W[:, None, :]).reshape(k, n * c)  # M_k − M0 = κ(x, X) @ this
+        scales = torch.cat([W, w[:, None] * Xc / self._ell.square()], dim=1)  # (k, c + n)
+        self._H = (scales.T[:, :, None] * Linv.T[None]).permute(1, 0, 2).reshape(k, (c + n) * k)
+        self._H_post = self._H[:, : c * k].contiguous()
         wa = w[:, None] * alpha  # (k, n)
-        waX = (wa[:, :, None] * Xc[:, None, :]).reshape(k, n * n)
-        self._HP_post = torch.cat([H[:, : c * k], mean_blocks], dim=1)
-        self._HP_jet = torch.cat([H, mean_blocks, wa, waX], dim=1)
+        self._P = torch.cat(
+            [
+                (alpha[:, :, None] * W[:, None, :]).reshape(k, n * c),  # M_k − M0 = κ(x, X) @ this
+                wa,
+                (wa[:, :, None] * (Xc / self._ell.square())[:, None, :]).reshape(k, n * n),
+            ],
+            dim=1,
+        )
 
     def _chunk(self, blocks: int) -> int:
         """States per chunk so that a (b, blocks, k) buffer holds about `chunk_elements` floats."""
@@ -479,8 +525,9 @@ class MatrixVariateGP(DynamicsModel):
     @staticmethod
     def _kernel(x1s: Tensor, x2s: Tensor) -> Tensor:
         """exp(−½‖x1s_i − x2s_j‖²) on lengthscale-scaled inputs (the RBFKernel of `hyper`), (q1, q2)."""
-        sq = x1s.square().sum(1)[:, None] + x2s.square().sum(1)[None, :] - 2.0 * x1s @ x2s.T
-        return torch.exp(-0.5 * sq.clamp_min(0.0))
+        log_k = torch.addmm(-0.5 * x2s.square().sum(1), x1s, x2s.T)
+        log_k.sub_(0.5 * x1s.square().sum(1, keepdim=True)).clamp_(max=0.0)
+        return log_k.exp_()
 
     def _prior_mean(self, x: Tensor) -> Tensor:
         """M0(x), (b, n, 1+m)."""

@@ -1,0 +1,1 @@
+"""Speed and scaling measurements (run as modules: python -m benchmarks.verify); not timed tests."""

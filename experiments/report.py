@@ -1,0 +1,116 @@
+"""MLflow runs -> results/: the curated tables, figures and REPORT.md of `make reproduce`.
+
+For each sweep kind it takes the newest FINISHED parent run that holds the assembled table, downloads the
+tables (CSV and markdown), draws the figures beside the thesis values, and writes REPORT.md with the commands
+that produced every number.
+
+Usage: ``python -m experiments.report [--uri URI] [--out results]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from safelearn import plots, tracking
+
+SECTIONS = (
+    # (experiment, artifact, model tag, title, command)
+    ("exp1", "table4_3.csv", "mvgp", "Table 4.3: ζ sweep at p = 0.95 (GP model)", "run.py -m +experiment=exp1"),
+    ("exp1", "table4_4.csv", "mvgp", "Table 4.4: p sweep at ζ = 0.1 (GP model)", "run.py -m +experiment=exp1_p"),
+    (
+        "exp1",
+        "table4_3.csv",
+        "oracle",
+        "Table 4.3 with the oracle model (true dynamics, zero variance)",
+        "run.py -m +experiment=exp1 model=oracle",
+    ),
+    (
+        "exp1_episodic",
+        "explorers.csv",
+        "mvgp",
+        "Explorer comparison over the same budget (figure 4.6 protocol)",
+        "run.py -m +experiment=exp1_episodic",
+    ),
+)
+
+
+def newest_parent(uri: str, experiment: str, artifact: str, model: str) -> Any | None:
+    """The newest finished parent run of ``experiment`` for ``model`` that holds ``artifact``."""
+    for run in tracking.iter_runs(uri, experiment, "attributes.status = 'FINISHED'"):
+        tags = run.data.tags
+        if "mlflow.parentRunId" in tags or tags.get("model") != model:
+            continue
+        if artifact in tracking.list_artifacts(uri, run.info.run_id):
+            return run
+    return None
+
+
+def _fetch(uri: str, run: Any, name: str, dst: Path) -> Path:
+    with tempfile.TemporaryDirectory() as tmp:
+        local = tracking.download_artifact(uri, run.info.run_id, name, tmp)
+        target = dst / name
+        shutil.copyfile(local, target)
+    return target
+
+
+def write_report(uri: str, out: Path) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Results",
+        "",
+        "Written by `make reproduce` (`python -m experiments.report`) from the MLflow runs; every number below",
+        "comes from the command under its heading. Percentages of all 500 pairs unless said otherwise; the",
+        "thesis column is the thesis's printed value.",
+        "",
+    ]
+    for experiment, artifact, model, title, command in SECTIONS:
+        run = newest_parent(uri, experiment, artifact, model)
+        lines += [f"## {title}", "", f"`python {command}`", ""]
+        if run is None:
+            lines += ["(no finished sweep found in the store)", ""]
+            continue
+        stem = Path(artifact).stem + ("" if model == "mvgp" else f"_{model}")
+        table = pd.read_csv(_fetch(uri, run, artifact, Path(tempfile.gettempdir())))
+        table.to_csv(out / f"{stem}.csv", index=False)
+        lines += [table.to_markdown(index=False, floatfmt=".1f"), ""]
+        lines += [f"MLflow parent run `{run.info.run_id}`, commit `{run.data.tags.get('git_commit', '?')[:10]}`.", ""]
+        if artifact.startswith("table"):
+            swept = table.columns[0]
+            fig = plots.sweep_bars(table, swept, title)
+            fig.savefig(out / f"{stem}.png", dpi=120)
+            lines += [f"![{title}]({stem}.png)", ""]
+        else:
+            lines += _episodic_figures(uri, run, out)
+    report = out / "REPORT.md"
+    report.write_text("\n".join(lines))
+    return report
+
+
+def _episodic_figures(uri: str, parent: Any, out: Path) -> list[str]:
+    lines = []
+    for child in tracking.child_runs(uri, parent.info.run_id):
+        name = child.data.params.get("explorer._target_", "explorer").rsplit(".", 1)[-1]
+        target = out / f"fig4_6_{name}.png"
+        with tempfile.TemporaryDirectory() as tmp:
+            shutil.copyfile(tracking.download_artifact(uri, child.info.run_id, "fig4_6.png", tmp), target)
+        lines += [f"![figure 4.6 with {name}]({target.name})", ""]
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--uri", default=None, help="tracking URI (default: $MLFLOW_TRACKING_URI or ./mlflow.db)")
+    parser.add_argument("--out", default="results", type=Path)
+    args = parser.parse_args()
+    uri = tracking.resolve_tracking_uri(args.uri, "mlflow.db")
+    print(f"wrote {write_report(uri, args.out)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# `make reproduce`: every sweep of Experiment 1, then results/ from the MLflow store.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=.venv/bin/python
+LAUNCH="hydra/launcher=joblib hydra.launcher.n_jobs=2"
+
+$PY run.py -m +experiment=exp1 $LAUNCH                  # Table 4.3 (zeta sweep, GP model)
+$PY run.py -m +experiment=exp1_p $LAUNCH                # Table 4.4 (p sweep, GP model)
+$PY run.py -m +experiment=exp1 model=oracle $LAUNCH     # Table 4.3 with the true dynamics
+$PY run.py -m +experiment=exp1_episodic $LAUNCH         # figure 4.6 and the explorer comparison
+$PY -m experiments.report --out results

@@ -1,0 +1,43 @@
+"""Bad input fails before any work starts, with one line naming the key, the value and what is allowed."""
+
+from __future__ import annotations
+
+import pytest
+
+from experiments.config import ConfigError, check_command_line
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "allowed"),
+    [
+        (["p=1.5"], "p", "(0, 1)"),
+        (["p=0"], "p", "(0, 1)"),
+        (["zeta=-1"], "zeta", ">= 0"),
+        (["lam=-0.1"], "lam", ">= 0"),
+        (["episodes=0"], "episodes", ">= 1"),
+        (["bound=chebyshev"], "bound", "cantelli, gaussian"),
+        (["env=nope"], "env", "mountain_car, pendulum"),
+        (["explorer=greedy"], "explorer", "qp_filter, random, ucb"),
+        (["typo_key=1"], "typo_key", "no such config key"),
+        (["env.alpah=3"], "env.alpah", "no such config key"),
+        (["p=abc"], "p", "could not be converted"),
+        (["zeta=0.1,-1"], "zeta", ">= 0"),  # every value of a sweep is checked
+        (["explorer=random,nope"], "explorer", "unknown explorer"),
+    ],
+)
+def test_bad_values_name_the_key(overrides, key, allowed):
+    with pytest.raises(ConfigError) as info:
+        check_command_line(overrides)
+    message = str(info.value)
+    assert message.startswith(key) and allowed in message
+    assert "\n" not in message
+
+
+def test_good_overrides_compose_with_experiment_files():
+    configs = check_command_line(["+experiment=exp1", "zeta=0.01,1"])
+    assert [c.zeta for c in configs] == [0.01, 1.0]
+    assert configs[0].task.name == "exp1" and configs[0].p == 0.95
+    (cfg,) = check_command_line(["+experiment=exp1_p", "p=0.8"])
+    assert cfg.p == 0.8 and cfg.zeta == 0.1
+    (cfg,) = check_command_line(["env=pendulum", "explorer=qp_filter"])
+    assert cfg.env._target_.endswith("PendulumEnv")

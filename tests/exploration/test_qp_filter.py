@@ -1,0 +1,300 @@
+"""Tests of the CBF-QP safety filter (3.17): the closed form, the osqp cutting planes, the fallback rule.
+
+References: a dense grid over the action box (the feasible grid point nearest u_ref bounds the optimum from
+above; the smallest grid value of c bounds the fallback), the closed form for m = 1 against osqp, and for
+the integration test the true CBC of Mountain Car (barriers.true_cbc) under the oracle model.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from safelearn import safety
+from safelearn.barriers import true_cbc
+from safelearn.envs import MountainCarEnv
+from safelearn.exploration import CutWorkspace, QPFilter, QPResult, RandomExplorer, solve_qp_filter
+from safelearn.exploration.qp_filter import STAT_KEYS
+from safelearn.models import OracleModel
+
+DT = torch.float64
+P = 0.9
+KAPPA = 3.0  # safety.confidence_factor(0.9), Cantelli
+ZETA = 0.1
+MARGIN = 1e-6
+LOW = {1: np.array([-1.0]), 2: np.array([-1.0, -1.0])}
+HIGH = {1: np.array([1.0]), 2: np.array([1.0, 1.0])}
+
+
+def grid(m: int) -> np.ndarray:
+    """Dense grid of the box [-1, 1]^m, corners included: (N, m)."""
+    axis = np.linspace(-1.0, 1.0, 40001 if m == 1 else 401)
+    return np.stack(np.meshgrid(*[axis] * m, indexing="ij"), -1).reshape(-1, m)
+
+
+GRIDS = {1: grid(1), 2: grid(2)}
+
+
+def cone(c: np.ndarray, L: np.ndarray, kappa: float, zeta: float, U: np.ndarray) -> np.ndarray:
+    """c(u) = κ‖Lᵀū‖ + ζ − cᵀū for actions U (N, m): (N,)."""
+    ubar = np.concatenate([np.ones((U.shape[0], 1)), U], axis=1)
+    return kappa * np.linalg.norm(ubar @ L, axis=1) + zeta - ubar @ c
+
+
+def instance(rng: np.random.Generator, m: int, kind: str) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """A random (c, L, ζ = ZETA, u_ref) whose u_ref is not admitted.
+
+    kind "feasible": the admitted set is a sizeable part of the box; "sliver": c is minimised at a box
+    corner and the admitted set is a sliver of width ~1e-4 there; "infeasible": min_box c > 0.
+    """
+    while True:
+        L = rng.normal(size=(1 + m, 1 + m)) * rng.choice([0.0, 0.05, 0.3])
+        if kind == "sliver":
+            c = np.concatenate([[rng.normal()], rng.choice([-1.0, 1.0], size=m) * rng.uniform(1.0, 2.0, size=m)])
+            L = 0.05 * L
+        else:
+            c = rng.normal(size=1 + m)
+        slack = {"feasible": rng.uniform(0.05, 0.5), "sliver": 1e-4, "infeasible": -rng.uniform(0.01, 0.3)}[kind]
+        c[0] += cone(c, L, KAPPA, ZETA, GRIDS[m]).min() + slack  # now min over the grid of c(u) = -slack
+        zeta = ZETA
+        u_ref = rng.uniform(-1.0, 1.0, size=m)
+        if cone(c, L, KAPPA, zeta, u_ref[None])[0] > -MARGIN:
+            return c, L, zeta, u_ref
+
+
+def admitted_by_safety(c: np.ndarray, L: np.ndarray, zeta: float, u: torch.Tensor) -> bool:
+    """The library's own check, safety.chance_constraint (3.7), on a CBCForm built from (c, L)."""
+    ct, Lt = torch.as_tensor(c)[None], torch.as_tensor(L)[None]
+    form = safety.CBCForm(ct, Lt @ Lt.mT, Lt, torch.tensor([True]))
+    return bool(safety.chance_constraint(form, u[None], P, zeta)[0] < 0)
+
+
+@pytest.mark.parametrize("m", [1, 2])
+@pytest.mark.parametrize("method", ["auto", "osqp"])
+def test_admitted_reference_is_returned_bit_for_bit(m: int, method: str) -> None:
+    rng = np.random.default_rng(0)
+    stats: dict[str, int] = {}
+    for _ in range(20):
+        c, L = rng.normal(size=1 + m), 0.1 * rng.normal(size=(1 + m, 1 + m))
+        u_ref = torch.tensor(rng.uniform(-1, 1, size=m), dtype=DT)
+        zeta = float(-cone(c, L, KAPPA, 0.0, u_ref.numpy()[None])[0] - 0.01)  # c(u_ref) = -0.01
+        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, method, stats=stats)
+        assert res.status == "unchanged"
+        assert torch.equal(res.u, u_ref) and res.u.dtype == DT
+        assert res.u.numpy().tobytes() == u_ref.numpy().tobytes()
+        assert res.c_value == pytest.approx(-0.01, abs=1e-12)
+    assert stats["qp/unchanged"] == stats["qp/calls"] == 20
+    assert stats.get("qp/cuts", 0) == 0
+
+
+@pytest.mark.parametrize("m", [1, 2])
+@pytest.mark.parametrize("kind", ["feasible", "sliver"])
+def test_returns_an_admitted_action_whenever_the_box_holds_one(m: int, kind: str) -> None:
+    rng = np.random.default_rng(1 + m)
+    stats: dict[str, int] = {}
+    workspace = CutWorkspace(m)
+    for _ in range(40):
+        c, L, zeta, u_ref = instance(rng, m, kind)
+        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, workspace=workspace, stats=stats)
+        u = res.u.numpy()
+        assert res.status == "solved", (c, L, zeta, u_ref, res)
+        assert res.c_value <= -MARGIN and res.c_value == pytest.approx(cone(c, L, KAPPA, zeta, u[None])[0])
+        assert np.all(u >= LOW[m]) and np.all(u <= HIGH[m])
+        assert admitted_by_safety(c, L, zeta, res.u)
+    assert stats["qp/solves"] == 40 and stats.get("qp/fallbacks", 0) == 0
+
+
+@pytest.mark.parametrize("m", [1, 2])
+@pytest.mark.parametrize("method", ["auto", "osqp"])
+def test_is_the_nearest_admitted_action(m: int, method: str) -> None:
+    """No admitted grid point is closer to u_ref than the returned action (which is itself admitted)."""
+    rng = np.random.default_rng(10 + m)
+    tol = 1e-9 if (m == 1 and method == "auto") else 2e-5  # the osqp path tightens cuts by 1e-6
+    workspace = CutWorkspace(m)
+    for kind in ["feasible"] * 25 + ["sliver"] * 5:
+        c, L, zeta, u_ref = instance(rng, m, kind)
+        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, method, workspace=workspace)
+        values = cone(c, L, KAPPA, zeta, GRIDS[m])
+        feasible = GRIDS[m][values <= -MARGIN]
+        d_grid = np.linalg.norm(feasible - u_ref, axis=1).min()
+        d = float(np.linalg.norm(res.u.numpy() - u_ref))
+        assert res.c_value <= -MARGIN
+        assert d <= d_grid + tol, (kind, d, d_grid)
+        spacing = 2.0 / (GRIDS[m].shape[0] ** (1 / m) - 1)
+        if kind == "feasible":  # a fat set has admitted grid points next to the optimum
+            assert d >= d_grid - 2 * spacing
+
+
+def test_closed_form_agrees_with_osqp() -> None:
+    rng = np.random.default_rng(3)
+    workspace = CutWorkspace(1)
+    statuses = []
+    for i in range(200):
+        c, L, zeta, u_ref = instance(rng, 1, ("feasible", "sliver", "infeasible")[i % 3])
+        exact = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "closed_form")
+        cuts = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "osqp", workspace=workspace)
+        assert exact.status == cuts.status
+        assert float(exact.u[0]) == pytest.approx(float(cuts.u[0]), abs=1e-5)
+        statuses.append(exact.status)
+    assert statuses.count("solved") > 100 and statuses.count("fallback") > 50
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_infeasible_box_falls_back_to_the_c_minimiser(m: int) -> None:
+    rng = np.random.default_rng(20 + m)
+    stats: dict[str, int] = {}
+    for _ in range(30):
+        c, L, zeta, u_ref = instance(rng, m, "infeasible")
+        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, stats=stats)
+        grid_min = cone(c, L, KAPPA, zeta, GRIDS[m]).min()
+        assert res.status == "fallback"
+        assert res.c_value > -MARGIN  # not admitted, and the loop is told so
+        assert res.c_value <= grid_min + (1e-12 if m == 1 else 1e-7)
+        assert np.all(res.u.numpy() >= LOW[m]) and np.all(res.u.numpy() <= HIGH[m])
+    assert stats["qp/fallbacks"] == stats["qp/calls"] == 30
+    assert stats.get("qp/solves", 0) == 0
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_non_finite_inputs_fail_without_exception(m: int) -> None:
+    rng = np.random.default_rng(4)
+    c, L, zeta, u_ref = instance(rng, m, "feasible")
+    low, high = np.full(m, 0.2), np.full(m, 1.0)  # the box does not contain 0
+    stats: dict[str, int] = {}
+    bad_c, bad_L = c.copy(), L.copy()
+    bad_c[0], bad_L[-1, -1] = np.nan, np.inf
+    for args in [(bad_c, L, KAPPA, zeta), (c, bad_L, KAPPA, zeta), (c, L, math.nan, zeta), (c, L, KAPPA, math.inf)]:
+        res = solve_qp_filter(*args, low, high, u_ref, MARGIN, stats=stats)
+        assert res.status == "failed" and math.isnan(res.c_value)
+        assert torch.equal(res.u, torch.full((m,), 0.2, dtype=DT))  # the box action closest to zero
+    # A non-finite reference with usable data: the c-minimising box action, still reported as failed.
+    res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], np.full(m, np.nan), MARGIN, stats=stats)
+    assert res.status == "failed" and torch.isfinite(res.u).all()
+    assert res.c_value <= cone(c, L, KAPPA, zeta, GRIDS[m]).min() + 1e-7
+    assert stats["qp/failures"] == 5 and stats["qp/calls"] == 5
+
+
+def test_reference_outside_the_box_is_projected_into_it() -> None:
+    c, L = np.array([1.0, 0.0]), np.zeros((2, 2))  # c(u) = ζ − 1: every action admitted for ζ = 0.5
+    res = solve_qp_filter(c, L, KAPPA, 0.5, LOW[1], HIGH[1], np.array([3.0]), MARGIN)
+    assert res.status == "solved" and float(res.u[0]) == 1.0
+
+
+def test_reused_workspace_matches_fresh_setups() -> None:
+    """Updating one osqp workspace across states gives the answers of a fresh setup per solve."""
+    rng = np.random.default_rng(5)
+    reused, fresh = CutWorkspace(2), CutWorkspace(2, reuse=False)
+    for i in range(60):
+        c, L, zeta, u_ref = instance(rng, 2, ("feasible", "sliver", "infeasible")[i % 3])
+        a = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, workspace=reused)
+        b = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, workspace=fresh)
+        assert a.status == b.status
+        np.testing.assert_allclose(a.u.numpy(), b.u.numpy(), atol=2e-5)
+
+
+def test_bad_arguments_raise() -> None:
+    c, L = np.zeros(3), np.zeros((3, 3))
+    with pytest.raises(ValueError, match="method"):
+        solve_qp_filter(c, L, KAPPA, 0.1, LOW[2], HIGH[2], np.zeros(2), method="cvxpy")
+    with pytest.raises(ValueError, match="closed_form"):
+        solve_qp_filter(c, L, KAPPA, 0.1, LOW[2], HIGH[2], np.zeros(2), method="closed_form")
+    with pytest.raises(ValueError, match="shapes"):
+        solve_qp_filter(c[:2], L, KAPPA, 0.1, LOW[2], HIGH[2], np.zeros(2))
+    with pytest.raises(ValueError, match="low"):
+        solve_qp_filter(c, L, KAPPA, 0.1, HIGH[2], LOW[2], np.zeros(2))
+    with pytest.raises(ValueError, match="margin"):
+        solve_qp_filter(c, L, KAPPA, 0.1, LOW[2], HIGH[2], np.zeros(2), margin=-1.0)
+
+
+# ------------------------------------------------------------------------------ QPFilter with real models
+
+
+@pytest.fixture(scope="module")
+def mountain_car() -> MountainCarEnv:
+    return MountainCarEnv()
+
+
+def band_states(env: MountainCarEnv, zeta: float, count: int, seed: int) -> torch.Tensor:
+    """Safe states where the oracle's E[CBC] = c0 + c1·u crosses ζ inside the action box (the filter acts)."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.rand(20000, 2, generator=gen, dtype=DT) * torch.tensor([1.4, 0.14], dtype=DT)
+    x = x + torch.tensor([-0.8, -0.07], dtype=DT)
+    form = safety.cbc_form(OracleModel(env), env.barrier, x)
+    c0, c1 = form.c[:, 0], form.c[:, 1]
+    crossing = (c0 - c1.abs() < zeta) & (c0 + c1.abs() > zeta + 1e-4)
+    return x[crossing][:count]
+
+
+def test_filter_on_mountain_car_admits_only_true_cbc_above_zeta(mountain_car: MountainCarEnv) -> None:
+    env, zeta = mountain_car, 0.1
+    model = OracleModel(env)
+    filt = QPFilter(model, env.barrier, env.action_low, env.action_high, p=0.9, zeta=zeta, seed=0)
+    states = torch.cat([band_states(env, zeta, 40, seed=0), torch.tensor([[-0.5, 0.0], [-0.79, -0.07]], dtype=DT)])
+    statuses = []
+    for x in states:
+        u = filt.propose(x)
+        assert isinstance(filt.last, QPResult) and torch.equal(u, filt.last.u)
+        assert u.shape == (1,) and env.action_low[0] <= float(u[0]) <= env.action_high[0]
+        cbc = float(true_cbc(env.barrier, env.drift, env.gain, x[None], u[None])[0])
+        if filt.last.status in ("solved", "unchanged"):
+            assert cbc > zeta
+        else:  # fallback: no action in the box reaches ζ (oracle: the best action is the fallback)
+            assert filt.last.status == "fallback" and cbc <= zeta + MARGIN
+        statuses.append(filt.last.status)
+    assert statuses.count("solved") >= 10  # the band was really exercised
+    assert statuses.count("fallback") >= 1  # (-0.79, -0.07) is too fast to stop
+    assert sum(filt.stats[k] for k in ("qp/unchanged", "qp/solves", "qp/fallbacks")) == filt.stats["qp/calls"]
+
+
+def test_filter_is_deterministic_and_counts(mountain_car: MountainCarEnv) -> None:
+    env = mountain_car
+    states = band_states(env, 0.1, 15, seed=1)
+
+    def run(seed: int) -> torch.Tensor:
+        base = RandomExplorer(env.action_low, env.action_high, seed=seed, hold=3)
+        filt = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=base)
+        return torch.stack([filt.propose(x) for x in states])
+
+    assert torch.equal(run(7), run(7))
+    assert not torch.equal(run(7), run(8))
+
+
+def test_filter_reports_a_failed_model_and_keeps_going(mountain_car: MountainCarEnv) -> None:
+    class BrokenOracle(OracleModel):
+        def jet(self, x: torch.Tensor):  # noqa: ANN202
+            jet = super().jet(x)
+            return jet._replace(M=torch.full_like(jet.M, math.nan))
+
+    env = mountain_car
+    filt = QPFilter(BrokenOracle(env), env.barrier, env.action_low, env.action_high, p=0.9, zeta=0.1)
+    u = filt.propose(torch.tensor([-0.5, 0.0], dtype=DT))
+    assert filt.last.status == "failed" and math.isnan(filt.last.c_value)
+    assert torch.equal(u, torch.zeros(1, dtype=DT))
+    assert filt.stats["qp/failures"] == 1 and filt.stats["qp/calls"] == 1
+    filt.reset_stats()
+    assert filt.stats == dict.fromkeys(STAT_KEYS, 0)
+
+
+def test_filter_with_osqp_matches_closed_form(mountain_car: MountainCarEnv) -> None:
+    env = mountain_car
+    states = band_states(env, 0.1, 15, seed=2)
+    kwargs = dict(p=0.9, zeta=0.1, seed=3)
+    exact = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, method="closed_form", **kwargs)
+    cuts = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, method="osqp", **kwargs)
+    for x in states:
+        a, b = exact.propose(x), cuts.propose(x)
+        assert exact.last.status == cuts.last.status
+        # c1 = 0.0015 on Mountain Car: 1e-6 of cut tightening is ~1e-3 in u.
+        assert float(a[0]) == pytest.approx(float(b[0]), abs=2e-3)
+
+
+def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:
+    env = mountain_car
+    model = OracleModel(env)
+    with pytest.raises(ValueError, match="method"):
+        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, method="closed_form2")
+    with pytest.raises(ValueError, match="p must be"):
+        QPFilter(model, env.barrier, env.action_low, env.action_high, 1.5, 0.1)
+    with pytest.raises(ValueError, match="base explorer"):
+        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=RandomExplorer([0, 0], [1, 1]))

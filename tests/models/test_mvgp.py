@@ -1,0 +1,376 @@
+"""MatrixVariateGP: dense references, finite differences of every jet term, the prior limit, learning."""
+
+import math
+
+import pytest
+import torch
+from gpytorch.constraints import GreaterThan
+from gpytorch.priors import GammaPrior
+
+from safelearn.envs import PendulumEnv
+from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel
+from safelearn.models.mvgp import cholesky
+
+DT = torch.float64
+
+
+def spd(size: int, gen: torch.Generator) -> torch.Tensor:
+    w = torch.randn(size, size, dtype=DT, generator=gen)
+    return w @ w.T / size + 0.3 * torch.eye(size, dtype=DT)
+
+
+def nominal_mean(n: int, m: int):
+    """A smooth, non-trivial prior mean M0: (b, n) -> (b, n, 1+m)."""
+
+    def M0(x: torch.Tensor) -> torch.Tensor:
+        drift = 0.5 * torch.sin(x) + 0.1 * x.roll(1, dims=1) * x
+        gains = [0.2 * (j + 1) * torch.cos(x) for j in range(m)]
+        return torch.stack([drift, *gains], dim=-1)
+
+    return M0
+
+
+def tiny_problem(n: int, m: int, k: int = 6, seed: int = 0, prior_mean=True):
+    gen = torch.Generator().manual_seed(seed)
+    X = torch.rand(k, n, dtype=DT, generator=gen) * 2 - 1
+    U = torch.rand(k, m, dtype=DT, generator=gen) * 2 - 1
+    Xdot = torch.randn(k, n, dtype=DT, generator=gen)
+    hyper = dict(
+        lengthscale=0.6 + torch.rand(n, dtype=DT, generator=gen),
+        A=spd(n, gen),
+        Bbar=spd(1 + m, gen),
+        noise=0.05,
+        prior_mean=nominal_mean(n, m) if prior_mean else None,
+    )
+    Z = torch.rand(4, n, dtype=DT, generator=gen) * 2 - 1
+    return X, U, Xdot, hyper, Z
+
+
+def rbf(x1: torch.Tensor, x2: torch.Tensor, ell: torch.Tensor) -> torch.Tensor:
+    d = (x1[:, None, :] - x2[None, :, :]) / ell
+    return torch.exp(-0.5 * d.square().sum(-1))
+
+
+def dense_joint(X, U, Xdot, Z, hyper):
+    """Joint Gaussian of vec F (column stacking) at [X; Z] and the observations, from the definitions.
+
+    Returns the posterior mean (q, n·c) and covariance (q·n·c, q·n·c) of vec F at Z, and the log density of
+    the observations (vec of the rows of Xdot).
+    """
+    n, m = X.shape[1], U.shape[1]
+    c, k, q = 1 + m, X.shape[0], Z.shape[0]
+    pts = torch.cat([X, Z])
+    Sigma = torch.kron(rbf(pts, pts, hyper["lengthscale"]), torch.kron(hyper["Bbar"], hyper["A"]))
+    M0 = hyper["prior_mean"] or (lambda x: torch.zeros(x.shape[0], n, c, dtype=DT))
+    mu = M0(pts).mT.reshape(-1)  # vec F(p) = [F[:, 0]; F[:, 1]; ...] point by point
+    Ubar = torch.cat([torch.ones(k, 1, dtype=DT), U], dim=1)
+    H = torch.zeros(k * n, (k + q) * n * c, dtype=DT)
+    for i in range(k):  # ẋ_i = (ū_iᵀ ⊗ I_n) vec F(x_i) + ε_i
+        H[i * n : (i + 1) * n, i * n * c : (i + 1) * n * c] = torch.kron(Ubar[i : i + 1], torch.eye(n, dtype=DT))
+    S = H @ Sigma @ H.T + torch.kron(torch.eye(k, dtype=DT), hyper["noise"] * hyper["A"])
+    obs = Xdot.reshape(-1)
+    gain = Sigma @ H.T @ torch.linalg.inv(S)
+    mean = mu + gain @ (obs - H @ mu)
+    cov = Sigma - gain @ H @ Sigma
+    test = slice(k * n * c, None)
+    log_density = torch.distributions.MultivariateNormal(H @ mu, S).log_prob(obs)
+    return mean[test].reshape(q, n * c), cov[test, test], log_density
+
+
+def vec_cols(M: torch.Tensor) -> torch.Tensor:
+    """(b, n, c) -> (b, n·c), column stacking."""
+    return M.mT.reshape(M.shape[0], -1)
+
+
+@pytest.mark.parametrize(("n", "m"), [(2, 1), (3, 2)])
+def test_posterior_and_likelihood_match_dense_reference(n, m):
+    X, U, Xdot, hyper, Z = tiny_problem(n, m)
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+    mean, cov, log_density = dense_joint(X, U, Xdot, Z, hyper)
+    post = gp.posterior(Z)
+    nc = n * (1 + m)
+    torch.testing.assert_close(vec_cols(post.M), mean, rtol=1e-9, atol=1e-10)
+    cross = gp.cross_covariance(Z, Z)  # (q, q, c, c)
+    for p in range(len(Z)):
+        torch.testing.assert_close(torch.kron(post.B[p], post.A), cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc])
+        for r in range(len(Z)):
+            block = cov[p * nc : (p + 1) * nc, r * nc : (r + 1) * nc]
+            torch.testing.assert_close(torch.kron(cross[p, r], post.A), block, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(gp.log_marginal_likelihood(), log_density, rtol=1e-10, atol=1e-10)
+    # predict: F(x)ū ~ N(Mū, (ūᵀBū)A)
+    u = torch.randn(len(Z), m, dtype=DT, generator=torch.Generator().manual_seed(1))
+    ubar = torch.cat([torch.ones(len(Z), 1, dtype=DT), u], dim=1)
+    mu_pred, cov_pred = gp.predict(Z, u)
+    torch.testing.assert_close(mu_pred, (post.M @ ubar[:, :, None]).squeeze(-1))
+    for p in range(len(Z)):
+        O = torch.kron(ubar[p : p + 1], torch.eye(n, dtype=DT))
+        torch.testing.assert_close(cov_pred[p], O @ cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc] @ O.T)
+
+
+def central_jet(gp: DynamicsModel, x: torch.Tensor, eps: float):
+    """J, g, beta12, G of one state x (n,) by central differences of posterior / cross_covariance."""
+    n = x.shape[0]
+    E = eps * torch.eye(n, dtype=DT)
+    xr = x[None]
+
+    def beta_block(y, z):  # e0ᵀ B_k(y, z) with y (a, n), z (1, n): (a, c)
+        return gp.cross_covariance(y, z)[:, 0, 0, :]
+
+    J = (gp.posterior(xr + E).M[:, :, 0] - gp.posterior(xr - E).M[:, :, 0]).T / (2 * eps)  # (n, n)
+    G = (beta_block(xr + E, xr) - beta_block(xr - E, xr)) / (2 * eps)  # (n, c): differentiate the y slot only
+    beta12 = torch.empty(n, n, dtype=DT)
+    for d in range(n):
+        for e in range(n):
+            yp, ym = xr + E[d], xr - E[d]
+            zp, zm = xr + E[e], xr - E[e]
+            num = beta_block(yp, zp) - beta_block(yp, zm) - beta_block(ym, zp) + beta_block(ym, zm)
+            beta12[d, e] = num[0, 0] / (4 * eps**2)
+    return J, G[:, 0], beta12, G
+
+
+def assert_jet_matches_fd(gp, xs, eps, rtol, atol):
+    jet = gp.jet(xs)
+    post = gp.posterior(xs)
+    torch.testing.assert_close(jet.M, post.M)
+    torch.testing.assert_close(jet.B, post.B)
+    torch.testing.assert_close(jet.A, post.A)
+    for b in range(len(xs)):
+        J, g, beta12, G = central_jet(gp, xs[b], eps)
+        torch.testing.assert_close(jet.J[b], J, rtol=rtol, atol=atol)
+        torch.testing.assert_close(jet.g[b], g, rtol=rtol, atol=atol)
+        torch.testing.assert_close(jet.beta12[b], beta12, rtol=rtol, atol=atol)
+        torch.testing.assert_close(jet.G[b], G, rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize(("n", "m", "prior_mean"), [(2, 1, True), (3, 2, True), (2, 1, False)])
+def test_jet_matches_finite_differences(n, m, prior_mean):
+    X, U, Xdot, hyper, Z = tiny_problem(n, m, prior_mean=prior_mean)
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+    xs = torch.cat([Z, X[:2] + 1e-3])  # also next to the data, where the variance nearly vanishes
+    assert_jet_matches_fd(gp, xs, eps=1e-4, rtol=1e-5, atol=1e-7)
+    assert (gp.jet(xs).g.abs() > 1e-3).any()  # the derivative terms are not trivially zero
+
+
+def test_jet_matches_finite_differences_on_trained_model(pendulum_gp):
+    gp, _ = pendulum_gp
+    xs = torch.tensor([[2.0, 0.3], [3.5, -1.5], [math.pi, 0.0]], dtype=DT)
+    scale = gp.Bbar[0, 0] / gp.lengthscale.min() ** 2  # beta12's prior scale
+    assert_jet_matches_fd(gp, xs, eps=1e-3, rtol=1e-3, atol=1e-6 * float(scale))
+
+
+def test_prior_limit_without_data():
+    n, m = 3, 2
+    _, _, _, hyper, Z = tiny_problem(n, m)
+    gp = MatrixVariateGP.from_hyperparameters(**hyper)
+    assert gp.num_points == 0
+    jet = gp.jet(Z)
+    M0 = hyper["prior_mean"](Z)
+    torch.testing.assert_close(jet.M, M0)
+    torch.testing.assert_close(jet.B, hyper["Bbar"].expand(len(Z), -1, -1))
+    torch.testing.assert_close(jet.g, torch.zeros(len(Z), n, dtype=DT))
+    torch.testing.assert_close(jet.G, torch.zeros(len(Z), n, 1 + m, dtype=DT))
+    beta12 = hyper["Bbar"][0, 0] * torch.diag(hyper["lengthscale"] ** -2)
+    torch.testing.assert_close(jet.beta12, beta12.expand(len(Z), -1, -1))
+    J0 = torch.func.vmap(torch.func.jacrev(lambda z: hyper["prior_mean"](z[None])[0, :, 0]))(Z)
+    torch.testing.assert_close(jet.J, J0)
+    kappa = rbf(Z, Z, hyper["lengthscale"])
+    torch.testing.assert_close(gp.cross_covariance(Z, Z), kappa[:, :, None, None] * hyper["Bbar"])
+    fresh = MatrixVariateGP(2, 1).posterior(torch.zeros(3, 2, dtype=DT))  # default hyperparameters
+    torch.testing.assert_close(fresh.M, torch.zeros(3, 2, 2, dtype=DT))
+    torch.testing.assert_close(fresh.B, torch.eye(2, dtype=DT).expand(3, -1, -1))
+    with pytest.raises(ValueError, match="needs data"):
+        gp.log_marginal_likelihood()
+
+
+def test_max_points_keeps_the_newest():
+    X, U, Xdot, hyper, Z = tiny_problem(2, 1, k=8)
+    capped = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot, max_points=5)
+    assert capped.num_points == 5
+    torch.testing.assert_close(capped.X_train, X[-5:])
+    torch.testing.assert_close(capped.U_train, U[-5:])
+    torch.testing.assert_close(capped.Xdot_train, Xdot[-5:])
+    newest = MatrixVariateGP.from_hyperparameters(**hyper, X=X[-5:], U=U[-5:], Xdot=Xdot[-5:])
+    torch.testing.assert_close(capped.jet(Z).beta12, newest.jet(Z).beta12)
+    torch.testing.assert_close(capped.posterior(Z).M, newest.posterior(Z).M)
+
+
+def test_chunked_batches_agree():
+    X, U, Xdot, hyper, Z = tiny_problem(3, 2)
+    whole = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+    chunked = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot, chunk_elements=7)
+    for a, b in zip(whole.jet(Z), chunked.jet(Z), strict=True):
+        torch.testing.assert_close(a, b)
+    for a, b in zip(whole.posterior(Z), chunked.posterior(Z), strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_from_hyperparameters_round_trip():
+    _, _, _, hyper, _ = tiny_problem(3, 2)
+    gp = MatrixVariateGP.from_hyperparameters(**hyper)
+    torch.testing.assert_close(gp.lengthscale, hyper["lengthscale"])
+    torch.testing.assert_close(gp.A, hyper["A"])
+    torch.testing.assert_close(gp.Bbar, hyper["Bbar"])
+    assert gp.noise == pytest.approx(hyper["noise"])
+    assert (gp.n, gp.m, gp.outputscale) == (3, 2, 1.0)
+
+
+def random_transitions(k: int, seed: int):
+    """States uniform over θ ∈ [π/2, 3π/2], ω ∈ [−2, 2], u ∈ [−7.5, 7.5]; ẋ from the pendulum env."""
+    gen = torch.Generator().manual_seed(seed)
+    env = PendulumEnv()
+    low, high = torch.tensor([math.pi / 2, -2.0], dtype=DT), torch.tensor([3 * math.pi / 2, 2.0], dtype=DT)
+    X = low + (high - low) * torch.rand(k, 2, dtype=DT, generator=gen)
+    U = 7.5 * (2 * torch.rand(k, 1, dtype=DT, generator=gen) - 1)
+    Xdot = env.drift(X) + (env.gain(X) @ U[:, :, None]).squeeze(-1)
+    return env, X, U, Xdot
+
+
+@pytest.fixture(scope="module")
+def pendulum_gp():
+    env, X, U, Xdot = random_transitions(200, seed=0)
+    return MatrixVariateGP(2, 1).fit(X, U, Xdot), env
+
+
+def test_fit_increases_marginal_likelihood():
+    _, X, U, Xdot = random_transitions(60, seed=1)
+    untrained = MatrixVariateGP(2, 1, iterations=0).fit(X, U, Xdot)
+    for optimizer, iterations in (("adam", 30), ("lbfgs", 10)):
+        gp = MatrixVariateGP(2, 1, optimizer=optimizer, iterations=iterations).fit(X, U, Xdot)
+        assert gp.fit_info.mll_initial == pytest.approx(untrained.fit_info.mll_final)
+        assert gp.fit_info.mll_final > gp.fit_info.mll_initial + 0.5, (optimizer, gp.fit_info)
+        assert float(gp.log_marginal_likelihood()) / (60 * 2) == pytest.approx(gp.fit_info.mll_final)
+    prior = GammaPrior(2.0, 1.0)
+    with_prior = MatrixVariateGP(2, 1, iterations=5, lengthscale_prior=prior, noise_prior=prior).fit(X, U, Xdot)
+    assert with_prior.hyper.log_prior() != 0
+    warm = MatrixVariateGP(2, 1, iterations=5, warm_start=True).fit(X, U, Xdot)
+    assert warm.fit(X, U, Xdot).fit_info.mll_initial == pytest.approx(warm.fit_info.mll_initial, rel=0.5)
+
+
+def test_learns_pendulum_dynamics(pendulum_gp):
+    """Mahalanobis-normalised RMSE of vec F and 95% coverage on a grid inside the data box."""
+    gp, env = pendulum_gp
+    theta = torch.linspace(math.pi / 2 + 0.1, 3 * math.pi / 2 - 0.1, 30, dtype=DT)
+    omega = torch.linspace(-1.9, 1.9, 30, dtype=DT)
+    grid = torch.cartesian_prod(theta, omega)
+    F_true = torch.cat([env.drift(grid)[:, :, None], env.gain(grid)], dim=-1)
+    post = gp.posterior(grid)
+    err = vec_cols(F_true - post.M)  # (b, 4)
+    Sigma = torch.stack([torch.kron(B, post.A) for B in post.B])
+    Sigma = Sigma + 1e-10 * Sigma.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(4, dtype=DT)
+    maha = (err[:, None, :] @ torch.linalg.solve(Sigma, err[:, :, None])).squeeze() / 4
+    nrmse = float(maha.mean().sqrt())
+    inside = err.abs() <= 1.96 * Sigma.diagonal(dim1=-2, dim2=-1).sqrt()
+    coverage = float(inside.double().mean())
+    rmse = float(err.square().mean().sqrt())
+    print(
+        f"\npendulum MVGP (k=200): normalised RMSE {nrmse:.3f} (Dhiman et al. 0.66), 95% coverage {coverage:.3f}, "
+        f"RMSE {rmse:.2e}, per entry coverage {inside.double().mean(0).tolist()}, fit {gp.fit_info}"
+    )
+    assert coverage >= 0.9
+    assert nrmse < 2.0
+    assert rmse < 0.05  # |F| ~ 10: the mean is accurate, not merely wide
+
+
+def test_cholesky_jitter_then_error():
+    singular = torch.ones(4, 4, dtype=DT)  # PSD, rank 1: needs jitter
+    L = cholesky(singular, "K")
+    torch.testing.assert_close(L @ L.T, singular, atol=1e-4, rtol=0)
+    with pytest.raises(torch.linalg.LinAlgError, match="not positive definite"):
+        cholesky(-torch.eye(3, dtype=DT), "K")
+    with pytest.raises(torch.linalg.LinAlgError, match="non-finite"):
+        cholesky(torch.full((2, 2), math.nan, dtype=DT), "K")
+
+
+def test_duplicate_points_with_tiny_noise_still_condition():
+    X, U, Xdot, hyper, Z = tiny_problem(2, 1)
+    hyper["noise"] = 1e-12
+    gp = MatrixVariateGP.from_hyperparameters(
+        **hyper, X=torch.cat([X, X]), U=torch.cat([U, U]), Xdot=torch.cat([Xdot, Xdot]), noise_constraint=GreaterThan(1e-15)
+    )
+    assert torch.isfinite(gp.jet(Z).beta12).all()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("X", torch.zeros(0, 2, dtype=DT), "X is empty"),
+        ("X", torch.zeros(6, 3, dtype=DT), r"X must have shape \(k, 2\)"),
+        ("U", torch.zeros(6, dtype=DT), r"U must have shape \(k, 1\)"),
+        ("Xdot", torch.zeros(5, 2, dtype=DT), "same number of rows"),
+        ("Xdot", torch.full((6, 2), math.inf, dtype=DT), "Xdot must be finite"),
+        ("U", torch.full((6, 1), math.nan, dtype=DT), "U must be finite"),
+    ],
+)
+def test_bad_data_raises(field, value, match):
+    X, U, Xdot, hyper, _ = tiny_problem(2, 1)
+    data = {"X": X, "U": U, "Xdot": Xdot, field: value}
+    gp = MatrixVariateGP(2, 1, iterations=1)
+    with pytest.raises(ValueError, match=match):
+        gp.fit(data["X"], data["U"], data["Xdot"])
+    with pytest.raises(ValueError, match=match):
+        gp.condition(data["X"], data["U"], data["Xdot"])
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("lengthscale", torch.tensor([1.0, -1.0]), "lengthscale must be positive"),
+        ("lengthscale", torch.tensor([1.0, 1.0, 1.0]), r"lengthscale must have shape \(2,\)"),
+        ("lengthscale", torch.tensor([1.0, math.nan]), "lengthscale must be finite"),
+        ("A", torch.tensor([[1.0, 2.0], [2.0, 1.0]]), "A must be symmetric positive definite"),
+        ("Bbar", torch.tensor([[1.0, 0.5], [0.0, 1.0]]), "Bbar must be symmetric positive definite"),
+        ("noise", 0.0, "noise must be finite and >"),
+        ("noise", math.inf, "noise must be finite and >"),
+    ],
+)
+def test_bad_hyperparameters_raise(field, value, match):
+    hyper = dict(lengthscale=torch.ones(2), A=torch.eye(2), Bbar=torch.eye(2), noise=0.1)
+    hyper[field] = value
+    with pytest.raises(ValueError, match=match):
+        MatrixVariateGP.from_hyperparameters(**hyper)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(n=0, m=1), "n must be an int >= 1"),
+        (dict(n=2, m=1, optimizer="sgd"), "optimizer must be"),
+        (dict(n=2, m=1, max_points=0), "max_points must be"),
+        (dict(n=2, m=1, lr=-1.0), "lr must be positive"),
+        (dict(n=2, m=1, prior_mean=torch.zeros(2, 3)), r"prior_mean must have shape \(2, 2\)"),
+        (dict(n=2, m=1, prior_mean="zero"), "prior_mean must be None"),
+    ],
+)
+def test_bad_constructor_arguments_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MatrixVariateGP(**kwargs)
+
+
+def test_bad_query_shapes_raise():
+    gp = MatrixVariateGP(2, 1)
+    for call in (gp.posterior, gp.jet):
+        with pytest.raises(ValueError, match=r"x must have shape \(batch, 2\)"):
+            call(torch.zeros(3, dtype=DT))
+    with pytest.raises(ValueError, match="x2 must have shape"):
+        gp.cross_covariance(torch.zeros(1, 2), torch.zeros(1, 3))
+    with pytest.raises(ValueError, match=r"u must have shape \(batch, 1\)"):
+        gp.predict(torch.zeros(2, 2), torch.zeros(2, 2))
+
+
+@pytest.mark.parametrize("make", [lambda: MatrixVariateGP(2, 1), lambda: OracleModel(PendulumEnv())])
+def test_model_contract(make):
+    """Every DynamicsModel: shapes, float64, symmetric B and beta12, predict consistent with posterior."""
+    _, X, U, Xdot = random_transitions(30, seed=2)
+    model = make()
+    assert model.fit(X, U, Xdot) is model
+    x = X[:7] + 0.05
+    jet = model.jet(x)
+    expected = dict(M=(7, 2, 2), B=(7, 2, 2), A=(2, 2), J=(7, 2, 2), g=(7, 2), beta12=(7, 2, 2), G=(7, 2, 2))
+    for name, value in jet._asdict().items():
+        assert tuple(value.shape) == expected[name], name
+        assert value.dtype == DT and torch.isfinite(value).all(), name
+    torch.testing.assert_close(jet.B, jet.B.mT)
+    torch.testing.assert_close(jet.beta12, jet.beta12.mT)
+    assert model.cross_covariance(x[:3], x[:4]).shape == (3, 4, 2, 2)
+    mean, cov = model.predict(x, U[:7])
+    assert mean.shape == (7, 2) and cov.shape == (7, 2, 2)

@@ -1,0 +1,38 @@
+"""Confusion counts of figure 4.5 and calibration."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from safelearn.metrics import Calibration, Confusion
+
+
+def test_confusion_counts_and_normalisations():
+    admit = torch.tensor([1, 1, 0, 0, 0, 1], dtype=torch.bool)
+    safe = torch.tensor([1, 0, 1, 0, 0, 1], dtype=torch.bool)
+    conf = Confusion.of(admit, safe)
+    assert conf == Confusion(reject_safe=1, reject_unsafe=2, admit_unsafe=1, admit_safe=2)
+    pct = conf.percent_of_all()
+    assert math.isclose(sum(pct.values()), 100.0)
+    assert math.isclose(pct["admit_safe"], 100 * 2 / 6)
+    ratio = conf.per_class()
+    assert math.isclose(ratio["admit_safe"] + ratio["reject_safe"], 1.0)
+    assert math.isclose(ratio["admit_unsafe"], 1 / 3)
+
+
+def test_empty_class_gives_nan_ratio_and_shape_mismatch_raises():
+    conf = Confusion.of(torch.tensor([True, False]), torch.tensor([True, True]))
+    assert math.isnan(conf.per_class()["admit_unsafe"])
+    with pytest.raises(ValueError, match="same shape"):
+        Confusion.of(torch.ones(3, dtype=torch.bool), torch.ones(2, dtype=torch.bool))
+
+
+def test_calibration_counts_admitted_violations():
+    admit = torch.tensor([True, True, True, False])
+    cbc = torch.tensor([0.5, 0.05, 0.2, -1.0])
+    cal = Calibration.of(admit, cbc, zeta=0.1, p=0.95)
+    assert (cal.n_admitted, cal.n_violations) == (3, 1)
+    assert math.isclose(cal.rate, 1 / 3) and math.isclose(cal.allowed, 0.05)
