@@ -104,7 +104,9 @@ def validate(cfg: DictConfig) -> None:
     for group in ("env", "model", "explorer", "task"):
         node = cfg.get(group)
         if node is None or "_target_" not in node:
-            raise ConfigError(group, node, f"needs a config with _target_; allowed: {', '.join(group_options(group))}")
+            raise ConfigError(
+                group, node, f"needs a config with _target_; allowed: {', '.join(group_options(group))}"
+            )
 
 
 def _sweep_values(override: Any) -> list[Any]:
@@ -172,7 +174,9 @@ def _composition_error(error: Exception, overrides: list[str]) -> ConfigError:
         key, _, value = item.partition("=")
         bare = key.lstrip("+~")
         if f"'{bare}'" in text or f"full_key: {bare}\n" in f"{text}\n":
-            if any(s in text for s in ("not in struct", "Could not append", "Could not override", "not in '")):
+            if any(
+                s in text for s in ("not in struct", "Could not append", "Could not override", "not in '")
+            ):
                 known = ", ".join(f.name for f in SafelearnConfig.__dataclass_fields__.values())
                 if "." in key:
                     return ConfigError(key, value, f"no such config key ({_describe(error)})")

@@ -5,8 +5,9 @@ Tasks (each ``task(ctx, tracker) -> metrics``; ``assemble_*`` turn a multirun's 
   data ("one GP regression pass"), verify all pairs, count the four outcomes of figure 4.5 as percentages of all
   pairs, by the next-state label h(x') ≥ 0 and by the oracle label CBC⁽ʳ⁾(x, u) > ζ; calibration over the
   admitted pairs.
-- `episodic`: figure 4.6: episodes of safe exploration (Algorithm 3, or 4 with the QP filter), the GP refit on
-  all gathered data after each episode (line 16), verification of the fixed set each episode, per-class ratios.
+- `episodic`: figure 4.6: episodes of safe exploration (Algorithm 3, or 4 with the QP filter) from start states
+  uniform in [`explore_low`, `explore_high`], the GP refit on all gathered data after each episode (line 16),
+  verification of the fixed set each episode, per-class ratios.
   Swept over ``explorer=random,ucb,qp_filter`` it gives the explorer comparison.
 
 The fixed pair set: `n_pairs` steps of a randomized policy (actions uniform in [`policy_low`, `policy_high`], held
@@ -88,7 +89,9 @@ def randomized_rollouts(
     u_low = env.action_low if policy_low is None else np.asarray(policy_low, dtype=np.float64)
     u_high = env.action_high if policy_high is None else np.asarray(policy_high, dtype=np.float64)
     if u_low.shape != (env.m,) or u_high.shape != (env.m,) or np.any(u_low > u_high):
-        raise ValueError(f"policy box must be two length-{env.m} lists with low <= high, got {u_low}, {u_high}")
+        raise ValueError(
+            f"policy box must be two length-{env.m} lists with low <= high, got {u_low}, {u_high}"
+        )
     X, U, Xn = [], [], []
     count = 0
     while count < n_steps:
@@ -213,13 +216,17 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     data = seed_data(ctx.env, params, ctx.seed)
     model = ctx.model.fit(data.X, data.U, data.Xdot)
     explorer = ctx.explorer
+    starts = np.random.default_rng(ctx.seed + 2).uniform(
+        params["explore_low"], params["explore_high"], (ctx.episodes, ctx.env.n)
+    )
     rows = []
+    stats = None
     totals = {"unsafe_visits": 0, "rejected": 0, "attempts": 0, "infeasible": 0, "failed": 0}
     for episode in tqdm(range(ctx.episodes + 1), desc="exp1 episodes", unit="episode"):
         metrics, _ = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
         metrics["model/rmse"] = grid_error(ctx, model, params)
         metrics["data/points"] = float(len(data))
-        if episode > 0:
+        if stats is not None:
             metrics.update(stats.metrics())
             metrics.update(namespaced("explorer", {k: float(v) for k, v in explorer.stats.items()}))
         tracker.log_metrics(metrics, step=episode)
@@ -236,6 +243,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
             bound=ctx.bound,
             horizon=ctx.horizon,
             seed=ctx.seed + 1000 + episode,
+            x0=starts[episode],
             on_infeasible=params["on_infeasible"],
         )
         for key in totals:
@@ -245,7 +253,9 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     frame = pd.DataFrame(rows)
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
     _log_pairs(tracker, pairs, truth)
-    tracker.log_figure(plots.confusion_curves(frame, title=f"Safe exploration ({type(explorer).__name__})"), "fig4_6.png")
+    tracker.log_figure(
+        plots.confusion_curves(frame, title=f"Safe exploration ({type(explorer).__name__})"), "fig4_6.png"
+    )
     final = rows[-1]
     summary = {
         "summary/data_points": float(len(data)),
@@ -283,7 +293,9 @@ def assemble_table(parent: Any, children: list[Any], config: dict[str, Any]) -> 
     table = pd.DataFrame({swept: frame[swept].to_numpy()})
     for cls in CLASSES:
         table[f"{cls} (ours)"] = frame[f"next/pct/{cls}"].to_numpy()
-        table[f"{cls} (thesis)"] = [thesis.get(round(v, 4), (np.nan,) * 4)[CLASSES.index(cls)] for v in table[swept]]
+        table[f"{cls} (thesis)"] = [
+            thesis.get(round(v, 4), (np.nan,) * 4)[CLASSES.index(cls)] for v in table[swept]
+        ]
     for cls in CLASSES:
         table[f"{cls} (oracle label)"] = frame[f"cbc/pct/{cls}"].to_numpy()
     table["calibration rate"] = frame["calibration/rate"].to_numpy()

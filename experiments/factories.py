@@ -40,7 +40,15 @@ def ucb(
 ) -> UCBExplorer:
     """Upper-confidence-bound action selection (3.15)-(3.16), verified afterwards by the loop."""
     return UCBExplorer(
-        model, env.action_low, env.action_high, seed=seed, barrier=env.barrier, p=p, zeta=zeta, bound=bound, **kwargs
+        model,
+        env.action_low,
+        env.action_high,
+        seed=seed,
+        barrier=env.barrier,
+        p=p,
+        zeta=zeta,
+        bound=bound,
+        **kwargs,
     )
 
 

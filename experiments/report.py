@@ -21,8 +21,20 @@ from safelearn import plots, tracking
 
 SECTIONS = (
     # (experiment, artifact, model tag, title, command)
-    ("exp1", "table4_3.csv", "mvgp", "Table 4.3: ζ sweep at p = 0.95 (GP model)", "run.py -m +experiment=exp1"),
-    ("exp1", "table4_4.csv", "mvgp", "Table 4.4: p sweep at ζ = 0.1 (GP model)", "run.py -m +experiment=exp1_p"),
+    (
+        "exp1",
+        "table4_3.csv",
+        "mvgp",
+        "Table 4.3: ζ sweep at p = 0.95 (GP model)",
+        "run.py -m +experiment=exp1",
+    ),
+    (
+        "exp1",
+        "table4_4.csv",
+        "mvgp",
+        "Table 4.4: p sweep at ζ = 0.1 (GP model)",
+        "run.py -m +experiment=exp1_p",
+    ),
     (
         "exp1",
         "table4_3.csv",
@@ -79,7 +91,10 @@ def write_report(uri: str, out: Path) -> Path:
         table = pd.read_csv(_fetch(uri, run, artifact, Path(tempfile.gettempdir())))
         table.to_csv(out / f"{stem}.csv", index=False)
         lines += [table.to_markdown(index=False, floatfmt=".1f"), ""]
-        lines += [f"MLflow parent run `{run.info.run_id}`, commit `{run.data.tags.get('git_commit', '?')[:10]}`.", ""]
+        lines += [
+            f"MLflow parent run `{run.info.run_id}`, commit `{run.data.tags.get('git_commit', '?')[:10]}`.",
+            "",
+        ]
         if artifact.startswith("table"):
             swept = table.columns[0]
             fig = plots.sweep_bars(table, swept, title)
@@ -105,7 +120,9 @@ def _episodic_figures(uri: str, parent: Any, out: Path) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--uri", default=None, help="tracking URI (default: $MLFLOW_TRACKING_URI or ./mlflow.db)")
+    parser.add_argument(
+        "--uri", default=None, help="tracking URI (default: $MLFLOW_TRACKING_URI or ./mlflow.db)"
+    )
     parser.add_argument("--out", default="results", type=Path)
     args = parser.parse_args()
     uri = tracking.resolve_tracking_uri(args.uri, "mlflow.db")

@@ -12,7 +12,6 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from hydra.errors import InstantiationException
 from hydra.utils import get_method, instantiate
@@ -84,7 +83,6 @@ def build(cfg: DictConfig) -> Context:
     """Validate, seed and build env -> model -> explorer, in dependency order."""
     validate(cfg)
     torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
     config = to_container(cfg)
     env = _built("env", lambda: build_env(cfg.env))
     model = _built("model", lambda: build_model(cfg.model, env))

@@ -27,7 +27,9 @@ class Confusion(NamedTuple):
     def of(cls, admit: Tensor, safe: Tensor) -> Confusion:
         """Count outcomes from boolean tensors ``admit`` (b,) and ``safe`` (b,)."""
         if admit.shape != safe.shape:
-            raise ValueError(f"admit {tuple(admit.shape)} and safe {tuple(safe.shape)} must have the same shape")
+            raise ValueError(
+                f"admit {tuple(admit.shape)} and safe {tuple(safe.shape)} must have the same shape"
+            )
         admit, safe = admit.bool(), safe.bool()
         return cls(
             reject_safe=int((~admit & safe).sum()),

@@ -21,7 +21,9 @@ def confusion_curves(frame: pd.DataFrame, title: str, label: str = "next") -> Fi
     fig = Figure(figsize=(6.4, 4.0), layout="constrained")
     ax = fig.subplots()
     for cls, (color, style) in _STYLE.items():
-        ax.plot(frame["episode"], 100 * frame[f"{label}/ratio/{cls}"], style, color=color, marker="o", label=cls)
+        ax.plot(
+            frame["episode"], 100 * frame[f"{label}/ratio/{cls}"], style, color=color, marker="o", label=cls
+        )
     ax.set_xlabel("episode (GP refit after each)")
     ax.set_ylabel("share of class [%]")
     ax.set_ylim(-3, 103)

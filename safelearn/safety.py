@@ -8,7 +8,7 @@ the control barrier condition of a :class:`~safelearn.barriers.Barrier` h with g
 
 is a random variable through the posterior sample path F (p = ∇ₓ(L_f h) = ∇²h·f + (∂f/∂x)ᵀ∇h is the gradient
 of the sampled drift, which exists in mean square for the RBF kernel; a Monte-Carlo check draws F jointly at x
-and x ± ε e_d and forms p by central differences). Its mean is affine and its variance quadratic in ū = [1; u]:
+and x ± ε e_d and forms p by central differences). Its mean is affine, its variance quadratic in ū = [1; u]:
 
     E[CBC⁽ʳ⁾] = cᵀū,   Var[CBC⁽ʳ⁾] = ūᵀQū,   Q = LLᵀ ⪰ 0               (DESIGN §2.2-§2.3, thesis (3.6))
 

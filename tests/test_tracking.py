@@ -58,14 +58,20 @@ def test_children_are_found_under_their_parent(uri, tmp_path, monkeypatch):
 
 def test_uri_resolution_prefers_explicit_then_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    assert tracking.resolve_tracking_uri(None, tmp_path / "x.db") == f"sqlite:///{(tmp_path / 'x.db').resolve()}"
+    assert (
+        tracking.resolve_tracking_uri(None, tmp_path / "x.db") == f"sqlite:///{(tmp_path / 'x.db').resolve()}"
+    )
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
     assert tracking.resolve_tracking_uri(None, "x.db") == "http://127.0.0.1:5000"
     assert tracking.resolve_tracking_uri("sqlite:///y.db", "x.db") == "sqlite:///y.db"
 
 
 def test_flatten_nests_keys_and_stringifies():
-    assert tracking.flatten({"a": {"b": 1, "c": [1, 2]}, "d": None}) == {"a.b": "1", "a.c": "[1, 2]", "d": "None"}
+    assert tracking.flatten({"a": {"b": 1, "c": [1, 2]}, "d": None}) == {
+        "a.b": "1",
+        "a.c": "[1, 2]",
+        "d": "None",
+    }
 
 
 def test_memory_tracker_mirrors_the_interface():

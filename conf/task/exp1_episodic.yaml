@@ -7,4 +7,6 @@ _target_: experiments.exp1.episodic
 assemble: experiments.exp1.assemble_comparison
 objective: summary/admit_safe
 n_init: 30
+explore_low: [-0.75, -0.02]     # exploration episodes start uniformly in this safe box near the boundary
+explore_high: [-0.55, 0.0]
 on_infeasible: skip             # Algorithm 4 when the QP has no admissible action: skip (fail safe) | apply

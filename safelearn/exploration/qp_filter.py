@@ -31,8 +31,8 @@ Fallback rule (the loop can read it from QPResult.status):
                  point on the segment from the last iterate to the c-minimiser is returned instead; counted
                  as "qp/inexact").
     "fallback":  no box action satisfies the constraint (the box minimum of c is > −margin). The returned u
-                 is the box action that minimises c (the least unsafe one; closed form for m = 1, L-BFGS-B
-                 with several starts for m > 1). It is NOT admitted: c_value >= −margin.
+                 is the box action that minimises c (the least unsafe one; closed form for m = 1, projected
+                 Newton from several starts for m > 1). It is NOT admitted: c_value > −margin.
     "failed":    the constraint data (c, L, κ, ζ) are not finite or the CBC form is not ok: the returned u
                  is the box action closest to zero (clip(0, low, high)) and c_value is NaN. If only u_ref is
                  not finite, the data are still usable and the c-minimising box action is returned (and
@@ -48,7 +48,6 @@ from typing import NamedTuple
 
 import numpy as np
 import osqp
-import scipy.optimize
 import scipy.sparse as sp
 import torch
 from torch import Tensor
@@ -227,6 +226,21 @@ class _Cone1D:
             return u0, "solved"
         return self.boundary(u0, um), "solved"
 
+    def newton(self, t: float, lo: float, hi: float) -> float:
+        """Refine a root t of the squared inequality on G itself (squaring makes double roots ill-conditioned:
+        for Q ≈ 0 the root is only accurate to √eps)."""
+        for _ in range(3):
+            v0, v1 = self.l00 + self.l10 * t, self.l01 + self.l11 * t
+            nv = math.hypot(v0, v1)
+            slope = (self.kappa * (self.l10 * v0 + self.l11 * v1) / nv if nv > 0 else 0.0) - self.c1
+            if slope == 0.0:
+                break
+            step = self(t) / slope
+            t = min(max(t - step, lo), hi)
+            if abs(step) <= 4.0 * math.ulp(max(abs(t), 1.0)):
+                break
+        return t
+
     def argmin(self, lo: float, hi: float, tie: float) -> float:
         """Box minimiser of G(u) = κ√q(u) − c₁u + const, q(u) = Q00 + 2Q01u + Q11u² (exact).
 
@@ -265,6 +279,7 @@ class _Cone1D:
         step = 1.0 if um > u0 else -1.0
         genuine = [t for t in roots if seg_lo <= t <= seg_hi and c1 * t + a0 >= -1e-12 * (abs(a0) + abs(c1 * t))]
         for t in sorted(genuine, key=lambda t: abs(t - u0)):
+            t = self.newton(t, seg_lo, seg_hi)
             delta = 4.0 * math.ulp(max(abs(t), 1.0))
             for _ in range(24):
                 if self(t) <= 0.0:
@@ -440,7 +455,18 @@ def _polish(cone: _Cone, lo: np.ndarray, hi: np.ndarray, r: np.ndarray, u: np.nd
     least as close to r as u; otherwise u itself. The cutting planes stop at the first admitted iterate,
     whose distance is optimal only to O(cut_shift) and its position to O(√cut_shift); this recovers ~1e-9.
     """
-    tol = 1e-5 * (hi - lo)
+    best = u
+    for rel_tol in (1e-9, 1e-5):  # box faces within rel_tol of u are held (osqp leaves them ~eps off)
+        cand = _newton_kkt(cone, lo, hi, r, u, rel_tol * (hi - lo))
+        if np.linalg.norm(cand - r) < np.linalg.norm(best - r):
+            best = cand
+    return best
+
+
+def _newton_kkt(
+    cone: _Cone, lo: np.ndarray, hi: np.ndarray, r: np.ndarray, u: np.ndarray, tol: np.ndarray
+) -> np.ndarray:
+    """One polish attempt of `_polish` with the box faces within `tol` of u held; u if it fails."""
     at_lo, at_hi = np.abs(u - lo) <= tol, np.abs(u - hi) <= tol
     free = ~(at_lo | at_hi)
     if not free.any():
@@ -485,30 +511,61 @@ def _polish(cone: _Cone, lo: np.ndarray, hi: np.ndarray, r: np.ndarray, u: np.nd
 
 
 def _box_argmin(cone: _Cone, lo: np.ndarray, hi: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """The box action minimising c (the fallback): exact for m = 1, else best of L-BFGS-B from several starts."""
+    """The box action minimising c (the fallback): exact for m = 1; for m > 1 the best of projected Newton
+    runs from `start`, the box centre and the corner that maximises the mean cᵀū (and the corners, m <= 4).
+    """
     m = lo.shape[0]
     if m == 1:
         return np.array([cone.one_d().argmin(float(lo[0]), float(hi[0]), float(start[0]))])
-    corner = np.where(cone.cu > 0, hi, lo)  # minimiser of the mean part −cᵀū
-    starts = [start, 0.5 * (lo + hi), corner]
+    corner = np.where(cone.cu > 0, hi, lo)
+    best, best_val = start, cone.value(start)
     if m <= 4:
         bits = np.array(np.meshgrid(*[[0.0, 1.0]] * m, indexing="ij")).reshape(m, -1).T
-        starts += list(lo + (hi - lo) * bits)
-    best, best_val = start, cone.value(start)
-    for s in starts:
-        res = scipy.optimize.minimize(
-            cone.fun_grad,
-            s,
-            jac=True,
-            method="L-BFGS-B",
-            bounds=list(zip(lo, hi, strict=True)),
-            options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 200},
-        )
-        for cand in (np.clip(res.x, lo, hi), s):
-            val = cone.value(cand)
-            if math.isfinite(val) and val < best_val:
+        for cand in lo + (hi - lo) * bits:
+            if (val := cone.value(cand)) < best_val:
                 best, best_val = cand, val
+    for s in (start, 0.5 * (lo + hi), corner):
+        cand = _projected_newton(cone, lo, hi, s)
+        if (val := cone.value(cand)) < best_val:
+            best, best_val = cand, val
     return np.array(best, dtype=np.float64)
+
+
+def _projected_newton(cone: _Cone, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, iters: int = 50) -> np.ndarray:
+    """min G over the box by projected Newton (Bertsekas 1982): Newton steps on the coordinates not held at
+    a bound by the gradient, a gradient step where Newton fails, Armijo backtracking along the projected arc.
+    """
+    u = np.clip(u, lo, hi)
+    val = cone.value(u)
+    eps = 1e-9 * (hi - lo)
+    for _ in range(iters):
+        g = cone.grad(u)
+        held = ((u <= lo + eps) & (g > 0)) | ((u >= hi - eps) & (g < 0))
+        free = ~held
+        if not free.any() or np.max(np.abs(g[free])) <= 1e-14:
+            break
+        d = np.zeros_like(u)
+        H = cone.hess(u)
+        if H is not None:
+            Hf = H[np.ix_(free, free)]
+            try:
+                d[free] = -np.linalg.solve(Hf + 1e-12 * (np.trace(Hf) + 1.0) * np.eye(int(free.sum())), g[free])
+            except np.linalg.LinAlgError:
+                d[:] = 0.0
+        if not (g @ d < 0) or not np.isfinite(d).all():
+            d = np.where(free, -g, 0.0)
+        t, improved = 1.0, False
+        for _ in range(40):
+            z = np.clip(u + t * d, lo, hi)
+            zval = cone.value(z)
+            if zval <= val + 1e-4 * float(g @ (z - u)):
+                improved = True
+                break
+            t *= 0.5
+        if not improved or np.max(np.abs(z - u)) <= 1e-15:
+            break
+        u, val = z, zval
+    return u
 
 
 def _floats(t: Tensor | np.ndarray | BoxLike) -> list[float]:

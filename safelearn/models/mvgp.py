@@ -28,6 +28,12 @@ Usage::
 with warm_start=True, from the current ones), then conditions. `condition` only conditions. At most
 `max_points` transitions are kept: the most recent ones (the last rows). Without data the posterior is the
 prior (M = M0, B = B̄, g = 0, beta12 = B̄₀₀Λ⁻¹, G = 0).
+
+Numerics: float64; the model owns its k×k Cholesky (torch.linalg.cholesky_ex, bounded jitter, then a clear
+LinAlgError) and never enters gpytorch's linear-operator / iterative-solver path, so
+gpytorch.settings.max_cholesky_size does not apply. Every cache (L⁻¹ in GEMM-ready blocks, K⁻¹Y) is
+rebuilt in `_refresh` whenever data or hyperparameters change. Batched calls cost one (b×k)·(k×(1+m+n)k)
+GEMM, chunked to bound memory.
 """
 
 import math
@@ -79,8 +85,11 @@ class Hyperparameters(gpytorch.Module):
         self.kernel = RBFKernel(
             ard_num_dims=n, lengthscale_prior=lengthscale_prior, lengthscale_constraint=lengthscale_constraint
         )
-        self.row = IndexKernel(num_tasks=n, rank=n)
-        self.col = IndexKernel(num_tasks=1 + m, rank=1 + m)
+        with torch.random.fork_rng(
+            devices=[]
+        ):  # IndexKernel draws its (overwritten) init from the global RNG
+            self.row = IndexKernel(num_tasks=n, rank=n)
+            self.col = IndexKernel(num_tasks=1 + m, rank=1 + m)
         self.register_buffer("a_trace", torch.tensor(float(n)))
         self.register_parameter("raw_noise", torch.nn.Parameter(torch.zeros(())))
         self.register_constraint("raw_noise", noise_constraint or GreaterThan(1e-6))
@@ -153,17 +162,40 @@ def cholesky(K: Tensor, what: str, max_tries: int = 6) -> Tensor:
     )
 
 
-class MatrixNormalLogLikelihood(torch.autograd.Function):
-    """log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π for Y (k, n) ~ MN(0, K, A).
+def rbf(x1s: Tensor, x2s: Tensor) -> Tensor:
+    """κ = exp(−½‖x1s_i − x2s_j‖²) on lengthscale-scaled inputs x/ℓ (the ARD RBFKernel), (q1, q2)."""
+    log_k = torch.addmm(-0.5 * x2s.square().sum(1), x1s, x2s.T)
+    log_k.sub_(0.5 * x1s.square().sum(1, keepdim=True)).clamp_(max=0.0)
+    return log_k.exp_()
 
-    Analytic gradients (one k×k Cholesky and one Cholesky inverse, ~3× cheaper than autograd through
-    the factorisation), with α = K⁻¹Y and S = YᵀK⁻¹Y:
-    ∂/∂K = ½(αA⁻¹αᵀ − nK⁻¹),  ∂/∂A = ½(A⁻¹SA⁻¹ − kA⁻¹).  Y is data (no gradient).
+
+def gram(
+    X: Tensor, Ubar: Tensor, ell: Tensor, Bbar: Tensor, noise: Tensor | float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """K = κ(X, X) ∘ (ŪB̄Ūᵀ) + σ²I (k, k), with the factors κ(X, X) and ŪB̄Ūᵀ."""
+    kappa = rbf(X / ell, X / ell)
+    ubu = Ubar @ Bbar @ Ubar.T
+    K = kappa * ubu
+    K.diagonal().add_(noise)
+    return K, kappa, ubu
+
+
+class KroneckerLogLikelihood(torch.autograd.Function):
+    """log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π, Y (k, n) ~ MN(0, K, A),
+    as a function of (ℓ, B̄, σ², A), with analytic gradients (DESIGN §2.1).
+
+    One k×k Cholesky forward and one Cholesky inverse backward; with α = K⁻¹Y, S = YᵀK⁻¹Y,
+    K̄ = ∂/∂K = ½(αA⁻¹αᵀ − nK⁻¹) and Q = K̄∘K (the kernel part):
+    ∂/∂σ² = tr K̄,  ∂/∂B̄ = Ūᵀ(K̄∘κ)Ū,  ∂/∂ℓ_d = Σ_ij Q_ij (x_id − x_jd)²/ℓ_d³,  ∂/∂A = ½(A⁻¹SA⁻¹ − kA⁻¹).
+    X, Ū and Y are data (no gradient).
     """
 
     @staticmethod
-    def forward(ctx, K: Tensor, A: Tensor, Y: Tensor) -> Tensor:
+    def forward(
+        ctx, ell: Tensor, Bbar: Tensor, noise: Tensor, A: Tensor, X: Tensor, Ubar: Tensor, Y: Tensor
+    ) -> Tensor:
         k, n = Y.shape
+        K, kappa, ubu = gram(X, Ubar, ell, Bbar, noise)
         L = cholesky(K, "the k×k Gram matrix K")
         L_A = cholesky(A, "A")
         alpha = torch.cholesky_solve(Y, L)  # (k, n)
@@ -171,16 +203,22 @@ class MatrixNormalLogLikelihood(torch.autograd.Function):
         A_inv = torch.cholesky_inverse(L_A)
         logdet_K = 2.0 * L.diagonal().log().sum()
         logdet_A = 2.0 * L_A.diagonal().log().sum()
-        ctx.save_for_backward(L, alpha, A_inv, S)
+        ctx.save_for_backward(L, alpha, A_inv, S, kappa, ubu, X, Ubar, ell)
         return -0.5 * (n * logdet_K + k * logdet_A + (A_inv * S).sum()) - 0.5 * k * n * math.log(2 * math.pi)
 
     @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor, None]:
-        L, alpha, A_inv, S = ctx.saved_tensors
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:
+        L, alpha, A_inv, S, kappa, ubu, X, Ubar, ell = ctx.saved_tensors
         k, n = alpha.shape
-        grad_K = 0.5 * (alpha @ A_inv @ alpha.T - n * torch.cholesky_inverse(L))
-        grad_A = 0.5 * (A_inv @ S @ A_inv - k * A_inv)
-        return grad * grad_K, grad * grad_A, None
+        K_bar = (alpha @ A_inv @ alpha.T).sub_(torch.cholesky_inverse(L), alpha=n).mul_(0.5 * grad)
+        grad_noise = K_bar.diagonal().sum()
+        K_bar.mul_(kappa)  # now K̄∘κ
+        grad_Bbar = Ubar.T @ K_bar @ Ubar
+        Q = K_bar.mul_(ubu)  # K̄∘κ∘ŪB̄Ūᵀ, symmetric
+        Xs = X / ell
+        grad_ell = 2.0 * ((Xs.square() * Q.sum(1, keepdim=True)).sum(0) - (Xs * (Q @ Xs)).sum(0)) / ell
+        grad_A = 0.5 * grad * (A_inv @ S @ A_inv - k * A_inv)
+        return grad_ell, grad_Bbar, grad_noise, grad_A, None, None, None
 
 
 def _symmetric(M: Tensor) -> Tensor:
@@ -343,8 +381,9 @@ class MatrixVariateGP(DynamicsModel):
         try:  # a step to a non-factorisable K ends training; the best hyperparameters seen are kept
             if self.optimizer == "adam":
                 opt = torch.optim.Adam(params, lr=self.lr)
-                for steps in range(1, self.iterations + 1):  # noqa: B007
+                for _ in range(self.iterations):
                     opt.step(closure)
+                    steps += 1
             elif self.iterations > 0:
                 opt = torch.optim.LBFGS(
                     params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
@@ -362,7 +401,8 @@ class MatrixVariateGP(DynamicsModel):
 
     def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
         """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training)."""
-        self.X_train, self.U_train, self.Xdot_train = self._check_data(X, U, Xdot)
+        X, U, Xdot = self._check_data(X, U, Xdot)
+        self.X_train, self.U_train, self.Xdot_train = X.clone(), U.clone(), Xdot.clone()  # no aliasing
         self._refresh()
         return self
 
@@ -404,12 +444,8 @@ class MatrixVariateGP(DynamicsModel):
 
     def _log_marginal_likelihood(self, X: Tensor, Ubar: Tensor, Y: Tensor) -> Tensor:
         """log p(Y) = log N(vec Y; 0, K ⊗ A), differentiable in the hyperparameters."""
-        return MatrixNormalLogLikelihood.apply(self._gram(X, Ubar), self.hyper.A, Y)
-
-    def _gram(self, X: Tensor, Ubar: Tensor) -> Tensor:
-        """K = κ(X, X) ∘ (Ū B̄ Ūᵀ) + σ²I, (k, k)."""
-        K = self.hyper.kernel.forward(X, X) * (Ubar @ self.hyper.Bbar @ Ubar.T)
-        return K + self.hyper.noise * torch.eye(X.shape[0], dtype=DTYPE)
+        h = self.hyper
+        return KroneckerLogLikelihood.apply(h.lengthscale, h.Bbar, h.noise, h.A, X, Ubar, Y)
 
     # ------------------------------------------------------------------------------------------ posterior
     def posterior(self, x: Tensor) -> Posterior:
@@ -429,7 +465,7 @@ class MatrixVariateGP(DynamicsModel):
         x1, x2 = self._check_states(x1, "x1"), self._check_states(x2, "x2")
         c, k = 1 + self.m, self.num_points
         V1, V2 = ((self._kx(z) @ self._H_post).view(len(z), c, k) for z in (x1, x2))
-        kappa = self._kernel((x1 - self._center) / self._ell, (x2 - self._center) / self._ell)  # (q1, q2)
+        kappa = rbf((x1 - self._center) / self._ell, (x2 - self._center) / self._ell)  # (q1, q2)
         return kappa[:, :, None, None] * self._Bbar - torch.einsum("pjk,qlk->pqjl", V1, V2)
 
     def jet(self, x: Tensor) -> Jet:
@@ -496,7 +532,7 @@ class MatrixVariateGP(DynamicsModel):
         self._center = X.mean(0)
         Xc = X - self._center
         self._Xs = Xc / self._ell
-        L = cholesky(self._gram(X, Ubar), "the k×k Gram matrix K")
+        L = cholesky(gram(X, Ubar, self._ell, self._Bbar, self._noise)[0], "the k×k Gram matrix K")
         Linv = torch.linalg.solve_triangular(L, torch.eye(k, dtype=DTYPE), upper=False)
         alpha = torch.cholesky_solve(Y, L)  # (k, n) K⁻¹Y
         W = Ubar @ self._Bbar  # (k, c)
@@ -520,14 +556,7 @@ class MatrixVariateGP(DynamicsModel):
 
     def _kx(self, x: Tensor) -> Tensor:
         """κ(x, X_train), (b, k)."""
-        return self._kernel((x - self._center) / self._ell, self._Xs)
-
-    @staticmethod
-    def _kernel(x1s: Tensor, x2s: Tensor) -> Tensor:
-        """exp(−½‖x1s_i − x2s_j‖²) on lengthscale-scaled inputs (the RBFKernel of `hyper`), (q1, q2)."""
-        log_k = torch.addmm(-0.5 * x2s.square().sum(1), x1s, x2s.T)
-        log_k.sub_(0.5 * x1s.square().sum(1, keepdim=True)).clamp_(max=0.0)
-        return log_k.exp_()
+        return rbf((x - self._center) / self._ell, self._Xs)
 
     def _prior_mean(self, x: Tensor) -> Tensor:
         """M0(x), (b, n, 1+m)."""

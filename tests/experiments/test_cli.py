@@ -43,7 +43,9 @@ def test_first_run_is_tracked(tmp_path, env_name):
     (run,) = all_runs(tmp_path)
     assert run.info.status == "FINISHED"
     assert run.data.params["episodes"] == "2"
-    assert run.data.params["env._target_"].endswith("PendulumEnv" if env_name == "pendulum" else "MountainCarEnv")
+    assert run.data.params["env._target_"].endswith(
+        "PendulumEnv" if env_name == "pendulum" else "MountainCarEnv"
+    )
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
     for key in ("rollout/return", "rollout/steps", "rollout/goal", "rollout/unsafe_visits"):
         assert key in run.data.metrics
@@ -65,8 +67,14 @@ def test_bad_input_exits_with_one_line_and_no_run(tmp_path, bad):
 @pytest.mark.slow
 def test_multirun_with_joblib_is_one_parent_with_finished_children(tmp_path):
     out = run_py(
-        tmp_path, "-m", "env=mountain_car,pendulum", "explorer=random", "episodes=1", "horizon=20",
-        "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+        tmp_path,
+        "-m",
+        "env=mountain_car,pendulum",
+        "explorer=random",
+        "episodes=1",
+        "horizon=20",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
     )
     assert out.returncode == 0, out.stderr
     runs = all_runs(tmp_path)

@@ -39,7 +39,8 @@ GRIDS = {1: grid(1), 2: grid(2)}
 def cone(c: np.ndarray, L: np.ndarray, kappa: float, zeta: float, U: np.ndarray) -> np.ndarray:
     """c(u) = κ‖Lᵀū‖ + ζ − cᵀū for actions U (N, m): (N,)."""
     ubar = np.concatenate([np.ones((U.shape[0], 1)), U], axis=1)
-    return kappa * np.linalg.norm(ubar @ L, axis=1) + zeta - ubar @ c
+    v = np.einsum("ni,ij->nj", ubar, L)  # ūᵀL (einsum: BLAS threads are slow for this skinny product)
+    return kappa * np.sqrt((v * v).sum(1)) + zeta - np.einsum("ni,i->n", ubar, c)
 
 
 def instance(rng: np.random.Generator, m: int, kind: str) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
@@ -110,7 +111,7 @@ def test_returns_an_admitted_action_whenever_the_box_holds_one(m: int, kind: str
 def test_is_the_nearest_admitted_action(m: int, method: str) -> None:
     """No admitted grid point is closer to u_ref than the returned action (which is itself admitted)."""
     rng = np.random.default_rng(10 + m)
-    tol = 1e-9 if (m == 1 and method == "auto") else 2e-5  # the osqp path tightens cuts by 1e-6
+    tol = 1e-9
     workspace = CutWorkspace(m)
     for kind in ["feasible"] * 25 + ["sliver"] * 5:
         c, L, zeta, u_ref = instance(rng, m, kind)
@@ -135,7 +136,7 @@ def test_closed_form_agrees_with_osqp() -> None:
         exact = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "closed_form")
         cuts = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "osqp", workspace=workspace)
         assert exact.status == cuts.status
-        assert float(exact.u[0]) == pytest.approx(float(cuts.u[0]), abs=1e-5)
+        assert float(exact.u[0]) == pytest.approx(float(cuts.u[0]), abs=1e-8)
         statuses.append(exact.status)
     assert statuses.count("solved") > 100 and statuses.count("fallback") > 50
 
@@ -190,7 +191,7 @@ def test_reused_workspace_matches_fresh_setups() -> None:
         a = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, workspace=reused)
         b = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, workspace=fresh)
         assert a.status == b.status
-        np.testing.assert_allclose(a.u.numpy(), b.u.numpy(), atol=2e-5)
+        np.testing.assert_allclose(a.u.numpy(), b.u.numpy(), atol=1e-8)
 
 
 def test_bad_arguments_raise() -> None:
@@ -285,8 +286,7 @@ def test_filter_with_osqp_matches_closed_form(mountain_car: MountainCarEnv) -> N
     for x in states:
         a, b = exact.propose(x), cuts.propose(x)
         assert exact.last.status == cuts.last.status
-        # c1 = 0.0015 on Mountain Car: 1e-6 of cut tightening is ~1e-3 in u.
-        assert float(a[0]) == pytest.approx(float(b[0]), abs=2e-3)
+        assert float(a[0]) == pytest.approx(float(b[0]), abs=1e-8)
 
 
 def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:

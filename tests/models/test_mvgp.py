@@ -9,7 +9,7 @@ from gpytorch.priors import GammaPrior
 
 from safelearn.envs import PendulumEnv
 from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel
-from safelearn.models.mvgp import cholesky
+from safelearn.models.mvgp import KroneckerLogLikelihood, cholesky
 
 DT = torch.float64
 
@@ -66,7 +66,9 @@ def dense_joint(X, U, Xdot, Z, hyper):
     Ubar = torch.cat([torch.ones(k, 1, dtype=DT), U], dim=1)
     H = torch.zeros(k * n, (k + q) * n * c, dtype=DT)
     for i in range(k):  # ẋ_i = (ū_iᵀ ⊗ I_n) vec F(x_i) + ε_i
-        H[i * n : (i + 1) * n, i * n * c : (i + 1) * n * c] = torch.kron(Ubar[i : i + 1], torch.eye(n, dtype=DT))
+        H[i * n : (i + 1) * n, i * n * c : (i + 1) * n * c] = torch.kron(
+            Ubar[i : i + 1], torch.eye(n, dtype=DT)
+        )
     S = H @ Sigma @ H.T + torch.kron(torch.eye(k, dtype=DT), hyper["noise"] * hyper["A"])
     obs = Xdot.reshape(-1)
     gain = Sigma @ H.T @ torch.linalg.inv(S)
@@ -92,7 +94,9 @@ def test_posterior_and_likelihood_match_dense_reference(n, m):
     torch.testing.assert_close(vec_cols(post.M), mean, rtol=1e-9, atol=1e-10)
     cross = gp.cross_covariance(Z, Z)  # (q, q, c, c)
     for p in range(len(Z)):
-        torch.testing.assert_close(torch.kron(post.B[p], post.A), cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc])
+        torch.testing.assert_close(
+            torch.kron(post.B[p], post.A), cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc]
+        )
         for r in range(len(Z)):
             block = cov[p * nc : (p + 1) * nc, r * nc : (r + 1) * nc]
             torch.testing.assert_close(torch.kron(cross[p, r], post.A), block, rtol=1e-9, atol=1e-10)
@@ -103,8 +107,32 @@ def test_posterior_and_likelihood_match_dense_reference(n, m):
     mu_pred, cov_pred = gp.predict(Z, u)
     torch.testing.assert_close(mu_pred, (post.M @ ubar[:, :, None]).squeeze(-1))
     for p in range(len(Z)):
-        O = torch.kron(ubar[p : p + 1], torch.eye(n, dtype=DT))
-        torch.testing.assert_close(cov_pred[p], O @ cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc] @ O.T)
+        obs = torch.kron(ubar[p : p + 1], torch.eye(n, dtype=DT))
+        torch.testing.assert_close(
+            cov_pred[p], obs @ cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc] @ obs.T
+        )
+
+
+def test_likelihood_gradients_match_autograd_of_dense_density():
+    """Analytic gradients of KroneckerLogLikelihood = autograd through the dense N(vec Y; 0, K ⊗ A)."""
+    n, m, k = 2, 2, 7
+    gen = torch.Generator().manual_seed(3)
+    X = torch.randn(k, n, dtype=DT, generator=gen)
+    Ubar = torch.cat([torch.ones(k, 1, dtype=DT), torch.randn(k, m, dtype=DT, generator=gen)], dim=1)
+    Y = torch.randn(k, n, dtype=DT, generator=gen)
+    theta = [torch.tensor([0.7, 1.3], dtype=DT), spd(1 + m, gen), torch.tensor(0.2, dtype=DT), spd(n, gen)]
+    grads = []
+    for dense in (False, True):
+        ell, Bbar, noise, A = (t.clone().requires_grad_() for t in theta)
+        if dense:
+            K = rbf(X, X, ell) * (Ubar @ Bbar @ Ubar.T) + noise * torch.eye(k, dtype=DT)
+            value = torch.distributions.MultivariateNormal(torch.zeros(k * n, dtype=DT), torch.kron(K, A))
+            value = value.log_prob(Y.reshape(-1))
+        else:
+            value = KroneckerLogLikelihood.apply(ell, Bbar, noise, A, X, Ubar, Y)
+        grads.append(torch.autograd.grad(value, (ell, Bbar, noise, A)))
+    for analytic, reference in zip(*grads, strict=True):
+        torch.testing.assert_close(analytic, reference, rtol=1e-9, atol=1e-10)
 
 
 def central_jet(gp: DynamicsModel, x: torch.Tensor, eps: float):
@@ -240,7 +268,9 @@ def test_fit_increases_marginal_likelihood():
         assert gp.fit_info.mll_final > gp.fit_info.mll_initial + 0.5, (optimizer, gp.fit_info)
         assert float(gp.log_marginal_likelihood()) / (60 * 2) == pytest.approx(gp.fit_info.mll_final)
     prior = GammaPrior(2.0, 1.0)
-    with_prior = MatrixVariateGP(2, 1, iterations=5, lengthscale_prior=prior, noise_prior=prior).fit(X, U, Xdot)
+    with_prior = MatrixVariateGP(2, 1, iterations=5, lengthscale_prior=prior, noise_prior=prior).fit(
+        X, U, Xdot
+    )
     assert with_prior.hyper.log_prior() != 0
     warm = MatrixVariateGP(2, 1, iterations=5, warm_start=True).fit(X, U, Xdot)
     assert warm.fit(X, U, Xdot).fit_info.mll_initial == pytest.approx(warm.fit_info.mll_initial, rel=0.5)
@@ -263,7 +293,8 @@ def test_learns_pendulum_dynamics(pendulum_gp):
     coverage = float(inside.double().mean())
     rmse = float(err.square().mean().sqrt())
     print(
-        f"\npendulum MVGP (k=200): normalised RMSE {nrmse:.3f} (Dhiman et al. 0.66), 95% coverage {coverage:.3f}, "
+        f"\npendulum MVGP (k=200): normalised RMSE {nrmse:.3f} (Dhiman et al. 0.66), "
+        f"95% coverage {coverage:.3f}, "
         f"RMSE {rmse:.2e}, per entry coverage {inside.double().mean(0).tolist()}, fit {gp.fit_info}"
     )
     assert coverage >= 0.9
@@ -285,7 +316,11 @@ def test_duplicate_points_with_tiny_noise_still_condition():
     X, U, Xdot, hyper, Z = tiny_problem(2, 1)
     hyper["noise"] = 1e-12
     gp = MatrixVariateGP.from_hyperparameters(
-        **hyper, X=torch.cat([X, X]), U=torch.cat([U, U]), Xdot=torch.cat([Xdot, Xdot]), noise_constraint=GreaterThan(1e-15)
+        **hyper,
+        X=torch.cat([X, X]),
+        U=torch.cat([U, U]),
+        Xdot=torch.cat([Xdot, Xdot]),
+        noise_constraint=GreaterThan(1e-15),
     )
     assert torch.isfinite(gp.jet(Z).beta12).all()
 
@@ -302,7 +337,7 @@ def test_duplicate_points_with_tiny_noise_still_condition():
     ],
 )
 def test_bad_data_raises(field, value, match):
-    X, U, Xdot, hyper, _ = tiny_problem(2, 1)
+    X, U, Xdot, _, _ = tiny_problem(2, 1)
     data = {"X": X, "U": U, "Xdot": Xdot, field: value}
     gp = MatrixVariateGP(2, 1, iterations=1)
     with pytest.raises(ValueError, match=match):
