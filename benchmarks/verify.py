@@ -19,6 +19,7 @@ Targets (2 cores): >= 1e5 pairs/s at k = 200, >= 100x the MC estimate, fit at k 
 
 import argparse
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -46,13 +47,25 @@ def pendulum_data(env: PendulumEnv, k: int, gen: torch.Generator) -> tuple[torch
 
 
 def best_time(fn: Callable[[], object], repeats: int = 3) -> float:
-    """Best wall time of `repeats` calls, seconds."""
+    """Best wall time of `repeats` calls, seconds (the best, as the machine is shared and its load varies)."""
     best = math.inf
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         best = min(best, time.perf_counter() - start)
     return best
+
+
+def timed_fit(
+    X: torch.Tensor, U: torch.Tensor, Xdot: torch.Tensor, repeats: int = 3
+) -> tuple[float, MatrixVariateGP]:
+    """Best wall time of `repeats` fresh fits with the MatrixVariateGP defaults, and the last model."""
+    best, model = math.inf, None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        model = MatrixVariateGP(n=2, m=1).fit(X, U, Xdot)
+        best = min(best, time.perf_counter() - start)
+    return best, model
 
 
 def mc_moments(
@@ -181,8 +194,8 @@ def measure(
         for i in range(sizes.loop):
             safety.verify(model, barrier, x[i : i + 1], u[i : i + 1], P_CONF, ZETA)
 
-    t_loop = best_time(loop, repeats=1)
-    t_mc = best_time(lambda: mc_moments(model, barrier, x[: sizes.mc], u[: sizes.mc], n_mc_samples, gen), 1)
+    t_loop = best_time(loop)
+    t_mc = best_time(lambda: mc_moments(model, barrier, x[: sizes.mc], u[: sizes.mc], n_mc_samples, gen))
     return {
         "batched": sizes.batch / t_batch,
         "one_state": sizes.batch / t_one_state,
@@ -201,21 +214,20 @@ def main(argv: list[str] | None = None) -> None:
         ks, sizes = [50, 200], Sizes(batch=10_000, loop=30, mc=8, grid=[1000, 4000, 16000], repeats=4)
     else:
         grid = [1000, 2000, 4000, 8000, 16000, 32000, 64000]
-        ks, sizes = [50, 200, 500], Sizes(batch=100_000, loop=300, mc=64, grid=grid, repeats=16)
+        ks, sizes = [50, 200, 500], Sizes(batch=100_000, loop=200, mc=32, grid=grid, repeats=16)
     torch.manual_seed(0)
     env = PendulumEnv()
     gen = torch.Generator().manual_seed(0)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64; pendulum, relative degree 2"
     )
+    print(f"load average at start: {os.getloadavg()[0]:.2f} (timings on a shared machine vary with it)")
     MatrixVariateGP(n=2, m=1, iterations=5).fit(*pendulum_data(env, 20, gen))  # warm-up (gpytorch, autograd)
 
     models, fit_rows = {}, []
     for k in ks:
         data = pendulum_data(env, k, gen)
-        start = time.perf_counter()
-        models[k] = MatrixVariateGP(n=2, m=1).fit(*data)
-        fit_s = time.perf_counter() - start
+        fit_s, models[k] = timed_fit(*data)
         fit_rows.append([k, f"{fit_s:.2f}", models[k].iterations, f"{models[k].fit_info.mll_final:.3f}"])
 
     k_mc = 200 if 200 in models else ks[0]
@@ -256,10 +268,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     headers = ["k", "batched", "one state", "loop", "MC", "batched/loop", "batched/MC", "admitted", "failed"]
     print(tabulate(rows, headers=headers))
-    print("\nGP fit time (MatrixVariateGP defaults):")
+    print("\nGP fit time (MatrixVariateGP defaults, best of 3 fresh fits):")
     print(tabulate(fit_rows, headers=["k", "fit seconds", "iterations", "mll / (kn)"]))
     print(f"\nBreakdown of one batched verify at k = {k_mc} (batch {sizes.batch:,}):")
     print(tabulate(profile, headers=["part", "ms per 1e5 pairs", "share of total"]))
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
+export OMP_NUM_THREADS=1   # two parallel jobs on two cores: one thread each
 LAUNCH="hydra/launcher=joblib hydra.launcher.n_jobs=2"
 
 $PY run.py -m +experiment=exp1 $LAUNCH                  # Table 4.3 (zeta sweep, GP model)

@@ -56,6 +56,7 @@ Example (Mountain Car, relative degree 2)::
     form = cbc_form(model, env.barrier, x[0])             # one state: E = form.c ū, Var = ūᵀ form.Q ū
 """
 
+from numbers import Real
 from statistics import NormalDist
 from typing import NamedTuple
 
@@ -155,7 +156,7 @@ def cbc_moments(model: DynamicsModel, barrier: Barrier, x: Tensor, u: Tensor) ->
         mean (b,) and var (b,), NaN where the form is not ok or the action is not finite.
     """
     x, u = _as_pair(model, x, u)
-    form = cbc_form(model, barrier, x)
+    form, u = _broadcast(cbc_form(model, barrier, x), u)
     mean, var, _ = _evaluate(form, u)
     return mean, var
 
@@ -385,13 +386,13 @@ def _check_barrier(barrier: Barrier) -> tuple[int, Tensor]:
 
 
 def _check_p(p: float) -> float:
-    if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 < float(p) < 1.0:
+    if isinstance(p, bool) or not isinstance(p, Real) or not 0.0 < float(p) < 1.0:
         raise ValueError(f"p must be a probability in the open interval (0, 1); got {p!r}")
     return float(p)
 
 
 def _check_zeta(zeta: float) -> float:
-    if isinstance(zeta, bool) or not isinstance(zeta, (int, float)) or not 0.0 <= float(zeta) < float("inf"):
+    if isinstance(zeta, bool) or not isinstance(zeta, Real) or not 0.0 <= float(zeta) < float("inf"):
         raise ValueError(f"zeta must be a finite number >= 0; got {zeta!r}")
     return float(zeta)
 

@@ -8,6 +8,7 @@ to show that the finite-difference error is negligible.
 """
 
 import math
+from collections.abc import Callable
 
 import pytest
 import torch
@@ -70,24 +71,36 @@ def _data(system: str, k: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, t
 
 
 def _model(system: str, kind: str) -> MatrixVariateGP:
-    """A trained GP (30 points, 60 Adam steps) or an untrained one (set hyperparameters, 6 points)."""
+    """A trained GP (30 points, 60 Adam steps), an untrained one (set hyperparameters, conditioned on 6 points)
+    or the prior (no data) around the true dynamics as a nominal prior mean (so that J = ∂f/∂x ≠ 0)."""
     if kind == "trained":
         return MatrixVariateGP(n=2, m=1, iterations=60).fit(*_data(system, 30, seed=1))
-    X, U, Xdot = _data(system, 6, seed=2)
     if system == "car":
         hyper = dict(lengthscale=[0.4, 0.05], A=[[4e-3, 1e-4], [1e-4, 1e-5]], Bbar=[[1.0, 0.3], [0.3, 0.5]])
     else:
         hyper = dict(lengthscale=[0.8, 1.5], A=[[1.0, 0.2], [0.2, 3.0]], Bbar=[[2.0, -0.4], [-0.4, 1.0]])
+    if kind == "prior":
+        return MatrixVariateGP.from_hyperparameters(
+            **hyper, noise=1e-2, prior_mean=SYSTEMS[system][0].dynamics
+        )
+    X, U, Xdot = _data(system, 6, seed=2)
     return MatrixVariateGP.from_hyperparameters(**hyper, noise=1e-2, X=X, U=U, Xdot=Xdot)
 
 
-_MODELS: dict[tuple[str, str], MatrixVariateGP] = {}
+ModelFactory = Callable[[str, str], MatrixVariateGP]
 
 
-def model_for(system: str, kind: str) -> MatrixVariateGP:
-    if (system, kind) not in _MODELS:
-        _MODELS[system, kind] = _model(system, kind)
-    return _MODELS[system, kind]
+@pytest.fixture(scope="module")
+def model_for() -> ModelFactory:
+    """model_for(system, kind): the models of `_model`, each built once per test module."""
+    cache: dict[tuple[str, str], MatrixVariateGP] = {}
+
+    def get(system: str, kind: str) -> MatrixVariateGP:
+        if (system, kind) not in cache:
+            cache[system, kind] = _model(system, kind)
+        return cache[system, kind]
+
+    return get
 
 
 def _states(system: str, b: int, seed: int) -> torch.Tensor:
@@ -216,9 +229,9 @@ def design_scalar_moments(
 # ------------------------------------------------------------------------------------ Monte Carlo, r = 2
 
 
-@pytest.mark.parametrize("kind", ["trained", "untrained"])
+@pytest.mark.parametrize("kind", ["trained", "untrained", "prior"])
 @pytest.mark.parametrize("system", ["car", "pendulum"])
-def test_cbc2_moments_match_monte_carlo(system: str, kind: str) -> None:
+def test_cbc2_moments_match_monte_carlo(system: str, kind: str, model_for: ModelFactory) -> None:
     model, (_, barrier, _, u_max) = model_for(system, kind), SYSTEMS[system]
     x = _states(system, 6, seed=10)
     u = torch.tensor([[-0.6 * u_max], [0.9 * u_max]], dtype=DT)
@@ -239,7 +252,7 @@ def test_cbc2_moments_match_monte_carlo(system: str, kind: str) -> None:
         assert ((samples <= zeta_edge).double().mean(0) <= 0.1).all()
 
 
-def test_monte_carlo_reference_detects_a_wrong_variance() -> None:
+def test_monte_carlo_reference_detects_a_wrong_variance(model_for: ModelFactory) -> None:
     """The MC comparison can fail: dropping the fourth-order term tr(Σ_pqΣ_pq) is detected."""
     model, (_, barrier, _, _) = model_for("pendulum", "untrained"), SYSTEMS["pendulum"]
     x0 = _states("pendulum", 1, seed=11)[0]
@@ -258,7 +271,7 @@ def test_monte_carlo_reference_detects_a_wrong_variance() -> None:
 
 
 @pytest.mark.parametrize("system", ["car", "pendulum"])
-def test_form_equals_design_scalar_formulas(system: str) -> None:
+def test_form_equals_design_scalar_formulas(system: str, model_for: ModelFactory) -> None:
     model, (_, barrier, _, u_max) = model_for(system, "trained"), SYSTEMS[system]
     x = _states(system, 8, seed=20)
     for u0 in (-u_max, 0.3 * u_max, u_max):
@@ -270,7 +283,7 @@ def test_form_equals_design_scalar_formulas(system: str) -> None:
 
 
 @pytest.mark.parametrize("system", ["car", "pendulum"])
-def test_mean_affine_variance_quadratic_q_psd(system: str) -> None:
+def test_mean_affine_variance_quadratic_q_psd(system: str, model_for: ModelFactory) -> None:
     model, (_, barrier, _, u_max) = model_for(system, "untrained"), SYSTEMS[system]
     x = _states(system, 16, seed=30)
     us = [torch.full((16, 1), s * u_max, dtype=DT) for s in (-1.0, -0.2, 0.5, 1.0)]
@@ -317,7 +330,7 @@ def _r1_barrier() -> HalfSpaceBarrier:
     return HalfSpaceBarrier(normal=(0.0, 1.0), offset=-1.5, k_alpha=(2.0,), relative_degree=1)
 
 
-def test_r1_closed_form_and_monte_carlo() -> None:
+def test_r1_closed_form_and_monte_carlo(model_for: ModelFactory) -> None:
     model, barrier = model_for("pendulum", "trained"), _r1_barrier()
     x = _states("pendulum", 6, seed=50)
     u = torch.tensor([[-3.0], [5.0]], dtype=DT)
@@ -342,7 +355,7 @@ def test_r1_closed_form_and_monte_carlo() -> None:
             assert abs(float(samples.var() / var[i]) - 1) < 0.03
 
 
-def test_r1_gaussian_factor_is_calibrated() -> None:
+def test_r1_gaussian_factor_is_calibrated(model_for: ModelFactory) -> None:
     """r = 1, Gaussian factor: over GP samples, P(CBC <= ζ | admitted) <= 1 − p, tight at the boundary."""
     model, barrier = model_for("pendulum", "untrained"), _r1_barrier()
     p, zeta, n_states, n_samples = 0.8, 0.1, 200, 2000
@@ -393,7 +406,7 @@ class _NaNJet:
         return post._replace(B=B)
 
 
-def test_non_finite_input_or_model_is_rejected_and_counted() -> None:
+def test_non_finite_input_or_model_is_rejected_and_counted(model_for: ModelFactory) -> None:
     model, (_, barrier, _, _) = model_for("car", "trained"), SYSTEMS["car"]
     x = _states("car", 5, seed=80)
     u = torch.zeros(5, 1, dtype=DT)
@@ -412,7 +425,7 @@ def test_non_finite_input_or_model_is_rejected_and_counted() -> None:
         assert torch.isfinite(res.c[1:4]).all()
 
 
-def test_failed_factorisation_is_rejected(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_failed_factorisation_is_rejected(monkeypatch: pytest.MonkeyPatch, model_for: ModelFactory) -> None:
     model, (_, barrier, _, _) = model_for("pendulum", "trained"), SYSTEMS["pendulum"]
     x, u = _states("pendulum", 4, seed=90), torch.zeros(4, 1, dtype=DT)
     assert verify(model, barrier, x, u, 0.9, 0.0).n_failed == 0
@@ -447,7 +460,7 @@ def test_confidence_factors() -> None:
         assert confidence_factor(p, "cantelli") > confidence_factor(p, "gaussian")
 
 
-def test_chance_constraint_and_verify_agree_with_37() -> None:
+def test_chance_constraint_and_verify_agree_with_37(model_for: ModelFactory) -> None:
     model, (_, barrier, _, u_max) = model_for("pendulum", "trained"), SYSTEMS["pendulum"]
     x = _states("pendulum", 64, seed=100)
     u = _uniform(_gen(101), 64, [-u_max], [u_max])
@@ -469,7 +482,7 @@ def test_chance_constraint_and_verify_agree_with_37() -> None:
     assert not (cant.admit & ~gaus.admit).any() and int(gaus.admit.sum()) > int(cant.admit.sum())
 
 
-def test_single_state_broadcast_against_many_actions() -> None:
+def test_single_state_broadcast_against_many_actions(model_for: ModelFactory) -> None:
     model, (_, barrier, _, _) = model_for("car", "untrained"), SYSTEMS["car"]
     x0 = _states("car", 1, seed=110)
     u = torch.linspace(-1, 1, 7, dtype=DT)[:, None]
@@ -480,12 +493,17 @@ def test_single_state_broadcast_against_many_actions() -> None:
     torch.testing.assert_close(chance_constraint(cbc_form(model, barrier, x0), u, 0.9, 0.05), many.c)
     one_u = verify(model, barrier, x0.expand(7, 2), u[2], 0.9, 0.05)
     torch.testing.assert_close(one_u.c, many.c[2].expand(7))
+    mean, var = cbc_moments(model, barrier, x0, u)
+    torch.testing.assert_close((mean, var), (many.mean, many.var))
+    xs = _states("car", 7, seed=111)
+    mean, var = cbc_moments(model, barrier, xs, u[2])
+    torch.testing.assert_close((mean, var), cbc_moments(model, barrier, xs, u[2].expand(7, 1)))
 
 
 # ----------------------------------------------------------------------------------------- bad input
 
 
-def test_bad_input_raises_clear_errors() -> None:
+def test_bad_input_raises_clear_errors(model_for: ModelFactory) -> None:
     model, (_, barrier, _, _) = model_for("car", "untrained"), SYSTEMS["car"]
     x, u = _states("car", 3, seed=120), torch.zeros(3, 1, dtype=DT)
     for p in (0.0, 1.0, -0.1, 1.5, float("nan"), True):

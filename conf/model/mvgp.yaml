@@ -1,8 +1,10 @@
 # Matrix variate GP over F = [f g] (thesis 2.6), ARD squared-exponential kernel, exact Kronecker likelihood.
+# A fixed Adam budget from a data-based start (warm_start: false) regularises the fit: with noise-free Euler
+# targets the exact optimum is degenerate (noise at its floor, huge lengthscales, overconfident posterior).
 _target_: experiments.factories.mvgp
 _partial_: true
 iterations: 100
 optimizer: adam
-lr: 0.05
+lr: 0.1
 max_points: 500         # keep the newest 500 transitions
-warm_start: true
+warm_start: false

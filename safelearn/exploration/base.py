@@ -46,7 +46,7 @@ class Explorer(ABC):
             (m,) float64 action inside [low, high].
         """
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - an optional hook, a no-op unless an explorer keeps episode state
         """Forget per-episode state (e.g. a held random action); counters and random streams are kept."""
 
     def reset_stats(self) -> None:
@@ -69,11 +69,15 @@ def as_box(low: BoxLike, high: BoxLike) -> tuple[Tensor, Tensor]:
     lo = lo.detach().to(torch.float64).reshape(-1).clone()
     hi = hi.detach().to(torch.float64).reshape(-1).clone()
     if lo.numel() == 0 or lo.shape != hi.shape:
-        raise ValueError(f"low and high must be non-empty with the same length; got low={low!r}, high={high!r}")
+        raise ValueError(
+            f"low and high must be non-empty with the same length; got low={low!r}, high={high!r}"
+        )
     if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
         raise ValueError(f"low and high must be finite; got low={low!r}, high={high!r}")
     if not (lo < hi).all():
-        raise ValueError(f"low must be strictly below high in every dimension; got low={low!r}, high={high!r}")
+        raise ValueError(
+            f"low must be strictly below high in every dimension; got low={low!r}, high={high!r}"
+        )
     return lo, hi
 
 

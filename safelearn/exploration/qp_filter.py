@@ -19,10 +19,15 @@ Solvers:
         towards u*) so that G ≤ 0 holds for the returned action.
     osqp (any m): cutting planes. Each iteration linearises G at the current (infeasible) iterate u_k,
         G(u_k) + ∇G(u_k)ᵀ(u − u_k) ≤ −shift (the cut, a valid outer approximation of the feasible set up to
-        the shift), adds it as one row of A, and re-solves the QP. The first iterate with G ≤ 0 is feasible
-        and, because the cuts describe a superset, optimal up to the shift and osqp's tolerance. The QP is set
-        up once per workspace with a fixed number of cut rows (explicit zeros, infinite bounds when unused)
-        and then only q, l, u and the values of A are updated, keeping A's sparsity pattern.
+        the shift), adds it as one row of A, and re-solves the QP. The first iterate with G ≤ 0 is admitted
+        and, because the cuts describe a superset, optimal in distance up to the shift and osqp's tolerance
+        (its position only to ~√shift); a Newton polish on the KKT system of its active set (cone + held
+        box faces) then recovers the projection to ~1e-9, kept only if admitted and no farther from u_ref.
+        The QP is set up once per workspace with a fixed number of cut rows (explicit zeros, infinite bounds
+        when unused); afterwards only q, l, u and the values of A are updated (A's sparsity pattern is
+        kept), and the duals are reset at each new state (stale duals on ±inf rows stall osqp's duality-gap
+        test). osqp's iterate at its iteration limit is used when the residuals are below 10·eps (ADMM is
+        slow on slivers along a box face); any other non-solved status counts as a failure.
 
 Fallback rule (the loop can read it from QPResult.status):
     "unchanged": u_ref lies in the box and already satisfies c(u_ref) ≤ −margin; it is returned bit for bit.
@@ -150,7 +155,11 @@ class CutWorkspace:
             if start is not None:
                 self._solver.warm_start(x=start, y=np.zeros(m + self.max_cuts))
         res = self._solver.solve(raise_error=False)
-        return int(res.info.status_val), np.array(res.x, dtype=np.float64), max(res.info.prim_res, res.info.dual_res)
+        return (
+            int(res.info.status_val),
+            np.array(res.x, dtype=np.float64),
+            max(res.info.prim_res, res.info.dual_res),
+        )
 
 
 class _Cone:
@@ -170,9 +179,6 @@ class _Cone:
         v = self.Lt[:, 0] + self.Lt[:, 1:] @ u
         nv = math.sqrt(float(v @ v))
         return (self.kappa / nv) * (self.L1 @ v) - self.cu if nv > 0 else -self.cu
-
-    def fun_grad(self, u: np.ndarray) -> tuple[float, np.ndarray]:
-        return self.value(u), self.grad(u)
 
     def hess(self, u: np.ndarray) -> np.ndarray | None:
         """∇²G = (κ/‖v‖)·Luᵀ(I − v̂v̂ᵀ)Lu with v = Lᵀū, Lu = ∂v/∂u; 0 if κL = 0; None at a kink (v = 0)."""
@@ -204,9 +210,17 @@ class _Cone1D:
     __slots__ = ("a0", "c1", "kappa", "l00", "l01", "l10", "l11", "offset", "q00", "q01", "q11")
 
     def __init__(
-        self, c0: float, c1: float, l00: float, l01: float, l10: float, l11: float, kappa: float, zeta: float,
+        self,
+        c0: float,
+        c1: float,
+        l00: float,
+        l01: float,
+        l10: float,
+        l11: float,
+        kappa: float,
+        zeta: float,
         margin: float,
-    ) -> None:  # fmt: skip
+    ) -> None:
         self.c1, self.kappa = c1, kappa
         self.l00, self.l01, self.l10, self.l11 = l00, l01, l10, l11
         self.offset = zeta + margin - c0
@@ -214,7 +228,11 @@ class _Cone1D:
         self.q00, self.q01, self.q11 = l00 * l00 + l01 * l01, l00 * l10 + l01 * l11, l10 * l10 + l11 * l11
 
     def __call__(self, u: float) -> float:
-        return self.kappa * math.hypot(self.l00 + self.l10 * u, self.l01 + self.l11 * u) + self.offset - self.c1 * u
+        return (
+            self.kappa * math.hypot(self.l00 + self.l10 * u, self.l01 + self.l11 * u)
+            + self.offset
+            - self.c1 * u
+        )
 
     def solve(self, lo: float, hi: float, r: float) -> tuple[float, str]:
         """Exact projection of r onto {G <= 0} ∩ [lo, hi]; the box minimiser of G if that set is empty."""
@@ -277,7 +295,9 @@ class _Cone1D:
             roots = [qq / a2] + ([c0 / qq] if qq != 0.0 else [])
         seg_lo, seg_hi = min(u0, um), max(u0, um)
         step = 1.0 if um > u0 else -1.0
-        genuine = [t for t in roots if seg_lo <= t <= seg_hi and c1 * t + a0 >= -1e-12 * (abs(a0) + abs(c1 * t))]
+        genuine = [
+            t for t in roots if seg_lo <= t <= seg_hi and c1 * t + a0 >= -1e-12 * (abs(a0) + abs(c1 * t))
+        ]
         for t in sorted(genuine, key=lambda t: abs(t - u0)):
             t = self.newton(t, seg_lo, seg_hi)
             delta = 4.0 * math.ulp(max(abs(t), 1.0))
@@ -344,7 +364,7 @@ def solve_qp_filter(
         raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
     if max_iter < 1:
         raise ValueError(f"max_iter must be >= 1; got {max_iter!r}")
-    shapes = (tuple(np.shape(c)), tuple(np.shape(L)), tuple(np.shape(u_ref)))
+    shapes = (_shape(c), _shape(L), _shape(u_ref))
     if shapes != ((1 + m,), (1 + m, 1 + m), (m,)):
         raise ValueError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
     stats = {} if stats is None else stats
@@ -531,7 +551,9 @@ def _box_argmin(cone: _Cone, lo: np.ndarray, hi: np.ndarray, start: np.ndarray) 
     return np.array(best, dtype=np.float64)
 
 
-def _projected_newton(cone: _Cone, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, iters: int = 50) -> np.ndarray:
+def _projected_newton(
+    cone: _Cone, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, iters: int = 50
+) -> np.ndarray:
     """min G over the box by projected Newton (Bertsekas 1982): Newton steps on the coordinates not held at
     a bound by the gradient, a gradient step where Newton fails, Armijo backtracking along the projected arc.
     """
@@ -549,7 +571,9 @@ def _projected_newton(cone: _Cone, lo: np.ndarray, hi: np.ndarray, u: np.ndarray
         if H is not None:
             Hf = H[np.ix_(free, free)]
             try:
-                d[free] = -np.linalg.solve(Hf + 1e-12 * (np.trace(Hf) + 1.0) * np.eye(int(free.sum())), g[free])
+                d[free] = -np.linalg.solve(
+                    Hf + 1e-12 * (np.trace(Hf) + 1.0) * np.eye(int(free.sum())), g[free]
+                )
             except np.linalg.LinAlgError:
                 d[:] = 0.0
         if not (g @ d < 0) or not np.isfinite(d).all():
@@ -569,16 +593,27 @@ def _projected_newton(cone: _Cone, lo: np.ndarray, hi: np.ndarray, u: np.ndarray
 
 
 def _floats(t: Tensor | np.ndarray | BoxLike) -> list[float]:
-    """Flatten to a list of Python floats (cheap for the tiny tensors of one state)."""
-    if isinstance(t, Tensor):
-        return t.detach().reshape(-1).tolist()
-    return np.asarray(t, dtype=np.float64).reshape(-1).tolist()
+    """Flatten a scalar, vector or matrix to a list of Python floats (cheap for the tiny tensors of one state)."""
+    values = t.tolist() if isinstance(t, Tensor | np.ndarray) else np.asarray(t, dtype=np.float64).tolist()
+    if not isinstance(values, list):
+        return [float(values)]
+    if values and isinstance(values[0], list):
+        return [float(v) for row in values for v in row]
+    return [float(v) for v in values]
+
+
+def _shape(t: Tensor | np.ndarray | BoxLike) -> tuple[int, ...]:
+    return tuple(t.shape) if isinstance(t, Tensor | np.ndarray) else np.shape(t)
 
 
 def _box_floats(low: BoxLike, high: BoxLike) -> tuple[list[float], list[float]]:
     """Validated action box as two lists of floats (see base.as_box for the rules)."""
     lo, hi = _floats(low), _floats(high)
-    ok = len(lo) == len(hi) > 0 and all(map(math.isfinite, lo + hi)) and all(a < b for a, b in zip(lo, hi, strict=True))
+    ok = (
+        len(lo) == len(hi) > 0
+        and all(map(math.isfinite, lo + hi))
+        and all(a < b for a, b in zip(lo, hi, strict=True))
+    )
     if not ok:
         as_box(low, high)  # raises the descriptive ValueError
     return lo, hi
@@ -637,7 +672,9 @@ class QPFilter(Explorer):
     ) -> None:
         super().__init__(low, high)
         if method not in METHODS or (method == "closed_form" and self.m != 1):
-            raise ValueError(f"method must be one of {METHODS} ('closed_form' only for m = 1); got {method!r}")
+            raise ValueError(
+                f"method must be one of {METHODS} ('closed_form' only for m = 1); got {method!r}"
+            )
         if not (margin >= 0 and math.isfinite(margin)):
             raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
         if not math.isfinite(zeta):

@@ -1,5 +1,6 @@
 """Upper-confidence-bound action selection, thesis (3.15)-(3.16)."""
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -60,7 +61,7 @@ class UCBExplorer(Explorer):
         bound: str = "cantelli",
     ) -> None:
         super().__init__(low, high)
-        if not (isinstance(beta, int | float) and beta >= 0 and torch.isfinite(torch.tensor(float(beta)))):
+        if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0 <= beta < math.inf:
             raise ValueError(f"beta must be a finite number >= 0; got {beta!r}")
         if isinstance(n_candidates, bool) or not isinstance(n_candidates, int) or n_candidates < 1:
             raise ValueError(f"n_candidates must be an int >= 1; got {n_candidates!r}")

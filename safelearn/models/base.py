@@ -105,7 +105,8 @@ class DynamicsModel(ABC):
 
 
 def _ubar(u: Tensor, m: int) -> Tensor:
-    """ū = [1; u] row-wise: (b, m) -> (b, 1+m)."""
+    """ū = [1; u] row-wise: (b, m) -> (b, 1+m), float64."""
+    u = torch.as_tensor(u, dtype=torch.float64)
     if u.ndim != 2 or u.shape[1] != m:
         raise ValueError(f"u must have shape (batch, {m}); got {tuple(u.shape)}")
     return torch.cat([torch.ones_like(u[:, :1]), u], dim=1)

@@ -51,6 +51,7 @@ from torch import Tensor
 from safelearn.models.base import DynamicsModel, Jet, Posterior, drift_jacobian
 
 DTYPE = torch.float64
+_BLOCK = 64  # column block of the triangular GEMM in posterior/jet
 PriorMean = Callable[[Tensor], Tensor] | Tensor | None
 
 
@@ -280,7 +281,7 @@ class MatrixVariateGP(DynamicsModel):
         noise_prior: Prior | None = None,
         lengthscale_constraint: Interval | None = None,
         noise_constraint: Interval | None = None,
-        chunk_elements: int = 2**23,
+        chunk_elements: int = 2**19,
     ) -> None:
         for name, value, low in (("n", n, 1), ("m", m, 1), ("iterations", iterations, 0)):
             if not isinstance(value, int) or value < low:
@@ -451,12 +452,15 @@ class MatrixVariateGP(DynamicsModel):
     def posterior(self, x: Tensor) -> Posterior:
         """M_k(x) (b, n, 1+m) and B_k(x, x) (b, 1+m, 1+m), (2.37)-(2.38), for states x (b, n)."""
         x = self._check_states(x, "x")
-        n, c, k = self.n, 1 + self.m, self.num_points
+        n, c = self.n, 1 + self.m
         Ms, Bs = [], []
         for xb in torch.split(x, self._chunk(c)):
             kx = self._kx(xb)  # (b, k)
-            V = (kx @ self._H_post).view(len(xb), c, k)  # L⁻¹C(x), column by column
-            Bs.append(_symmetric(self._Bbar - V @ V.mT))
+            gram = xb.new_zeros(len(xb), c, c)
+            for e, _, H_post in self._blocks:
+                V = (kx[:, :e] @ H_post).view(len(xb), c, -1)  # a column block of L⁻¹C(x)
+                gram.baddbmm_(V, V.mT)
+            Bs.append(_symmetric(self._Bbar - gram))
             Ms.append(self._prior_mean(xb) + (kx @ self._P[:, : n * c]).view(len(xb), n, c))
         return Posterior(torch.cat(Ms), torch.cat(Bs), self._A.clone())
 
@@ -474,18 +478,20 @@ class MatrixVariateGP(DynamicsModel):
         With s = κ(x, x_1..k)∘w, w = ŪB̄e0, D_d = ∂(C(x)e0)/∂x_d = −s∘(x_d − X_d)/ℓ_d² and L the Cholesky
         factor of K, the rows of V = [L⁻¹C(x), L⁻¹D] (c + n, k) give every term through their Gram matrix:
         B = B̄ − (L⁻¹C)ᵀ(L⁻¹C), G = −(L⁻¹D)ᵀ(L⁻¹C), g = Ge0, beta12 = B̄₀₀Λ⁻¹ − (L⁻¹D)ᵀ(L⁻¹D), and
-        J = ∂(M0 e0)/∂x + YᵀK⁻¹D.
+        J = ∂(M0 e0)/∂x + YᵀK⁻¹D. V is built in column blocks (L⁻ᵀ is triangular) and its Gram accumulated.
         """
         x = self._check_states(x, "x")
-        n, c, k = self.n, 1 + self.m, self.num_points
+        n, c = self.n, 1 + self.m
         prior_beta12 = torch.diag(self._Bbar[0, 0] / self._ell.square())
         parts: list[list[Tensor]] = [[] for _ in Jet._fields]
         for xb in torch.split(x, self._chunk(c + n)):
             xs = (xb - self._center) / self._ell.square()  # (b, n) centred: fewer digits lost in x_d − X_d
             kx = self._kx(xb)  # (b, k)
-            V = (kx @ self._H).view(len(xb), c + n, k)  # rows: L⁻¹C(x) e_j, then L⁻¹(s∘X_d)/ℓ_d²
-            V[:, c:].addcmul_(xs[:, :, None], V[:, :1], value=-1.0)  # rows c.. become L⁻¹D_d
-            gram = V @ V.mT  # (b, c+n, c+n)
+            gram = xb.new_zeros(len(xb), c + n, c + n)
+            for e, H, _ in self._blocks:  # a column block of V
+                V = (kx[:, :e] @ H).view(len(xb), c + n, -1)  # rows: L⁻¹C(x)e_j, then L⁻¹(s∘X_d)/ℓ_d²
+                V[:, c:].addcmul_(xs[:, :, None], V[:, :1], value=-1.0)  # rows c.. become L⁻¹D_d
+                gram.baddbmm_(V, V.mT)  # (b, c+n, c+n)
             G = -gram[:, c:, :c]  # (b, n, c)
             rest = kx @ self._P  # (b, n·c + n + n²)
             sa = rest[:, n * c : n * c + n]  # Σ_i s_i α_ia
@@ -524,7 +530,8 @@ class MatrixVariateGP(DynamicsModel):
         if k == 0:  # the prior: every feature block is empty
             self._center = torch.zeros(n, dtype=DTYPE)
             self._Xs = torch.zeros(0, n, dtype=DTYPE)
-            self._H = self._H_post = torch.zeros(0, 0, dtype=DTYPE)
+            self._H_post = torch.zeros(0, 0, dtype=DTYPE)
+            self._blocks = []
             self._P = torch.zeros(0, n * c + n + n * n, dtype=DTYPE)
             return
         X, U, Xdot = self._data()
@@ -538,8 +545,13 @@ class MatrixVariateGP(DynamicsModel):
         W = Ubar @ self._Bbar  # (k, c)
         w = W[:, 0]
         scales = torch.cat([W, w[:, None] * Xc / self._ell.square()], dim=1)  # (k, c + n)
-        self._H = (scales.T[:, :, None] * Linv.T[None]).permute(1, 0, 2).reshape(k, (c + n) * k)
-        self._H_post = self._H[:, : c * k].contiguous()
+        H = scales[:, :, None] * Linv.T[:, None, :]  # (k, c+n, k): H[i', j, i] = w_j[i'] (L⁻¹)[i, i']
+        self._H_post = H[:, :c].reshape(k, c * k)
+        # L⁻ᵀ is upper triangular: output column block [s, e) only needs κ(x, X)[:, :e] (~40% fewer flops)
+        self._blocks = [
+            (e, H[:e, :, s:e].reshape(e, (c + n) * (e - s)), H[:e, :c, s:e].reshape(e, c * (e - s)))
+            for s, e in ((s, min(s + _BLOCK, k)) for s in range(0, k, _BLOCK))
+        ]
         wa = w[:, None] * alpha  # (k, n)
         self._P = torch.cat(
             [

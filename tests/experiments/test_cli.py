@@ -60,7 +60,8 @@ def test_bad_input_exits_with_one_line_and_no_run(tmp_path, bad):
     out = run_py(tmp_path, bad)
     assert out.returncode != 0
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and bad.split("=")[0] in lines[0]
+    key = bad.split("=")[0].split(".")[0]  # a bad constructor argument is reported by its group
+    assert len(lines) == 1 and lines[0].startswith(f"error: {key}")
     assert all_runs(tmp_path) == []
 
 

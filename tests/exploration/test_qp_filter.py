@@ -16,7 +16,7 @@ from safelearn.barriers import true_cbc
 from safelearn.envs import MountainCarEnv
 from safelearn.exploration import CutWorkspace, QPFilter, QPResult, RandomExplorer, solve_qp_filter
 from safelearn.exploration.qp_filter import STAT_KEYS
-from safelearn.models import OracleModel
+from safelearn.models import Jet, MatrixVariateGP, OracleModel
 
 DT = torch.float64
 P = 0.9
@@ -52,11 +52,15 @@ def instance(rng: np.random.Generator, m: int, kind: str) -> tuple[np.ndarray, n
     while True:
         L = rng.normal(size=(1 + m, 1 + m)) * rng.choice([0.0, 0.05, 0.3])
         if kind == "sliver":
-            c = np.concatenate([[rng.normal()], rng.choice([-1.0, 1.0], size=m) * rng.uniform(1.0, 2.0, size=m)])
+            c = np.concatenate(
+                [[rng.normal()], rng.choice([-1.0, 1.0], size=m) * rng.uniform(1.0, 2.0, size=m)]
+            )
             L = 0.05 * L
         else:
             c = rng.normal(size=1 + m)
-        slack = {"feasible": rng.uniform(0.05, 0.5), "sliver": 1e-4, "infeasible": -rng.uniform(0.01, 0.3)}[kind]
+        slack = {"feasible": rng.uniform(0.05, 0.5), "sliver": 1e-4, "infeasible": -rng.uniform(0.01, 0.3)}[
+            kind
+        ]
         c[0] += cone(c, L, KAPPA, ZETA, GRIDS[m]).min() + slack  # now min over the grid of c(u) = -slack
         zeta = ZETA
         u_ref = rng.uniform(-1.0, 1.0, size=m)
@@ -97,7 +101,9 @@ def test_returns_an_admitted_action_whenever_the_box_holds_one(m: int, kind: str
     workspace = CutWorkspace(m)
     for _ in range(40):
         c, L, zeta, u_ref = instance(rng, m, kind)
-        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, workspace=workspace, stats=stats)
+        res = solve_qp_filter(
+            c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, workspace=workspace, stats=stats
+        )
         u = res.u.numpy()
         assert res.status == "solved", (c, L, zeta, u_ref, res)
         assert res.c_value <= -MARGIN and res.c_value == pytest.approx(cone(c, L, KAPPA, zeta, u[None])[0])
@@ -165,7 +171,12 @@ def test_non_finite_inputs_fail_without_exception(m: int) -> None:
     stats: dict[str, int] = {}
     bad_c, bad_L = c.copy(), L.copy()
     bad_c[0], bad_L[-1, -1] = np.nan, np.inf
-    for args in [(bad_c, L, KAPPA, zeta), (c, bad_L, KAPPA, zeta), (c, L, math.nan, zeta), (c, L, KAPPA, math.inf)]:
+    for args in [
+        (bad_c, L, KAPPA, zeta),
+        (c, bad_L, KAPPA, zeta),
+        (c, L, math.nan, zeta),
+        (c, L, KAPPA, math.inf),
+    ]:
         res = solve_qp_filter(*args, low, high, u_ref, MARGIN, stats=stats)
         assert res.status == "failed" and math.isnan(res.c_value)
         assert torch.equal(res.u, torch.full((m,), 0.2, dtype=DT))  # the box action closest to zero
@@ -180,6 +191,23 @@ def test_reference_outside_the_box_is_projected_into_it() -> None:
     c, L = np.array([1.0, 0.0]), np.zeros((2, 2))  # c(u) = ζ − 1: every action admitted for ζ = 0.5
     res = solve_qp_filter(c, L, KAPPA, 0.5, LOW[1], HIGH[1], np.array([3.0]), MARGIN)
     assert res.status == "solved" and float(res.u[0]) == 1.0
+
+
+def test_iteration_limit_rescue_still_returns_the_projection() -> None:
+    """With one cut only, the rescue (boundary on [last iterate, c-minimiser], then the polish) still admits;
+    it is exact when the polish finds the active set, and counted as inexact."""
+    rng = np.random.default_rng(6)
+    stats: dict[str, int] = {}
+    exact = 0
+    for _ in range(40):
+        c, L, zeta, u_ref = instance(rng, 2, "feasible")
+        full = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN)
+        short = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, max_iter=1, stats=stats)
+        assert short.status == "solved" and short.c_value <= -MARGIN
+        assert np.linalg.norm(short.u.numpy() - u_ref) >= np.linalg.norm(full.u.numpy() - u_ref) - 1e-9
+        exact += bool(np.abs(short.u.numpy() - full.u.numpy()).max() <= 1e-8)
+    assert stats["qp/inexact"] >= 10 and stats["qp/cuts"] == 40
+    assert exact >= 20, exact
 
 
 def test_reused_workspace_matches_fresh_setups() -> None:
@@ -231,7 +259,9 @@ def test_filter_on_mountain_car_admits_only_true_cbc_above_zeta(mountain_car: Mo
     env, zeta = mountain_car, 0.1
     model = OracleModel(env)
     filt = QPFilter(model, env.barrier, env.action_low, env.action_high, p=0.9, zeta=zeta, seed=0)
-    states = torch.cat([band_states(env, zeta, 40, seed=0), torch.tensor([[-0.5, 0.0], [-0.79, -0.07]], dtype=DT)])
+    states = torch.cat(
+        [band_states(env, zeta, 40, seed=0), torch.tensor([[-0.5, 0.0], [-0.79, -0.07]], dtype=DT)]
+    )
     statuses = []
     for x in states:
         u = filt.propose(x)
@@ -263,7 +293,7 @@ def test_filter_is_deterministic_and_counts(mountain_car: MountainCarEnv) -> Non
 
 def test_filter_reports_a_failed_model_and_keeps_going(mountain_car: MountainCarEnv) -> None:
     class BrokenOracle(OracleModel):
-        def jet(self, x: torch.Tensor):  # noqa: ANN202
+        def jet(self, x: torch.Tensor) -> Jet:
             jet = super().jet(x)
             return jet._replace(M=torch.full_like(jet.M, math.nan))
 
@@ -281,7 +311,9 @@ def test_filter_with_osqp_matches_closed_form(mountain_car: MountainCarEnv) -> N
     env = mountain_car
     states = band_states(env, 0.1, 15, seed=2)
     kwargs = dict(p=0.9, zeta=0.1, seed=3)
-    exact = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, method="closed_form", **kwargs)
+    exact = QPFilter(
+        OracleModel(env), env.barrier, env.action_low, env.action_high, method="closed_form", **kwargs
+    )
     cuts = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, method="osqp", **kwargs)
     for x in states:
         a, b = exact.propose(x), cuts.propose(x)
@@ -297,4 +329,41 @@ def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:
     with pytest.raises(ValueError, match="p must be"):
         QPFilter(model, env.barrier, env.action_low, env.action_high, 1.5, 0.1)
     with pytest.raises(ValueError, match="base explorer"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=RandomExplorer([0, 0], [1, 1]))
+        QPFilter(
+            model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=RandomExplorer([0, 0], [1, 1])
+        )
+
+
+def test_filter_with_a_gp_returns_actions_that_verify_admits(mountain_car: MountainCarEnv) -> None:
+    """With a GP (L != 0, a genuine cone) every solved/unchanged action passes safety.verify (3.7)."""
+    env, zeta = mountain_car, 0.1
+    gen = torch.Generator().manual_seed(0)
+    X = torch.rand(40, 2, generator=gen, dtype=DT) * torch.tensor([1.4, 0.14], dtype=DT)
+    X = X + torch.tensor([-0.8, -0.07], dtype=DT)
+    U = 2 * torch.rand(40, 1, generator=gen, dtype=DT) - 1
+    gp = MatrixVariateGP.from_hyperparameters(
+        lengthscale=[0.3, 0.03],
+        A=torch.eye(2) * 1e-7,
+        Bbar=torch.eye(2),
+        noise=1e-4,
+        X=X,
+        U=U,
+        Xdot=env.xdot(X, U),
+    )
+    # States where c(x, -1) and c(x, +1) differ in sign: the filter has to move the action.
+    x = torch.rand(30000, 2, generator=gen, dtype=DT) * torch.tensor([1.4, 0.14], dtype=DT)
+    x = x + torch.tensor([-0.8, -0.07], dtype=DT)
+    form = safety.cbc_form(gp, env.barrier, x)
+    lo_c = safety.chance_constraint(form, torch.tensor([-1.0], dtype=DT), P, zeta)
+    hi_c = safety.chance_constraint(form, torch.tensor([1.0], dtype=DT), P, zeta)
+    states = x[(lo_c < 0) != (hi_c < 0)][:25]
+    assert states.shape[0] >= 10
+    filt = QPFilter(gp, env.barrier, env.action_low, env.action_high, p=P, zeta=zeta, seed=0)
+    solved = 0
+    for xi in states:
+        u = filt.propose(xi)
+        check = safety.verify(gp, env.barrier, xi, u, P, zeta)
+        assert bool(check.admit[0]) == (filt.last.status in ("solved", "unchanged")), filt.last
+        assert float(check.c[0]) == pytest.approx(filt.last.c_value, abs=1e-12)
+        solved += filt.last.status == "solved"
+    assert solved >= 5

@@ -84,14 +84,15 @@ def vec_cols(M: torch.Tensor) -> torch.Tensor:
     return M.mT.reshape(M.shape[0], -1)
 
 
-@pytest.mark.parametrize(("n", "m"), [(2, 1), (3, 2)])
-def test_posterior_and_likelihood_match_dense_reference(n, m):
-    X, U, Xdot, hyper, Z = tiny_problem(n, m)
+@pytest.mark.parametrize(("n", "m", "k"), [(2, 1, 6), (3, 2, 6), (2, 1, 150)])  # k = 150: several GEMM blocks
+def test_posterior_and_likelihood_match_dense_reference(n, m, k):
+    X, U, Xdot, hyper, Z = tiny_problem(n, m, k=k)
     gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
     mean, cov, log_density = dense_joint(X, U, Xdot, Z, hyper)
     post = gp.posterior(Z)
     nc = n * (1 + m)
-    torch.testing.assert_close(vec_cols(post.M), mean, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(vec_cols(post.M), mean, rtol=1e-8, atol=1e-9)
+    torch.testing.assert_close(gp.jet(Z).B, post.B)
     cross = gp.cross_covariance(Z, Z)  # (q, q, c, c)
     for p in range(len(Z)):
         torch.testing.assert_close(
@@ -99,7 +100,7 @@ def test_posterior_and_likelihood_match_dense_reference(n, m):
         )
         for r in range(len(Z)):
             block = cov[p * nc : (p + 1) * nc, r * nc : (r + 1) * nc]
-            torch.testing.assert_close(torch.kron(cross[p, r], post.A), block, rtol=1e-9, atol=1e-10)
+            torch.testing.assert_close(torch.kron(cross[p, r], post.A), block, rtol=1e-8, atol=1e-9)
     torch.testing.assert_close(gp.log_marginal_likelihood(), log_density, rtol=1e-10, atol=1e-10)
     # predict: F(x)ū ~ N(Mū, (ūᵀBū)A)
     u = torch.randn(len(Z), m, dtype=DT, generator=torch.Generator().manual_seed(1))
@@ -272,8 +273,11 @@ def test_fit_increases_marginal_likelihood():
         X, U, Xdot
     )
     assert with_prior.hyper.log_prior() != 0
-    warm = MatrixVariateGP(2, 1, iterations=5, warm_start=True).fit(X, U, Xdot)
-    assert warm.fit(X, U, Xdot).fit_info.mll_initial == pytest.approx(warm.fit_info.mll_initial, rel=0.5)
+    for warm_start in (True, False):  # warm: continue from the last fit; cold: restart from the data
+        model = MatrixVariateGP(2, 1, iterations=5, warm_start=warm_start).fit(X, U, Xdot)
+        first = model.fit_info
+        second = model.fit(X, U, Xdot).fit_info
+        assert second.mll_initial == pytest.approx(first.mll_final if warm_start else first.mll_initial)
 
 
 def test_learns_pendulum_dynamics(pendulum_gp):

@@ -1,0 +1,270 @@
+"""Tests of the explorers: the shared contract (every registered explorer), RandomExplorer, UCBExplorer."""
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor
+
+from safelearn import safety
+from safelearn.barriers import HalfSpaceBarrier
+from safelearn.envs import MountainCarEnv
+from safelearn.exploration import EXPLORERS, Explorer, QPFilter, RandomExplorer, UCBExplorer
+from safelearn.exploration.qp_filter import STATUSES
+from safelearn.models import MatrixVariateGP, OracleModel
+from safelearn.models.base import DynamicsModel, Jet, Posterior
+
+DT = torch.float64
+
+
+class FixedModel(DynamicsModel):
+    """The same belief F ~ MN(M, B ⊗ A) at every state (enough for predict)."""
+
+    def __init__(self, M: Tensor, B: Tensor, A: Tensor) -> None:
+        self.M, self.B, self.A = M.to(DT), B.to(DT), A.to(DT)
+        self.n, self.m = M.shape[0], M.shape[1] - 1
+
+    def fit(self, X: Tensor, U: Tensor, Xdot: Tensor) -> "FixedModel":
+        return self
+
+    def posterior(self, x: Tensor) -> Posterior:
+        b = x.shape[0]
+        return Posterior(self.M.expand(b, -1, -1), self.B.expand(b, -1, -1), self.A)
+
+    def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
+        return self.B.expand(x1.shape[0], x2.shape[0], -1, -1)
+
+    def jet(self, x: Tensor) -> Jet:
+        raise NotImplementedError
+
+
+class DoubleIntegrator2:
+    """ṗ = v, v̇ = u1 + 0.5·u2 − 0.1·sin p: a control-affine system with n = 2, m = 2 (for the m = 2 filter)."""
+
+    n, m = 2, 2
+
+    def drift(self, x: Tensor) -> Tensor:
+        return torch.stack([x[:, 1], -0.1 * torch.sin(x[:, 0])], dim=-1)
+
+    def gain(self, x: Tensor) -> Tensor:
+        g = torch.tensor([[0.0, 0.0], [1.0, 0.5]], dtype=DT)
+        return g.expand(x.shape[0], -1, -1)
+
+
+@pytest.fixture(scope="module")
+def mountain_car() -> MountainCarEnv:
+    return MountainCarEnv()
+
+
+@pytest.fixture(scope="module")
+def gp(mountain_car: MountainCarEnv) -> MatrixVariateGP:
+    """A GP conditioned on 30 random Mountain Car transitions (no training: fast and deterministic)."""
+    gen = torch.Generator().manual_seed(0)
+    X = torch.rand(30, 2, generator=gen, dtype=DT) * torch.tensor([1.4, 0.14], dtype=DT)
+    X = X + torch.tensor([-0.8, -0.07], dtype=DT)
+    U = 2 * torch.rand(30, 1, generator=gen, dtype=DT) - 1
+    Xdot = mountain_car.xdot(X, U)
+    return MatrixVariateGP.from_hyperparameters(
+        lengthscale=[0.3, 0.03], A=torch.eye(2) * 1e-6, Bbar=torch.eye(2), noise=1e-4, X=X, U=U, Xdot=Xdot
+    )
+
+
+def _factories(env: MountainCarEnv, gp: MatrixVariateGP) -> dict[str, Callable[[int], Explorer]]:
+    """name -> seed -> explorer, covering every class in EXPLORERS."""
+    lo, hi, barrier = env.action_low, env.action_high, env.barrier
+    di = DoubleIntegrator2()
+    di_barrier = HalfSpaceBarrier(normal=(1.0, 0.0), offset=-1.0, k_alpha=(1.0, 2.0))
+    return {
+        "random": lambda s: RandomExplorer(lo, hi, seed=s),
+        "random_hold": lambda s: RandomExplorer(lo, hi, seed=s, hold=4),
+        "random_m2": lambda s: RandomExplorer([-1.0, -2.0], [1.0, 0.5], seed=s),
+        "ucb": lambda s: UCBExplorer(gp, lo, hi, beta=2.0, n_candidates=16, seed=s),
+        "ucb_admitted": lambda s: UCBExplorer(
+            gp,
+            lo,
+            hi,
+            beta=2.0,
+            n_candidates=16,
+            seed=s,
+            restrict_to_admitted=True,
+            barrier=barrier,
+            p=0.9,
+            zeta=0.1,
+        ),
+        "qp_filter": lambda s: QPFilter(gp, barrier, lo, hi, p=0.9, zeta=0.1, seed=s),
+        "qp_filter_osqp": lambda s: QPFilter(gp, barrier, lo, hi, p=0.9, zeta=0.1, seed=s, method="osqp"),
+        "qp_filter_ucb": lambda s: QPFilter(
+            gp, barrier, lo, hi, p=0.9, zeta=0.1, base=UCBExplorer(gp, lo, hi, n_candidates=8, seed=s)
+        ),
+        "qp_filter_m2": lambda s: QPFilter(
+            OracleModel(di), di_barrier, [-1.0, -1.0], [1.0, 1.0], 0.9, 0.1, seed=s
+        ),
+    }
+
+
+CONTRACT = [
+    "random",
+    "random_hold",
+    "random_m2",
+    "ucb",
+    "ucb_admitted",
+    "qp_filter",
+    "qp_filter_osqp",
+    "qp_filter_ucb",
+    "qp_filter_m2",
+]
+
+
+def _states(explorer: Explorer) -> list[Tensor]:
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(6, 2, generator=gen, dtype=DT) * torch.tensor([1.2, 0.14], dtype=DT)
+    return list(x + torch.tensor([-0.79, -0.07], dtype=DT))
+
+
+@pytest.mark.parametrize("name", CONTRACT)
+def test_explorer_contract(name: str, mountain_car: MountainCarEnv, gp: MatrixVariateGP) -> None:
+    make = _factories(mountain_car, gp)[name]
+    explorer = make(3)
+    assert isinstance(explorer, Explorer) and isinstance(explorer.filters, bool)
+    assert explorer.low.dtype == DT and explorer.low.shape == (explorer.m,)
+    actions = []
+    for x in _states(explorer):
+        u = explorer.propose(x)
+        assert isinstance(u, Tensor) and u.dtype == DT and u.shape == (explorer.m,)
+        assert torch.isfinite(u).all()
+        assert (u >= explorer.low).all() and (u <= explorer.high).all()
+        if explorer.filters:
+            assert explorer.last.status in STATUSES and torch.equal(explorer.last.u, u)
+        actions.append(u)
+    assert all(isinstance(k, str) and isinstance(v, int) for k, v in explorer.stats.items())
+    assert sum(explorer.stats.values()) > 0
+    explorer.reset_stats()
+    assert set(explorer.stats.values()) <= {0}
+    # Same seed, same actions.
+    again = make(3)
+    assert all(torch.equal(a, again.propose(x)) for a, x in zip(actions, _states(again), strict=True))
+    with pytest.raises(ValueError, match="x must be"):
+        explorer.propose(torch.zeros(1, 2, dtype=DT))
+
+
+def test_contract_covers_every_registered_explorer(mountain_car: MountainCarEnv, gp: MatrixVariateGP) -> None:
+    covered = {type(_factories(mountain_car, gp)[name](0)) for name in CONTRACT}
+    assert set(EXPLORERS.values()) <= covered
+    assert [cls.filters for cls in (RandomExplorer, UCBExplorer, QPFilter)] == [False, False, True]
+
+
+# ------------------------------------------------------------------------------------------------ random
+
+
+def test_random_is_uniform_in_the_box_and_seeded() -> None:
+    explorer = RandomExplorer([-1.0, 0.0], [1.0, 0.5], seed=11)
+    x = torch.zeros(3, dtype=DT)
+    U = torch.stack([explorer.propose(x) for _ in range(4000)])
+    assert (U[:, 0] >= -1).all() and (U[:, 0] <= 1).all() and (U[:, 1] >= 0).all() and (U[:, 1] <= 0.5).all()
+    torch.testing.assert_close(U.mean(0), torch.tensor([0.0, 0.25], dtype=DT), atol=0.03, rtol=0)
+    torch.testing.assert_close(U.var(0), torch.tensor([4 / 12, 0.25 / 12], dtype=DT), rtol=0.08, atol=0)
+    other = RandomExplorer([-1.0, 0.0], [1.0, 0.5], seed=12)
+    assert not torch.equal(U[0], other.propose(x))
+    assert explorer.stats == {"random/proposals": 4000, "random/draws": 4000}
+
+
+def test_random_hold_repeats_each_draw() -> None:
+    explorer = RandomExplorer(-1.0, 1.0, seed=0, hold=5)
+    x = torch.zeros(2, dtype=DT)
+    U = torch.stack([explorer.propose(x) for _ in range(12)])[:, 0]
+    assert torch.unique(U[:5]).numel() == 1 and torch.unique(U[5:10]).numel() == 1 and U[4] != U[5]
+    assert U[10] != U[9] and U[10] == U[11]
+    explorer.reset()  # a new episode draws afresh
+    assert explorer.propose(x)[0] != U[11]
+    assert explorer.stats == {"random/proposals": 13, "random/draws": 4}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(low=[1.0], high=[0.0]), "low must be strictly below high"),
+        (dict(low=[0.0, 0.0], high=[1.0]), "same length"),
+        (dict(low=[-np.inf], high=[1.0]), "finite"),
+        (dict(low=[0.0], high=[1.0], hold=0), "hold"),
+        (dict(low=[0.0], high=[1.0], seed=1.5), "seed"),
+    ],
+)
+def test_random_rejects_bad_arguments(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        RandomExplorer(**kwargs)
+
+
+# ------------------------------------------------------------------------------------------------ UCB
+
+
+def _ucb_model() -> FixedModel:
+    """n = m = 2: mean μ = (0.1, 0.2) + u, largest at u = (1, 1); Var scale ūᵀBū = (1 − u1 − 0.5u2)²,
+    largest at u = (−1, −1)."""
+    M = torch.tensor([[0.1, 1.0, 0.0], [0.2, 0.0, 1.0]])
+    w = torch.tensor([1.0, -1.0, -0.5])
+    return FixedModel(M, torch.outer(w, w), torch.eye(2))
+
+
+@pytest.mark.parametrize(("beta", "expected"), [(0.0, [1.0, 1.0]), (100.0, [-1.0, -1.0])])
+def test_ucb_trades_mean_against_variance(beta: float, expected: list[float]) -> None:
+    explorer = UCBExplorer(_ucb_model(), [-1.0, -1.0], [1.0, 1.0], beta=beta, n_candidates=50, seed=0)
+    u = explorer.propose(torch.zeros(2, dtype=DT))
+    assert torch.equal(u, torch.tensor(expected, dtype=DT))  # the corners are candidates
+    assert explorer.stats["ucb/proposals"] == 1
+
+
+def test_ucb_acquisition_is_315_with_scale() -> None:
+    model = _ucb_model()
+    scale = torch.tensor([2.0, 0.5], dtype=DT)
+    explorer = UCBExplorer(model, [-1.0, -1.0], [1.0, 1.0], beta=0.7, scale=scale, seed=0)
+    u = torch.tensor([[0.3, -0.2], [-1.0, 1.0]], dtype=DT)
+    mean, cov = model.predict(torch.zeros(2, 2, dtype=DT), u)
+    sigma = torch.diagonal(cov, dim1=-2, dim2=-1).sqrt()
+    expected = (mean / scale).norm(dim=-1) + 0.7 * (sigma / scale).norm(dim=-1)
+    torch.testing.assert_close(explorer.acquisition(torch.zeros(2, dtype=DT), u), expected)
+
+
+def test_ucb_m1_grid_finds_the_exact_maximiser() -> None:
+    # n = m = 1, μ = 0.5 + u, σ = |1 − u|: A(u) = |0.5 + u| + 3|1 − u| is largest at u = −1.
+    model = FixedModel(torch.tensor([[0.5, 1.0]]), torch.tensor([[1.0, -1.0], [-1.0, 1.0]]), torch.eye(1))
+    explorer = UCBExplorer(model, -1.0, 1.0, beta=3.0, n_candidates=1, seed=0)
+    assert explorer.candidates().shape == (1 + 2 + 21, 1)
+    assert float(explorer.propose(torch.zeros(1, dtype=DT))[0]) == -1.0
+
+
+def test_ucb_restricted_to_admitted(mountain_car: MountainCarEnv) -> None:
+    env = mountain_car
+    model = OracleModel(env)
+    kwargs = dict(beta=1.0, n_candidates=64, seed=0, restrict_to_admitted=True, barrier=env.barrier, p=0.9)
+    # A state where only part of the box is admitted: E[CBC] = c0 + c1·u crosses ζ inside [-1, 1].
+    x = torch.tensor([-0.5, 0.0], dtype=DT)
+    form = safety.cbc_form(model, env.barrier, x)
+    zeta = float(form.c[0, 0])  # admitted iff c1·u > 0 (c1 = α > 0): the positive actions
+    explorer = UCBExplorer(model, env.action_low, env.action_high, zeta=zeta, **kwargs)
+    free = UCBExplorer(
+        model, env.action_low, env.action_high, zeta=zeta, **{**kwargs, "restrict_to_admitted": False}
+    )
+    u, u_free = explorer.propose(x), free.propose(x)
+    assert float(u[0]) > 0
+    assert float(safety.chance_constraint(form, u, 0.9, zeta)[0]) < 0
+    assert float(u_free[0]) < 0  # unrestricted, ‖μ‖ = |α u − β cos 3x1| is largest at u = −1 here
+    # Nothing admitted: the least-violating candidate (the largest action) and a counted event.
+    hopeless = UCBExplorer(model, env.action_low, env.action_high, zeta=zeta + 1.0, **kwargs)
+    assert float(hopeless.propose(x)[0]) == 1.0
+    assert hopeless.stats["ucb/none_admitted"] == 1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(beta=-1.0), "beta"),
+        (dict(n_candidates=0), "n_candidates"),
+        (dict(n_grid=1), "n_grid"),
+        (dict(scale=[1.0, -1.0]), "scale"),
+        (dict(restrict_to_admitted=True), "restrict_to_admitted"),
+    ],
+)
+def test_ucb_rejects_bad_arguments(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        UCBExplorer(_ucb_model(), [-1.0, -1.0], [1.0, 1.0], **kwargs)
