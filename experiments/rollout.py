@@ -34,4 +34,6 @@ def run(ctx: Context, tracker: Any) -> dict[str, float]:
         tracker.log_metrics({f"rollout/{k}": v for k, v in values.items()}, step=episode)
         for k, v in values.items():
             totals[k].append(v)
-    return {f"rollout/mean_{k}": float(np.mean(v)) for k, v in totals.items()}
+    summary = {f"rollout/mean_{k}": float(np.mean(v)) for k, v in totals.items()}
+    tracker.log_metrics(summary)
+    return summary

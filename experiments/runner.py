@@ -139,8 +139,7 @@ def run(cfg: DictConfig) -> float:
     with make_tracker(cfg, parent_run_id=parent) as tracker:
         tracker.log_params(ctx.config)
         tracker.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
-        metrics = task(ctx, tracker)
-        tracker.log_metrics({k: v for k, v in metrics.items() if isinstance(v, int | float)})
+        metrics = task(ctx, tracker)  # the task logs its own metrics
     objective = cfg.task.get("objective")
     return float(metrics.get(objective, float("nan"))) if objective else float("nan")
 

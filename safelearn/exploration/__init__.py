@@ -4,7 +4,8 @@
 """
 
 from safelearn.exploration.base import Explorer
-from safelearn.exploration.qp_filter import CutWorkspace, QPFilter, QPResult, solve_qp_filter
+from safelearn.exploration.osqp_cuts import CutWorkspace
+from safelearn.exploration.qp_filter import QPFilter, QPResult, solve_qp_filter
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.exploration.ucb import UCBExplorer
 

@@ -96,6 +96,11 @@ def as_state(x: Tensor) -> Tensor:
     return x.to(torch.float64)
 
 
+def increment(stats: dict[str, int], key: str) -> None:
+    """Add one to the namespaced counter `key` of `stats` (an explorer's `stats` or a caller's dict)."""
+    stats[key] = stats.get(key, 0) + 1
+
+
 def make_generator(seed: int | torch.Generator) -> torch.Generator:
     """A torch.Generator from a seed (or the generator itself), the only source of randomness of an explorer."""
     if isinstance(seed, torch.Generator):

@@ -12,6 +12,8 @@ from typing import NamedTuple, Self
 import torch
 from torch import Tensor
 
+DTYPE = torch.float64
+
 
 class Posterior(NamedTuple):
     """Matrix normal belief over F at a batch of states, thesis (2.36).
@@ -106,7 +108,7 @@ class DynamicsModel(ABC):
 
 def _ubar(u: Tensor, m: int) -> Tensor:
     """ū = [1; u] row-wise: (b, m) -> (b, 1+m), float64."""
-    u = torch.as_tensor(u, dtype=torch.float64)
+    u = torch.as_tensor(u, dtype=DTYPE)
     if u.ndim != 2 or u.shape[1] != m:
         raise ValueError(f"u must have shape (batch, {m}); got {tuple(u.shape)}")
     return torch.cat([torch.ones_like(u[:, :1]), u], dim=1)

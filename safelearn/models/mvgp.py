@@ -34,6 +34,9 @@ LinAlgError) and never enters gpytorch's linear-operator / iterative-solver path
 gpytorch.settings.max_cholesky_size does not apply. Every cache (L⁻¹ in GEMM-ready blocks, K⁻¹Y) is
 rebuilt in `_refresh` whenever data or hyperparameters change. Batched calls cost one (b×k)·(k×(1+m+n)k)
 GEMM, chunked to bound memory.
+
+The pieces live apart: `hyperparameters` (θ, its constraints and priors), `kernel` (κ, K and its
+Cholesky factor) and `likelihood` (log p(Y) with its analytic gradient).
 """
 
 import math
@@ -41,16 +44,16 @@ import time
 from collections.abc import Callable, Sequence
 from typing import NamedTuple, Self
 
-import gpytorch
 import torch
-from gpytorch.constraints import GreaterThan, Interval
-from gpytorch.kernels import IndexKernel, RBFKernel
+from gpytorch.constraints import Interval
 from gpytorch.priors import Prior
 from torch import Tensor
 
-from safelearn.models.base import DynamicsModel, Jet, Posterior, drift_jacobian
+from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, drift_jacobian
+from safelearn.models.hyperparameters import Hyperparameters, _as_matrix, _as_spd
+from safelearn.models.kernel import cholesky, gram, rbf
+from safelearn.models.likelihood import KroneckerLogLikelihood
 
-DTYPE = torch.float64
 _BLOCK = 64  # column block of the triangular GEMM in posterior/jet
 PriorMean = Callable[[Tensor], Tensor] | Tensor | None
 
@@ -66,183 +69,9 @@ class FitInfo(NamedTuple):
     stopped_early: bool
 
 
-class Hyperparameters(gpytorch.Module):
-    """Learnable hyperparameters: lengthscales ℓ (RBFKernel), A (tr A fixed), B̄ (IndexKernels), noise σ².
-
-    A and B̄ use IndexKernel's full-rank parameterisation WWᵀ + diag(v), v > 0; σ² is a raw parameter
-    with a GreaterThan constraint. Priors are registered on the modules and summed by `log_prior`.
-    """
-
-    def __init__(
-        self,
-        n: int,
-        m: int,
-        lengthscale_prior: Prior | None = None,
-        lengthscale_constraint: Interval | None = None,
-        noise_prior: Prior | None = None,
-        noise_constraint: Interval | None = None,
-    ) -> None:
-        super().__init__()
-        self.kernel = RBFKernel(
-            ard_num_dims=n, lengthscale_prior=lengthscale_prior, lengthscale_constraint=lengthscale_constraint
-        )
-        with torch.random.fork_rng(
-            devices=[]
-        ):  # IndexKernel draws its (overwritten) init from the global RNG
-            self.row = IndexKernel(num_tasks=n, rank=n)
-            self.col = IndexKernel(num_tasks=1 + m, rank=1 + m)
-        self.register_buffer("a_trace", torch.tensor(float(n)))
-        self.register_parameter("raw_noise", torch.nn.Parameter(torch.zeros(())))
-        self.register_constraint("raw_noise", noise_constraint or GreaterThan(1e-6))
-        if noise_prior is not None:
-            self.register_prior("noise_prior", noise_prior, lambda mod: mod.noise)
-        self.to(DTYPE)
-        self.set(torch.ones(n, dtype=DTYPE), torch.eye(n, dtype=DTYPE), torch.eye(1 + m, dtype=DTYPE), 1e-2)
-
-    @property
-    def lengthscale(self) -> Tensor:
-        """(n,) ℓ, Λ = diag(ℓ²)."""
-        return self.kernel.lengthscale.reshape(-1)
-
-    @property
-    def A(self) -> Tensor:
-        """(n, n) row covariance, tr A = a_trace."""
-        a_tilde = self.row.covar_matrix.to_dense()
-        return a_tilde * (self.a_trace / a_tilde.diagonal().sum())
-
-    @property
-    def Bbar(self) -> Tensor:
-        """((1+m), (1+m)) column covariance of the prior."""
-        return self.col.covar_matrix.to_dense()
-
-    @property
-    def noise(self) -> Tensor:
-        """() σ², the observation noise in units of A."""
-        return self.raw_noise_constraint.transform(self.raw_noise)
-
-    def log_prior(self) -> Tensor:
-        """Σ log p(θ) over the registered gpytorch priors."""
-        total = torch.zeros((), dtype=DTYPE)
-        for _, module, prior, closure, _ in self.named_priors():
-            total = total + prior.log_prob(closure(module)).sum()
-        return total
-
-    @torch.no_grad()
-    def set(self, lengthscale: Tensor, A: Tensor, Bbar: Tensor, noise: float | Tensor) -> None:
-        """Set validated hyperparameters exactly (A, B̄ symmetric positive definite)."""
-        self.kernel.lengthscale = lengthscale.reshape(1, -1)
-        self.a_trace.copy_(A.diagonal().sum())
-        for index_kernel, mat in ((self.row, A), (self.col, Bbar)):
-            delta = 0.5 * torch.linalg.eigvalsh(mat)[0]  # WWᵀ = mat − δI stays positive definite
-            index_kernel.covar_factor.copy_(
-                torch.linalg.cholesky(mat - delta * torch.eye(len(mat), dtype=DTYPE))
-            )
-            index_kernel.var = delta * torch.ones(len(mat), dtype=DTYPE)
-        self.initialize(
-            raw_noise=self.raw_noise_constraint.inverse_transform(torch.as_tensor(noise, dtype=DTYPE))
-        )
-
-
-def cholesky(K: Tensor, what: str, max_tries: int = 6) -> Tensor:
-    """Lower Cholesky factor of K (…, k, k); on failure add jitter 1e-10..1e-5 × mean diag, then raise."""
-    if not torch.isfinite(K).all():
-        raise torch.linalg.LinAlgError(f"{what} has non-finite entries; check the data and hyperparameters")
-    L, info = torch.linalg.cholesky_ex(K)
-    if not info.any():
-        return L
-    scale = K.diagonal(dim1=-2, dim2=-1).mean().abs().detach().clamp_min(torch.finfo(DTYPE).tiny)
-    eye = torch.eye(K.shape[-1], dtype=K.dtype)
-    for t in range(max_tries):
-        jitter = scale * 10.0 ** (-10 + t)
-        L, info = torch.linalg.cholesky_ex(K + jitter * eye)
-        if not info.any():
-            return L
-    raise torch.linalg.LinAlgError(
-        f"{what} is not positive definite even with jitter {float(jitter):.3g}; "
-        "check the data (duplicates, scale) and the hyperparameters"
-    )
-
-
-def rbf(x1s: Tensor, x2s: Tensor) -> Tensor:
-    """κ = exp(−½‖x1s_i − x2s_j‖²) on lengthscale-scaled inputs x/ℓ (the ARD RBFKernel), (q1, q2)."""
-    log_k = torch.addmm(-0.5 * x2s.square().sum(1), x1s, x2s.T)
-    log_k.sub_(0.5 * x1s.square().sum(1, keepdim=True)).clamp_(max=0.0)
-    return log_k.exp_()
-
-
-def gram(
-    X: Tensor, Ubar: Tensor, ell: Tensor, Bbar: Tensor, noise: Tensor | float
-) -> tuple[Tensor, Tensor, Tensor]:
-    """K = κ(X, X) ∘ (ŪB̄Ūᵀ) + σ²I (k, k), with the factors κ(X, X) and ŪB̄Ūᵀ."""
-    kappa = rbf(X / ell, X / ell)
-    ubu = Ubar @ Bbar @ Ubar.T
-    K = kappa * ubu
-    K.diagonal().add_(noise)
-    return K, kappa, ubu
-
-
-class KroneckerLogLikelihood(torch.autograd.Function):
-    """log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π, Y (k, n) ~ MN(0, K, A),
-    as a function of (ℓ, B̄, σ², A), with analytic gradients (DESIGN §2.1).
-
-    One k×k Cholesky forward and one Cholesky inverse backward; with α = K⁻¹Y, S = YᵀK⁻¹Y,
-    K̄ = ∂/∂K = ½(αA⁻¹αᵀ − nK⁻¹) and Q = K̄∘K (the kernel part):
-    ∂/∂σ² = tr K̄,  ∂/∂B̄ = Ūᵀ(K̄∘κ)Ū,  ∂/∂ℓ_d = Σ_ij Q_ij (x_id − x_jd)²/ℓ_d³,  ∂/∂A = ½(A⁻¹SA⁻¹ − kA⁻¹).
-    X, Ū and Y are data (no gradient).
-    """
-
-    @staticmethod
-    def forward(
-        ctx, ell: Tensor, Bbar: Tensor, noise: Tensor, A: Tensor, X: Tensor, Ubar: Tensor, Y: Tensor
-    ) -> Tensor:
-        k, n = Y.shape
-        K, kappa, ubu = gram(X, Ubar, ell, Bbar, noise)
-        L = cholesky(K, "the k×k Gram matrix K")
-        L_A = cholesky(A, "A")
-        alpha = torch.cholesky_solve(Y, L)  # (k, n)
-        S = Y.T @ alpha  # (n, n)
-        A_inv = torch.cholesky_inverse(L_A)
-        logdet_K = 2.0 * L.diagonal().log().sum()
-        logdet_A = 2.0 * L_A.diagonal().log().sum()
-        ctx.save_for_backward(L, alpha, A_inv, S, kappa, ubu, X, Ubar, ell)
-        return -0.5 * (n * logdet_K + k * logdet_A + (A_inv * S).sum()) - 0.5 * k * n * math.log(2 * math.pi)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:
-        L, alpha, A_inv, S, kappa, ubu, X, Ubar, ell = ctx.saved_tensors
-        k, n = alpha.shape
-        K_bar = (alpha @ A_inv @ alpha.T).sub_(torch.cholesky_inverse(L), alpha=n).mul_(0.5 * grad)
-        grad_noise = K_bar.diagonal().sum()
-        K_bar.mul_(kappa)  # now K̄∘κ
-        grad_Bbar = Ubar.T @ K_bar @ Ubar
-        Q = K_bar.mul_(ubu)  # K̄∘κ∘ŪB̄Ūᵀ, symmetric
-        Xs = X / ell
-        grad_ell = 2.0 * ((Xs.square() * Q.sum(1, keepdim=True)).sum(0) - (Xs * (Q @ Xs)).sum(0)) / ell
-        grad_A = 0.5 * grad * (A_inv @ S @ A_inv - k * A_inv)
-        return grad_ell, grad_Bbar, grad_noise, grad_A, None, None, None
-
-
 def _symmetric(M: Tensor) -> Tensor:
     """½(M + Mᵀ) over the last two dimensions."""
     return 0.5 * (M + M.mT)
-
-
-def _as_matrix(value: Tensor | Sequence, name: str, shape: tuple[int, ...]) -> Tensor:
-    """float64 tensor of the given shape with finite entries, else ValueError naming `name`."""
-    t = torch.as_tensor(value, dtype=DTYPE)
-    if tuple(t.shape) != shape:
-        raise ValueError(f"{name} must have shape {shape}; got {tuple(t.shape)}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} must be finite; got {t}")
-    return t
-
-
-def _as_spd(value: Tensor | Sequence, name: str, size: int) -> Tensor:
-    """Symmetric positive definite (size, size) float64 matrix, else ValueError."""
-    t = _as_matrix(value, name, (size, size))
-    if not torch.allclose(t, t.T, rtol=1e-10, atol=1e-12) or torch.linalg.eigvalsh(t)[0] <= 0:
-        raise ValueError(f"{name} must be symmetric positive definite; got {t.tolist()}")
-    return 0.5 * (t + t.T)
 
 
 class MatrixVariateGP(DynamicsModel):

@@ -9,9 +9,7 @@ from typing import Protocol, Self
 import torch
 from torch import Tensor
 
-from safelearn.models.base import DynamicsModel, Jet, Posterior, drift_jacobian
-
-DTYPE = torch.float64
+from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, drift_jacobian
 
 
 class _HasDynamics(Protocol):

@@ -1,8 +1,7 @@
-"""Tests of the CBF-QP safety filter (3.17): the closed form, the osqp cutting planes, the fallback rule.
+"""Tests of the CBF-QP safety filter (3.17): the projection, the fallback rule, QPFilter with real models.
 
-References: a dense grid over the action box (the feasible grid point nearest u_ref bounds the optimum from
-above; the smallest grid value of c bounds the fallback), the closed form for m = 1 against osqp, and for
-the integration test the true CBC of Mountain Car (barriers.true_cbc) under the oracle model.
+References: the dense grid of qp_instances and, for the integration tests, the true CBC of
+Mountain Car (barriers.true_cbc) under the oracle model.
 """
 
 import math
@@ -18,54 +17,10 @@ from safelearn.exploration import CutWorkspace, QPFilter, QPResult, RandomExplor
 from safelearn.exploration.qp_filter import STAT_KEYS
 from safelearn.models import Jet, MatrixVariateGP, OracleModel
 
+from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, cone, instance
+
 DT = torch.float64
 P = 0.9
-KAPPA = 3.0  # safety.confidence_factor(0.9), Cantelli
-ZETA = 0.1
-MARGIN = 1e-6
-LOW = {1: np.array([-1.0]), 2: np.array([-1.0, -1.0])}
-HIGH = {1: np.array([1.0]), 2: np.array([1.0, 1.0])}
-
-
-def grid(m: int) -> np.ndarray:
-    """Dense grid of the box [-1, 1]^m, corners included: (N, m)."""
-    axis = np.linspace(-1.0, 1.0, 40001 if m == 1 else 401)
-    return np.stack(np.meshgrid(*[axis] * m, indexing="ij"), -1).reshape(-1, m)
-
-
-GRIDS = {1: grid(1), 2: grid(2)}
-
-
-def cone(c: np.ndarray, L: np.ndarray, kappa: float, zeta: float, U: np.ndarray) -> np.ndarray:
-    """c(u) = κ‖Lᵀū‖ + ζ − cᵀū for actions U (N, m): (N,)."""
-    ubar = np.concatenate([np.ones((U.shape[0], 1)), U], axis=1)
-    v = np.einsum("ni,ij->nj", ubar, L)  # ūᵀL (einsum: BLAS threads are slow for this skinny product)
-    return kappa * np.sqrt((v * v).sum(1)) + zeta - np.einsum("ni,i->n", ubar, c)
-
-
-def instance(rng: np.random.Generator, m: int, kind: str) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-    """A random (c, L, ζ = ZETA, u_ref) whose u_ref is not admitted.
-
-    kind "feasible": the admitted set is a sizeable part of the box; "sliver": c is minimised at a box
-    corner and the admitted set is a sliver of width ~1e-4 there; "infeasible": min_box c > 0.
-    """
-    while True:
-        L = rng.normal(size=(1 + m, 1 + m)) * rng.choice([0.0, 0.05, 0.3])
-        if kind == "sliver":
-            c = np.concatenate(
-                [[rng.normal()], rng.choice([-1.0, 1.0], size=m) * rng.uniform(1.0, 2.0, size=m)]
-            )
-            L = 0.05 * L
-        else:
-            c = rng.normal(size=1 + m)
-        slack = {"feasible": rng.uniform(0.05, 0.5), "sliver": 1e-4, "infeasible": -rng.uniform(0.01, 0.3)}[
-            kind
-        ]
-        c[0] += cone(c, L, KAPPA, ZETA, GRIDS[m]).min() + slack  # now min over the grid of c(u) = -slack
-        zeta = ZETA
-        u_ref = rng.uniform(-1.0, 1.0, size=m)
-        if cone(c, L, KAPPA, zeta, u_ref[None])[0] > -MARGIN:
-            return c, L, zeta, u_ref
 
 
 def admitted_by_safety(c: np.ndarray, L: np.ndarray, zeta: float, u: torch.Tensor) -> bool:
@@ -133,36 +88,6 @@ def test_is_the_nearest_admitted_action(m: int, method: str) -> None:
             assert d >= d_grid - 2 * spacing
 
 
-def test_closed_form_agrees_with_osqp() -> None:
-    rng = np.random.default_rng(3)
-    workspace = CutWorkspace(1)
-    statuses = []
-    for i in range(200):
-        c, L, zeta, u_ref = instance(rng, 1, ("feasible", "sliver", "infeasible")[i % 3])
-        exact = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "closed_form")
-        cuts = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "osqp", workspace=workspace)
-        assert exact.status == cuts.status
-        assert float(exact.u[0]) == pytest.approx(float(cuts.u[0]), abs=1e-8)
-        statuses.append(exact.status)
-    assert statuses.count("solved") > 100 and statuses.count("fallback") > 50
-
-
-@pytest.mark.parametrize("m", [1, 2])
-def test_infeasible_box_falls_back_to_the_c_minimiser(m: int) -> None:
-    rng = np.random.default_rng(20 + m)
-    stats: dict[str, int] = {}
-    for _ in range(30):
-        c, L, zeta, u_ref = instance(rng, m, "infeasible")
-        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, stats=stats)
-        grid_min = cone(c, L, KAPPA, zeta, GRIDS[m]).min()
-        assert res.status == "fallback"
-        assert res.c_value > -MARGIN  # not admitted, and the loop is told so
-        assert res.c_value <= grid_min + (1e-12 if m == 1 else 1e-7)
-        assert np.all(res.u.numpy() >= LOW[m]) and np.all(res.u.numpy() <= HIGH[m])
-    assert stats["qp/fallbacks"] == stats["qp/calls"] == 30
-    assert stats.get("qp/solves", 0) == 0
-
-
 @pytest.mark.parametrize("m", [1, 2])
 def test_non_finite_inputs_fail_without_exception(m: int) -> None:
     rng = np.random.default_rng(4)
@@ -191,35 +116,6 @@ def test_reference_outside_the_box_is_projected_into_it() -> None:
     c, L = np.array([1.0, 0.0]), np.zeros((2, 2))  # c(u) = ζ − 1: every action admitted for ζ = 0.5
     res = solve_qp_filter(c, L, KAPPA, 0.5, LOW[1], HIGH[1], np.array([3.0]), MARGIN)
     assert res.status == "solved" and float(res.u[0]) == 1.0
-
-
-def test_iteration_limit_rescue_still_returns_the_projection() -> None:
-    """With one cut only, the rescue (boundary on [last iterate, c-minimiser], then the polish) still admits;
-    it is exact when the polish finds the active set, and counted as inexact."""
-    rng = np.random.default_rng(6)
-    stats: dict[str, int] = {}
-    exact = 0
-    for _ in range(40):
-        c, L, zeta, u_ref = instance(rng, 2, "feasible")
-        full = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN)
-        short = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, max_iter=1, stats=stats)
-        assert short.status == "solved" and short.c_value <= -MARGIN
-        assert np.linalg.norm(short.u.numpy() - u_ref) >= np.linalg.norm(full.u.numpy() - u_ref) - 1e-9
-        exact += bool(np.abs(short.u.numpy() - full.u.numpy()).max() <= 1e-8)
-    assert stats["qp/inexact"] >= 10 and stats["qp/cuts"] == 40
-    assert exact >= 20, exact
-
-
-def test_reused_workspace_matches_fresh_setups() -> None:
-    """Updating one osqp workspace across states gives the answers of a fresh setup per solve."""
-    rng = np.random.default_rng(5)
-    reused, fresh = CutWorkspace(2), CutWorkspace(2, reuse=False)
-    for i in range(60):
-        c, L, zeta, u_ref = instance(rng, 2, ("feasible", "sliver", "infeasible")[i % 3])
-        a = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, workspace=reused)
-        b = solve_qp_filter(c, L, KAPPA, zeta, LOW[2], HIGH[2], u_ref, MARGIN, workspace=fresh)
-        assert a.status == b.status
-        np.testing.assert_allclose(a.u.numpy(), b.u.numpy(), atol=1e-8)
 
 
 def test_bad_arguments_raise() -> None:

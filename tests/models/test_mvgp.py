@@ -9,7 +9,6 @@ from gpytorch.priors import GammaPrior
 
 from safelearn.envs import PendulumEnv
 from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel
-from safelearn.models.mvgp import KroneckerLogLikelihood, cholesky
 
 DT = torch.float64
 
@@ -112,28 +111,6 @@ def test_posterior_and_likelihood_match_dense_reference(n, m, k):
         torch.testing.assert_close(
             cov_pred[p], obs @ cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc] @ obs.T
         )
-
-
-def test_likelihood_gradients_match_autograd_of_dense_density():
-    """Analytic gradients of KroneckerLogLikelihood = autograd through the dense N(vec Y; 0, K ⊗ A)."""
-    n, m, k = 2, 2, 7
-    gen = torch.Generator().manual_seed(3)
-    X = torch.randn(k, n, dtype=DT, generator=gen)
-    Ubar = torch.cat([torch.ones(k, 1, dtype=DT), torch.randn(k, m, dtype=DT, generator=gen)], dim=1)
-    Y = torch.randn(k, n, dtype=DT, generator=gen)
-    theta = [torch.tensor([0.7, 1.3], dtype=DT), spd(1 + m, gen), torch.tensor(0.2, dtype=DT), spd(n, gen)]
-    grads = []
-    for dense in (False, True):
-        ell, Bbar, noise, A = (t.clone().requires_grad_() for t in theta)
-        if dense:
-            K = rbf(X, X, ell) * (Ubar @ Bbar @ Ubar.T) + noise * torch.eye(k, dtype=DT)
-            value = torch.distributions.MultivariateNormal(torch.zeros(k * n, dtype=DT), torch.kron(K, A))
-            value = value.log_prob(Y.reshape(-1))
-        else:
-            value = KroneckerLogLikelihood.apply(ell, Bbar, noise, A, X, Ubar, Y)
-        grads.append(torch.autograd.grad(value, (ell, Bbar, noise, A)))
-    for analytic, reference in zip(*grads, strict=True):
-        torch.testing.assert_close(analytic, reference, rtol=1e-9, atol=1e-10)
 
 
 def central_jet(gp: DynamicsModel, x: torch.Tensor, eps: float):
@@ -304,16 +281,6 @@ def test_learns_pendulum_dynamics(pendulum_gp):
     assert coverage >= 0.9
     assert nrmse < 2.0
     assert rmse < 0.05  # |F| ~ 10: the mean is accurate, not merely wide
-
-
-def test_cholesky_jitter_then_error():
-    singular = torch.ones(4, 4, dtype=DT)  # PSD, rank 1: needs jitter
-    L = cholesky(singular, "K")
-    torch.testing.assert_close(L @ L.T, singular, atol=1e-4, rtol=0)
-    with pytest.raises(torch.linalg.LinAlgError, match="not positive definite"):
-        cholesky(-torch.eye(3, dtype=DT), "K")
-    with pytest.raises(torch.linalg.LinAlgError, match="non-finite"):
-        cholesky(torch.full((2, 2), math.nan, dtype=DT), "K")
 
 
 def test_duplicate_points_with_tiny_noise_still_condition():
