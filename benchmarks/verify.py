@@ -166,7 +166,8 @@ def breakdown(
         "evaluate (3.7) (safety.py)": best_time(lambda: safety.chance_constraint(form, u, P_CONF, ZETA), 5),
         "verify total": best_time(lambda: safety.verify(model, barrier, x, u, P_CONF, ZETA), 5),
     }
-    total = parts["verify total"]
+    names = ["model.jet (mvgp.py)", "barrier + form algebra + eigh (safety.py)", "evaluate (3.7) (safety.py)"]
+    total = sum(parts[name] for name in names)  # the parts are timed separately; shares are of their sum
     return [[name, f"{1e3 * t * scale:.0f}", f"{100 * t / total:.0f}%"] for name, t in parts.items()]
 
 
@@ -271,7 +272,7 @@ def main(argv: list[str] | None = None) -> None:
     print("\nGP fit time (MatrixVariateGP defaults, best of 3 fresh fits):")
     print(tabulate(fit_rows, headers=["k", "fit seconds", "iterations", "mll / (kn)"]))
     print(f"\nBreakdown of one batched verify at k = {k_mc} (batch {sizes.batch:,}):")
-    print(tabulate(profile, headers=["part", "ms per 1e5 pairs", "share of total"]))
+    print(tabulate(profile, headers=["part", "ms per 1e5 pairs", "share of the three parts"]))
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
 
 
