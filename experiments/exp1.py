@@ -205,8 +205,20 @@ def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     _log_pairs(tracker, pairs, truth, admit)
     oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
     metrics.update({f"oracle/{k}": v for k, v in oracle.items() if k.startswith(("next/pct", "cbc/pct"))})
+    title = f"{type(model).__name__}, p = {ctx.p:g}, ζ = {ctx.zeta:g}"
+    tracker.log_figure(pair_figure(ctx.env, pairs, admit, truth.next_safe, title), "pairs.png")
     tracker.log_metrics(metrics)
     return metrics
+
+
+def pair_figure(env: ControlAffineEnv, pairs: PairSet, admit: Tensor, safe: Tensor, title: str) -> Any:
+    """The pair set in the state plane, coloured by outcome, with the unsafe region {h < 0} shaded."""
+    X = pairs.X.numpy()
+    pad = 0.05 * (X.max(0) - X.min(0))
+    axes = [np.linspace(lo, hi, 200) for lo, hi in zip(X.min(0) - pad, X.max(0) + pad, strict=True)]
+    g1, g2 = np.meshgrid(*axes)
+    h = env.barrier.h(torch.as_tensor(np.stack([g1.ravel(), g2.ravel()], 1))).reshape(g1.shape).numpy()
+    return plots.pair_outcomes(X, admit.numpy(), safe.numpy(), h, (g1, g2), title)
 
 
 def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
@@ -216,12 +228,14 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     data = seed_data(ctx.env, params, ctx.seed)
     model = ctx.model.fit(data.X, data.U, data.Xdot)
     explorer = ctx.explorer
-    starts = np.random.default_rng(ctx.seed + 2).uniform(
-        params["explore_low"], params["explore_high"], (ctx.episodes, ctx.env.n)
-    )
+    rng = np.random.default_rng(ctx.seed + 2)
+
+    def start() -> np.ndarray:
+        return rng.uniform(params["explore_low"], params["explore_high"])
+
     rows = []
     stats = None
-    totals = {"unsafe_visits": 0, "rejected": 0, "attempts": 0, "infeasible": 0, "failed": 0}
+    totals = {"unsafe_visits": 0, "rejected": 0, "attempts": 0, "infeasible": 0, "failed": 0, "restarts": 0}
     for episode in tqdm(range(ctx.episodes + 1), desc="exp1 episodes", unit="episode"):
         metrics, _ = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
         metrics["model/rmse"] = grid_error(ctx, model, params)
@@ -243,8 +257,10 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
             bound=ctx.bound,
             horizon=ctx.horizon,
             seed=ctx.seed + 1000 + episode,
-            x0=starts[episode],
+            x0=start(),
             on_infeasible=params["on_infeasible"],
+            patience=params["patience"],
+            restart=start,
         )
         for key in totals:
             totals[key] += getattr(stats, key)
@@ -253,15 +269,17 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     frame = pd.DataFrame(rows)
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
     _log_pairs(tracker, pairs, truth)
-    tracker.log_figure(
-        plots.confusion_curves(frame, title=f"Safe exploration ({type(explorer).__name__})"), "fig4_6.png"
-    )
+    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
+    title = f"Safe exploration ({type(explorer).__name__}), p = {ctx.p:g}, ζ = {ctx.zeta:g}"
+    figure = plots.confusion_curves(frame, title=title, reference=oracle["next/ratio/admit_safe"])
+    tracker.log_figure(figure, "fig4_6.png")
     final = rows[-1]
     summary = {
         "summary/data_points": float(len(data)),
         "summary/unsafe_visits": float(totals["unsafe_visits"]),
         "summary/rejection_rate": totals["rejected"] / max(totals["attempts"], 1),
         "summary/qp_fallbacks": float(totals["infeasible"]),
+        "summary/restarts": float(totals["restarts"]),
         "summary/failures": float(totals["failed"]),
         "summary/model_rmse": final["model/rmse"],
         "summary/admit_safe": final["next/ratio/admit_safe"],
@@ -302,7 +320,7 @@ def assemble_table(parent: Any, children: list[Any], config: dict[str, Any]) -> 
     table["1 - p"] = frame["calibration/allowed"].to_numpy()
     name = "table4_3" if swept == "zeta" else "table4_4"
     parent.log_text(table.to_csv(index=False), f"{name}.csv")
-    parent.log_text(_markdown(table), f"{name}.md")
+    parent.log_text(markdown(table), f"{name}.md")
     return table
 
 
@@ -315,11 +333,23 @@ def assemble_comparison(parent: Any, children: list[Any], config: dict[str, Any]
     cols = ["explorer"] + [c for c in frame.columns if c.startswith("summary/")]
     table = frame[cols].rename(columns=lambda c: c.removeprefix("summary/"))
     parent.log_text(table.to_csv(index=False), "explorers.csv")
-    parent.log_text(_markdown(table), "explorers.md")
+    parent.log_text(markdown(table), "explorers.md")
     return table
 
 
-def _markdown(table: pd.DataFrame) -> str:
+def markdown(table: pd.DataFrame) -> str:
+    """A table as markdown: percentages to 0.1, rates and errors to three significant digits, sweeps as given."""
+
+    def fmt(column: str, value: Any) -> str:
+        if isinstance(value, str) or pd.isna(value):
+            return str(value)
+        if column.endswith(("(ours)", "(thesis)", "(oracle label)")):
+            return f"{value:.1f}"
+        if column in ("zeta", "p") or float(value).is_integer():
+            return f"{value:g}"
+        return f"{value:.3g}"
+
+    text = pd.DataFrame({c: [fmt(c, v) for v in table[c]] for c in table.columns})
     buffer = io.StringIO()
-    table.to_markdown(buffer, index=False, floatfmt=".1f")
+    text.to_markdown(buffer, index=False, stralign="right", disable_numparse=True)
     return buffer.getvalue() + "\n"

@@ -17,6 +17,7 @@ from typing import Any
 
 import pandas as pd
 
+from experiments.exp1 import markdown
 from safelearn import plots, tracking
 
 SECTIONS = (
@@ -90,7 +91,22 @@ def write_report(uri: str, out: Path) -> Path:
         stem = Path(artifact).stem + ("" if model == "mvgp" else f"_{model}")
         table = pd.read_csv(_fetch(uri, run, artifact, Path(tempfile.gettempdir())))
         table.to_csv(out / f"{stem}.csv", index=False)
-        lines += [table.to_markdown(index=False, floatfmt=".1f"), ""]
+        if artifact.startswith("table"):
+            swept = table.columns[0]
+            label = [swept] + [c for c in table.columns if c.endswith(("(ours)", "(thesis)"))]
+            oracle = [swept] + [c for c in table.columns if c.endswith("(oracle label)")]
+            oracle += ["calibration rate", "1 - p"]
+            lines += ["By the next-state label h(x') ≥ 0 (thesis figure 4.5), ours beside the thesis:", ""]
+            lines += [markdown(table[label]), ""]
+            lines += [
+                "By the oracle label CBC⁽²⁾(x, u) > ζ (what the constraint claims), and calibration: the share",
+                "of admitted pairs whose true CBC⁽²⁾ ≤ ζ, against the allowed 1 − p:",
+                "",
+                markdown(table[oracle]),
+                "",
+            ]
+        else:
+            lines += [markdown(table), ""]
         lines += [
             f"MLflow parent run `{run.info.run_id}`, commit `{run.data.tags.get('git_commit', '?')[:10]}`.",
             "",
@@ -100,11 +116,24 @@ def write_report(uri: str, out: Path) -> Path:
             fig = plots.sweep_bars(table, swept, title)
             fig.savefig(out / f"{stem}.png", dpi=120)
             lines += [f"![{title}]({stem}.png)", ""]
+            lines += _pair_figure(uri, run, out, stem)
         else:
             lines += _episodic_figures(uri, run, out)
     report = out / "REPORT.md"
     report.write_text("\n".join(lines))
     return report
+
+
+def _pair_figure(uri: str, parent: Any, out: Path, stem: str) -> list[str]:
+    """The pair-set outcome figure of the sweep's child at the thesis's operating point p = 0.95, ζ = 0.1."""
+    for child in tracking.child_runs(uri, parent.info.run_id):
+        params = child.data.params
+        if float(params.get("zeta", "nan")) == 0.1 and float(params.get("p", "nan")) == 0.95:
+            target = out / f"{stem}_pairs.png"
+            with tempfile.TemporaryDirectory() as tmp:
+                shutil.copyfile(tracking.download_artifact(uri, child.info.run_id, "pairs.png", tmp), target)
+            return [f"![pair outcomes at p = 0.95, ζ = 0.1]({target.name})", ""]
+    return []
 
 
 def _episodic_figures(uri: str, parent: Any, out: Path) -> list[str]:

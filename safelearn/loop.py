@@ -11,6 +11,10 @@ Per step t of an episode (thesis Algorithms 3–4, lines 7–18):
   failed, ``on_infeasible`` decides: ``"skip"`` (default, fail safe: apply nothing) or ``"apply"`` (the thesis's
   literal line 16). Either way it is counted.
 
+A state at which nothing is admitted would hold the episode forever (every action is rejected, the state stays).
+With ``patience`` set, after that many consecutive unapplied proposals the episode restarts from
+``restart()`` (a fresh start state, counted as ``restarts``), or ends if no ``restart`` is given.
+
 Only applied transitions are gathered, as (x, u, ẋ) with ẋ the forward finite difference (x_{t+1} − x_t)/dt
 (thesis 3.5); transitions in which the environment clipped the state are not control-affine and are dropped
 (counted as ``clipped``).
@@ -18,6 +22,7 @@ Only applied transitions are gathered, as (x, u, ẋ) with ẋ the forward finit
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -64,6 +69,7 @@ class EpisodeStats:
     failed: int = 0
     unsafe_visits: int = 0
     clipped: int = 0
+    restarts: int = 0
     goal: bool = False
     ret: float = 0.0
     states: list[np.ndarray] = field(default_factory=list)
@@ -81,6 +87,7 @@ class EpisodeStats:
             "explore/verify_failures": self.failed,
             "explore/unsafe_visits": self.unsafe_visits,
             "explore/clipped": self.clipped,
+            "explore/restarts": self.restarts,
             "explore/goal": float(self.goal),
             "explore/return": self.ret,
         }
@@ -98,6 +105,8 @@ def explore_episode(
     seed: int,
     x0: np.ndarray | None = None,
     on_infeasible: str = "skip",
+    patience: int | None = None,
+    restart: Callable[[], np.ndarray] | None = None,
 ) -> tuple[Transitions, EpisodeStats]:
     """Run one episode of safe exploration on the true system (Algorithm 3 or 4, lines 6–18).
 
@@ -110,6 +119,8 @@ def explore_episode(
         seed: seeds the environment's reset.
         x0: start state (default: the environment's initial-state distribution).
         on_infeasible: Algorithm 4 only: ``"skip"`` or ``"apply"`` an action the QP could not make admissible.
+        patience: consecutive unapplied proposals before a restart (None: never, the thesis's semantics).
+        restart: draws the state to restart from; without it, running out of patience ends the episode.
 
     Returns:
         The applied, non-clipped transitions, and the episode's counters.
@@ -118,12 +129,23 @@ def explore_episode(
         raise ValueError(f"on_infeasible={on_infeasible!r}: allowed: {', '.join(ON_INFEASIBLE)}")
     if horizon < 1:
         raise ValueError(f"horizon={horizon}: must be >= 1")
+    if patience is not None and patience < 1:
+        raise ValueError(f"patience={patience}: must be None or >= 1")
     options = {"state": np.asarray(x0, dtype=np.float64)} if x0 is not None else None
     obs, _ = env.reset(seed=seed, options=options)
     stats = EpisodeStats(states=[obs.copy()])
     X, U, Xdot = [], [], []
+    streak = 0  # consecutive proposals not applied
     for _ in range(horizon):
+        if patience is not None and streak >= patience:
+            if restart is None:
+                break
+            obs, _ = env.reset(options={"state": np.asarray(restart(), dtype=np.float64)})
+            stats.restarts += 1
+            stats.states.append(obs.copy())
+            streak = 0
         stats.attempts += 1
+        streak += 1
         x = torch.as_tensor(obs, dtype=torch.float64)
         u = explorer.propose(x)  # line 8 (and 13 for a filter)
         if explorer.filters:
@@ -144,6 +166,7 @@ def explore_episode(
         action = u.detach().numpy().astype(env.action_space.dtype)
         obs, reward, terminated, _, info = env.step(action)  # line 12 / 16: sample the true dynamics
         stats.applied += 1
+        streak = 0
         stats.ret += float(reward)
         stats.states.append(obs.copy())
         stats.unsafe_visits += not info["safe"]

@@ -16,10 +16,15 @@ _STYLE = {
 }
 
 
-def confusion_curves(frame: pd.DataFrame, title: str, label: str = "next") -> Figure:
-    """Figure 4.6: per-class admit/reject ratios of the fixed pair set over exploration episodes."""
+def confusion_curves(
+    frame: pd.DataFrame, title: str, label: str = "next", reference: float | None = None
+) -> Figure:
+    """Figure 4.6: per-class admit/reject ratios of the fixed pair set over exploration episodes; ``reference``
+    is the share of safe pairs the oracle model admits (the ceiling for admit_safe), drawn dotted."""
     fig = Figure(figsize=(6.4, 4.0), layout="constrained")
     ax = fig.subplots()
+    if reference is not None:
+        ax.axhline(100 * reference, color="tab:green", ls=":", lw=1.2, label="admit_safe, oracle model")
     for cls, (color, style) in _STYLE.items():
         ax.plot(
             frame["episode"], 100 * frame[f"{label}/ratio/{cls}"], style, color=color, marker="o", label=cls
@@ -74,5 +79,39 @@ def trajectories(
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend(fontsize="small")
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def pair_outcomes(
+    X: np.ndarray,
+    admit: np.ndarray,
+    safe: np.ndarray,
+    h: np.ndarray,
+    grid: tuple[np.ndarray, np.ndarray],
+    title: str,
+) -> Figure:
+    """The verification set in the state plane, each pair coloured by its outcome (figure 4.5), with the unsafe
+    region {h < 0} shaded. ``h`` is the barrier on the meshgrid ``grid`` (two (g1, g2) arrays)."""
+    fig = Figure(figsize=(6.4, 4.4), layout="constrained")
+    ax = fig.subplots()
+    ax.contourf(*grid, h, levels=[-np.inf, 0.0], colors=["tab:red"], alpha=0.15)
+    ax.contour(*grid, h, levels=[0.0], colors=["tab:red"], linewidths=1.0)
+    outcome = {
+        "admit_safe": admit & safe,
+        "reject_safe": ~admit & safe,
+        "admit_unsafe": admit & ~safe,
+        "reject_unsafe": ~admit & ~safe,
+    }
+    for cls, mask in outcome.items():
+        color, _ = _STYLE[cls]
+        marker = "o" if cls.startswith("admit") else "x"
+        ax.scatter(
+            X[mask, 0], X[mask, 1], s=12, color=color, marker=marker, label=f"{cls} ({int(mask.sum())})"
+        )
+    ax.set_xlabel("x1 (position)")
+    ax.set_ylabel("x2 (velocity)")
+    ax.set_title(title)
+    ax.legend(fontsize="small", loc="best")
     ax.grid(alpha=0.3)
     return fig

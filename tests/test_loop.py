@@ -96,3 +96,17 @@ def test_bad_arguments_raise(car):
         )
     with pytest.raises(ValueError, match="horizon"):
         explore_episode(car, OracleModel(car), explorer, p=0.9, zeta=0.1, horizon=0, seed=0)
+
+
+def test_patience_restarts_or_ends_a_stuck_episode(car):
+    untrained = MatrixVariateGP(car.n, car.m)  # rejects everything: every state is stuck
+    explorer = RandomExplorer(car.action_low, car.action_high, seed=0)
+    starts = iter([np.array([-0.6, 0.0]), np.array([-0.55, 0.0]), np.array([-0.5, 0.0])])
+    common = dict(p=0.95, zeta=0.1, horizon=12, seed=0, x0=np.array([-0.65, 0.0]), patience=4)
+    _, stats = explore_episode(car, untrained, explorer, restart=lambda: next(starts), **common)
+    assert (stats.attempts, stats.restarts, stats.applied) == (12, 2, 0)
+    np.testing.assert_array_equal(car.state, [-0.55, 0.0])
+    _, stats = explore_episode(car, untrained, explorer, **common)
+    assert (stats.attempts, stats.restarts) == (4, 0)
+    with pytest.raises(ValueError, match="patience"):
+        explore_episode(car, untrained, explorer, **{**common, "patience": 0})

@@ -12,5 +12,5 @@ hold: 10                        # each random action is held this many steps
 policy_low: [-1.0]              # left-biased randomized policy, so that the car crosses x1 = -0.8
 policy_high: [0.0]
 n_init: 100                     # seed data for the one regression pass (safe transitions only)
-init_low: [-0.75, -0.01]
+init_low: [-0.8, -0.01]
 init_high: [-0.45, 0.01]

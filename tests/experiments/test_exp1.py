@@ -52,7 +52,7 @@ def test_table_row_counts_every_pair_once(model):
     assert sum(pct) == pytest.approx(100.0)
     assert sum(metrics[f"cbc/count/{c}"] for c in exp1.CLASSES) == 60
     assert metrics["cbc/pct/admit_unsafe"] == 0.0  # zeta = 0.1 admits no pair whose true CBC <= zeta
-    assert "pairs.csv" in tracker.artifacts
+    assert {"pairs.csv", "pairs.png"} <= set(tracker.artifacts)
     if model == "oracle":
         assert metrics["verify/failures"] == 0 and metrics["model/rmse"] == 0.0
 
