@@ -10,6 +10,7 @@ Usage: ``python -m experiments.report [--uri URI] [--out results]``
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -91,6 +92,8 @@ def write_report(uri: str, out: Path) -> Path:
         stem = Path(artifact).stem + ("" if model == "mvgp" else f"_{model}")
         table = pd.read_csv(_fetch(uri, run, artifact, Path(tempfile.gettempdir())))
         table.to_csv(out / f"{stem}.csv", index=False)
+        if artifact == "table4_3.csv":
+            lines += _operating_point(table, model)
         if artifact.startswith("table"):
             swept = table.columns[0]
             label = [swept] + [c for c in table.columns if c.endswith(("(ours)", "(thesis)"))]
@@ -106,7 +109,16 @@ def write_report(uri: str, out: Path) -> Path:
                 "",
             ]
         else:
-            lines += [markdown(table), ""]
+            lines += [
+                "Per explorer, over the same budget of proposals: data points gathered (incl. the seed data),",
+                "unsafe states visited on the true system, share of proposals rejected, QP fallbacks (no",
+                "admissible action in the box), restarts (after `task.patience` consecutive rejections), failed",
+                "verifications, RMSE of the posterior mean of F on a grid, and the final per-class shares of the",
+                "fixed set's safe pairs admitted (admit_safe) and unsafe pairs admitted (admit_unsafe).",
+                "",
+                markdown(table),
+                "",
+            ]
         lines += [
             f"MLflow parent run `{run.info.run_id}`, commit `{run.data.tags.get('git_commit', '?')[:10]}`.",
             "",
@@ -122,6 +134,27 @@ def write_report(uri: str, out: Path) -> Path:
     report = out / "REPORT.md"
     report.write_text("\n".join(lines))
     return report
+
+
+def _operating_point(table: pd.DataFrame, model: str) -> list[str]:
+    """Computed summary at the thesis's operating point ζ = 0.1, p = 0.95."""
+    row = table[table["zeta"] == 0.1]
+    if row.empty:
+        return []
+    r = row.iloc[0]
+    safe_next = r["admit_safe (ours)"] + r["reject_safe (ours)"]
+    safe_cbc = r["admit_safe (oracle label)"] + r["reject_safe (oracle label)"]
+    thesis_safe = r["admit_safe (thesis)"] + r["reject_safe (thesis)"]
+    ours, cbc = 100 * r["admit_safe (ours)"] / safe_next, 100 * r["admit_safe (oracle label)"] / safe_cbc
+    return [
+        f"At ζ = 0.1, p = 0.95 ({model}): admitted unsafe pairs {r['admit_unsafe (ours)']:.1f}% by the next-state",
+        f"label and {r['admit_unsafe (oracle label)']:.1f}% by the oracle label; safe pairs admitted",
+        f"{ours:.1f}% of the next-state-safe ones (thesis",
+        f"{100 * r['admit_safe (thesis)'] / thesis_safe:.1f}%) and {cbc:.1f}%"
+        " of the oracle-safe ones; calibration violations among admitted pairs "
+        f"{r['calibration rate']:.3f} (allowed {r['1 - p']:.2f}).",
+        "",
+    ]
 
 
 def _pair_figure(uri: str, parent: Any, out: Path, stem: str) -> list[str]:
@@ -154,6 +187,7 @@ def main() -> None:
     )
     parser.add_argument("--out", default="results", type=Path)
     args = parser.parse_args()
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.uri, "mlflow.db")
     print(f"wrote {write_report(uri, args.out)}")
 
