@@ -81,8 +81,8 @@ def as_box(low: BoxLike, high: BoxLike) -> tuple[Tensor, Tensor]:
     return lo, hi
 
 
-def as_state(x: Tensor) -> Tensor:
-    """Validate a single state: a 1-D tensor, returned as float64.
+def as_state(x: Tensor | np.ndarray) -> Tensor:
+    """Validate a single state: a 1-D tensor or array (a gymnasium observation), returned as a float64 tensor.
 
     Args:
         x: (n,) state.
@@ -90,9 +90,11 @@ def as_state(x: Tensor) -> Tensor:
     Returns:
         (n,) float64 tensor.
     """
+    if isinstance(x, np.ndarray):
+        x = torch.as_tensor(x)
     if not isinstance(x, Tensor) or x.ndim != 1:
         shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-        raise ValueError(f"x must be a 1-D torch tensor of shape (n,); got {shape}")
+        raise ValueError(f"x must be a 1-D tensor or array of shape (n,); got {shape}")
     return x.to(torch.float64)
 
 

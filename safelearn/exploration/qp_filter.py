@@ -242,8 +242,8 @@ class QPFilter(Explorer):
             )
         if not (margin >= 0 and math.isfinite(margin)):
             raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
-        if not math.isfinite(zeta):
-            raise ValueError(f"zeta must be finite; got {zeta!r}")
+        if not (math.isfinite(zeta) and zeta >= 0):
+            raise ValueError(f"zeta must be finite and >= 0; got {zeta!r}")
         self.model, self.barrier = model, barrier
         self.p, self.zeta, self.bound = p, float(zeta), bound
         self.kappa = safety.confidence_factor(p, bound)

@@ -141,9 +141,9 @@ def test_explorer_contract(name: str, mountain_car: MountainCarEnv, gp: MatrixVa
     assert sum(explorer.stats.values()) > 0
     explorer.reset_stats()
     assert set(explorer.stats.values()) <= {0}
-    # Same seed, same actions.
+    # Same seed, same actions; a gymnasium observation (numpy) is as good as a tensor.
     again = make(3)
-    assert all(torch.equal(a, again.propose(x)) for a, x in zip(actions, _states(again), strict=True))
+    assert all(torch.equal(a, again.propose(x.numpy())) for a, x in zip(actions, _states(again), strict=True))
     with pytest.raises(ValueError, match="x must be"):
         explorer.propose(torch.zeros(1, 2, dtype=DT))
 

@@ -224,6 +224,8 @@ def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:
         QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, method="closed_form2")
     with pytest.raises(ValueError, match="p must be"):
         QPFilter(model, env.barrier, env.action_low, env.action_high, 1.5, 0.1)
+    with pytest.raises(ValueError, match="zeta"):
+        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, -0.1)
     with pytest.raises(ValueError, match="base explorer"):
         QPFilter(
             model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=RandomExplorer([0, 0], [1, 1])
