@@ -93,8 +93,14 @@ def randomized_rollouts(
             f"policy box must be two length-{env.m} lists with low <= high, got {u_low}, {u_high}"
         )
     X, U, Xn = [], [], []
-    count = 0
+    count, segments, max_segments = 0, 0, 20 * (n_steps // segment + 1)
     while count < n_steps:
+        segments += 1
+        if segments > max_segments:
+            raise RuntimeError(
+                f"gathered only {count} of {n_steps} usable transitions in {max_segments} segments: the start "
+                "box or the policy drives almost every step into a state limit (or out of the safe set)"
+            )
         x = torch.as_tensor(rng.uniform(low, high), dtype=torch.float64)[None]
         u = None
         for t in range(segment):

@@ -90,3 +90,9 @@ def test_assemble_table_puts_the_thesis_row_beside_ours():
     assert {"table4_3.csv", "table4_3.md"} <= set(parent.artifacts)
     p_table = exp1.assemble_table(MemoryTracker(), [_child(0.1, p, 0) for p in (0.99, 0.8)], {})
     assert list(p_table["p"]) == [0.8, 0.99] and list(p_table["admit_safe (thesis)"]) == [33.0, 33.0]
+
+
+def test_rollouts_that_never_yield_usable_transitions_fail_clearly():
+    ctx = context("+experiment=exp1")
+    with pytest.raises(RuntimeError, match="usable transitions"):  # pinned at the right wall: always clipped
+        exp1.randomized_rollouts(ctx.env, 10, [0.6, 0.07], [0.6, 0.07], 5, 1, 0, [1.0], [1.0])
