@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
@@ -85,3 +86,37 @@ def test_multirun_with_joblib_is_one_parent_with_finished_children(tmp_path):
     assert len(children) == 2
     assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parents[0].info.run_id}
     assert all(c.info.status == "FINISHED" and "rollout/return" in c.data.metrics for c in children)
+
+
+@pytest.mark.slow
+def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path):
+    tiny = ["task.n_pairs=60", "task.n_init=30", "model.iterations=5"]
+    out = run_py(tmp_path, "-m", "+experiment=exp1", "zeta=0.1,1", *tiny)
+    assert out.returncode == 0, out.stderr
+    (parent,) = [r for r in all_runs(tmp_path) if "mlflow.parentRunId" not in r.data.tags]
+    assert parent.info.status == "FINISHED"
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert {"table4_3.csv", "table4_3.md"} <= {a.path for a in client.list_artifacts(parent.info.run_id)}
+    results = tmp_path / "results"
+    report = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.report",
+            "--uri",
+            f"sqlite:///{tmp_path / 'mlflow.db'}",
+            "--out",
+            results,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert report.returncode == 0, report.stderr
+    text = (results / "REPORT.md").read_text()
+    assert "At ζ = 0.1, p = 0.95 (mvgp): admitted unsafe pairs" in text
+    table = pd.read_csv(results / "table4_3.csv")
+    assert list(table["zeta"]) == [0.1, 1.0] and list(table["admit_safe (thesis)"]) == [33.0, 0.0]
+    assert (results / "table4_3.png").exists() and (results / "table4_3_pairs.png").exists()
+    assert "no finished sweep found" in text  # the sections this store has no sweep for say so
