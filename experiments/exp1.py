@@ -290,6 +290,9 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         "summary/model_rmse": final["model/rmse"],
         "summary/admit_safe": final["next/ratio/admit_safe"],
         "summary/admit_unsafe": final["next/ratio/admit_unsafe"],
+        "summary/admit_safe_oracle_label": final["cbc/ratio/admit_safe"],
+        "summary/admit_unsafe_oracle_label": final["cbc/ratio/admit_unsafe"],
+        "summary/calibration_rate": final["calibration/rate"],
     }
     tracker.log_metrics(summary)
     return summary

@@ -51,14 +51,21 @@ SECTIONS = (
         "Explorer comparison over the same budget (figure 4.6 protocol)",
         "run.py -m +experiment=exp1_episodic",
     ),
+    (
+        "exp1_episodic",
+        "explorers.csv",
+        "mvgp",
+        "Beyond the thesis: the same protocol on the inverted pendulum",
+        "run.py -m +experiment=explore_pendulum",
+    ),
 )
 
 
-def newest_parent(uri: str, experiment: str, artifact: str, model: str) -> Any | None:
-    """The newest finished parent run of ``experiment`` for ``model`` that holds ``artifact``."""
+def newest_parent(uri: str, experiment: str, artifact: str, model: str, env: str) -> Any | None:
+    """The newest finished parent run of ``experiment`` for ``model`` and ``env`` that holds ``artifact``."""
     for run in tracking.iter_runs(uri, experiment, "attributes.status = 'FINISHED'"):
         tags = run.data.tags
-        if "mlflow.parentRunId" in tags or tags.get("model") != model:
+        if "mlflow.parentRunId" in tags or tags.get("model") != model or tags.get("env") != env:
             continue
         if artifact in tracking.list_artifacts(uri, run.info.run_id):
             return run
@@ -84,12 +91,17 @@ def write_report(uri: str, out: Path) -> Path:
         "",
     ]
     for experiment, artifact, model, title, command in SECTIONS:
-        run = newest_parent(uri, experiment, artifact, model)
+        env = "PendulumEnv" if "pendulum" in command else "MountainCarEnv"
+        run = newest_parent(uri, experiment, artifact, model, env)
         lines += [f"## {title}", "", f"`python {command}`", ""]
         if run is None:
             lines += ["(no finished sweep found in the store)", ""]
             continue
-        stem = Path(artifact).stem + ("" if model == "mvgp" else f"_{model}")
+        stem = (
+            Path(artifact).stem
+            + ("" if model == "mvgp" else f"_{model}")
+            + ("_pendulum" if env == "PendulumEnv" else "")
+        )
         table = pd.read_csv(_fetch(uri, run, artifact, Path(tempfile.gettempdir())))
         table.to_csv(out / f"{stem}.csv", index=False)
         if artifact == "table4_3.csv":
@@ -114,7 +126,11 @@ def write_report(uri: str, out: Path) -> Path:
                 "unsafe states visited on the true system, share of proposals rejected, QP fallbacks (no",
                 "admissible action in the box), restarts (after `task.patience` consecutive rejections), failed",
                 "verifications, RMSE of the posterior mean of F on a grid, and the final per-class shares of the",
-                "fixed set's safe pairs admitted (admit_safe) and unsafe pairs admitted (admit_unsafe).",
+                "fixed set's safe pairs admitted (admit_safe) and unsafe pairs admitted (admit_unsafe), by the",
+                "next-state label and by the oracle label (true CBC⁽²⁾ > ζ), and the calibration rate. A pair",
+                "inside the unsafe set that is leaving it fast can satisfy the exponential CBF condition",
+                "(CBC⁽²⁾ > ζ) while its next state is still unsafe: admitted by the constraint, unsafe by the",
+                "next-state label. Exploration itself never visits such states (unsafe_visits).",
                 "",
                 markdown(table),
                 "",
@@ -130,7 +146,7 @@ def write_report(uri: str, out: Path) -> Path:
             lines += [f"![{title}]({stem}.png)", ""]
             lines += _pair_figure(uri, run, out, stem)
         else:
-            lines += _episodic_figures(uri, run, out)
+            lines += _episodic_figures(uri, run, out, stem)
     report = out / "REPORT.md"
     report.write_text("\n".join(lines))
     return report
@@ -169,11 +185,11 @@ def _pair_figure(uri: str, parent: Any, out: Path, stem: str) -> list[str]:
     return []
 
 
-def _episodic_figures(uri: str, parent: Any, out: Path) -> list[str]:
+def _episodic_figures(uri: str, parent: Any, out: Path, stem: str) -> list[str]:
     lines = []
     for child in tracking.child_runs(uri, parent.info.run_id):
         name = child.data.params.get("explorer._target_", "explorer").rsplit(".", 1)[-1]
-        target = out / f"fig4_6_{name}.png"
+        target = out / f"fig4_6_{name}{stem.removeprefix('explorers')}.png"
         with tempfile.TemporaryDirectory() as tmp:
             shutil.copyfile(tracking.download_artifact(uri, child.info.run_id, "fig4_6.png", tmp), target)
         lines += [f"![figure 4.6 with {name}]({target.name})", ""]

@@ -63,6 +63,7 @@ def test_episodic_runs_each_explorer(explorer):
     tracker = MemoryTracker()
     summary = exp1.episodic(ctx, tracker, **runner._args(ctx.config["task"]))
     assert summary["summary/unsafe_visits"] == 0
+    assert summary["summary/admit_unsafe_oracle_label"] == 0.0  # nothing whose true CBC <= zeta is admitted
     assert summary["summary/data_points"] >= 30
     assert {"episodes.csv", "fig4_6.png", "pairs.csv"} <= set(tracker.artifacts)
     assert [s for s, _ in tracker.metrics["next/ratio/admit_safe"]] == [0, 1]
