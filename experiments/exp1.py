@@ -276,7 +276,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
     _log_pairs(tracker, pairs, truth)
     oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
-    title = f"Safe exploration ({type(explorer).__name__}), p = {ctx.p:g}, ζ = {ctx.zeta:g}"
+    title = f"{type(ctx.env).__name__}, {type(explorer).__name__}: p = {ctx.p:g}, ζ = {ctx.zeta:g}"
     figure = plots.confusion_curves(frame, title=title, reference=oracle["next/ratio/admit_safe"])
     tracker.log_figure(figure, "fig4_6.png")
     final = rows[-1]

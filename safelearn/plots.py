@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 _STYLE = {
     "admit_safe": ("tab:green", "-"),
@@ -20,8 +21,9 @@ def confusion_curves(
     frame: pd.DataFrame, title: str, label: str = "next", reference: float | None = None
 ) -> Figure:
     """Figure 4.6: per-class admit/reject ratios of the fixed pair set over exploration episodes; ``reference``
-    is the share of safe pairs the oracle model admits (the ceiling for admit_safe), drawn dotted."""
-    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    is the share of safe pairs the oracle model admits (the ceiling for admit_safe), drawn dotted. ``label`` is
+    the metric prefix: "next" (next state safe, figure 4.5) or "cbc" (true CBC > ζ)."""
+    fig = Figure(figsize=(8.0, 4.0), layout="constrained")
     ax = fig.subplots()
     if reference is not None:
         ax.axhline(100 * reference, color="tab:green", ls=":", lw=1.2, label="admit_safe, oracle model")
@@ -30,10 +32,11 @@ def confusion_curves(
             frame["episode"], 100 * frame[f"{label}/ratio/{cls}"], style, color=color, marker="o", label=cls
         )
     ax.set_xlabel("episode (GP refit after each)")
-    ax.set_ylabel("share of class [%]")
+    ax.set_ylabel(f"share of its class, {'next-state' if label == 'next' else 'oracle'} label [%]")
     ax.set_ylim(-3, 103)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(title)
-    ax.legend(loc="center right", fontsize="small")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     ax.grid(alpha=0.3)
     return fig
 
