@@ -18,7 +18,7 @@ import hydra
 from omegaconf import DictConfig
 
 from experiments import runner
-from experiments.config import CONF_DIR, ConfigError, check_command_line, register_schema
+from experiments.config import CONF_DIR, ConfigError, check_command_line, register_schema, sweep_overrides
 from safelearn import tracking
 
 register_schema()
@@ -41,6 +41,8 @@ def cli(argv: list[str]) -> None:
         return
     overrides, multirun = _user_overrides(argv)
     try:
+        if multirun:
+            overrides = sweep_overrides(overrides)
         configs = check_command_line(overrides)
         for cfg in configs:
             runner.build(cfg)  # constructor arguments of env, model and explorer, before any run exists

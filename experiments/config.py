@@ -121,8 +121,26 @@ def _describe(error: Exception) -> str:
     return next((ln for ln in lines if "not in struct" in ln or "could not be converted" in ln), lines[0])
 
 
+def sweep_overrides(overrides: list[str]) -> list[str]:
+    """The overrides of a multirun: the command line plus the experiment file's ``hydra.sweeper.params`` for
+    keys the command line does not set (Hydra merges them the same way)."""
+    register_schema()
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    first = [f"{o.get_key_element()}={_first(o)}" for o in parsed]
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        try:
+            cfg = compose(config_name="config", overrides=first, return_hydra_config=True)
+        except (HydraException, OmegaConfBaseException) as error:
+            raise _composition_error(error, first) from None
+        node = cfg.hydra.sweeper.get("params")
+        params = OmegaConf.to_container(node) if node is not None else {}
+    given = {o.split("=", 1)[0].lstrip("+~") for o in overrides}
+    return overrides + [f"{k}={v}" for k, v in params.items() if k not in given]
+
+
 def check_command_line(overrides: list[str]) -> list[DictConfig]:
-    """Compose the config for every value of every command-line override and validate each.
+    """Compose the config for every value of every override and validate each (for a multirun, pass
+    `sweep_overrides`).
 
     Returns:
         The composed configs, the first one with every sweep at its first value.

@@ -42,13 +42,6 @@ class Context:
     horizon: int
     config: dict[str, Any]
 
-    def make_model(self) -> DynamicsModel:
-        """A fresh, untrained model of the configured kind (for experiments that compare fits)."""
-        return build_model(self.config["model"], self.env)
-
-    def make_explorer(self, model: DynamicsModel, seed: int | None = None) -> Explorer:
-        return build_explorer(self.config["explorer"], self, model, self.seed if seed is None else seed)
-
 
 def _args(node: Any) -> dict[str, Any]:
     data = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from experiments.config import ConfigError, check_command_line
+from experiments.config import ConfigError, check_command_line, sweep_overrides
 
 
 @pytest.mark.parametrize(
@@ -41,3 +41,12 @@ def test_good_overrides_compose_with_experiment_files():
     assert cfg.p == 0.8 and cfg.zeta == 0.1
     (cfg,) = check_command_line(["env=pendulum", "explorer=qp_filter"])
     assert cfg.env._target_.endswith("PendulumEnv")
+
+
+def test_a_multirun_checks_the_experiment_files_sweep_too():
+    assert sweep_overrides(["+experiment=exp1"]) == ["+experiment=exp1", "zeta=0.01,0.1,1,10"]
+    assert sweep_overrides(["+experiment=exp1", "zeta=0.5,2"]) == ["+experiment=exp1", "zeta=0.5,2"]
+    explorers = [
+        c.explorer._target_ for c in check_command_line(sweep_overrides(["+experiment=exp1_episodic"]))
+    ]
+    assert [e.rsplit(".", 1)[1] for e in explorers] == ["random_explorer", "ucb", "qp_filter"]
