@@ -16,7 +16,7 @@ p: 0.95            # probability threshold of the chance constraint (3.4), in (0
 zeta: 0.1          # inter-triggering margin ζ of (3.4), >= 0
 lam: 0.0           # Lagrange multiplier λ of the safety-constrained surrogate (3.11), >= 0
 episodes: 2        # episodes of the task
-horizon: null      # steps per episode; null = the environment's own limit
+horizon: null      # steps per episode; null = the environment's own limit (Mountain Car 999, pendulum 200)
 bound: cantelli    # concentration bound of (3.6): cantelli (thesis) | gaussian (exact for relative degree 1)
 
 hydra:

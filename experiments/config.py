@@ -21,9 +21,10 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from safelearn.safety import BOUNDS
+
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 GROUPS = ("env", "model", "explorer", "optimizer", "task", "tracking", "paths", "experiment")
-BOUNDS = ("cantelli", "gaussian")
 
 
 class ConfigError(ValueError):

@@ -301,6 +301,8 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
 def _runs_frame(children: list[Any], keys: list[str]) -> pd.DataFrame:
     rows = []
     for run in children:
+        if run.info.status != "FINISHED":
+            continue
         row = {k: run.data.params.get(k) for k in keys}
         row.update(run.data.metrics)
         row["status"] = run.info.status

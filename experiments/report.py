@@ -4,7 +4,8 @@ For each sweep kind it takes the newest FINISHED parent run that holds the assem
 tables (CSV and markdown), draws the figures beside the thesis values, and writes REPORT.md with the commands
 that produced every number.
 
-Usage: ``python -m experiments.report [--uri URI] [--out results]``
+Usage: ``python -m experiments.report [--uri URI] [--out DIR]`` (defaults: the store and ``paths.results`` of the
+composed config, so ``SAFELEARN_ROOT`` and ``MLFLOW_TRACKING_URI`` apply as they do to run.py).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 
 import pandas as pd
 
+from experiments.config import check_command_line
 from experiments.exp1 import markdown
 from safelearn import plots, tracking
 
@@ -198,14 +200,13 @@ def _episodic_figures(uri: str, parent: Any, out: Path, stem: str) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--uri", default=None, help="tracking URI (default: $MLFLOW_TRACKING_URI or ./mlflow.db)"
-    )
-    parser.add_argument("--out", default="results", type=Path)
+    parser.add_argument("--uri", default=None, help="tracking URI (default: as run.py resolves it)")
+    parser.add_argument("--out", default=None, type=Path, help="output folder (default: paths.results)")
     args = parser.parse_args()
+    (cfg,) = check_command_line([])  # the paths group owns the store and the results folder
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    uri = tracking.resolve_tracking_uri(args.uri, "mlflow.db")
-    print(f"wrote {write_report(uri, args.out)}")
+    uri = tracking.resolve_tracking_uri(args.uri or cfg.tracking.uri, cfg.paths.mlflow_db)
+    print(f"wrote {write_report(uri, args.out or Path(cfg.paths.results))}")
 
 
 if __name__ == "__main__":

@@ -11,4 +11,4 @@ $PY run.py -m +experiment=exp1_p $LAUNCH                # Table 4.4 (p sweep, GP
 $PY run.py -m +experiment=exp1 model=oracle $LAUNCH     # Table 4.3 with the true dynamics
 $PY run.py -m +experiment=exp1_episodic $LAUNCH         # figure 4.6 and the explorer comparison
 $PY run.py -m +experiment=explore_pendulum $LAUNCH       # the same protocol where the QP filter has authority
-$PY -m experiments.report --out results
+$PY -m experiments.report

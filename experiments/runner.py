@@ -79,7 +79,7 @@ def build(cfg: DictConfig) -> Context:
     config = to_container(cfg)
     env = _built("env", lambda: build_env(cfg.env))
     model = _built("model", lambda: build_model(cfg.model, env))
-    horizon = cfg.horizon or (env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 200)
+    horizon = cfg.horizon or env.max_episode_steps
     ctx = Context(
         env=env,
         model=model,

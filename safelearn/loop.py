@@ -6,10 +6,11 @@ Per step t of an episode (thesis Algorithms 3–4, lines 7–18):
 - Algorithm 3 (explorer.filters is False): the pair is verified with c⁽ʳ⁾(x_t, u_t) < 0 (3.7) (lines 9–11);
   only an admitted action is applied to the true system (line 12), otherwise nothing is applied and the state
   stays x_t (the thesis's simulation semantics; on hardware this needs a backup policy, thesis 3.4.3);
-- Algorithm 4 (explorer.filters is True): the explorer already repaired u_t with the CBF-QP (3.17) (line 13);
-  a solved or unchanged action is applied (line 16). When the QP fell back (no admissible action in the box) or
-  failed, ``on_infeasible`` decides: ``"skip"`` (default, fail safe: apply nothing) or ``"apply"`` (the thesis's
-  literal line 16). Either way it is counted.
+- Algorithm 4 (explorer.filters is True): the explorer already repaired u_t with the CBF-QP (3.17) (line 13).
+  The loop still verifies the repaired action under its own (p, ζ) and applies it when admitted (line 16), so
+  its guarantee never rests on the filter's internals. When the QP fell back (no admissible action in the box),
+  ``on_infeasible`` decides: ``"skip"`` (default, fail safe) or ``"apply"`` (the thesis's literal line 16). A
+  failed filter (non-finite model or inputs) is never applied. All of these are counted.
 
 A state at which nothing is admitted would hold the episode forever (every action is rejected, the state stays).
 With ``patience`` set, after that many consecutive unapplied proposals the episode restarts from
@@ -23,7 +24,7 @@ Only applied transitions are gathered, as (x, u, ẋ) with ẋ the forward finit
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -72,7 +73,6 @@ class EpisodeStats:
     restarts: int = 0
     goal: bool = False
     ret: float = 0.0
-    states: list[np.ndarray] = field(default_factory=list)
 
     def metrics(self) -> dict[str, float]:
         """Namespaced per-episode metrics (``explore/...``)."""
@@ -133,7 +133,8 @@ def explore_episode(
         raise ValueError(f"patience={patience}: must be None or >= 1")
     options = {"state": np.asarray(x0, dtype=np.float64)} if x0 is not None else None
     obs, _ = env.reset(seed=seed, options=options)
-    stats = EpisodeStats(states=[obs.copy()])
+    explorer.reset()
+    stats = EpisodeStats()
     X, U, Xdot = [], [], []
     streak = 0  # consecutive proposals not applied
     for _ in range(horizon):
@@ -141,34 +142,30 @@ def explore_episode(
             if restart is None:
                 break
             obs, _ = env.reset(options={"state": np.asarray(restart(), dtype=np.float64)})
+            explorer.reset()
             stats.restarts += 1
-            stats.states.append(obs.copy())
             streak = 0
         stats.attempts += 1
         streak += 1
         x = torch.as_tensor(obs, dtype=torch.float64)
         u = explorer.propose(x)  # line 8 (and 13 for a filter)
+        check = verify(model, env.barrier, x[None], u[None], p=p, zeta=zeta, bound=bound)  # lines 9-11
+        stats.failed += check.n_failed
+        admitted = bool(check.admit[0])
         if explorer.filters:
             status = explorer.last.status
             stats.filtered += status == "solved"
-            if status in ("fallback", "failed"):
-                stats.infeasible += status == "fallback"
-                stats.failed += status == "failed"
-                if on_infeasible == "skip":
-                    stats.rejected += 1
-                    continue
-        else:
-            check = verify(model, env.barrier, x[None], u[None], p=p, zeta=zeta, bound=bound)  # lines 9-11
-            stats.failed += check.n_failed
-            if not bool(check.admit[0]):
-                stats.rejected += 1
-                continue
+            stats.infeasible += status == "fallback"
+            stats.failed += status == "failed"
+            admitted = admitted or (status == "fallback" and on_infeasible == "apply" and not check.n_failed)
+        if not admitted:
+            stats.rejected += 1
+            continue
         action = u.detach().numpy().astype(env.action_space.dtype)
         obs, reward, terminated, _, info = env.step(action)  # line 12 / 16: sample the true dynamics
         stats.applied += 1
         streak = 0
         stats.ret += float(reward)
-        stats.states.append(obs.copy())
         stats.unsafe_visits += not info["safe"]
         if info["clipped"]:
             stats.clipped += 1

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
@@ -61,28 +59,6 @@ def sweep_bars(table: pd.DataFrame, swept: str, title: str) -> Figure:
     axes[0].set_ylabel("share of all pairs [%]")
     axes[0].legend(fontsize="small")
     fig.suptitle(title)
-    return fig
-
-
-def trajectories(
-    times: Sequence[np.ndarray],
-    values: Sequence[np.ndarray],
-    labels: Sequence[str],
-    unsafe: tuple[float, float],
-    ylabel: str,
-    title: str,
-) -> Figure:
-    """State trajectories with the unsafe region shaded (e.g. x1 < -0.8 for Mountain Car)."""
-    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
-    ax = fig.subplots()
-    ax.axhspan(*unsafe, color="tab:red", alpha=0.15, label="unsafe region")
-    for t, v, lab in zip(times, values, labels, strict=True):
-        ax.plot(t, v, label=lab, lw=1.2)
-    ax.set_xlabel("step")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend(fontsize="small")
-    ax.grid(alpha=0.3)
     return fig
 
 

@@ -216,7 +216,7 @@ def verify(
 ) -> Verification:
     """Verify state-action pairs against the chance constraint (3.7): admit iff c⁽ʳ⁾(x, u) < 0 (finite).
 
-    The form (c, Q, L) is built once per distinct state row; a single state (x of shape (n,) or (1, n)) is
+    The form (c, Q, L) is built once per row of x; a single state (x of shape (n,) or (1, n)) is
     broadcast against many actions, a single action against many states.
 
     Args:

@@ -48,44 +48,62 @@ class _Result(NamedTuple):
 
 
 class _StubFilter(Explorer):
-    """A filter whose every repair reports a given status."""
+    """A filter whose every repair is u = 0 with a given status; counts its resets."""
 
     filters = True
 
     def __init__(self, status: str) -> None:
         super().__init__([-1.0], [1.0])
         self.last = _Result(status)
+        self.resets = 0
 
     def propose(self, x: torch.Tensor) -> torch.Tensor:
         return torch.zeros(1, dtype=torch.float64)
 
+    def reset(self) -> None:
+        self.resets += 1
+
 
 @pytest.mark.parametrize(
-    ("status", "on_infeasible", "applied"),
+    ("model", "status", "on_infeasible", "applied"),
     [
-        ("solved", "skip", 5),
-        ("unchanged", "skip", 5),
-        ("fallback", "skip", 0),
-        ("fallback", "apply", 5),
-        ("failed", "skip", 0),
+        ("oracle", "solved", "skip", 5),  # admitted by the loop's own check too
+        ("oracle", "unchanged", "skip", 5),
+        ("prior", "solved", "skip", 0),  # the loop's check overrules a filter that claims success
+        ("prior", "fallback", "skip", 0),
+        ("prior", "fallback", "apply", 5),  # the thesis's literal Algorithm 4, line 16
+        ("prior", "failed", "apply", 0),  # a failed filter is never applied
     ],
 )
-def test_algorithm4_applies_repaired_actions_and_skips_infeasible_by_default(
-    car, status, on_infeasible, applied
+def test_algorithm4_applies_only_verified_or_explicitly_allowed_actions(
+    car, model, status, on_infeasible, applied
 ):
+    belief = OracleModel(car) if model == "oracle" else MatrixVariateGP(car.n, car.m)
+    stub = _StubFilter(status)
     _, stats = explore_episode(
-        car,
-        OracleModel(car),
-        _StubFilter(status),
-        p=0.95,
-        zeta=0.1,
-        horizon=5,
-        seed=0,
-        on_infeasible=on_infeasible,
+        car, belief, stub, p=0.95, zeta=0.1, horizon=5, seed=0, on_infeasible=on_infeasible
     )
     assert stats.applied == applied
     assert stats.infeasible == (5 if status == "fallback" else 0)
     assert stats.failed == (5 if status == "failed" else 0)
+    assert stub.resets == 1
+
+
+def test_the_explorer_is_reset_at_every_start(car):
+    stub = _StubFilter("fallback")
+    starts = iter([np.array([-0.6, 0.0])] * 3)
+    _, stats = explore_episode(
+        car,
+        MatrixVariateGP(car.n, car.m),
+        stub,
+        p=0.95,
+        zeta=0.1,
+        horizon=9,
+        seed=0,
+        patience=3,
+        restart=lambda: next(starts),
+    )
+    assert stats.restarts == 2 and stub.resets == 3
 
 
 def test_bad_arguments_raise(car):

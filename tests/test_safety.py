@@ -13,6 +13,7 @@ from collections.abc import Callable
 import pytest
 import torch
 
+from safelearn import safety
 from safelearn.barriers import AngularSectorBarrier, Barrier, HalfSpaceBarrier, true_cbc
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.models.base import Jet, Posterior
@@ -298,8 +299,11 @@ def test_mean_affine_variance_quadratic_q_psd(system: str, model_for: ModelFacto
     torch.testing.assert_close(moments[3][1], var_pred, rtol=1e-8, atol=1e-12 * float(var_pred.max()))
     form = cbc_form(model, barrier, x)
     assert form.ok.all()
-    eig = torch.linalg.eigvalsh(form.Q)
+    # Q is PSD before the projection (which would hide a wrong sign): Cov(w) computed by Isserlis.
+    _, raw_Q, _ = safety._form_r2(model, x, barrier.h(x), barrier.grad(x), barrier.hess(x), barrier.k_alpha)
+    eig = torch.linalg.eigvalsh(raw_Q)
     assert (eig >= -1e-12 * eig.abs().max(-1, keepdim=True).values).all()
+    torch.testing.assert_close(form.Q, raw_Q)  # so the projection changed nothing
     torch.testing.assert_close(form.Q, form.L @ form.L.mT)
     for u, (mean, var) in zip(us, moments, strict=True):
         ubar = torch.cat([torch.ones_like(u), u], 1)

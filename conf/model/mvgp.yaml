@@ -3,7 +3,7 @@
 # targets the exact optimum is degenerate (noise at its floor, huge lengthscales, overconfident posterior).
 _target_: experiments.factories.mvgp
 _partial_: true
-iterations: 200         # Adam steps per fit (Experiment 1: 96% of the oracle-safe pairs admitted vs 89% at 100)
+iterations: 200         # Adam steps per fit (Experiment 1 admits 96% of the oracle-safe pairs; 89% at 100)
 optimizer: adam
 lr: 0.1
 max_points: 500         # keep the newest 500 transitions

@@ -18,8 +18,11 @@ ENVS: dict[str, type[ControlAffineEnv]] = {"mountain_car": MountainCarEnv, "pend
 
 # gymnasium id -> (entry point, max_episode_steps)
 GYM_IDS: dict[str, tuple[str, int]] = {
-    "safelearn/MountainCar-v0": ("safelearn.envs.mountain_car:MountainCarEnv", 999),
-    "safelearn/Pendulum-v0": ("safelearn.envs.pendulum:PendulumEnv", 200),
+    "safelearn/MountainCar-v0": (
+        "safelearn.envs.mountain_car:MountainCarEnv",
+        MountainCarEnv.max_episode_steps,
+    ),
+    "safelearn/Pendulum-v0": ("safelearn.envs.pendulum:PendulumEnv", PendulumEnv.max_episode_steps),
 }
 
 for _env_id, (_entry_point, _max_steps) in GYM_IDS.items():

@@ -88,6 +88,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    max_episode_steps: ClassVar[int] = 200  # the episode limit registered with gymnasium
 
     def __init__(
         self,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -56,6 +57,8 @@ class MountainCarEnv(ControlAffineEnv):
         start_velocity: x_2 ~ U(low, high) at reset.
         render_mode: must be None (no rendering).
     """
+
+    max_episode_steps: ClassVar[int] = 999  # as Gym's MountainCarContinuous-v0
 
     def __init__(
         self,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -56,6 +57,8 @@ class PendulumEnv(ControlAffineEnv):
         start_omega: ω ~ U(low, high) at reset.
         render_mode: must be None (no rendering).
     """
+
+    max_episode_steps: ClassVar[int] = 200  # as Gym's Pendulum-v1
 
     def __init__(
         self,

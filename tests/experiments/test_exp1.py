@@ -69,7 +69,7 @@ def test_episodic_runs_each_explorer(explorer):
     assert [s for s, _ in tracker.metrics["next/ratio/admit_safe"]] == [0, 1]
 
 
-def _child(zeta: float, p: float, shift: float) -> SimpleNamespace:
+def _child(zeta: float, p: float, shift: float, status: str = "FINISHED") -> SimpleNamespace:
     metrics = {
         f"{label}/pct/{c}": 25.0 + shift * (i - 1.5)
         for label in ("next", "cbc")
@@ -78,13 +78,13 @@ def _child(zeta: float, p: float, shift: float) -> SimpleNamespace:
     metrics.update({"calibration/rate": 0.0, "calibration/allowed": 1 - p})
     return SimpleNamespace(
         data=SimpleNamespace(params={"zeta": str(zeta), "p": str(p)}, metrics=metrics),
-        info=SimpleNamespace(status="FINISHED"),
+        info=SimpleNamespace(status=status),
     )
 
 
 def test_assemble_table_puts_the_thesis_row_beside_ours():
     parent = MemoryTracker()
-    children = [_child(z, 0.95, i) for i, z in enumerate([10, 0.01, 1, 0.1])]
+    children = [_child(z, 0.95, i) for i, z in enumerate([10, 0.01, 1, 0.1])] + [_child(5, 0.95, 0, "FAILED")]
     table = exp1.assemble_table(parent, children, {})
     assert list(table["zeta"]) == [0.01, 0.1, 1.0, 10.0]
     assert list(table["admit_unsafe (thesis)"]) == [47.2, 0.0, 0.0, 0.0]

@@ -226,6 +226,8 @@ def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:
         QPFilter(model, env.barrier, env.action_low, env.action_high, 1.5, 0.1)
     with pytest.raises(ValueError, match="zeta"):
         QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, -0.1)
+    with pytest.raises(ValueError, match="negative confidence factor"):
+        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.3, 0.1, bound="gaussian")
     with pytest.raises(ValueError, match="base explorer"):
         QPFilter(
             model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=RandomExplorer([0, 0], [1, 1])
