@@ -241,7 +241,9 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
 
     rows = []
     stats = None
-    totals = {"unsafe_visits": 0, "rejected": 0, "attempts": 0, "infeasible": 0, "failed": 0, "restarts": 0}
+    totals = dict.fromkeys(
+        ("unsafe_visits", "rejected", "attempts", "filtered", "infeasible", "failed", "restarts"), 0
+    )
     for episode in tqdm(range(ctx.episodes + 1), desc="exp1 episodes", unit="episode"):
         metrics, _ = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
         metrics["model/rmse"] = grid_error(ctx, model, params)
@@ -284,6 +286,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         "summary/data_points": float(len(data)),
         "summary/unsafe_visits": float(totals["unsafe_visits"]),
         "summary/rejection_rate": totals["rejected"] / max(totals["attempts"], 1),
+        "summary/qp_repairs": float(totals["filtered"]),
         "summary/qp_fallbacks": float(totals["infeasible"]),
         "summary/restarts": float(totals["restarts"]),
         "summary/failures": float(totals["failed"]),
