@@ -120,8 +120,7 @@ class UCBExplorer(Explorer):
         score = self.acquisition(x, u)
         score = torch.where(torch.isfinite(score), score, torch.full_like(score, -torch.inf))
         if self.restrict_to_admitted:
-            form = safety.cbc_form(self.model, self.barrier, x[None])
-            form = safety.CBCForm(*(t.expand(u.shape[0], *t.shape[1:]) for t in form))
+            form = safety.cbc_form(self.model, self.barrier, x[None])  # one state, broadcast over candidates
             c = safety.chance_constraint(form, u, self.p, self.zeta, self.bound)  # (N,), +inf if not ok
             admitted = c < 0
             if not admitted.any():
