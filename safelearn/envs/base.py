@@ -164,19 +164,21 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
                 f"got {tuple(x.shape)} and {tuple(u.shape)}"
             )
         u = self.clip_action(u.to(x))
-        xdot = self.xdot(x, u)
-        if self.integrator == "euler":
-            x_next, clipped = self._clip_state(x + self.dt * xdot)
-        else:  # semi_implicit: velocity first, then position with the new velocity
-            k = self.n // 2
-            mid, clipped_mid = self._clip_state(
-                torch.cat((x[:, :k], x[:, k:] + self.dt * xdot[:, k:]), dim=-1)
-            )
-            x_next, clipped = self._clip_state(
-                torch.cat((x[:, :k] + self.dt * mid[:, k:], mid[:, k:]), dim=-1)
-            )
-            clipped = clipped | clipped_mid
+        x_next, clipped = self.integrate(x, self.xdot(x, u))
         return Transition(x_next, clipped, u)
+
+    def integrate(self, x: Tensor, xdot: Tensor) -> tuple[Tensor, Tensor]:
+        """One step of the env's integrator and state limits with a given ẋ: (b, n), (b, n) -> ((b, n), (b,)).
+
+        The true system calls it with ẋ = F(x)ū; a model rollout with ẋ = F̂(x)ū, so that model and system
+        share the integrator and the known state limits.
+        """
+        if self.integrator == "euler":
+            return self._clip_state(x + self.dt * xdot)
+        k = self.n // 2  # semi_implicit: velocity first, then position with the new velocity
+        mid, clipped_mid = self._clip_state(torch.cat((x[:, :k], x[:, k:] + self.dt * xdot[:, k:]), dim=-1))
+        x_next, clipped = self._clip_state(torch.cat((x[:, :k] + self.dt * mid[:, k:], mid[:, k:]), dim=-1))
+        return x_next, clipped | clipped_mid
 
     def next_state(self, x: Tensor, u: Tensor) -> Tensor:
         """x' after one integrator step incl. the state limits (action clipped to the box): (b, n)."""
