@@ -40,6 +40,7 @@ def cli(argv: list[str]) -> None:
         main()
         return
     overrides, multirun = _user_overrides(argv)
+    command = " ".join(o for o in overrides if not o.startswith("hydra"))  # what the report selects sweeps by
     try:
         if multirun:
             overrides = sweep_overrides(overrides)
@@ -64,7 +65,7 @@ def cli(argv: list[str]) -> None:
         tags={**runner.run_tags(cfg), "git_commit": commit, "git_dirty": dirty, "sweep": swept},
     )
     with parent:
-        parent.log_params({"overrides": " ".join(overrides)})
+        parent.log_params({"overrides": " ".join(overrides), "command": command})
         try:
             main()
         except SystemExit as done:

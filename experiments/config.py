@@ -19,7 +19,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf.errors import InterpolationKeyError, OmegaConfBaseException
 
 from safelearn.safety import BOUNDS
 
@@ -108,6 +108,26 @@ def validate(cfg: DictConfig) -> None:
             raise ConfigError(
                 group, node, f"needs a config with _target_; allowed: {', '.join(group_options(group))}"
             )
+    _check_resolves(cfg)
+
+
+def _check_resolves(cfg: DictConfig) -> None:
+    """Every interpolation resolves; a task reading geometry the system's YAML lacks is named as such."""
+    try:
+        OmegaConf.to_container(cfg, resolve=True)
+    except InterpolationKeyError as error:
+        missing = str(error).split("'")[1] if "'" in str(error) else str(error)
+        if missing.startswith("env.geometry"):
+            system = str(cfg.env._target_).rsplit(".", 1)[-1]
+            raise ConfigError(
+                "env",
+                system,
+                f"task {cfg.task.get('name', '?')} needs {missing}, which this system's conf/env YAML does not "
+                "define (add it under `geometry:`)",
+            ) from None
+        raise ConfigError("config", missing, "interpolation key not found") from None
+    except OmegaConfBaseException as error:
+        raise ConfigError("config", ..., _describe(error)) from None
 
 
 def _sweep_values(override: Any) -> list[Any]:

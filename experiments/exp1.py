@@ -20,7 +20,6 @@ keeping only transitions whose states stay safe (a safely gathered prior data se
 
 from __future__ import annotations
 
-import io
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -29,16 +28,18 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from experiments import aggregate, checks
 from experiments.runner import Context
 from safelearn import plots
 from safelearn.barriers import true_cbc
 from safelearn.envs.base import ControlAffineEnv
-from safelearn.loop import Transitions, explore_episode
+from safelearn.loop import ON_INFEASIBLE, Transitions, explore_episode
 from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced
 from safelearn.models.oracle import OracleModel
 from safelearn.safety import verify
 
 # Thesis tables 4.3 and 4.4 (percent of all 500 pairs): reject safe, reject unsafe, admit unsafe, admit safe.
+# The thesis has them for Mountain Car only; other systems get no thesis columns.
 THESIS_TABLE_43 = {
     0.01: (0.0, 9.8, 47.2, 43.0),
     0.1: (10.0, 57.0, 0.0, 33.0),
@@ -50,6 +51,7 @@ THESIS_TABLE_44 = {
     0.95: (10.0, 57.0, 0.0, 33.0),
     0.8: (10.0, 57.0, 0.0, 33.0),
 }
+THESIS = {"MountainCarEnv": {"zeta": THESIS_TABLE_43, "p": THESIS_TABLE_44}}
 
 
 class PairSet(NamedTuple):
@@ -77,11 +79,13 @@ def randomized_rollouts(
     seed: int,
     policy_low: list[float] | None = None,
     policy_high: list[float] | None = None,
-    safe_only: bool = False,
+    safe_start: bool = False,
+    safe_next: bool = False,
 ) -> PairSet:
     """Steps of a randomized policy on the true system: segments of ``segment`` steps from starts uniform in
     [start_low, start_high], actions uniform in [policy_low, policy_high] (default: the action box), each held
-    for ``hold`` steps; clipped transitions are skipped (seeded, reproducible)."""
+    for ``hold`` steps; clipped transitions are skipped, and so are transitions from an unsafe state
+    (``safe_start``) or into one (``safe_next``) (seeded, reproducible)."""
     rng = np.random.default_rng(seed)
     low, high = np.asarray(start_low, dtype=np.float64), np.asarray(start_high, dtype=np.float64)
     if low.shape != (env.n,) or high.shape != (env.n,) or np.any(low > high):
@@ -108,8 +112,8 @@ def randomized_rollouts(
                 u = torch.as_tensor(rng.uniform(u_low, u_high), dtype=torch.float64)[None]
             step = env.transition(x, u)
             keep = not bool(step.clipped[0])
-            if safe_only:
-                keep = keep and bool(env.is_safe(x)[0]) and bool(env.is_safe(step.state)[0])
+            keep = keep and (not safe_start or bool(env.is_safe(x)[0]))
+            keep = keep and (not safe_next or bool(env.is_safe(step.state)[0]))
             if keep:
                 X.append(x[0])
                 U.append(step.action[0])
@@ -119,6 +123,22 @@ def randomized_rollouts(
                     break
             x = step.state
     return PairSet(torch.stack(X), torch.stack(U), torch.stack(Xn))
+
+
+def check_params(params: dict[str, Any], env: ControlAffineEnv) -> None:
+    """Every task key of `table_row` and `episodic`, against the system, before any run exists."""
+    for key in ("n_pairs", "n_init", "segment", "hold"):
+        checks.integer(params, key)
+    checks.box(params, "start_low", "start_high", env.n)
+    checks.box(params, "policy_low", "policy_high", env.m)
+    checks.flag(params, "safe_starts")
+    checks.safe_box(env, params, "init_low", "init_high")
+    if "explore_low" in params:  # the episodic task
+        checks.integer(params, "patience", optional=True)
+        checks.choice(params, "on_infeasible", ON_INFEASIBLE)
+        checks.choice(params, "start_check", checks.START_CHECKS)
+        checks.safe_box(env, params, "explore_low", "explore_high")
+        checks.invariant_box(env, params, "explore_low", "explore_high", "start_check")
 
 
 def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Transitions:
@@ -131,7 +151,8 @@ def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Trans
         params["segment"],
         params["hold"],
         seed + 1,
-        safe_only=True,
+        safe_start=True,
+        safe_next=True,
     )
     return Transitions(pairs.X, pairs.U, (pairs.Xnext - pairs.X) / env.dt)
 
@@ -147,6 +168,7 @@ def pair_set(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> PairSe
         seed,
         policy_low=params["policy_low"],
         policy_high=params["policy_high"],
+        safe_start=params["safe_starts"],
     )
 
 
@@ -245,9 +267,10 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         ("unsafe_visits", "rejected", "attempts", "filtered", "infeasible", "failed", "restarts"), 0
     )
     for episode in tqdm(range(ctx.episodes + 1), desc="exp1 episodes", unit="episode"):
-        metrics, _ = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
+        metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
         metrics["model/rmse"] = grid_error(ctx, model, params)
         metrics["data/points"] = float(len(data))
+        metrics["model/num_points"] = float(model.num_points)  # what the verifying model is conditioned on
         if stats is not None:
             metrics.update(stats.metrics())
             metrics.update(namespaced("explorer", {k: float(v) for k, v in explorer.stats.items()}))
@@ -276,7 +299,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         model = model.fit(data.X, data.U, data.Xdot)  # Algorithm 3, line 16
     frame = pd.DataFrame(rows)
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
-    _log_pairs(tracker, pairs, truth)
+    _log_pairs(tracker, pairs, truth, admit)  # admit: the final model's verification
     oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
     title = f"{type(ctx.env).__name__}, {type(explorer).__name__}: p = {ctx.p:g}, ζ = {ctx.zeta:g}"
     figure = plots.confusion_curves(frame, title=title, reference=oracle["next/ratio/admit_safe"])
@@ -301,69 +324,79 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     return summary
 
 
-def _runs_frame(children: list[Any], keys: list[str]) -> pd.DataFrame:
-    rows = []
-    for run in children:
-        if run.info.status != "FINISHED":
-            continue
-        row = {k: run.data.params.get(k) for k in keys}
-        row.update(run.data.metrics)
-        row["status"] = run.info.status
-        rows.append(row)
-    return pd.DataFrame(rows)
+def _system(frame: pd.DataFrame) -> pd.Series:
+    return frame["env._target_"].fillna("?").str.rsplit(".", n=1).str[-1]
 
 
 def assemble_table(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
-    """Tables 4.3/4.4 of a sweep over zeta or p: ours beside the thesis row, as CSV and markdown artifacts."""
-    frame = _runs_frame(children, ["zeta", "p", "explorer._target_"])
+    """Tables 4.3/4.4 of a sweep over zeta or p (and seeds): per value, mean ± sd over the seeds of the four
+    outcomes (percent of all pairs) by both labels, the share of safe pairs admitted, calibration; the thesis's
+    row beside ours where the thesis has one for that system. CSV and markdown artifacts of the parent."""
+    frame = aggregate.runs_frame(children, ["zeta", "p", "env._target_"])
     if frame.empty:
         return frame
     swept = "zeta" if frame["zeta"].nunique() > 1 or frame["p"].nunique() == 1 else "p"
-    thesis = THESIS_TABLE_43 if swept == "zeta" else THESIS_TABLE_44
     frame[swept] = frame[swept].astype(float)
-    frame = frame.sort_values(swept)
-    table = pd.DataFrame({swept: frame[swept].to_numpy()})
-    for cls in CLASSES:
-        table[f"{cls} (ours)"] = frame[f"next/pct/{cls}"].to_numpy()
-        table[f"{cls} (thesis)"] = [
-            thesis.get(round(v, 4), (np.nan,) * 4)[CLASSES.index(cls)] for v in table[swept]
+    frame["system"] = _system(frame)
+    by = [swept] + (["system"] if frame["system"].nunique() > 1 else [])
+    frame["next/pct_of_safe"] = 100 * frame["next/ratio/admit_safe"]
+    frame["cbc/pct_of_safe"] = 100 * frame["cbc/ratio/admit_safe"]
+    frame["pairs/unsafe_pct"] = 100 * frame["pairs/unsafe_share"]
+    metrics = {f"{cls} (ours)": f"next/pct/{cls}" for cls in CLASSES}
+    metrics |= {f"{cls} (oracle label)": f"cbc/pct/{cls}" for cls in CLASSES}
+    metrics |= {
+        "safe admitted % (ours)": "next/pct_of_safe",
+        "safe admitted % (oracle label)": "cbc/pct_of_safe",
+        "unsafe pairs %": "pairs/unsafe_pct",
+        "calibration rate": "calibration/rate",
+        "1 - p": "calibration/allowed",
+    }
+    table = aggregate.over_seeds(frame, by, metrics)
+    systems = table["system"] if "system" in table else [frame["system"].iloc[0]] * len(table)
+    thesis = [
+        THESIS.get(system, {}).get(swept, {}).get(round(v, 4))
+        for system, v in zip(systems, table[swept], strict=True)
+    ]
+    if any(row is not None for row in thesis):
+        for i, cls in enumerate(CLASSES):
+            table[f"{cls} (thesis)"] = [np.nan if row is None else row[i] for row in thesis]
+        table["safe admitted % (thesis)"] = [
+            np.nan if row is None else 100 * row[3] / (row[0] + row[3]) if row[0] + row[3] else np.nan
+            for row in thesis
         ]
-    for cls in CLASSES:
-        table[f"{cls} (oracle label)"] = frame[f"cbc/pct/{cls}"].to_numpy()
-    table["calibration rate"] = frame["calibration/rate"].to_numpy()
-    table["1 - p"] = frame["calibration/allowed"].to_numpy()
     name = "table4_3" if swept == "zeta" else "table4_4"
     parent.log_text(table.to_csv(index=False), f"{name}.csv")
-    parent.log_text(markdown(table), f"{name}.md")
+    parent.log_text(aggregate.markdown(table), f"{name}.md")
     return table
+
+
+SUMMARY = (
+    "data_points",
+    "unsafe_visits",
+    "rejection_rate",
+    "qp_repairs",
+    "qp_fallbacks",
+    "restarts",
+    "failures",
+    "model_rmse",
+    "admit_safe",
+    "admit_unsafe",
+    "admit_safe_oracle_label",
+    "admit_unsafe_oracle_label",
+    "calibration_rate",
+)
 
 
 def assemble_comparison(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
-    """The explorer comparison of a sweep over explorers, as CSV and markdown artifacts of the parent."""
-    frame = _runs_frame(children, ["explorer._target_"])
+    """The explorer comparison of a sweep over explorers (and seeds): per explorer, mean ± sd over the seeds of
+    every ``summary/*`` metric, as CSV and markdown artifacts of the parent."""
+    frame = aggregate.runs_frame(children, ["explorer._target_", "env._target_"])
     if frame.empty:
         return frame
     frame["explorer"] = frame["explorer._target_"].str.rsplit(".", n=1).str[-1]
-    cols = ["explorer"] + [c for c in frame.columns if c.startswith("summary/")]
-    table = frame[cols].rename(columns=lambda c: c.removeprefix("summary/"))
+    frame["system"] = _system(frame)
+    by = ["explorer"] + (["system"] if frame["system"].nunique() > 1 else [])
+    table = aggregate.over_seeds(frame, by, {name: f"summary/{name}" for name in SUMMARY})
     parent.log_text(table.to_csv(index=False), "explorers.csv")
-    parent.log_text(markdown(table), "explorers.md")
+    parent.log_text(aggregate.markdown(table), "explorers.md")
     return table
-
-
-def markdown(table: pd.DataFrame) -> str:
-    """A table as markdown: percentages to 0.1, rates and errors to three significant digits, sweeps as given."""
-
-    def fmt(column: str, value: Any) -> str:
-        if isinstance(value, str) or pd.isna(value):
-            return str(value)
-        if column.endswith(("(ours)", "(thesis)", "(oracle label)")):
-            return f"{value:.1f}"
-        if column in ("zeta", "p") or float(value).is_integer():
-            return f"{value:g}"
-        return f"{value:.3g}"
-
-    text = pd.DataFrame({c: [fmt(c, v) for v in table[c]] for c in table.columns})
-    buffer = io.StringIO()
-    text.to_markdown(buffer, index=False, stralign="right", disable_numparse=True)
-    return buffer.getvalue() + "\n"

@@ -1,8 +1,10 @@
 """Build the objects of a run from its config, run the task under a tracker, and assemble sweeps.
 
 Data flows one way: config -> built objects (`build`) -> task -> metrics -> tracker. A task is a function
-``task(ctx: Context, tracker) -> dict[str, float]`` named by ``cfg.task._target_``; its config may name an
-``assemble`` function that turns the child runs of a multirun into the parent's tables.
+``task(ctx: Context, tracker) -> dict[str, float]`` named by ``cfg.task._target_``; its config may name a
+``check(params, env)`` function that validates the task's keys against the built system before any run exists,
+and an ``assemble`` function that turns the child runs of a multirun into the parent's tables. An env config's
+``geometry`` node (the boxes its experiments act in) is read by the task configs, never passed to the constructor.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
 from safelearn.models.base import DynamicsModel
 
-_NOT_ARGS = ("name", "assemble", "objective")
+_NOT_ARGS = ("name", "assemble", "objective", "check", "geometry")
 
 
 @dataclass
@@ -94,6 +96,9 @@ def build(cfg: DictConfig) -> Context:
         config=config,
     )
     ctx.explorer = _built("explorer", lambda: build_explorer(cfg.explorer, ctx, model, cfg.seed))
+    check = cfg.task.get("check")
+    if check:
+        get_method(check)(_args(cfg.task), env)  # raises ConfigError naming the task key
     return ctx
 
 

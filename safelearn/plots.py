@@ -16,43 +16,62 @@ _STYLE = {
 
 
 def confusion_curves(
-    frame: pd.DataFrame, title: str, label: str = "next", reference: float | None = None
+    frame: pd.DataFrame, title: str, reference: float | None = None, spread: pd.DataFrame | None = None
 ) -> Figure:
-    """Figure 4.6: per-class admit/reject ratios of the fixed pair set over exploration episodes; ``reference``
-    is the share of safe pairs the oracle model admits (the ceiling for admit_safe), drawn dotted. ``label`` is
-    the metric prefix: "next" (next state safe, figure 4.5) or "cbc" (true CBC > ζ)."""
-    fig = Figure(figsize=(8.0, 4.0), layout="constrained")
-    ax = fig.subplots()
-    if reference is not None:
-        ax.axhline(100 * reference, color="tab:green", ls=":", lw=1.2, label="admit_safe, oracle model")
-    for cls, (color, style) in _STYLE.items():
-        ax.plot(
-            frame["episode"], 100 * frame[f"{label}/ratio/{cls}"], style, color=color, marker="o", label=cls
-        )
-    ax.set_xlabel("episode (GP refit after each)")
-    ax.set_ylabel(f"share of its class, {'next-state' if label == 'next' else 'oracle'} label [%]")
-    ax.set_ylim(-3, 103)
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_title(title)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
-    ax.grid(alpha=0.3)
+    """Figure 4.6: per-class admit/reject ratios of the fixed pair set over exploration episodes, by both labels:
+    the next-state label h(x') ≥ 0 (thesis figure 4.5, left) and the oracle label, true CBC⁽ʳ⁾ > ζ (right),
+    which is what the constraint claims. ``reference`` is the share of next-state-safe pairs the oracle model
+    admits (the ceiling for admit_safe), drawn dotted. The columns of ``frame`` are ``episode`` and
+    ``{next,cbc}/ratio/<class>``; ``spread`` (same columns: a standard deviation over seeds) shades ± spread."""
+    fig = Figure(figsize=(11.0, 4.0), layout="constrained")
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, label, name in zip(
+        axes, ("next", "cbc"), ("next-state label h(x') ≥ 0", "oracle label CBC > ζ"), strict=True
+    ):
+        if reference is not None and label == "next":
+            ax.axhline(100 * reference, color="tab:green", ls=":", lw=1.2, label="admit_safe, oracle model")
+        for cls, (color, style) in _STYLE.items():
+            y = 100 * frame[f"{label}/ratio/{cls}"]
+            ax.plot(frame["episode"], y, style, color=color, marker="o", label=cls)
+            if spread is not None:
+                band = 100 * spread[f"{label}/ratio/{cls}"]
+                ax.fill_between(frame["episode"], y - band, y + band, color=color, alpha=0.12, lw=0)
+        ax.set_xlabel("episode (GP refit after each)")
+        ax.set_title(name, fontsize="medium")
+        ax.set_ylim(-3, 103)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("share of its class [%]")
+    axes[1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
+    fig.suptitle(title)
     return fig
 
 
 def sweep_bars(table: pd.DataFrame, swept: str, title: str) -> Figure:
-    """Tables 4.3/4.4 as grouped bars: ours (solid) beside the thesis (hatched), percent of all pairs."""
+    """Tables 4.3/4.4 as grouped bars: ours (solid, ± sd over seeds where the table has ``(ours) sd`` columns)
+    beside the thesis (hatched, where the table has ``(thesis)`` columns), percent of all pairs."""
     classes = list(_STYLE)
     values = table[swept].to_numpy()
+    thesis = all(f"{c} (thesis)" in table for c in classes)
     fig = Figure(figsize=(3.2 * len(values), 3.6), layout="constrained")
-    axes = fig.subplots(1, len(values), sharey=True)
-    axes = np.atleast_1d(axes)
+    axes = np.atleast_1d(fig.subplots(1, len(values), sharey=True))
     x = np.arange(len(classes))
+    width = 0.4 if thesis else 0.6
     for ax, (_, row) in zip(axes, table.iterrows(), strict=True):
         ours = [row[f"{c} (ours)"] for c in classes]
-        thesis = [row[f"{c} (thesis)"] for c in classes]
+        err = [row.get(f"{c} (ours) sd", 0.0) for c in classes]
         colors = [_STYLE[c][0] for c in classes]
-        ax.bar(x - 0.2, ours, 0.4, color=colors, label="ours")
-        ax.bar(x + 0.2, thesis, 0.4, color=colors, alpha=0.35, hatch="//", label="thesis")
+        ax.bar(x - (0.2 if thesis else 0.0), ours, width, yerr=err, capsize=3, color=colors, label="ours")
+        if thesis:
+            ax.bar(
+                x + 0.2,
+                [row[f"{c} (thesis)"] for c in classes],
+                0.4,
+                color=colors,
+                alpha=0.35,
+                hatch="//",
+                label="thesis",
+            )
         ax.set_xticks(x, [c.replace("_", "\n") for c in classes], fontsize="small")
         ax.set_title(f"{swept} = {row[swept]:g}")
         ax.grid(axis="y", alpha=0.3)
@@ -69,6 +88,7 @@ def pair_outcomes(
     h: np.ndarray,
     grid: tuple[np.ndarray, np.ndarray],
     title: str,
+    axis_labels: tuple[str, str] = ("x1", "x2"),
 ) -> Figure:
     """The verification set in the state plane, each pair coloured by its outcome (figure 4.5), with the unsafe
     region {h < 0} shaded. ``h`` is the barrier on the meshgrid ``grid`` (two (g1, g2) arrays)."""
@@ -88,8 +108,8 @@ def pair_outcomes(
         ax.scatter(
             X[mask, 0], X[mask, 1], s=12, color=color, marker=marker, label=f"{cls} ({int(mask.sum())})"
         )
-    ax.set_xlabel("x1 (position)")
-    ax.set_ylabel("x2 (velocity)")
+    ax.set_xlabel(axis_labels[0])
+    ax.set_ylabel(axis_labels[1])
     ax.set_title(title)
     ax.legend(fontsize="small", loc="best")
     ax.grid(alpha=0.3)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from safelearn.envs import ENVS
+from safelearn.envs import ENVS, MountainCarEnv
 from safelearn.exploration.base import Explorer
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.loop import explore_episode
@@ -128,3 +128,42 @@ def test_patience_restarts_or_ends_a_stuck_episode(car):
     assert (stats.attempts, stats.restarts) == (4, 0)
     with pytest.raises(ValueError, match="patience"):
         explore_episode(car, untrained, explorer, **{**common, "patience": 0})
+
+
+def _overconfident(env):
+    """A zero-variance belief that the car is pushed right with 1 per step²: it admits every proposal."""
+    fake = type(
+        "Fake",
+        (),
+        {
+            "n": env.n,
+            "m": env.m,
+            "drift": staticmethod(lambda x: torch.stack((x[..., 1], torch.ones_like(x[..., 0])), dim=-1)),
+            "gain": env.gain,
+        },
+    )()
+    return OracleModel(fake)
+
+
+def test_unsafe_visits_and_clipped_steps_are_counted_and_clipped_steps_never_stored():
+    car = MountainCarEnv()
+    x0 = np.array([-0.75, -0.04])
+    explorer = RandomExplorer(
+        [-1.0], [-0.5], seed=3, hold=1
+    )  # always pushes left: into x1 < -0.8, to the wall
+    data, stats = explore_episode(
+        car, _overconfident(car), explorer, p=0.95, zeta=0.1, horizon=80, seed=0, x0=x0
+    )
+    # Replay independently on the true system with the same action sequence (everything was admitted).
+    replay = RandomExplorer([-1.0], [-0.5], seed=3, hold=1)
+    x, unsafe, clipped, kept = torch.as_tensor(x0)[None], 0, 0, 0
+    for _ in range(80):
+        step = car.transition(x, replay.propose(x[0])[None])
+        unsafe += int(not bool(car.is_safe(step.state)[0]))
+        clipped += int(step.clipped[0])
+        kept += int(not step.clipped[0])
+        x = step.state
+    assert stats.applied == 80 and unsafe > 10 and clipped >= 1
+    assert (stats.unsafe_visits, stats.clipped, len(data)) == (unsafe, clipped, kept)
+    ubar = torch.cat([torch.ones(len(data), 1, dtype=torch.float64), data.U], dim=1)
+    assert torch.allclose(data.Xdot, (car.dynamics(data.X) @ ubar[..., None])[..., 0], atol=1e-12)

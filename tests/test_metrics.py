@@ -36,3 +36,9 @@ def test_calibration_counts_admitted_violations():
     cal = Calibration.of(admit, cbc, zeta=0.1, p=0.95)
     assert (cal.n_admitted, cal.n_violations) == (3, 1)
     assert math.isclose(cal.rate, 1 / 3) and math.isclose(cal.allowed, 0.05)
+
+
+def test_a_true_cbc_exactly_at_zeta_is_a_violation():
+    # (3.4) claims CBC > zeta; a pair with CBC == zeta does not satisfy it.
+    cal = Calibration.of(torch.tensor([True, True]), torch.tensor([0.1, 0.3]), zeta=0.1, p=0.95)
+    assert (cal.n_admitted, cal.n_violations) == (2, 1)

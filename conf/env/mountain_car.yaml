@@ -17,3 +17,18 @@ k_alpha: [1.0, 2.0]     # ECBF gains: s^2 + 2 s + 1 = (s + 1)^2, time unit one s
 terminate_unsafe: false
 start_position: [-0.6, -0.4]
 start_velocity: [0.0, 0.0]
+geometry:               # where the experiments act on this system; read by the task configs, never a constructor argument
+  pairs:                # Experiment 1's fixed verification set: segments of a randomized policy on the true system
+    start_low: [-1.1, -0.03]    # segments start in this box, straddling the unsafe boundary x1 = -0.8
+    start_high: [-0.6, 0.0]
+    policy_low: [-1.0]          # left-biased randomized policy, so that the car crosses x1 = -0.8
+    policy_high: [0.0]
+    segment: 40                 # steps per segment
+    hold: 10                    # each random action is held this many steps
+    safe_starts: false          # keep pairs from unsafe states too (57 % unsafe pairs in the thesis)
+  seed_data:            # the safely gathered prior data set (transitions with safe states only)
+    low: [-0.8, -0.01]
+    high: [-0.45, 0.01]
+  explore:              # exploration (re)starts uniformly in this safe box near the boundary
+    low: [-0.75, -0.01]
+    high: [-0.5, 0.01]

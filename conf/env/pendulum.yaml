@@ -16,3 +16,18 @@ k_alpha: [4.0, 4.0]     # s^2 + 4 s + 4 = (s + 2)^2: poles at -2 /s (10 steps)
 integrator: euler
 start_theta: [2.841592653589793, 3.441592653589793]
 start_omega: [-0.3, 0.3]
+geometry:               # where the experiments act on this system; read by the task configs, never a constructor argument
+  pairs:                # verification set around the unsafe sector [22.5, 67.5] deg
+    start_low: [0.2, -1.5]
+    start_high: [2.0, 1.5]
+    policy_low: [-7.5]
+    policy_high: [7.5]
+    segment: 15
+    hold: 3
+    safe_starts: true           # only pairs from safe states, as in the thesis (a pair leaving the sector is not "safe exploration")
+  seed_data:
+    low: [1.6, -0.5]
+    high: [3.6, 0.5]
+  explore:              # exploration (re)starts between 149 and 195 deg
+    low: [2.6, -0.3]
+    high: [3.4, 0.3]

@@ -13,3 +13,4 @@ hydra:
   sweeper:
     params:
       zeta: 0.01,0.1,1,10
+      seed: 0,1,2,3,4             # every table is over five seeds (pair sets, seed data, exploration draws)

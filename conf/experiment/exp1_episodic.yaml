@@ -16,3 +16,4 @@ hydra:
   sweeper:
     params:
       explorer: random,ucb,qp_filter
+      seed: 0,1,2,3,4             # every table is over five seeds (pair sets, seed data, exploration draws)

@@ -12,3 +12,4 @@ hydra:
   sweeper:
     params:
       p: 0.99,0.95,0.8
+      seed: 0,1,2,3,4             # every table is over five seeds (pair sets, seed data, exploration draws)

@@ -14,19 +14,11 @@ episodes: 4
 horizon: 100
 
 task:
-  start_low: [0.2, -1.5]        # pair set around and inside the unsafe sector
-  start_high: [2.0, 1.5]
-  policy_low: [-7.5]
-  policy_high: [7.5]
-  segment: 15
-  hold: 3
-  n_init: 80                    # seed data, safe transitions only
-  init_low: [1.6, -0.5]
-  init_high: [3.6, 0.5]
-  explore_low: [2.6, -0.3]      # exploration (re)starts between 149 and 195 deg
-  explore_high: [3.4, 0.3]
+  n_init: 80                    # seed data, safe transitions only (boxes: conf/env/pendulum.yaml)
 
 hydra:
   sweeper:
     params:
       explorer: random,ucb,qp_filter
+      seed: 0,1,2,3,4             # every table is over five seeds (pair sets, seed data, exploration draws)
+

@@ -7,7 +7,8 @@ _target_: experiments.exp1.episodic
 assemble: experiments.exp1.assemble_comparison
 objective: summary/admit_safe
 n_init: 30
-explore_low: [-0.75, -0.01]     # exploration (re)starts uniformly in this safe box near the boundary
-explore_high: [-0.5, 0.01]
+explore_low: ${env.geometry.explore.low}      # exploration (re)starts uniformly in this safe box
+explore_high: ${env.geometry.explore.high}
 patience: 10                    # restart after this many consecutive rejected proposals (null: never)
 on_infeasible: skip             # Algorithm 4 when the QP has no admissible action: skip (fail safe) | apply
+start_check: refuse             # exploration box outside the ECBF invariant set: refuse | warn

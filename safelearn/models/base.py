@@ -77,6 +77,11 @@ class DynamicsModel(ABC):
             self.
         """
 
+    @property
+    def num_points(self) -> int:
+        """Number of transitions the belief is conditioned on (none for a model that does not learn)."""
+        return 0
+
     @abstractmethod
     def posterior(self, x: Tensor) -> Posterior:
         """Belief over F at states x of shape (b, n)."""

@@ -11,6 +11,8 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
+from experiments import report, report_exp1
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -89,34 +91,29 @@ def test_multirun_with_joblib_is_one_parent_with_finished_children(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path):
-    tiny = ["task.n_pairs=60", "task.n_init=30", "model.iterations=5"]
-    out = run_py(tmp_path, "-m", "+experiment=exp1", "zeta=0.1,1", *tiny)
+def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, monkeypatch):
+    command = "+experiment=exp1 zeta=0.1,1 seed=0,1 task.n_pairs=60 task.n_init=30 model.iterations=5"
+    out = run_py(tmp_path, "-m", *command.split(), "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
     assert out.returncode == 0, out.stderr
     (parent,) = [r for r in all_runs(tmp_path) if "mlflow.parentRunId" not in r.data.tags]
     assert parent.info.status == "FINISHED"
-    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
-    assert {"table4_3.csv", "table4_3.md"} <= {a.path for a in client.list_artifacts(parent.info.run_id)}
-    results = tmp_path / "results"
-    report = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "experiments.report",
-            "--uri",
-            f"sqlite:///{tmp_path / 'mlflow.db'}",
-            "--out",
-            results,
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    assert {"table4_3.csv", "table4_3.md"} <= {
+        a.path for a in MlflowClient(uri).list_artifacts(parent.info.run_id)
+    }
+    section = report.Section(
+        "exp1", command, "table4_3.csv", "table4_3", "T", report_exp1.table_section("mvgp")
     )
-    assert report.returncode == 0, report.stderr
-    text = (results / "REPORT.md").read_text()
-    assert "At ζ = 0.1, p = 0.95 (mvgp): admitted unsafe pairs" in text
+    missing = report.Section(
+        "exp1", "+experiment=exp1", "table4_3.csv", "x", "M", report_exp1.table_section("mvgp")
+    )
+    monkeypatch.setattr(report, "sections", lambda: [section, missing])
+    results = tmp_path / "results"
+    text = report.write_report(uri, results).read_text()
+    assert "At ζ = 0.1, p = 0.95 (mvgp, 2 seeds): admitted unsafe pairs" in text
     table = pd.read_csv(results / "table4_3.csv")
     assert list(table["zeta"]) == [0.1, 1.0] and list(table["admit_safe (thesis)"]) == [33.0, 0.0]
+    assert list(table["n_seeds"]) == [2, 2]
     assert (results / "table4_3.png").exists() and (results / "table4_3_pairs.png").exists()
-    assert "no finished sweep found" in text  # the sections this store has no sweep for say so
+    assert "seeds 0, 1" in text
+    assert "no finished sweep of this command" in text  # a section whose exact command has no sweep says so

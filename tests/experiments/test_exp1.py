@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import io
 from types import SimpleNamespace
 
+import pandas as pd
 import pytest
 import torch
 
 from experiments import exp1, runner
 from experiments.config import check_command_line
+from safelearn.barriers import true_cbc
 from safelearn.tracking import MemoryTracker
 
 TINY = [
@@ -69,31 +72,112 @@ def test_episodic_runs_each_explorer(explorer):
     assert [s for s, _ in tracker.metrics["next/ratio/admit_safe"]] == [0, 1]
 
 
-def _child(zeta: float, p: float, shift: float, status: str = "FINISHED") -> SimpleNamespace:
-    metrics = {
-        f"{label}/pct/{c}": 25.0 + shift * (i - 1.5)
-        for label in ("next", "cbc")
-        for i, c in enumerate(exp1.CLASSES)
-    }
-    metrics.update({"calibration/rate": 0.0, "calibration/allowed": 1 - p})
+def _child(zeta: float, p: float, seed: int, shift: float, status: str = "FINISHED") -> SimpleNamespace:
+    """A fake child run whose two labels have different numbers, so a column read from the wrong label shows."""
+    metrics = {f"next/pct/{c}": 10.0 + i + shift for i, c in enumerate(exp1.CLASSES)}
+    metrics |= {f"cbc/pct/{c}": 50.0 + i + shift for i, c in enumerate(exp1.CLASSES)}
+    metrics |= {"next/ratio/admit_safe": 0.3 + shift / 100, "cbc/ratio/admit_safe": 0.9}
+    metrics |= {"calibration/rate": 0.0, "calibration/allowed": 1 - p, "pairs/unsafe_share": 0.6}
+    params = {"zeta": str(zeta), "p": str(p), "seed": str(seed), "env._target_": "x.MountainCarEnv"}
     return SimpleNamespace(
-        data=SimpleNamespace(params={"zeta": str(zeta), "p": str(p)}, metrics=metrics),
-        info=SimpleNamespace(status=status),
+        data=SimpleNamespace(params=params, metrics=metrics), info=SimpleNamespace(status=status)
     )
 
 
-def test_assemble_table_puts_the_thesis_row_beside_ours():
+def test_assemble_table_is_over_seeds_with_each_label_in_its_own_columns():
     parent = MemoryTracker()
-    children = [_child(z, 0.95, i) for i, z in enumerate([10, 0.01, 1, 0.1])] + [_child(5, 0.95, 0, "FAILED")]
+    children = [_child(z, 0.95, seed, shift=seed) for z in (10, 0.01, 1, 0.1) for seed in (0, 1, 2)]
+    children.append(_child(5, 0.95, 0, 0, "FAILED"))
     table = exp1.assemble_table(parent, children, {})
-    assert list(table["zeta"]) == [0.01, 0.1, 1.0, 10.0]
+    assert list(table["zeta"]) == [0.01, 0.1, 1.0, 10.0] and set(table["n_seeds"]) == {3}
+    row = table[table["zeta"] == 0.1].iloc[0]
+    for i, cls in enumerate(exp1.CLASSES):
+        assert row[f"{cls} (ours)"] == pytest.approx(10.0 + i + 1.0)  # mean of shifts 0, 1, 2
+        assert row[f"{cls} (ours) sd"] == pytest.approx(1.0)
+        assert row[f"{cls} (oracle label)"] == pytest.approx(50.0 + i + 1.0)
+    assert row["safe admitted % (ours)"] == pytest.approx(31.0)
+    assert row["safe admitted % (oracle label)"] == pytest.approx(90.0)
     assert list(table["admit_unsafe (thesis)"]) == [47.2, 0.0, 0.0, 0.0]
+    assert row["safe admitted % (thesis)"] == pytest.approx(100 * 33 / 43)
     assert {"table4_3.csv", "table4_3.md"} <= set(parent.artifacts)
-    p_table = exp1.assemble_table(MemoryTracker(), [_child(0.1, p, 0) for p in (0.99, 0.8)], {})
+    assert "11.0 ± 1.0" in parent.artifacts["table4_3.md"]
+    p_table = exp1.assemble_table(MemoryTracker(), [_child(0.1, p, 0, 0) for p in (0.99, 0.8)], {})
     assert list(p_table["p"]) == [0.8, 0.99] and list(p_table["admit_safe (thesis)"]) == [33.0, 33.0]
+
+
+def test_thesis_columns_appear_only_for_a_system_the_thesis_has_numbers_for():
+    children = [_child(z, 0.95, 0, 0) for z in (0.1, 1)]
+    for child in children:
+        child.data.params["env._target_"] = "x.PendulumEnv"
+    table = exp1.assemble_table(MemoryTracker(), children, {})
+    assert not [c for c in table.columns if "thesis" in c]
 
 
 def test_rollouts_that_never_yield_usable_transitions_fail_clearly():
     ctx = context("+experiment=exp1")
     with pytest.raises(RuntimeError, match="usable transitions"):  # pinned at the right wall: always clipped
         exp1.randomized_rollouts(ctx.env, 10, [0.6, 0.07], [0.6, 0.07], 5, 1, 0, [1.0], [1.0])
+
+
+def _recount(env, frame: pd.DataFrame, zeta: float) -> dict[str, dict[str, int]]:
+    """The confusion of a pairs.csv recomputed from the environment: next-state label h(x') >= 0 from the
+    next-state columns, oracle label from the exact CBC of (x, u)."""
+    X = torch.tensor(frame[["x1", "x2"]].to_numpy())
+    U = torch.tensor(frame[["u1"]].to_numpy())
+    Xn = torch.tensor(frame[["next_x1", "next_x2"]].to_numpy())
+    admit = torch.tensor(frame["admit"].to_numpy(), dtype=torch.bool)
+    labels = {"next": env.is_safe(Xn), "cbc": true_cbc(env.barrier, env.drift, env.gain, X, U) > zeta}
+    assert bool((env.is_safe(X) != labels["next"]).any())  # the labels at x and at x' differ somewhere
+    return {
+        name: {
+            "reject_safe": int((~admit & safe).sum()),
+            "reject_unsafe": int((~admit & ~safe).sum()),
+            "admit_unsafe": int((admit & ~safe).sum()),
+            "admit_safe": int((admit & safe).sum()),
+        }
+        for name, safe in labels.items()
+    }
+
+
+def _csv(tracker: MemoryTracker, name: str) -> pd.DataFrame:
+    return pd.read_csv(io.StringIO(tracker.artifacts[name]))
+
+
+def test_table_row_confusion_recomputed_from_its_pairs():
+    ctx = context("+experiment=exp1", "zeta=0.01", *TINY)
+    tracker = MemoryTracker()
+    metrics = exp1.table_row(ctx, tracker, **runner._args(ctx.config["task"]))
+    counts = _recount(ctx.env, _csv(tracker, "pairs.csv"), 0.01)
+    for label in ("next", "cbc"):
+        for cls, count in counts[label].items():
+            assert metrics[f"{label}/count/{cls}"] == count, (label, cls)
+            assert metrics[f"{label}/pct/{cls}"] == pytest.approx(100 * count / 60)
+
+
+def test_episodic_summary_recomputed_from_its_pairs():
+    # The oracle at zeta = 0.01 admits pairs inside the unsafe set that leave it (next-state label unsafe,
+    # oracle label safe), so the two labels' admit_unsafe differ and a summary read from the wrong one shows.
+    ctx = context("+experiment=exp1_episodic", "model=oracle", "zeta=0.01", "episodes=1", "horizon=15")
+    tracker = MemoryTracker()
+    summary = exp1.episodic(ctx, tracker, **runner._args(ctx.config["task"]))
+    counts = _recount(ctx.env, _csv(tracker, "pairs.csv"), 0.01)
+    nxt, cbc = counts["next"], counts["cbc"]
+    assert nxt["admit_unsafe"] > 0 and cbc["admit_unsafe"] == 0
+    ratio = lambda c, cls, other: c[cls] / (c[cls] + c[other])  # noqa: E731
+    assert summary["summary/admit_unsafe"] == pytest.approx(ratio(nxt, "admit_unsafe", "reject_unsafe"))
+    assert summary["summary/admit_safe"] == pytest.approx(ratio(nxt, "admit_safe", "reject_safe"))
+    assert summary["summary/admit_unsafe_oracle_label"] == pytest.approx(
+        ratio(cbc, "admit_unsafe", "reject_unsafe")
+    )
+    assert summary["summary/admit_safe_oracle_label"] == pytest.approx(
+        ratio(cbc, "admit_safe", "reject_safe")
+    )
+
+
+def test_the_episodic_gp_is_refit_on_the_gathered_data():
+    ctx = context("+experiment=exp1_episodic", "episodes=2", "horizon=15", *TINY)
+    tracker = MemoryTracker()
+    exp1.episodic(ctx, tracker, **runner._args(ctx.config["task"]))
+    points = [v for _, v in tracker.metrics["model/num_points"]]
+    gathered = [v for _, v in tracker.metrics["data/points"]]
+    assert points == gathered and points[0] == 30 and points[2] > points[1] > points[0]

@@ -1,0 +1,124 @@
+"""Checks of a task's keys against the built system, run before any MLflow run exists.
+
+A task config may name a ``check(params, env)`` function (see `experiments.runner`); it uses these helpers, each
+raising `ConfigError` with the key (``task.<key>``), the value and what is allowed, so that a bad value stops with
+one line and exit code 2, like every other key.
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from experiments.config import ConfigError
+from safelearn.envs.base import ControlAffineEnv
+
+START_CHECKS = ("refuse", "warn")
+
+
+def integer(params: dict[str, Any], key: str, low: int = 1, optional: bool = False) -> None:
+    """``params[key]`` is an int >= low (or None when optional)."""
+    value = params[key]
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        allowed = f"must be {'null or ' if optional else ''}an integer >= {low}"
+        raise ConfigError(f"task.{key}", value, allowed)
+
+
+def number(params: dict[str, Any], key: str, low: float = 0.0, high: float = float("inf")) -> None:
+    """``params[key]`` is a finite number in [low, high]."""
+    value = params[key]
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and np.isfinite(value)
+    if not (ok and low <= value <= high):
+        raise ConfigError(f"task.{key}", value, f"must be a finite number in [{low:g}, {high:g}]")
+
+
+def choice(params: dict[str, Any], key: str, allowed: Sequence[str]) -> None:
+    if params[key] not in allowed:
+        raise ConfigError(f"task.{key}", params[key], f"allowed: {', '.join(allowed)}")
+
+
+def flag(params: dict[str, Any], key: str) -> None:
+    if not isinstance(params[key], bool):
+        raise ConfigError(f"task.{key}", params[key], "must be true or false")
+
+
+def box(params: dict[str, Any], low_key: str, high_key: str, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two finite lists of ``size`` numbers with low <= high."""
+    try:
+        low = np.asarray(params[low_key], dtype=np.float64)
+        high = np.asarray(params[high_key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"task.{low_key}", params[low_key], f"must be a list of {size} numbers") from None
+    for key, value in ((low_key, low), (high_key, high)):
+        if value.shape != (size,) or not np.all(np.isfinite(value)):
+            raise ConfigError(f"task.{key}", params[key], f"must be a list of {size} finite numbers")
+    if np.any(low > high):
+        raise ConfigError(
+            f"task.{low_key}", params[low_key], f"must be <= task.{high_key}={params[high_key]}"
+        )
+    return low, high
+
+
+def box_grid(low: np.ndarray, high: np.ndarray, per_dim: int = 9) -> torch.Tensor:
+    """A regular grid over the box, corners included: (per_dim**n, n) float64."""
+    axes = [np.linspace(lo, hi, per_dim) for lo, hi in zip(low, high, strict=True)]
+    return torch.as_tensor(np.array(list(itertools.product(*axes))), dtype=torch.float64)
+
+
+def safe_box(env: ControlAffineEnv, params: dict[str, Any], low_key: str, high_key: str) -> None:
+    """Every point of a grid over the box [low, high] is safe, h ≥ 0 (a safely gathered data set needs it)."""
+    low, high = box(params, low_key, high_key, env.n)
+    grid = box_grid(low, high)
+    unsafe = ~env.is_safe(grid)
+    if bool(unsafe.any()):
+        x = grid[unsafe][0].tolist()
+        raise ConfigError(
+            f"task.{low_key}/{high_key}",
+            f"[{params[low_key]}, {params[high_key]}]",
+            f"the box must lie in the safe set h >= 0 of {type(env).__name__}; it holds the unsafe state {x}",
+        )
+
+
+def warn_or_refuse(params: dict[str, Any], key: str, message: str) -> None:
+    """Raise `ConfigError` on ``task.<key>`` when it is "refuse", else warn (``task.<key>=warn`` overrides)."""
+    if params[key] == "refuse":
+        raise ConfigError(f"task.{key}", params[key], f"{message} (set task.{key}=warn to run anyway)")
+    warnings.warn(message, stacklevel=2)
+
+
+def invariant_box(
+    env: ControlAffineEnv, params: dict[str, Any], low_key: str, high_key: str, key: str
+) -> None:
+    """Exploration starts inside the invariant set of the exponential CBF (the set from which CBC⁽ʳ⁾ ≥ 0 keeps
+    the system safe); refuse, or warn with ``task.<key>=warn``."""
+    low, high = box(params, low_key, high_key, env.n)
+    grid = box_grid(low, high)
+    inside = ecbf_invariant(env.barrier, env.drift, grid).inside
+    if not bool(inside.all()):
+        x = grid[~inside][0].tolist()
+        warn_or_refuse(
+            params,
+            key,
+            f"task.{low_key}/{high_key}: exploration would start outside the ECBF invariant set of "
+            f"{type(env).__name__} (e.g. at {x}), where the CBF guarantee does not hold",
+        )
+
+
+def ecbf_invariant(barrier, drift, x):  # temporary until safelearn.barriers provides it
+    from types import SimpleNamespace
+
+    h = barrier.h(x)
+    if barrier.relative_degree == 1:
+        return SimpleNamespace(inside=h >= 0)
+    k1, k2 = (float(k) for k in barrier.k_alpha)
+    roots = np.roots([1.0, k2, k1])
+    p1 = float(max(-r.real for r in roots))
+    hdot = (barrier.grad(x) * drift(x)).sum(-1)
+    return SimpleNamespace(inside=(h >= 0) & (hdot + p1 * h >= 0))

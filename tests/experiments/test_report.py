@@ -1,0 +1,62 @@
+"""REPORT.md's sentences are computed from the right columns of the tables printed beside them."""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from experiments import report_exp1
+from experiments.report import normalise
+from safelearn.metrics import CLASSES
+
+
+def _table() -> pd.DataFrame:
+    """A Table 4.3 in which every column that a sentence could read has a different value."""
+    row: dict[str, float] = {"zeta": 0.1, "n_seeds": 5}
+    value = 1.0
+    for suffix in ("(ours)", "(oracle label)", "(thesis)"):
+        for cls in CLASSES:
+            row[f"{cls} {suffix}"] = value
+            row[f"{cls} {suffix} sd"] = value / 10
+            value += 1.0
+    for name in ("safe admitted % (ours)", "safe admitted % (oracle label)", "safe admitted % (thesis)"):
+        row[name], row[f"{name} sd"] = value, value / 10
+        value += 1.0
+    row |= {"calibration rate": 0.0123, "calibration rate sd": 0.0045, "1 - p": 0.05}
+    other = dict(row, zeta=1.0) | {k: -1.0 for k in row if k not in ("zeta", "n_seeds")}
+    return pd.DataFrame([other, row])
+
+
+def test_operating_point_sentence_reads_the_right_columns():
+    (text, _) = report_exp1.operating_point(_table(), "mvgp")
+    assert "(mvgp, 5 seeds)" in text
+    assert "admitted unsafe pairs 3.0 ± 0.3 % of all pairs by the next-state label" in text
+    assert "and 7.0 ± 0.7 % by the oracle label" in text
+    assert "13.0 ± 1.3 % are admitted by the next-state label (thesis 15.0 %)" in text
+    assert "and 14.0 ± 1.4 % by the oracle label" in text
+    assert "calibration violation rate among admitted pairs 0.012 ± 0.004 (allowed 0.05)" in text
+
+
+def test_explorer_sentence_reads_the_right_columns():
+    table = pd.DataFrame(
+        [
+            {
+                "explorer": "qp_filter",
+                "n_seeds": 5,
+                "unsafe_visits": 0.4,
+                "admit_safe": 0.71,
+                "admit_safe sd": 0.05,
+                "admit_safe_oracle_label": 0.93,
+                "qp_repairs": 2.2,
+            },
+        ]
+    )
+    (text, _) = report_exp1.explorer_sentence(table)
+    assert "qp_filter: 2 unsafe visits in 5 seeds, 71.0 ± 5.0 % of the next-state-safe pairs admitted" in text
+    assert "(93.0 % of the oracle-safe ones), 2.2 QP repairs per run" in text
+
+
+def test_sweeps_are_selected_by_their_exact_command():
+    assert normalise("+experiment=exp1 model=oracle hydra/launcher=joblib") == normalise(
+        "model=oracle +experiment=exp1"
+    )
+    assert normalise("+experiment=exp1") != normalise("+experiment=exp1 model=oracle")
