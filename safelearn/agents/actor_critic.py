@@ -1,0 +1,244 @@
+"""One-step actor-critic (thesis Algorithm 1) with the safety-constrained surrogate reward (3.13), batched.
+
+For a batch of b transitions (x, u, r, x', terminal) and the chance constraint c = c⁽ʳ⁾(x, u) (3.7) of each
+applied pair, one :meth:`ActorCritic.update` is
+
+    r̃ = r − λ·penalty(c),   penalty(c) = c ("literal", (3.13)) or max(c, 0) ("hinge")           (3.13)
+    δ = r̃ + γ(1 − terminal)·v(x') − v(x)                                                        (2.46)
+    critic: one Adam step on mean ½δ²   (semi-gradient: v(x') is a constant target)             (2.47)
+    actor:  one Adam step on mean −δ·log π(u|x)   (δ held constant)                              (2.49)
+
+The batch mean makes b = 1 (one true-system step) exactly Algorithm 1 with Adam for the plain gradient step;
+model rollouts pass many transitions at once. `terminal` means x' ends the episode (gymnasium's
+`terminated`, not a time-limit truncation, after which v(x') still counts).
+
+Reparameterised penalty (``reparameterize=True``): the actor loss also gets λ·mean penalty(c(μ(x)+σ(x)ε)),
+the pathwise gradient of the penalty through the action, with the caller's differentiable
+``constraint(u) -> c`` at the batch's states (e.g. :func:`safelearn.agents.constraint.constraint_fn`).
+ε = (u − μ(x))/σ(x) is recovered from the sampled u, so μ + σε is the very action taken (the sample of
+:meth:`GaussianActor.sample` under the current parameters) and carries the gradient.
+
+Fail safe: a non-finite c (a failed verification: ``chance_constraint`` returns +inf) is treated as a
+violation c = ``failed_c`` (a finite, large value in the units of c), so NaN or inf never reaches the
+networks; the number of such pairs is returned as ``n_failed``.
+
+γ defaults to 0.99 (the thesis does not print it): the usual choice (Sutton & Barto; stable-baselines3 and
+CleanRL defaults), with an effective horizon 1/(1 − γ) = 100 steps, on the order of the ~100 steps a pumping
+policy needs to reach the Mountain Car goal, so the goal reward propagates back to the start (DESIGN §3.1
+Fact 3 measured learning with it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from numbers import Real
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from safelearn.agents.features import DTYPE
+from safelearn.agents.networks import GaussianActor, LinearCritic
+
+PENALTIES = ("literal", "hinge")
+
+
+class UpdateInfo(NamedTuple):
+    """What one :meth:`ActorCritic.update` computed (tensors detached, before the parameter steps).
+
+    Attributes:
+        td_error: (b,) δ of (2.46).
+        reward: (b,) the surrogate reward r̃ = r − λ·penalty(c) of (3.13).
+        penalty: (b,) the term λ·penalty(c) subtracted from r (with failed c replaced by failed_c).
+        log_prob: (b,) log π(u|x).
+        critic_loss: mean ½δ².
+        actor_loss: mean −δ·log π(u|x) (+ λ·mean penalty of the reparameterised action).
+        n_failed: number of pairs whose c was non-finite (treated as c = failed_c).
+    """
+
+    td_error: Tensor
+    reward: Tensor
+    penalty: Tensor
+    log_prob: Tensor
+    critic_loss: float
+    actor_loss: float
+    n_failed: int
+
+
+class ActorCritic:
+    """Algorithm 1 with the surrogate (3.13); see the module docstring.
+
+    Args:
+        actor: the Gaussian policy π_θ (Table 4.1).
+        critic: the state-value function v_w (Table 4.2).
+        actor_lr: Adam learning rate η_θ (thesis 4e-5).
+        critic_lr: Adam learning rate η_w (thesis 1e-5).
+        gamma: discount factor γ ∈ [0, 1].
+        penalty: "literal" (penalty(c) = c, thesis (3.13)) or "hinge" (max(c, 0)).
+        failed_c: the value a non-finite c is replaced by, finite and > 0 (a violation).
+        reparameterize: also differentiate λ·penalty(c) through the action (needs `constraint` in update).
+    """
+
+    def __init__(
+        self,
+        actor: GaussianActor,
+        critic: LinearCritic,
+        actor_lr: float = 4e-5,
+        critic_lr: float = 1e-5,
+        gamma: float = 0.99,
+        penalty: str = "literal",
+        failed_c: float = 10.0,
+        reparameterize: bool = False,
+    ) -> None:
+        if not isinstance(actor, GaussianActor) or not isinstance(critic, LinearCritic):
+            raise ValueError(
+                f"actor must be a GaussianActor and critic a LinearCritic; got {type(actor).__name__}, "
+                f"{type(critic).__name__}"
+            )
+        for name, lr in (("actor_lr", actor_lr), ("critic_lr", critic_lr)):
+            if not (isinstance(lr, Real) and math.isfinite(lr) and lr > 0):
+                raise ValueError(f"{name} must be a finite number > 0; got {lr!r}")
+        if not (isinstance(gamma, Real) and 0.0 <= gamma <= 1.0):
+            raise ValueError(f"gamma must be a number in [0, 1]; got {gamma!r}")
+        if penalty not in PENALTIES:
+            raise ValueError(f"penalty must be one of {PENALTIES}; got {penalty!r}")
+        if not (isinstance(failed_c, Real) and math.isfinite(failed_c) and failed_c > 0):
+            raise ValueError(f"failed_c must be a finite number > 0; got {failed_c!r}")
+        self.actor = actor
+        self.critic = critic
+        self.gamma = float(gamma)
+        self.penalty = penalty
+        self.failed_c = float(failed_c)
+        self.reparameterize = bool(reparameterize)
+        self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=actor_lr)
+        self.critic_optimizer = torch.optim.Adam(critic.parameters(), lr=critic_lr)
+
+    def update(
+        self,
+        x: Tensor,
+        u: Tensor,
+        reward: Tensor,
+        x_next: Tensor,
+        terminal: Tensor,
+        c: Tensor,
+        lam: float,
+        constraint: Callable[[Tensor], Tensor] | None = None,
+    ) -> UpdateInfo:
+        """One actor and one critic step on a batch of b transitions (Algorithm 1, lines 6-8, with (3.13)).
+
+        Args:
+            x: (b, n) states.
+            u: (b, m) the sampled (unclipped) actions.
+            reward: (b,) rewards r(x, u, x').
+            x_next: (b, n) next states.
+            terminal: (b,) bool, x' ends the episode.
+            c: (b,) chance constraint c⁽ʳ⁾(x, u) of (3.7); non-finite = failed (treated as failed_c).
+            lam: Lagrange multiplier λ >= 0.
+            constraint: u (b, m) -> c (b,) at the states x, differentiable; required iff reparameterize.
+
+        Returns:
+            UpdateInfo.
+        """
+        x, u, reward, x_next, terminal, c = self._check_batch(x, u, reward, x_next, terminal, c)
+        lam = _check_lam(lam)
+        if self.reparameterize and constraint is None:
+            raise ValueError("constraint must be given (a callable u -> c) when reparameterize=True")
+
+        # Surrogate reward (3.13): r̃ = r − λ·penalty(c⁽ʳ⁾(x, u)); a failed c counts as a violation.
+        failed = ~torch.isfinite(c)  # (b,)
+        penalty = lam * self._penalty(c)  # (b,)
+        surrogate = reward - penalty  # (b,)
+
+        # TD error (2.46) with the terminal mask: no bootstrap from a terminal x'.
+        with torch.no_grad():
+            v_next = self.critic(x_next)  # (b,)
+        value = self.critic(x)  # (b,)
+        td_error = surrogate + self.gamma * (~terminal).to(DTYPE) * v_next - value  # (b,)
+
+        # Critic step (2.47): w ← w + η_w δ ∇_w v(x), as a gradient step on ½δ².
+        critic_loss = 0.5 * td_error.pow(2).mean()
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+
+        # Actor step (2.49): θ ← θ + η_θ δ ∇_θ log π(u|x), as a gradient step on −δ·log π(u|x).
+        policy = self.actor.distribution(x)
+        log_prob = policy.log_prob(u).sum(-1)  # (b,)  independent over m
+        if not self.reparameterize:
+            actor_loss = -(td_error.detach() * log_prob).mean()
+        else:  # the immediate penalty's gradient is taken pathwise, so δ carries r in place of r̃
+            eps = ((u - policy.loc) / policy.scale).detach()  # (b, m)  the ε that produced u
+            u_path = policy.loc + policy.scale * eps  # (b, m)  = u, differentiable in θ
+            score = -((td_error + penalty).detach() * log_prob).mean()
+            actor_loss = score + lam * self._penalty(constraint(u_path)).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+
+        return UpdateInfo(
+            td_error=td_error.detach(),
+            reward=surrogate,
+            penalty=penalty,
+            log_prob=log_prob.detach(),
+            critic_loss=critic_loss.item(),
+            actor_loss=actor_loss.item(),
+            n_failed=int(failed.sum()),
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        """Actor and critic weights and both optimiser states (the frozen features are saved apart)."""
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        missing = {"actor", "critic", "actor_optimizer", "critic_optimizer"} - set(state)
+        if missing:
+            raise ValueError(f"state is missing the keys {sorted(missing)}")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+
+    def _penalty(self, c: Tensor) -> Tensor:
+        """penalty(c) (b,): c or max(c, 0), with non-finite c replaced by failed_c (no gradient there)."""
+        c = torch.where(torch.isfinite(c), c, torch.full_like(c, self.failed_c))
+        return c if self.penalty == "literal" else c.clamp(min=0.0)
+
+    def _check_batch(self, *tensors: Tensor) -> tuple[Tensor, ...]:
+        """Validate and convert (x, u, reward, x_next, terminal, c) of one batch."""
+        names = ("x", "u", "reward", "x_next", "terminal", "c")
+        x, u, reward, x_next, terminal, c = (torch.as_tensor(t) for t in tensors)
+        n, m = self.actor.features.n, self.actor.m
+        b = x.shape[0] if x.ndim == 2 else -1
+        expected = ((b, n), (b, m), (b,), (b, n), (b,), (b,))
+        for name, t, shape in zip(names, (x, u, reward, x_next, terminal, c), expected, strict=True):
+            if b < 1 or tuple(t.shape) != shape:
+                raise ValueError(
+                    f"{name} must have shape {shape if b >= 1 else '(b >= 1, n)'} (b transitions, n={n}, "
+                    f"m={m}); got {tuple(t.shape)}"
+                )
+        if terminal.dtype != torch.bool:
+            if not bool(((terminal == 0) | (terminal == 1)).all()):
+                raise ValueError(
+                    f"terminal must be bool (or 0/1); got dtype {terminal.dtype} with other values"
+                )
+            terminal = terminal.to(torch.bool)
+        x, u, reward, x_next = (t.to(DTYPE) for t in (x, u, reward, x_next))
+        for name, t in (("x", x), ("u", u), ("reward", reward), ("x_next", x_next)):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(
+                    f"{name} must be finite; got {int((~torch.isfinite(t)).sum())} NaN/inf entries"
+                )
+        return x, u, reward, x_next, terminal, c.to(DTYPE)
+
+
+def _check_lam(lam: float) -> float:
+    if isinstance(lam, bool) or not isinstance(lam, Real) or not (math.isfinite(lam) and lam >= 0):
+        raise ValueError(f"lam must be a finite number >= 0; got {lam!r}")
+    return float(lam)
