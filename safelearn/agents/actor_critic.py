@@ -12,18 +12,28 @@ The batch mean makes b = 1 (one true-system step) exactly Algorithm 1 with Adam 
 model rollouts pass many transitions at once. `terminal` means x' ends the episode (gymnasium's
 `terminated`, not a time-limit truncation, after which v(x') still counts).
 
-Reparameterised penalty (``reparameterize=True``): the actor loss also gets λ·mean penalty(c(μ(x)+σ(x)ε)),
-the pathwise gradient of the penalty through the action, with the caller's differentiable
-``constraint(u) -> c`` at the batch's states (e.g. :func:`safelearn.agents.constraint.constraint_fn`).
-ε = (u − μ(x))/σ(x) is recovered from the sampled u, so μ + σε is the very action taken (the sample of
-:meth:`GaussianActor.sample` under the current parameters) and carries the gradient.
+Reparameterised penalty (``reparameterize=True``): the immediate penalty's gradient is taken pathwise, through
+the action, with the caller's differentiable ``constraint(u) -> c`` at the batch's states (e.g.
+:func:`safelearn.agents.constraint.constraint_fn`):
+
+    actor loss = mean −(δ + λ·penalty(c))·log π(u|x) + λ·mean penalty(constraint(μ(x) + σ(x)ε))
+
+The score-function term −λ·penalty(c)·∇log π and the pathwise term λ·∇_u penalty·∂u/∂θ are two unbiased
+estimates of the same gradient ∇_θ E_u[λ·penalty(c(x, u))]; the pathwise one replaces the other instead of
+being added to it (which would count the immediate penalty twice: on the toy of tests/agents/test_learning.py
+the optimum would move from 1 − λ/2 to 1 − λ). Future penalties still reach the actor through v(x') in δ, and
+the critic learns the penalised return either way. ε = (u − μ(x))/σ(x) is recovered from the sampled u, so
+μ + σε is the very action taken (sampled by :meth:`GaussianActor.sample` under the current parameters) and
+carries the gradient.
 
 Fail safe: a non-finite c (a failed verification: ``chance_constraint`` returns +inf) is treated as a
 violation c = ``failed_c`` (a finite, large value in the units of c), so NaN or inf never reaches the
-networks; the number of such pairs is returned as ``n_failed``.
+networks; the number of such pairs is returned as ``n_failed``. The default 100 is above every |c| of the two
+thesis systems under the oracle model with p = 0.95, ζ = 0.1 (Mountain Car: c ∈ [−1.5, 0.7] over its state
+box; pendulum: c ∈ [−73, 71] over θ, θ̇ ∈ [−8, 8]); choose it per system.
 
-γ defaults to 0.99 (the thesis does not print it): the usual choice (Sutton & Barto; stable-baselines3 and
-CleanRL defaults), with an effective horizon 1/(1 − γ) = 100 steps, on the order of the ~100 steps a pumping
+γ defaults to 0.99 (the thesis does not print it): the usual choice (the stable-baselines3 and CleanRL
+defaults), with an effective horizon 1/(1 − γ) = 100 steps, on the order of the ~100 steps a pumping
 policy needs to reach the Mountain Car goal, so the goal reward propagates back to the start (DESIGN §3.1
 Fact 3 measured learning with it).
 """
@@ -88,7 +98,7 @@ class ActorCritic:
         critic_lr: float = 1e-5,
         gamma: float = 0.99,
         penalty: str = "literal",
-        failed_c: float = 10.0,
+        failed_c: float = 100.0,
         reparameterize: bool = False,
     ) -> None:
         if not isinstance(actor, GaussianActor) or not isinstance(critic, LinearCritic):
@@ -135,7 +145,8 @@ class ActorCritic:
             terminal: (b,) bool, x' ends the episode.
             c: (b,) chance constraint c⁽ʳ⁾(x, u) of (3.7); non-finite = failed (treated as failed_c).
             lam: Lagrange multiplier λ >= 0.
-            constraint: u (b, m) -> c (b,) at the states x, differentiable; required iff reparameterize.
+            constraint: u (b, m) -> c (b,) at the states x, differentiable; required with reparameterize,
+                ignored without.
 
         Returns:
             UpdateInfo.
