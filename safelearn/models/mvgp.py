@@ -18,6 +18,7 @@ B̄ and σ² carry the scale.
 Usage::
 
     gp = MatrixVariateGP(n=2, m=1, iterations=100, max_points=500).fit(X, U, Xdot)   # train + condition
+    gp.fit_info, gp.num_points, gp.num_dropped, gp.kept_indices     # what training did and what was kept
     post = gp.posterior(x)                  # M (b, n, 1+m), B (b, 1+m, 1+m), A (n, n)
     jet = gp.jet(x)                         # + J, g, beta12, G for the CBC of relative degree 2
     gp2 = MatrixVariateGP.from_hyperparameters(lengthscale=[1.0, 2.0], A=torch.eye(2), Bbar=torch.eye(2),
@@ -25,9 +26,20 @@ Usage::
 
 `fit` trains the hyperparameters by maximising log p(Y) plus the log densities of any gpytorch priors
 (Adam or L-BFGS, a fixed iteration budget, the best iterate kept), from data-based starting values (or,
-with warm_start=True, from the current ones), then conditions. `condition` only conditions. At most
-`max_points` transitions are kept: the most recent ones (the last rows). Without data the posterior is the
-prior (M = M0, B = B̄, g = 0, beta12 = B̄₀₀Λ⁻¹, G = 0).
+with warm_start=True, from the current ones), then conditions. `condition` only conditions. A step to a
+non-finite objective or a non-factorisable K stops training with the best iterate kept
+(`FitInfo.stopped_early`); if K cannot be factorised even at the starting point, `fit` raises a LinAlgError,
+records `FitInfo.failed` and leaves the model as it was.
+Without data the posterior is the prior (M = M0, B = B̄, g = 0, beta12 = B̄₀₀Λ⁻¹, G = 0).
+
+Data budget: at most `max_points` transitions are kept (`kept_indices`, `num_dropped`), chosen by `selection`:
+- "newest": the last `max_points` rows.
+- "variance" (default): greedily, the point whose observation ẋ has the largest posterior variance given
+  the points kept so far, d_p = K_pp − K_pS K_SS⁻¹ K_Sp, under the starting hyperparameters of `fit` (or the
+  current ones for `condition` and warm starts). Each pick adds log d_p to log det K_S, so this is the
+  greedy maximiser of the information the kept data carry about F: regions the newer data do not cover (the
+  seed data) are kept. It is a pivoted Cholesky of K built one column K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p at
+  a time: O(max_points²·k) time, O(max_points·k) memory, K never formed; ties go to the lowest index.
 
 Numerics: float64; the model owns its k×k Cholesky (torch.linalg.cholesky_ex, bounded jitter, then a clear
 LinAlgError) and never enters gpytorch's linear-operator / iterative-solver path, so
@@ -56,22 +68,56 @@ from safelearn.models.likelihood import KroneckerLogLikelihood
 
 _BLOCK = 64  # column block of the triangular GEMM in posterior/jet
 PriorMean = Callable[[Tensor], Tensor] | Tensor | None
+SELECTIONS = ("variance", "newest")  # rules for choosing the kept transitions when there are > max_points
 
 
 class FitInfo(NamedTuple):
     """Outcome of `MatrixVariateGP.fit`: log p(Y) per datum (divided by kn) before and after training,
-    optimiser iterations run, wall time, and whether a non-factorisable step stopped training early."""
+    optimiser iterations run, wall time, whether a non-finite or non-factorisable step stopped training early
+    (the best iterate is kept), and whether the fit failed (K not factorisable at the starting point: `fit`
+    raised, the log-likelihoods are NaN and the model kept its previous state)."""
 
     mll_initial: float
     mll_final: float
     iterations: int
     seconds: float
     stopped_early: bool
+    failed: bool
 
 
 def _symmetric(M: Tensor) -> Tensor:
     """½(M + Mᵀ) over the last two dimensions."""
     return 0.5 * (M + M.mT)
+
+
+@torch.no_grad()
+def greedy_variance_indices(
+    X: Tensor, Ubar: Tensor, lengthscale: Tensor, Bbar: Tensor, noise: float, size: int
+) -> Tensor:
+    """Ascending indices of `size` rows of X (k, n), Ū (k, 1+m) chosen greedily by posterior variance.
+
+    Pivoted Cholesky of K = κ(X, X)∘(ŪB̄Ūᵀ) + σ²I with diagonal pivoting: step j picks p = argmax d, where
+    d_i = K_ii − K_iS K_SS⁻¹ K_Si (>= σ²) is the variance of observation i given the chosen set S, builds
+    the factor column l = (K[:, p] − L_S L_S[p]ᵀ)/√d_p from K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p and
+    updates d −= l² (the chosen entries are masked out, so the pivot's own entry l_p is never needed).
+    O(size²·k) time, O(size·k) memory; ties go to the lowest index (deterministic).
+    """
+    k = X.shape[0]
+    Xs = X / lengthscale
+    W = Ubar @ Bbar  # (k, 1+m)
+    d = (W * Ubar).sum(1) + noise  # (k,) K_ii, κ(x, x) = 1
+    factor = X.new_zeros(size, k)  # row j: column j of the pivoted factor
+    chosen = torch.empty(size, dtype=torch.long)
+    taken = torch.zeros(k, dtype=torch.bool)
+    for j in range(size):
+        p = int(torch.argmax(d))
+        chosen[j], taken[p] = p, True
+        col = rbf(Xs, Xs[p : p + 1])[:, 0] * (W @ Ubar[p])  # K[:, p] off the diagonal (l_p is unused)
+        col -= factor[:j].T @ factor[:j, p]
+        col /= d[p].sqrt()
+        factor[j] = col
+        d.sub_(col.square()).clamp_(min=noise).masked_fill_(taken, -math.inf)  # d >= σ² in exact arithmetic
+    return chosen.sort().values
 
 
 class MatrixVariateGP(DynamicsModel):
@@ -85,7 +131,8 @@ class MatrixVariateGP(DynamicsModel):
         iterations: optimiser iterations per `fit` (0: condition only).
         optimizer: "adam" or "lbfgs" (torch.optim; L-BFGS uses a strong Wolfe line search).
         lr: learning rate (Adam) or initial step (L-BFGS).
-        max_points: keep at most this many (the most recent) transitions; None keeps all.
+        max_points: keep at most this many transitions; None keeps all.
+        selection: which ones, "variance" (greedy by posterior variance) or "newest" (module docstring).
         warm_start: False (default): every `fit` starts from data-based values, so it depends on the data
             only and the fixed iteration budget regularises (with noiseless finite-difference targets the
             likelihood optimum is degenerate: σ² at its floor, lengthscales running off). True: start from
@@ -93,6 +140,11 @@ class MatrixVariateGP(DynamicsModel):
         lengthscale_prior, noise_prior: optional gpytorch priors on ℓ and σ².
         lengthscale_constraint, noise_constraint: gpytorch constraints (defaults Positive, GreaterThan(1e-6)).
         chunk_elements: batches are processed in chunks of about this many floats per (b, ·, k) buffer.
+
+    Attributes:
+        fit_info: the last `FitInfo` (None before the first `fit`; also set when `fit` raises).
+        kept_indices: (num_points,) ascending rows of the data last given to `fit`/`condition` that were kept.
+        num_dropped: how many rows of that data were not kept.
     """
 
     def __init__(
@@ -105,6 +157,7 @@ class MatrixVariateGP(DynamicsModel):
         optimizer: str = "adam",
         lr: float = 0.1,
         max_points: int | None = None,
+        selection: str = "variance",
         warm_start: bool = False,
         lengthscale_prior: Prior | None = None,
         noise_prior: Prior | None = None,
@@ -121,6 +174,8 @@ class MatrixVariateGP(DynamicsModel):
             raise ValueError(f"lr must be positive and finite; got {lr!r}")
         if max_points is not None and (not isinstance(max_points, int) or max_points < 1):
             raise ValueError(f"max_points must be None or an int >= 1; got {max_points!r}")
+        if selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}; got {selection!r}")
         if isinstance(prior_mean, Tensor):
             prior_mean = _as_matrix(prior_mean, "prior_mean", (n, 1 + m))
         elif prior_mean is not None and not callable(prior_mean):
@@ -128,7 +183,8 @@ class MatrixVariateGP(DynamicsModel):
         self.n, self.m = n, m
         self.prior_mean = prior_mean
         self.iterations, self.optimizer, self.lr = iterations, optimizer, lr
-        self.max_points, self.warm_start, self.chunk_elements = max_points, warm_start, chunk_elements
+        self.max_points, self.selection = max_points, selection
+        self.warm_start, self.chunk_elements = warm_start, chunk_elements
         self.hyper = Hyperparameters(
             n, m, lengthscale_prior, lengthscale_constraint, noise_prior, noise_constraint
         )
@@ -137,6 +193,8 @@ class MatrixVariateGP(DynamicsModel):
         self.X_train = torch.zeros(0, n, dtype=DTYPE)
         self.U_train = torch.zeros(0, m, dtype=DTYPE)
         self.Xdot_train = torch.zeros(0, n, dtype=DTYPE)
+        self.kept_indices = torch.zeros(0, dtype=torch.long)  # rows of the last data given that were kept
+        self.num_dropped = 0  # rows of the last data given that were not
         self._refresh()
 
     # ----------------------------------------------------------------------------------------------- building
@@ -185,56 +243,101 @@ class MatrixVariateGP(DynamicsModel):
         return self
 
     def fit(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
-        """Train the hyperparameters on (X (k, n), U (k, m), Xdot (k, n)) by log p(Y) + log priors, then
-        condition. Records `fit_info`."""
-        X, U, Xdot = self._check_data(X, U, Xdot)
-        if not (self.warm_start and self.has_hyperparameters):
-            self._initialise_from_data(X, U, Xdot)
+        """Choose the kept transitions of (X (k, n), U (k, m), Xdot (k, n)), train the hyperparameters on them
+        by log p(Y) + log priors, then condition. Records `fit_info` (seconds include the selection).
+
+        Raises:
+            torch.linalg.LinAlgError: K is not factorisable at the starting hyperparameters; `fit_info.failed`
+                is then True and the model keeps its previous hyperparameters and data.
+        """
         start = time.perf_counter()
-        Ubar, Y = self._targets(X, U, Xdot)
-        scale = 1.0 / (X.shape[0] * self.n)
-        with torch.no_grad():
-            mll_initial = float(self._log_marginal_likelihood(X, Ubar, Y)) * scale
+        X, U, Xdot = self._check_data(X, U, Xdot)
+        previous = (self._state(), self.has_hyperparameters)
+        cold = not (self.warm_start and self.has_hyperparameters)
+        if cold:
+            self._initialise_from_data(X, U, Xdot)  # the selection runs under these
+        keep = self._select(X, U)
+        Xk, Uk, Xdotk = X[keep], U[keep], Xdot[keep]
+        if cold and keep.numel() < X.shape[0]:
+            self._initialise_from_data(Xk, Uk, Xdotk)  # training starts from the kept data's values
+        Ubar, Y = self._targets(Xk, Uk, Xdotk)
+        scale = 1.0 / (Xk.shape[0] * self.n)
+        try:
+            with torch.no_grad():
+                mll_initial = float(self._log_marginal_likelihood(Xk, Ubar, Y)) * scale
+            if not math.isfinite(mll_initial):
+                raise torch.linalg.LinAlgError(f"log p(Y) is {mll_initial}")
+        except torch.linalg.LinAlgError as err:
+            self.hyper.load_state_dict(previous[0])
+            self.has_hyperparameters = previous[1]
+            self.fit_info = FitInfo(math.nan, math.nan, 0, time.perf_counter() - start, True, True)
+            raise torch.linalg.LinAlgError(
+                f"MatrixVariateGP.fit failed at the starting hyperparameters on {Xk.shape[0]} transitions "
+                f"({err}); the model keeps its previous state"
+            ) from err
         best = (mll_initial + float(self.hyper.log_prior().detach()) * scale, self._state())
         params = [p for p in self.hyper.parameters() if p.requires_grad]
+        if self.optimizer == "adam":
+            opt = torch.optim.Adam(params, lr=self.lr)
+        else:
+            opt = torch.optim.LBFGS(
+                params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
+            )
 
         def closure() -> Tensor:
             nonlocal best
             opt.zero_grad()
-            objective = (self._log_marginal_likelihood(X, Ubar, Y) + self.hyper.log_prior()) * scale
-            if torch.isfinite(objective) and float(objective.detach()) > best[0]:
+            objective = (self._log_marginal_likelihood(Xk, Ubar, Y) + self.hyper.log_prior()) * scale
+            if not torch.isfinite(objective):
+                raise torch.linalg.LinAlgError(f"the training objective is {float(objective)}")
+            if float(objective.detach()) > best[0]:
                 best = (float(objective.detach()), self._state())
             (-objective).backward()
             return -objective
 
         steps, stopped = 0, False
-        try:  # a step to a non-factorisable K ends training; the best hyperparameters seen are kept
+        try:  # a non-finite or non-factorisable step ends training; the best hyperparameters seen are kept
             if self.optimizer == "adam":
-                opt = torch.optim.Adam(params, lr=self.lr)
                 for _ in range(self.iterations):
                     opt.step(closure)
                     steps += 1
             elif self.iterations > 0:
-                opt = torch.optim.LBFGS(
-                    params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
-                )
                 opt.step(closure)
-                steps = next(iter(opt.state.values()))["n_iter"]
         except torch.linalg.LinAlgError:
             stopped = True
+        if self.optimizer == "lbfgs":
+            steps = int(opt.state[params[0]].get("n_iter", 0))
         self.hyper.load_state_dict(best[1])
         self.has_hyperparameters = True
-        self.condition(X, U, Xdot)
+        self._condition(X, U, Xdot, keep)
         mll_final = float(self.log_marginal_likelihood()) * scale
-        self.fit_info = FitInfo(mll_initial, mll_final, steps, time.perf_counter() - start, stopped)
+        self.fit_info = FitInfo(mll_initial, mll_final, steps, time.perf_counter() - start, stopped, False)
         return self
 
     def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
-        """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training)."""
+        """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training), keeping
+        at most `max_points` transitions chosen by `selection`."""
         X, U, Xdot = self._check_data(X, U, Xdot)
-        self.X_train, self.U_train, self.Xdot_train = X.clone(), U.clone(), Xdot.clone()  # no aliasing
-        self._refresh()
+        self._condition(X, U, Xdot, self._select(X, U))
         return self
+
+    def _condition(self, X: Tensor, U: Tensor, Xdot: Tensor, keep: Tensor) -> None:
+        """Store the kept rows (indexing copies: no aliasing) and refresh the caches."""
+        self.X_train, self.U_train, self.Xdot_train = X[keep], U[keep], Xdot[keep]
+        self.kept_indices, self.num_dropped = keep, X.shape[0] - keep.numel()
+        self._refresh()
+
+    def _select(self, X: Tensor, U: Tensor) -> Tensor:
+        """Ascending indices of the rows of X (k, n), U (k, m) to keep (module docstring, data budget)."""
+        k = X.shape[0]
+        if self.max_points is None or k <= self.max_points:
+            return torch.arange(k)
+        if self.selection == "newest":
+            return torch.arange(k - self.max_points, k)
+        h = self.hyper
+        with torch.no_grad():
+            Ubar = torch.cat([torch.ones_like(U[:, :1]), U], dim=1)
+            return greedy_variance_indices(X, Ubar, h.lengthscale, h.Bbar, float(h.noise), self.max_points)
 
     # ------------------------------------------------------------------------------------------- properties
     @property
@@ -446,7 +549,7 @@ class MatrixVariateGP(DynamicsModel):
         self.has_hyperparameters = True
 
     def _check_data(self, X: Tensor, U: Tensor, Xdot: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """float64 (k, n), (k, m), (k, n) finite data with k >= 1, capped to the last `max_points` rows."""
+        """float64 (k, n), (k, m), (k, n) finite data with k >= 1."""
         arrays = []
         for name, value, width in (("X", X, self.n), ("U", U, self.m), ("Xdot", Xdot, self.n)):
             if value is None:
@@ -465,8 +568,6 @@ class MatrixVariateGP(DynamicsModel):
             raise ValueError(
                 f"X, U, Xdot must have the same number of rows; got {[t.shape[0] for t in arrays]}"
             )
-        if self.max_points is not None:
-            arrays = [t[-self.max_points :] for t in arrays]
         return arrays[0], arrays[1], arrays[2]
 
     def _check_states(self, x: Tensor, name: str) -> Tensor:

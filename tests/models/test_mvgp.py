@@ -190,7 +190,9 @@ def test_prior_limit_without_data():
 
 def test_max_points_keeps_the_newest():
     X, U, Xdot, hyper, Z = tiny_problem(2, 1, k=8)
-    capped = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot, max_points=5)
+    capped = MatrixVariateGP.from_hyperparameters(
+        **hyper, X=X, U=U, Xdot=Xdot, max_points=5, selection="newest"
+    )
     assert capped.num_points == 5
     torch.testing.assert_close(capped.X_train, X[-5:])
     torch.testing.assert_close(capped.U_train, U[-5:])
@@ -380,3 +382,146 @@ def test_model_contract(make):
     assert model.cross_covariance(x[:3], x[:4]).shape == (3, 4, 2, 2)
     mean, cov = model.predict(x, U[:7])
     assert mean.shape == (7, 2) and cov.shape == (7, 2, 2)
+
+
+# ---------------------------------------------------------------------------------------------- data budget
+def seed_and_cluster(n_seed: int = 50, n_new: int = 600, seed: int = 3):
+    """Pendulum transitions: seed data in θ ∈ [2.0, 2.6], then many newer ones clustered in θ ∈ [3.4, 4.0]."""
+    gen = torch.Generator().manual_seed(seed)
+    env = PendulumEnv()
+
+    def box(k: int, theta_low: float) -> torch.Tensor:
+        return torch.tensor([theta_low, -1.0], dtype=DT) + torch.tensor([0.6, 2.0], dtype=DT) * torch.rand(
+            k, 2, dtype=DT, generator=gen
+        )
+
+    X = torch.cat([box(n_seed, 2.0), box(n_new, 3.4)])
+    U = 7.5 * (2 * torch.rand(len(X), 1, dtype=DT, generator=gen) - 1)
+    Xdot = env.xdot(X, U)
+    probe = box(20, 2.0)
+    return X, U, Xdot, probe
+
+
+BUDGET_HYPER = dict(
+    lengthscale=[0.4, 1.0],
+    A=torch.diag(torch.tensor([1.0, 4.0])),
+    Bbar=torch.diag(torch.tensor([1.0, 0.05])),
+    noise=1e-4,
+)
+
+
+def drift_std(gp: MatrixVariateGP, x: torch.Tensor) -> torch.Tensor:
+    """Posterior std of the drift column, √B_k(x, x)₀₀, (b,)."""
+    return gp.posterior(x).B[:, 0, 0].clamp_min(0).sqrt()
+
+
+def test_variance_selection_keeps_the_seed_region_newest_loses_it():
+    X, U, Xdot, probe = seed_and_cluster()
+    full = MatrixVariateGP.from_hyperparameters(**BUDGET_HYPER, X=X, U=U, Xdot=Xdot)
+    ratios = {}
+    for rule in ("newest", "variance"):
+        gp = MatrixVariateGP.from_hyperparameters(
+            **BUDGET_HYPER, X=X, U=U, Xdot=Xdot, max_points=200, selection=rule
+        )
+        assert gp.num_points == 200 and gp.num_dropped == len(X) - 200
+        assert torch.equal(gp.X_train, X[gp.kept_indices])
+        ratios[rule] = float((drift_std(gp, probe) / drift_std(full, probe)).max())
+    print(f"\nprobe std / uncapped std (max over the seed region): {ratios}")
+    assert ratios["newest"] > 30.0  # the seed region is forgotten: the std there jumps to the prior's
+    assert ratios["variance"] < 2.0
+
+
+def test_variance_selection_matches_a_dense_greedy_reference():
+    """Each pick maximises K_ii − K_iS K_SS⁻¹ K_Si, computed here by dense solves."""
+    X, U, Xdot, hyper, _ = tiny_problem(2, 1, k=40, seed=4)
+    hyper["noise"] = 0.3  # large enough that leaving σ² out of K anywhere changes the picks
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot, max_points=15)
+    Ubar = torch.cat([torch.ones(len(X), 1, dtype=DT), U], dim=1)
+    K = rbf(X, X, hyper["lengthscale"]) * (Ubar @ hyper["Bbar"] @ Ubar.T) + hyper["noise"] * torch.eye(
+        len(X), dtype=DT
+    )
+    chosen: list[int] = []
+    for _ in range(15):
+        S = torch.tensor(chosen, dtype=torch.long)
+        var = K.diagonal() - (K[:, S] * torch.linalg.solve(K[S][:, S], K[S, :]).T).sum(1)
+        var[S] = -math.inf
+        chosen.append(int(var.argmax()))
+    assert gp.kept_indices.tolist() == sorted(chosen)
+    assert gp.kept_indices.tolist() != list(range(25, 40))  # not the newest
+
+
+def test_selection_is_deterministic_and_respects_the_cap():
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    kept = [MatrixVariateGP(2, 1, iterations=3, max_points=60).fit(X, U, Xdot).kept_indices for _ in range(2)]
+    assert torch.equal(kept[0], kept[1]) and len(kept[0]) == 60
+    assert (kept[0] < 30).sum() >= 10  # the fit keeps seed points too
+    for cap in (1, 59, 229):
+        gp = MatrixVariateGP.from_hyperparameters(**BUDGET_HYPER, X=X, U=U, Xdot=Xdot, max_points=cap)
+        assert gp.num_points == cap and len(set(gp.kept_indices.tolist())) == cap
+
+
+@pytest.mark.parametrize("rule", ["variance", "newest"])
+def test_below_the_cap_nothing_changes(rule):
+    X, U, Xdot, hyper, Z = tiny_problem(2, 1, k=8)
+    for cap in (8, 100):
+        capped = MatrixVariateGP.from_hyperparameters(
+            **hyper, X=X, U=U, Xdot=Xdot, max_points=cap, selection=rule
+        )
+        assert capped.num_dropped == 0 and capped.kept_indices.tolist() == list(range(8))
+        torch.testing.assert_close(capped.X_train, X, rtol=0, atol=0)
+        full = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+        torch.testing.assert_close(capped.posterior(Z).B, full.posterior(Z).B, rtol=0, atol=0)
+
+
+def test_bad_selection_raises():
+    with pytest.raises(ValueError, match=r"selection must be one of \('variance', 'newest'\); got 'oldest'"):
+        MatrixVariateGP(2, 1, selection="oldest")
+
+
+# ------------------------------------------------------------------------------------------ fit failures
+def failing_cholesky(monkeypatch, after: int, once: bool):
+    """Make the likelihood's Cholesky of K raise after `after` successful calls (once, or from then on)."""
+    from safelearn.models import likelihood
+
+    calls = {"K": 0}
+    real = likelihood.cholesky
+
+    def patched(K, what, *args, **kwargs):
+        if what.startswith("the k×k"):
+            calls["K"] += 1
+            if calls["K"] == after + 1 or (calls["K"] > after and not once):
+                raise torch.linalg.LinAlgError(f"{what} is not positive definite (forced)")
+        return real(K, what, *args, **kwargs)
+
+    monkeypatch.setattr(likelihood, "cholesky", patched)
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_training_failure_midway_stops_early_and_is_recorded(monkeypatch, optimizer):
+    _, X, U, Xdot = random_transitions(40, seed=5)
+    failing_cholesky(monkeypatch, after=4, once=True)
+    gp = MatrixVariateGP(2, 1, iterations=30, optimizer=optimizer).fit(X, U, Xdot)
+    info = gp.fit_info
+    assert info.stopped_early and not info.failed
+    assert 1 <= info.iterations < 30
+    assert math.isfinite(info.mll_final) and info.mll_final >= info.mll_initial - 1e-12
+    assert torch.isfinite(gp.posterior(X[:3]).B).all()
+    monkeypatch.undo()
+    clean = MatrixVariateGP(2, 1, iterations=30, optimizer=optimizer).fit(X, U, Xdot).fit_info
+    assert not clean.stopped_early and not clean.failed
+
+
+def test_training_failure_at_the_start_raises_and_keeps_the_model(monkeypatch):
+    _, X, U, Xdot = random_transitions(40, seed=6)
+    gp = MatrixVariateGP(2, 1, iterations=5).fit(X[:20], U[:20], Xdot[:20])
+    before = gp.posterior(X[:5])
+    state = {key: value.clone() for key, value in gp.hyper.state_dict().items()}
+    failing_cholesky(monkeypatch, after=0, once=False)
+    with pytest.raises(torch.linalg.LinAlgError, match=r"MatrixVariateGP\.fit failed at the starting"):
+        gp.fit(X, U, Xdot)
+    assert gp.fit_info.failed and gp.fit_info.stopped_early and math.isnan(gp.fit_info.mll_final)
+    assert gp.num_points == 20
+    for a, b in zip(gp.posterior(X[:5]), before, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for key, value in gp.hyper.state_dict().items():
+        torch.testing.assert_close(value, state[key], rtol=0, atol=0)
