@@ -1,7 +1,21 @@
-"""Dynamics models: the matrix variate GP (thesis 2.6) and an oracle with the true dynamics."""
+"""Dynamics models: the matrix variate GP (thesis 2.6), an oracle with the true dynamics, and rollouts."""
 
 from safelearn.models.base import DynamicsModel, Jet, Posterior
-from safelearn.models.mvgp import FitInfo, MatrixVariateGP
+from safelearn.models.mvgp import SELECTIONS, FitInfo, MatrixVariateGP
 from safelearn.models.oracle import OracleModel
+from safelearn.models.rollout import Rollout, model_rollout, rollout_error, sample_dynamics, true_rollout
 
-__all__ = ["DynamicsModel", "FitInfo", "Jet", "MatrixVariateGP", "OracleModel", "Posterior"]
+__all__ = [
+    "SELECTIONS",
+    "DynamicsModel",
+    "FitInfo",
+    "Jet",
+    "MatrixVariateGP",
+    "OracleModel",
+    "Posterior",
+    "Rollout",
+    "model_rollout",
+    "rollout_error",
+    "sample_dynamics",
+    "true_rollout",
+]
