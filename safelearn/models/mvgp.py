@@ -35,8 +35,9 @@ Without data the posterior is the prior (M = M0, B = B̄, g = 0, beta12 = B̄₀
 Data budget: at most `max_points` transitions are kept (`kept_indices`, `num_dropped`), chosen by `selection`:
 - "newest": the last `max_points` rows.
 - "variance" (default): greedily, the point whose observation ẋ has the largest posterior variance given
-  the points kept so far, d_p = K_pp − K_pS K_SS⁻¹ K_Sp, under the starting hyperparameters of `fit` (or the
-  current ones for `condition` and warm starts). Each pick adds log d_p to log det K_S, so this is the
+  the points kept so far, d_p = K_pp − K_pS K_SS⁻¹ K_Sp, under the data-based starting values computed from
+  all the data given (`fit`; training then starts from those of the kept data) or the current
+  hyperparameters (`condition`, warm starts). Each pick adds log d_p to log det K_S, so this is the
   greedy maximiser of the information the kept data carry about F: regions the newer data do not cover (the
   seed data) are kept. It is a pivoted Cholesky of K built one column K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p at
   a time: O(max_points²·k) time, O(max_points·k) memory, K never formed; ties go to the lowest index.
