@@ -271,6 +271,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         metrics["model/rmse"] = grid_error(ctx, model, params)
         metrics["data/points"] = float(len(data))
         metrics["model/num_points"] = float(model.num_points)  # what the verifying model is conditioned on
+        metrics["model/num_dropped"] = float(model.num_dropped)
         if stats is not None:
             metrics.update(stats.metrics())
             metrics.update(namespaced("explorer", {k: float(v) for k, v in explorer.stats.items()}))

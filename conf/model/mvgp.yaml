@@ -6,5 +6,6 @@ _partial_: true
 iterations: 200         # Adam steps per fit (Experiment 1 admits 96% of the oracle-safe pairs; 89% at 100)
 optimizer: adam
 lr: 0.1
-max_points: 500         # keep the newest 500 transitions
+max_points: 500         # condition on at most 500 transitions ...
+selection: variance     # ... chosen greedily by posterior variance (keeps the seed data); newest = the last 500
 warm_start: false

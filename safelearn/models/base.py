@@ -77,6 +77,8 @@ class DynamicsModel(ABC):
             self.
         """
 
+    num_dropped: int = 0  # transitions of the last data given that a capped model did not keep
+
     @property
     def num_points(self) -> int:
         """Number of transitions the belief is conditioned on (none for a model that does not learn)."""

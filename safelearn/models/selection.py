@@ -1,0 +1,47 @@
+"""Which transitions a capped GP keeps (``MatrixVariateGP(max_points=N, selection=...)``).
+
+- ``"variance"`` (default): greedy information selection, `greedy_variance_indices`: each step keeps the
+  transition whose observation has the largest posterior variance given those kept so far, which greedily
+  maximises log det K_S, the information the kept data carry about F. Seed data in a region the newer data do
+  not cover are kept, so the posterior there does not collapse when the cap is reached.
+- ``"newest"``: the last N rows (the most recent transitions).
+"""
+
+import math
+
+import torch
+from torch import Tensor
+
+from safelearn.models.kernel import rbf
+
+SELECTIONS = ("variance", "newest")
+
+
+@torch.no_grad()
+def greedy_variance_indices(
+    X: Tensor, Ubar: Tensor, lengthscale: Tensor, Bbar: Tensor, noise: float, size: int
+) -> Tensor:
+    """Ascending indices of `size` rows of X (k, n), Ū (k, 1+m) chosen greedily by posterior variance.
+
+    Pivoted Cholesky of K = κ(X, X)∘(ŪB̄Ūᵀ) + σ²I with diagonal pivoting: step j picks p = argmax d, where
+    d_i = K_ii − K_iS K_SS⁻¹ K_Si (>= σ²) is the variance of observation i given the chosen set S, builds
+    the factor column l = (K[:, p] − L_S L_S[p]ᵀ)/√d_p from K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p and
+    updates d −= l² (the chosen entries are masked out, so the pivot's own entry l_p is never needed).
+    O(size²·k) time, O(size·k) memory; ties go to the lowest index (deterministic).
+    """
+    k = X.shape[0]
+    Xs = X / lengthscale
+    W = Ubar @ Bbar  # (k, 1+m)
+    d = (W * Ubar).sum(1) + noise  # (k,) K_ii, κ(x, x) = 1
+    factor = X.new_zeros(size, k)  # row j: column j of the pivoted factor
+    chosen = torch.empty(size, dtype=torch.long)
+    taken = torch.zeros(k, dtype=torch.bool)
+    for j in range(size):
+        p = int(torch.argmax(d))
+        chosen[j], taken[p] = p, True
+        col = rbf(Xs, Xs[p : p + 1])[:, 0] * (W @ Ubar[p])  # K[:, p] off the diagonal (l_p is unused)
+        col -= factor[:j].T @ factor[:j, p]
+        col /= d[p].sqrt()
+        factor[j] = col
+        d.sub_(col.square()).clamp_(min=noise).masked_fill_(taken, -math.inf)  # d >= σ² in exact arithmetic
+    return chosen.sort().values
