@@ -125,8 +125,9 @@ def randomized_rollouts(
     return PairSet(torch.stack(X), torch.stack(U), torch.stack(Xn))
 
 
-def check_params(params: dict[str, Any], env: ControlAffineEnv) -> None:
+def check_params(params: dict[str, Any], ctx: Context) -> None:
     """Every task key of `table_row` and `episodic`, against the system, before any run exists."""
+    env = ctx.env
     for key in ("n_pairs", "n_init", "segment", "hold"):
         checks.integer(params, key)
     checks.box(params, "start_low", "start_high", env.n)

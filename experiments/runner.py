@@ -2,7 +2,7 @@
 
 Data flows one way: config -> built objects (`build`) -> task -> metrics -> tracker. A task is a function
 ``task(ctx: Context, tracker) -> dict[str, float]`` named by ``cfg.task._target_``; its config may name a
-``check(params, env)`` function that validates the task's keys against the built system before any run exists,
+``check(params, ctx)`` function that validates the task's keys against the built objects before any run exists,
 and an ``assemble`` function that turns the child runs of a multirun into the parent's tables. An env config's
 ``geometry`` node (the boxes its experiments act in) is read by the task configs, never passed to the constructor.
 """
@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from experiments.config import ConfigError, to_container, validate
 from safelearn import tracking
+from safelearn.agents import ActorCritic
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
 from safelearn.models.base import DynamicsModel
@@ -35,6 +36,7 @@ class Context:
     env: ControlAffineEnv
     model: DynamicsModel
     explorer: Explorer
+    optimizer: ActorCritic | None
     seed: int
     p: float
     zeta: float
@@ -56,6 +58,13 @@ def build_env(node: Any) -> ControlAffineEnv:
 
 def build_model(node: Any, env: ControlAffineEnv) -> DynamicsModel:
     return instantiate(_args(node), _convert_="all")(env=env)
+
+
+def build_optimizer(node: Any, env: ControlAffineEnv, seed: int) -> ActorCritic | None:
+    """The policy optimiser of Experiments 2-3, or None (``optimizer=none``: exploration only)."""
+    if node is None or "_target_" not in node:
+        return None
+    return instantiate(_args(node), _convert_="all")(env=env, seed=seed)
 
 
 def build_explorer(node: Any, ctx: Context, model: DynamicsModel, seed: int) -> Explorer:
@@ -86,6 +95,7 @@ def build(cfg: DictConfig) -> Context:
         env=env,
         model=model,
         explorer=None,  # type: ignore[arg-type]
+        optimizer=None,
         seed=cfg.seed,
         p=cfg.p,
         zeta=cfg.zeta,
@@ -96,9 +106,10 @@ def build(cfg: DictConfig) -> Context:
         config=config,
     )
     ctx.explorer = _built("explorer", lambda: build_explorer(cfg.explorer, ctx, model, cfg.seed))
+    ctx.optimizer = _built("optimizer", lambda: build_optimizer(cfg.optimizer, env, cfg.seed))
     check = cfg.task.get("check")
     if check:
-        get_method(check)(_args(cfg.task), env)  # raises ConfigError naming the task key
+        get_method(check)(_args(cfg.task), ctx)  # raises ConfigError naming the task key
     return ctx
 
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pandas as pd
+import torch
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
@@ -113,4 +116,73 @@ def pair_outcomes(
     ax.set_title(title)
     ax.legend(fontsize="small", loc="best")
     ax.grid(alpha=0.3)
+    return fig
+
+
+def return_curves(curves: dict[str, list[pd.DataFrame]], metric: str, title: str) -> Figure:
+    """Figures 4.7/4.9/4.11/4.13/4.15: ``metric`` per episode, mean over the frames (seeds) of each group with a
+    min–max band and the individual seeds faint. Each frame has columns ``episode`` and ``metric``."""
+    fig = Figure(figsize=(7.5, 4.0), layout="constrained")
+    ax = fig.subplots()
+    for i, (label, frames) in enumerate(sorted(curves.items())):
+        color = f"C{i}"
+        stacked = pd.concat([f[["episode", metric]] for f in frames if metric in f])
+        if stacked.empty:
+            continue
+        grouped = stacked.groupby("episode")[metric]
+        mean, low, high = grouped.mean(), grouped.min(), grouped.max()
+        for f in frames:
+            ax.plot(f["episode"], f[metric], color=color, alpha=0.25, lw=0.8)
+        ax.plot(mean.index, mean.to_numpy(), color=color, marker="o", label=f"{label} ({len(frames)} seeds)")
+        ax.fill_between(mean.index, low.to_numpy(), high.to_numpy(), color=color, alpha=0.15, lw=0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(metric.replace("/", " ") + " (mean, min–max band, seeds faint)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return fig
+
+
+def trajectories(
+    series: dict[str, list[pd.DataFrame]], env: Any, index: int, geometry: dict[str, Any], title: str
+) -> Figure:
+    """Figures 4.8/4.10/4.12/4.14/4.16: the plotted state coordinate over time of each trajectory (frames with
+    columns ``start``, ``time``, ``state``), with the unsafe values of that coordinate shaded (h < 0 with the
+    other coordinates at 0) and the goal line where the system has one."""
+    fig = Figure(figsize=(7.5, 4.0), layout="constrained")
+    ax = fig.subplots()
+    values = pd.concat([f["state"] for frames in series.values() for f in frames if not f.empty])
+    lo, hi = (float(values.min()), float(values.max())) if len(values) else (-1.0, 1.0)
+    pad = 0.1 * (hi - lo + 1e-9)
+    grid = np.linspace(lo - pad, hi + pad, 2000)
+    x = np.zeros((grid.size, env.n))
+    x[:, index] = grid
+    h = env.barrier.h(torch.as_tensor(x)).numpy()
+    unsafe = h < 0
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], unsafe.astype(int), [0]])))
+    for i, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axhspan(
+            grid[a], grid[b - 1], color="tab:red", alpha=0.15, label="unsafe (h < 0)" if i == 0 else None
+        )
+    goal = geometry.get("goal")
+    if goal is not None:
+        ax.axhline(goal, color="tab:green", ls="--", lw=1.2, label="goal")
+    for i, (label, frames) in enumerate(sorted(series.items())):
+        for frame in frames:
+            for j, (_, path) in enumerate(frame.groupby("start")):
+                ax.plot(
+                    path["time"],
+                    path["state"],
+                    color=f"C{i}",
+                    lw=1.0,
+                    alpha=0.9 if j == 0 else 0.35,
+                    label=label if j == 0 else None,
+                )
+    ax.set_ylim(lo - pad, hi + pad)
+    ax.set_xlabel("time (steps × dt)")
+    ax.set_ylabel(geometry.get("label", f"x{index + 1}"))
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig

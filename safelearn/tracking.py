@@ -21,10 +21,12 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import tempfile
 import time
+import uuid
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mlflow
 from mlflow.entities import Metric, Param, RunTag
@@ -81,13 +83,16 @@ def flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
 class MemoryTracker:
     """A tracker that keeps params, tags, metrics and artifacts in memory (tests, notebooks)."""
 
+    runs: ClassVar[dict[str, MemoryTracker]] = {}  # every MemoryTracker by run id, for `read_text`
+
     def __init__(self) -> None:
         self.params: dict[str, str] = {}
         self.tags: dict[str, str] = {}
         self.metrics: dict[str, list[tuple[int, float]]] = {}
         self.artifacts: dict[str, Any] = {}
         self.status = "RUNNING"
-        self.run_id = "memory"
+        self.run_id = f"memory-{uuid.uuid4().hex}"
+        MemoryTracker.runs[self.run_id] = self
 
     def log_params(self, params: Mapping[str, Any]) -> None:
         self.params.update(flatten(params))
@@ -107,6 +112,13 @@ class MemoryTracker:
 
     def log_artifact(self, local_path: str | Path, artifact_path: str | None = None) -> None:
         self.artifacts[str(Path(artifact_path or "") / Path(local_path).name)] = Path(local_path)
+
+    def log_bytes(self, data: bytes, artifact_file: str) -> None:
+        self.artifacts[artifact_file] = data
+
+    def read_text(self, run_id: str, artifact_file: str) -> str:
+        """A text artifact of any MemoryTracker run (the children of a sweep in tests)."""
+        return MemoryTracker.runs[run_id].artifacts[artifact_file]
 
     def flush(self) -> None:
         """Nothing is buffered."""
@@ -196,6 +208,22 @@ class Tracker:
 
     def log_artifact(self, local_path: str | Path, artifact_path: str | None = None) -> None:
         self.client.log_artifact(self.run_id, str(local_path), artifact_path)
+
+    def log_bytes(self, data: bytes, artifact_file: str) -> None:
+        """A binary artifact (e.g. a saved policy) under ``artifact_file``."""
+        path = Path(artifact_file)
+        with tempfile.TemporaryDirectory() as tmp:
+            (Path(tmp) / path.name).write_bytes(data)
+            self.client.log_artifact(
+                self.run_id,
+                str(Path(tmp) / path.name),
+                str(path.parent) if path.parent != Path(".") else None,
+            )
+
+    def read_text(self, run_id: str, artifact_file: str) -> str:
+        """A text artifact of any run in this store (the children of a sweep)."""
+        with tempfile.TemporaryDirectory() as tmp:
+            return Path(self.client.download_artifacts(run_id, artifact_file, tmp)).read_text()
 
     def end(self, status: str = "FINISHED") -> None:
         """Flush and terminate the run (idempotent)."""

@@ -32,3 +32,10 @@ geometry:               # where the experiments act on this system; read by the 
   explore:              # exploration (re)starts uniformly in this safe box near the boundary
     low: [-0.75, -0.01]
     high: [-0.5, 0.01]
+  features:             # the policy's feature map is fitted on states drawn from this box (the observation box)
+    low: [-1.2, -0.07]
+    high: [0.6, 0.07]
+  trajectory:           # what the trajectory figures plot (thesis figures 4.8, 4.10, 4.12, 4.14)
+    index: 0
+    label: x1 (position)
+    goal: 0.45

@@ -31,3 +31,10 @@ geometry:               # where the experiments act on this system; read by the 
   explore:              # exploration (re)starts between 149 and 195 deg
     low: [2.6, -0.3]
     high: [3.4, 0.3]
+  features:             # theta inside the 135 deg cone about upright, |omega| <= 8 rad/s
+    low: [0.7853981633974483, -8.0]
+    high: [5.497787143782138, 8.0]
+  trajectory:           # thesis figure 4.16
+    index: 0
+    label: θ [rad] (π = upright)
+    goal: null

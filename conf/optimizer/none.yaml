@@ -1,2 +1,2 @@
-# No policy optimisation (Experiment 1 explores only). Experiments 2-3 add actor-critic optimizers here.
+# No policy optimisation (Experiment 1 explores only); optimizer=actor_critic for Experiments 2-3.
 name: none

@@ -1,0 +1,189 @@
+"""Policy episodes on the true system: learning (Algorithm 1 with the surrogate (3.13)) and evaluation.
+
+`policy_episode` runs one episode of the current Gaussian policy on the true system. Per step t:
+- u_t ~ π_θ(x_t) (Algorithm 1, line 4); with a ``shield`` (a `QPFilter`, beyond the thesis) the applied action is
+  the CBF-QP repair of u_t (3.17), counted as a repair, or the filter's fallback when no action in the box is
+  admissible or the model fails (counted; the system must still be given an action);
+- c_t = c⁽ʳ⁾(x_t, ū_t) (3.7) of the applied (box-clipped) action under the current belief ``model`` — the GP is
+  used for c only (thesis 4.6, model-free);
+- the env steps (line 5) and, when learning, the actor-critic updates on r_t − λ·penalty(c_t) (lines 6–8, (3.13)),
+  with the log-probability of the applied action (the sample itself without a shield).
+
+`evaluate_policy` rolls the policy's mean action out from given starts, batched, without learning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from safelearn.agents.actor_critic import ActorCritic
+from safelearn.agents.constraint import constraint_fn
+from safelearn.agents.networks import GaussianActor
+from safelearn.envs.base import ControlAffineEnv
+from safelearn.exploration.qp_filter import QPFilter
+from safelearn.models.base import DynamicsModel
+from safelearn.models.rollout import Rollout, true_rollout
+from safelearn.safety import cbc_form
+
+
+@dataclass
+class PolicyEpisode:
+    """Counters and the trajectory of one policy episode on the true system.
+
+    ``ret`` is the raw return Σ r_t, ``penalty`` the summed λ·penalty(c_t) the critic saw on top of it;
+    ``states`` is (T+1, n) and ``actions`` (T, m), the applied actions.
+    """
+
+    ret: float = 0.0
+    penalty: float = 0.0
+    steps: int = 0
+    goal: bool = False
+    unsafe_visits: int = 0
+    min_h: float = float("inf")
+    c_failed: int = 0
+    violations: int = 0
+    shield_repairs: int = 0
+    shield_fallbacks: int = 0
+    td_error: float = 0.0
+    states: list[Tensor] = field(default_factory=list)
+    actions: list[Tensor] = field(default_factory=list)
+
+    def metrics(self, prefix: str = "policy") -> dict[str, float]:
+        steps = max(self.steps, 1)
+        return {
+            f"{prefix}/return": self.ret,
+            f"{prefix}/penalty": self.penalty,
+            f"{prefix}/steps": float(self.steps),
+            f"{prefix}/goal": float(self.goal),
+            f"{prefix}/unsafe_visits": float(self.unsafe_visits),
+            f"{prefix}/min_h": self.min_h,
+            f"{prefix}/violation_rate": self.violations / steps,
+            f"{prefix}/c_failed": float(self.c_failed),
+            f"{prefix}/shield_repairs": float(self.shield_repairs),
+            f"{prefix}/shield_fallbacks": float(self.shield_fallbacks),
+            f"{prefix}/mean_abs_td_error": self.td_error / steps,
+        }
+
+
+def policy_episode(
+    env: ControlAffineEnv,
+    agent: ActorCritic,
+    model: DynamicsModel,
+    *,
+    p: float,
+    zeta: float,
+    bound: str,
+    lam: float,
+    horizon: int,
+    generator: torch.Generator,
+    seed: int | None = None,
+    x0: np.ndarray | None = None,
+    learn: bool = True,
+    shield: QPFilter | None = None,
+) -> PolicyEpisode:
+    """One episode of π_θ on the true system (module docstring); returns its counters and trajectory.
+
+    Args:
+        env: the true system.
+        agent: the actor-critic whose actor acts and, with ``learn``, is updated every step.
+        model: the dynamics belief that gives c⁽ʳ⁾ (3.7).
+        p, zeta, bound: the chance constraint.
+        lam: λ >= 0 of the surrogate (3.13).
+        horizon: at most this many steps.
+        generator: the policy's sampling noise.
+        seed, x0: the env reset's seed and optional start state.
+        learn: update the actor and critic (Algorithm 1) or only act.
+        shield: repair the policy's action with this CBF-QP filter before it is applied.
+    """
+    options = {"state": np.asarray(x0, dtype=np.float64)} if x0 is not None else None
+    obs, _ = env.reset(seed=seed, options=options)
+    out = PolicyEpisode()
+    x = torch.as_tensor(obs, dtype=torch.float64)
+    out.states.append(x)
+    out.min_h = float(env.barrier.h(x[None])[0])
+    for _ in range(horizon):
+        u = agent.actor.sample(x[None], generator)  # (1, m), line 4
+        applied = u
+        if shield is not None:
+            result = shield.filter(x, env.clip_action(u)[0])
+            out.shield_repairs += result.status == "solved"
+            out.shield_fallbacks += result.status in ("fallback", "failed")
+            applied = result.u[None].to(u)
+        form = cbc_form(model, env.barrier, x[None])
+        constraint = constraint_fn(form, p, zeta, bound)
+        c = constraint(env.clip_action(applied)).detach()  # (1,), +inf if not computable
+        out.violations += int(not bool(c[0] < 0))
+        obs, reward, terminated, _, info = env.step(applied[0].numpy())  # line 5
+        x_next = torch.as_tensor(obs, dtype=torch.float64)
+        if learn:  # lines 6-8 with the surrogate reward (3.13)
+            step = agent.update(
+                x[None],
+                applied,
+                torch.tensor([reward], dtype=torch.float64),
+                x_next[None],
+                torch.tensor([terminated]),
+                c,
+                lam,
+                constraint=(lambda v, fn=constraint: fn(env.clip_action(v)))
+                if agent.reparameterize
+                else None,
+            )
+            out.penalty += float(step.penalty.sum())
+            out.c_failed += step.n_failed
+            out.td_error += float(step.td_error.abs().sum())
+        else:
+            out.c_failed += int(not bool(torch.isfinite(c[0])))
+        out.ret += float(reward)
+        out.steps += 1
+        out.unsafe_visits += not info["safe"]
+        out.min_h = min(out.min_h, float(env.barrier.h(x_next[None])[0]))
+        out.states.append(x_next)
+        out.actions.append(applied[0].detach())
+        x = x_next
+        if terminated:
+            out.goal = bool(info["goal"])
+            break
+    return out
+
+
+@dataclass
+class Evaluation:
+    """The mean-action policy from several starts: per start return, goal, unsafe visits, min h, steps."""
+
+    rollout: Rollout
+    returns: Tensor
+    goal: Tensor
+    unsafe_visits: Tensor
+    min_h: Tensor
+    steps: Tensor
+
+    def metrics(self, prefix: str = "eval") -> dict[str, float]:
+        return {
+            f"{prefix}/return": float(self.returns.mean()),
+            f"{prefix}/goal": float(self.goal.double().mean()),
+            f"{prefix}/unsafe_visits": float(self.unsafe_visits.sum()),
+            f"{prefix}/min_h": float(self.min_h.min()),
+            f"{prefix}/steps": float(self.steps.double().mean()),
+        }
+
+
+def evaluate_policy(env: ControlAffineEnv, actor: GaussianActor, starts: Tensor, horizon: int) -> Evaluation:
+    """Roll out the mean action μ_θ(x) on the true system from every start (b, n), batched, no learning."""
+    with torch.no_grad():
+        roll = true_rollout(env, actor.mean_action, starts, horizon)
+    h = env.barrier.h(roll.states.reshape(-1, env.n)).reshape(roll.states.shape[:2])  # (T+1, b)
+    valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive], dim=0)  # states[t] reached
+    h = torch.where(valid, h, torch.inf)
+    goal = env.goal(roll.states.reshape(-1, env.n)).reshape(roll.states.shape[:2])[1:] & roll.alive
+    return Evaluation(
+        rollout=roll,
+        returns=(roll.rewards * roll.alive).sum(0),
+        goal=goal.any(0),
+        unsafe_visits=((h[1:] < 0) & roll.alive).sum(0),
+        min_h=h.min(0).values,
+        steps=roll.alive.sum(0),
+    )

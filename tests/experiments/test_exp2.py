@@ -1,0 +1,138 @@
+"""Experiment 2 end to end at toy size, its sweep assembly, and its input checks."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pandas as pd
+import pytest
+import torch
+
+from experiments import exp2, runner
+from experiments.config import ConfigError, check_command_line
+from safelearn.agents import load_policy
+from safelearn.tracking import MemoryTracker
+
+TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
+
+
+def context(*overrides: str) -> runner.Context:
+    (cfg,) = check_command_line(["+experiment=exp2", *overrides])
+    return runner.build(cfg)
+
+
+def run(*overrides: str) -> tuple[dict[str, float], MemoryTracker, runner.Context]:
+    ctx = context(*TINY, *overrides)
+    tracker = MemoryTracker()
+    summary = exp2.train(ctx, tracker, **runner._args(ctx.config["task"]))
+    return summary, tracker, ctx
+
+
+def test_a_tiny_run_logs_every_metric_per_episode_and_the_policy(tmp_path):
+    summary, tracker, ctx = run("lam=0.05")
+    for key in (
+        "policy/return",
+        "policy/penalty",
+        "policy/unsafe_visits",
+        "policy/steps",
+        "eval/return",
+        "eval/goal",
+        "eval/min_h",
+        "eval/unsafe_visits",
+        "explore/attempts",
+        "true_steps",
+    ):
+        assert [s for s, _ in tracker.metrics[key]][-2:] == [1, 2], key
+    assert [s for s, _ in tracker.metrics["eval/return"]] == [0, 1, 2]
+    assert {"episodes.csv", "trajectories.csv", "policy.pt", "returns.png", "trajectory.png"} <= set(
+        tracker.artifacts
+    )
+    steps = dict(tracker.metrics["true_steps/policy"])
+    assert steps[2] == sum(v for _, v in tracker.metrics["policy/steps"])
+    assert summary["summary/true_steps"] == tracker.metrics["true_steps"][-1][1]
+    (tmp_path / "policy.pt").write_bytes(tracker.artifacts["policy.pt"])
+    actor, _, meta = load_policy(tmp_path / "policy.pt")
+    x = torch.tensor([[-0.5, 0.0], [-0.7, 0.02]], dtype=torch.float64)
+    assert torch.equal(actor.mean_action(x), ctx.optimizer.actor.mean_action(x))
+    assert meta["lam"] == 0.05
+
+
+def test_same_seed_same_numbers():
+    a, _, _ = run("seed=3")
+    b, _, _ = run("seed=3")
+    assert a == pytest.approx(b, nan_ok=True)
+
+
+def test_lam_enters_the_penalty_and_the_shield_counts():
+    _, free, _ = run("lam=0")
+    assert all(v == 0.0 for _, v in free.metrics["policy/penalty"])
+    _, shielded, _ = run("env=pendulum", "lam=0.05", "task.shield=qp_filter")  # the pendulum has authority
+    assert any(v != 0.0 for _, v in shielded.metrics["policy/penalty"])
+    repairs = sum(v for _, v in shielded.metrics["policy/shield_repairs"])
+    fallbacks = sum(v for _, v in shielded.metrics["policy/shield_fallbacks"])
+    assert repairs + fallbacks > 0  # the filter acted on the policy's proposals
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("lam=-1", "lam"),
+        ("optimizer.gamma=2", "optimizer"),
+        ("optimizer=none", "optimizer"),
+        ("task.shield=maybe", "task.shield"),
+        ("task.eval_starts=0", "task.eval_starts"),
+        ("optimizer.penalty=square", "optimizer"),
+    ],
+)
+def test_bad_values_are_refused_before_any_run(override, key):
+    with pytest.raises(ConfigError, match=f"^{key}"):
+        context(override)
+
+
+def _child(lam: float, seed: int, goal: float, unsafe: float) -> SimpleNamespace:
+    tracker = MemoryTracker()
+    frame = pd.DataFrame({"episode": [0, 1], "eval/return": [-1.0, goal], "policy/return": [0.0, goal]})
+    tracker.log_text(frame.to_csv(index=False), "episodes.csv")
+    path = pd.DataFrame({"start": [0, 0], "step": [0, 1], "time": [0.0, 1.0], "state": [-0.5, -0.6]})
+    tracker.log_text(path.to_csv(index=False), "trajectories.csv")
+    metrics = {
+        "summary/eval_goal": goal,
+        "summary/eval_return": 90 * goal,
+        "summary/eval_min_state": -0.7,
+        "summary/eval_unsafe_visits": unsafe,
+        "summary/policy_unsafe_visits": 10 * seed,
+        "summary/explore_unsafe_visits": 0.0,
+        "summary/true_steps": 1000.0,
+        "summary/true_steps_to_goal": 500.0,
+        "summary/lam": lam,
+    }
+    params = {
+        "lam": str(lam),
+        "seed": str(seed),
+        "env._target_": "safelearn.envs.mountain_car.MountainCarEnv",
+    }
+    return SimpleNamespace(
+        info=SimpleNamespace(run_id=tracker.run_id, status="FINISHED"),
+        data=SimpleNamespace(params=params, metrics=metrics),
+    )
+
+
+def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
+    (cfg,) = check_command_line(["+experiment=exp2"])
+    config = runner.to_container(cfg)
+    children = [_child(0.0, s, 1.0, 5.0) for s in range(3)] + [
+        _child(0.05, s, float(s > 0), 0.0) for s in range(3)
+    ]
+    parent = MemoryTracker()
+    table = exp2.assemble(parent, children, config)
+    assert list(table["lam"]) == [0.0, 0.05] and list(table["n_seeds"]) == [3, 3]
+    assert list(table["seeds reaching the goal from every start"]) == [3, 2]
+    assert list(table["seeds reaching it safely"]) == [0, 2]
+    assert list(table["training unsafe visits"]) == [10.0, 10.0]
+    assert {
+        "exp2.csv",
+        "exp2.md",
+        "exp2_returns.png",
+        "exp2_trajectories_0.png",
+        "exp2_trajectories_1.png",
+    } <= set(parent.artifacts)
