@@ -8,10 +8,17 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import torch
+from envs.contract import check_true_cbc, check_true_cbc_relative_degree_one, probe_states
 from torch import Tensor
 
-from safelearn.barriers import AngularSectorBarrier, Barrier, HalfSpaceBarrier, check_k_alpha, true_cbc
-from safelearn.envs import ControlAffineEnv, MountainCarEnv, PendulumEnv
+from safelearn.barriers import (
+    AngularSectorBarrier,
+    Barrier,
+    HalfSpaceBarrier,
+    check_k_alpha,
+    true_cbc,
+)
+from safelearn.envs import SYSTEMS, MountainCarEnv, PendulumEnv
 
 BARRIERS: dict[str, Callable[[], Barrier]] = {
     "halfspace_mc": lambda: HalfSpaceBarrier(normal=(1.0, 0.0), offset=-0.8, k_alpha=(1.0, 2.0)),
@@ -157,112 +164,27 @@ def test_check_k_alpha_agrees_with_roots() -> None:
 # ---- true_cbc -----------------------------------------------------------------------------------------
 
 
-def rk4_trajectory(env: ControlAffineEnv, x0: Tensor, u: Tensor, dt: float, steps: int) -> Tensor:
-    """Integrate the continuous dynamics ẋ = f + g u (constant u) with RK4: returns (steps+1, b, n)."""
-    out = [x0]
-    x = x0
-    for _ in range(steps):
-        k1 = env.xdot(x, u)
-        k2 = env.xdot(x + 0.5 * dt * k1, u)
-        k3 = env.xdot(x + 0.5 * dt * k2, u)
-        k4 = env.xdot(x + dt * k3, u)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        out.append(x)
-    return torch.stack(out)
+# every registered system with its default arguments, plus the thesis's literal Mountain Car gain
+CBC_SYSTEMS = [(name, {}) for name in sorted(SYSTEMS)] + [("mountain_car", {"alpha": 3.0})]
+CBC_IDS = [name + "".join(f"-{k}={v}" for k, v in kwargs.items()) for name, kwargs in CBC_SYSTEMS]
 
 
-def env_states(env: ControlAffineEnv, batch: int, seed: int) -> tuple[Tensor, Tensor]:
-    gen = torch.Generator().manual_seed(seed)
-    if isinstance(env, MountainCarEnv):
-        x = torch.stack(
-            (
-                torch.rand(batch, generator=gen, dtype=torch.float64) * 1.6 - 1.1,
-                (torch.rand(batch, generator=gen, dtype=torch.float64) * 2 - 1) * 0.07,
-            ),
-            dim=-1,
-        )
-    else:
-        x = (torch.rand(batch, 2, generator=gen, dtype=torch.float64) * 2 - 1) * torch.tensor([3.0, 4.0])
-    u = (torch.rand(batch, env.m, generator=gen, dtype=torch.float64) * 2 - 1) * torch.as_tensor(
-        env.action_high
-    )
-    return x, u
+@pytest.mark.parametrize(("name", "kwargs"), CBC_SYSTEMS, ids=CBC_IDS)
+def test_true_cbc_of_the_system_barrier_matches_finite_difference_of_trajectory(
+    name: str, kwargs: dict
+) -> None:
+    check_true_cbc(SYSTEMS[name], **kwargs)
 
 
-SYSTEMS: dict[str, Callable[[], ControlAffineEnv]] = {
-    "mountain_car": MountainCarEnv,
-    "mountain_car_thesis_alpha": lambda: MountainCarEnv(alpha=3.0),
-    "pendulum": PendulumEnv,
-}
-# barriers of relative degree 1 on the velocity, so that L_g h != 0
-VELOCITY_BARRIERS: dict[str, Callable[[], Barrier]] = {
-    "mountain_car": lambda: HalfSpaceBarrier(
-        normal=(0.0, 1.0), offset=-0.05, k_alpha=(0.5,), relative_degree=1
-    ),
-    "mountain_car_thesis_alpha": lambda: HalfSpaceBarrier((0.0, 1.0), -0.05, (0.5,), relative_degree=1),
-    "pendulum": lambda: AngularSectorBarrier(
-        index=1, center=0.0, half_width=2.0, k_alpha=(3.0,), relative_degree=1
-    ),
-}
-
-
-def finite_difference_derivatives(
-    barrier: Barrier, env: ControlAffineEnv, x: Tensor, u: Tensor, dt: float
-) -> tuple[Tensor, Tensor, Tensor]:
-    """h, ḣ, ḧ at t = 0 by 5-point central differences along the RK4 trajectory through x (constant u).
-
-    The trajectory is integrated forwards and backwards in time with 10 RK4 substeps per difference step;
-    the stencils (truncation error O(dt⁴)) are
-    ḣ ≈ (-h(2dt) + 8h(dt) - 8h(-dt) + h(-2dt)) / (12 dt),
-    ḧ ≈ (-h(2dt) + 16h(dt) - 30h(0) + 16h(-dt) - h(-2dt)) / (12 dt²).
-    """
-    forward = rk4_trajectory(env, x, u, dt / 10, 20)  # x(t), t = 0, dt/10, ..., 2dt
-    backward = rk4_trajectory(env, x, u, -dt / 10, 20)
-    hp1, hp2 = barrier.h(forward[10]), barrier.h(forward[20])
-    hm1, hm2 = barrier.h(backward[10]), barrier.h(backward[20])
-    h0 = barrier.h(x)
-    hdot = (-hp2 + 8 * hp1 - 8 * hm1 + hm2) / (12 * dt)
-    hddot = (-hp2 + 16 * hp1 - 30 * h0 + 16 * hm1 - hm2) / (12 * dt**2)
-    return h0, hdot, hddot
-
-
-@pytest.mark.parametrize("system", sorted(SYSTEMS))
-def test_true_cbc_r2_matches_finite_difference_of_trajectory(system: str) -> None:
-    env = SYSTEMS[system]()
-    barrier = env.barrier
-    assert barrier.relative_degree == 2
-    x, u = env_states(env, batch=8, seed=3)
-    dt = 1e-3
-    h, hdot, hddot = finite_difference_derivatives(barrier, env, x, u, dt)
-    k1, k2 = barrier.k_alpha
-    expected = hddot + k2 * hdot + k1 * h
-    cbc = true_cbc(barrier, env.drift, env.gain, x, u)
-    assert cbc.shape == (8,) and cbc.dtype == torch.float64
-    scale = hddot.abs().max() + (k2 * hdot).abs().max() + (k1 * h).abs().max()
-    torch.testing.assert_close(cbc, expected, rtol=0, atol=1e-8 * float(scale))
-    # the second derivative alone (it is small for Mountain Car, where k_1 h dominates the sum)
-    torch.testing.assert_close(cbc - k1 * h - k2 * hdot, hddot, rtol=0, atol=1e-6 * float(hddot.abs().max()))
-    # the input term matters: with u = 0 the condition changes wherever L_g L_f h != 0
-    assert not torch.allclose(true_cbc(barrier, env.drift, env.gain, x, torch.zeros_like(u)), cbc)
-
-
-@pytest.mark.parametrize("system", sorted(SYSTEMS))
-def test_true_cbc_r1_matches_lie_derivative_and_finite_difference(system: str) -> None:
-    env = SYSTEMS[system]()
-    barrier = VELOCITY_BARRIERS[system]()
-    x, u = env_states(env, batch=8, seed=4)
-    cbc = true_cbc(barrier, env.drift, env.gain, x, u)
-    by_hand = (barrier.grad(x) * env.xdot(x, u)).sum(-1) + barrier.k_alpha[0] * barrier.h(x)
-    torch.testing.assert_close(cbc, by_hand, rtol=1e-12, atol=1e-15)
-    h, hdot, _ = finite_difference_derivatives(barrier, env, x, u, 1e-3)
-    expected = hdot + barrier.k_alpha[0] * h
-    torch.testing.assert_close(cbc, expected, rtol=0, atol=1e-8 * float(expected.abs().max()))
+@pytest.mark.parametrize(("name", "kwargs"), CBC_SYSTEMS, ids=CBC_IDS)
+def test_true_cbc_r1_matches_lie_derivative_and_finite_difference(name: str, kwargs: dict) -> None:
+    check_true_cbc_relative_degree_one(SYSTEMS[name], **kwargs)
 
 
 def test_true_cbc_closed_forms() -> None:
     """CBC⁽²⁾ written out by hand for both systems (DESIGN §2.3 with the true F)."""
     mc = MountainCarEnv()
-    x, u = env_states(mc, batch=6, seed=5)
+    x, u = probe_states(mc, seed=5, batch=6)
     x1, x2 = x[:, 0], x[:, 1]
     expected = -0.0025 * torch.cos(3 * x1) + 0.0015 * u[:, 0] + 1.0 * (x1 + 0.8) + 2.0 * x2
     torch.testing.assert_close(
@@ -270,7 +192,7 @@ def test_true_cbc_closed_forms() -> None:
     )
 
     pend = PendulumEnv()
-    x, u = env_states(pend, batch=6, seed=6)
+    x, u = probe_states(pend, seed=6, batch=6)
     theta, omega = x[:, 0], x[:, 1]
     s, c = torch.sin(theta - math.pi / 4), torch.cos(theta - math.pi / 4)
     h = math.cos(math.pi / 8) - c
@@ -284,7 +206,7 @@ def test_true_cbc_closed_forms() -> None:
 
 def test_true_cbc_batch_is_per_sample() -> None:
     env = PendulumEnv()
-    x, u = env_states(env, batch=5, seed=7)
+    x, u = probe_states(env, seed=7, batch=5)
     cbc = true_cbc(env.barrier, env.drift, env.gain, x, u)
     for i in range(5):
         single = true_cbc(env.barrier, env.drift, env.gain, x[i : i + 1], u[i : i + 1])
@@ -293,7 +215,7 @@ def test_true_cbc_batch_is_per_sample() -> None:
 
 def test_true_cbc_rejects_unsupported_and_inconsistent() -> None:
     env = MountainCarEnv()
-    x, u = env_states(env, batch=3, seed=8)
+    x, u = probe_states(env, seed=8, batch=3)
     third = HalfSpaceBarrier((1.0, 0.0), -0.8, (1.0, 3.0, 3.0), relative_degree=3)
     with pytest.raises(NotImplementedError, match="r = 3"):
         true_cbc(third, env.drift, env.gain, x, u)

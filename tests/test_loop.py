@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from safelearn.envs import ENVS
+from safelearn.envs import SYSTEMS
 from safelearn.exploration.base import Explorer
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.loop import explore_episode
@@ -18,7 +18,7 @@ from safelearn.models.oracle import OracleModel
 
 @pytest.fixture
 def car():
-    return ENVS["mountain_car"]()
+    return SYSTEMS["mountain_car"]()
 
 
 def test_algorithm3_with_the_oracle_gathers_exact_data_and_stays_safe(car):

@@ -1,30 +1,26 @@
-"""Control-affine environments (thesis 4.1-4.2); importing this package registers them with gymnasium.
+"""Control-affine systems (thesis 4.1-4.2); importing this package registers every one with gymnasium.
 
-Registered ids: "safelearn/MountainCar-v0" (999 steps) and "safelearn/Pendulum-v0" (200 steps).
-`ENVS` maps a short name to the class, for configs and for the contract tests.
+Every module of the package is imported (`import_submodules`); each system class registers itself with
+`register_system`, into `SYSTEMS` (name -> class) and into gymnasium's registry (`cls.gym_id`, with
+`cls.max_episode_steps`): "mountain_car" as "safelearn/MountainCar-v0" (999 steps), "pendulum" as
+"safelearn/Pendulum-v0" (200 steps). A new system is one new module here plus its conf/env YAML.
 """
 
 from __future__ import annotations
 
-import gymnasium
-
 from safelearn.envs.base import ControlAffineEnv, Transition
 from safelearn.envs.mountain_car import MountainCarEnv
 from safelearn.envs.pendulum import PendulumEnv
+from safelearn.envs.registry import SYSTEMS, import_submodules, register_system, unregister_system
 
-__all__ = ["ENVS", "GYM_IDS", "ControlAffineEnv", "MountainCarEnv", "PendulumEnv", "Transition"]
+__all__ = [
+    "SYSTEMS",
+    "ControlAffineEnv",
+    "MountainCarEnv",
+    "PendulumEnv",
+    "Transition",
+    "register_system",
+    "unregister_system",
+]
 
-ENVS: dict[str, type[ControlAffineEnv]] = {"mountain_car": MountainCarEnv, "pendulum": PendulumEnv}
-
-# gymnasium id -> (entry point, max_episode_steps)
-GYM_IDS: dict[str, tuple[str, int]] = {
-    "safelearn/MountainCar-v0": (
-        "safelearn.envs.mountain_car:MountainCarEnv",
-        MountainCarEnv.max_episode_steps,
-    ),
-    "safelearn/Pendulum-v0": ("safelearn.envs.pendulum:PendulumEnv", PendulumEnv.max_episode_steps),
-}
-
-for _env_id, (_entry_point, _max_steps) in GYM_IDS.items():
-    if _env_id not in gymnasium.registry:  # guard against double registration (reloads)
-        gymnasium.register(id=_env_id, entry_point=_entry_point, max_episode_steps=_max_steps)
+import_submodules(__name__)

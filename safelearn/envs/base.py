@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar, NamedTuple
 
 import gymnasium
@@ -49,6 +50,14 @@ class Transition(NamedTuple):
     action: Tensor
 
 
+def check_finite(name: str, value: float) -> float:
+    """Return float(value) if it is finite, else raise a ValueError naming it."""
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
 def check_positive(name: str, value: float, allow_inf: bool = False) -> float:
     """Return float(value) if it is > 0 (and finite unless allow_inf), else raise a ValueError naming it."""
     value = float(value)
@@ -58,22 +67,35 @@ def check_positive(name: str, value: float, allow_inf: bool = False) -> float:
     return value
 
 
-def check_range(name: str, value: Any) -> tuple[float, float]:
-    """Return (low, high) if value is a finite pair with low <= high, else raise a ValueError naming it."""
+def check_nonnegative(name: str, value: float) -> float:
+    """Return float(value) if it is finite and >= 0, else raise a ValueError naming it."""
+    value = float(value)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+    return value
+
+
+def check_range(name: str, value: Any, strict: bool = False) -> tuple[float, float]:
+    """Return (low, high) if value is a finite pair with low <= high (low < high if strict), else raise."""
     try:
         low, high = (float(v) for v in value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a pair (low, high), got {value!r}") from None
-    if not (math.isfinite(low) and math.isfinite(high) and low <= high):
-        raise ValueError(f"{name} must be a finite pair with low <= high, got {value!r}")
+    if not (math.isfinite(low) and math.isfinite(high) and (low < high if strict else low <= high)):
+        order = "low < high" if strict else "low <= high"
+        raise ValueError(f"{name} must be a finite pair with {order}, got {value!r}")
     return low, high
 
 
 class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     """Base class of a control-affine system ẋ = f(x) + g(x)u with a barrier h and box actions.
 
-    Subclasses implement `drift`, `gain`, `reward`, `terminal`, `sample_initial_state` and (optionally)
-    `_clip_state`. All torch methods take batched float64 tensors: x (b, n), u (b, m).
+    Subclasses implement `drift`, `gain` and `reward`, and optionally `task_terminal` (default: `goal`),
+    `goal` (default: none) and `_clip_state` (default: no limits); they validate their own constructor
+    arguments (with `check_finite`, `check_positive`, `check_nonnegative`, `check_range`) and pass the rest
+    here. The base owns the render-mode check, the integrator, `terminate_unsafe` (`terminal`) and the start
+    box (`sample_initial_state`). All torch methods take batched float64 tensors: x (b, n), u (b, m).
+    A subclass becomes a registered system with `safelearn.envs.registry.register_system`.
 
     Args:
         n: state dimension.
@@ -83,12 +105,19 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         action_high: (m,) upper action bounds (> action_low).
         barrier: the control barrier function h of the safe set.
         integrator: "euler" or "semi_implicit" (the latter needs x = (q, v), n even, q̇ = v).
-        observation_low: (n,) lower observation bounds (may be -inf).
-        observation_high: (n,) upper observation bounds (may be inf).
+        start: one (low, high) range per state coordinate, in order, keyed by the subclass's argument name
+            (used in error messages); reset draws x_i ~ U(low_i, high_i). Must lie in the observation box.
+        observation_low: (n,) lower observation bounds (may be -inf; default all -inf).
+        observation_high: (n,) upper observation bounds (may be inf; default all inf).
+        terminate_unsafe: the episode also ends when h(x') < 0.
+        render_mode: must be None (no rendering).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
-    max_episode_steps: ClassVar[int] = 200  # the episode limit registered with gymnasium
+    # set by `register_system`: the registry name, the gymnasium id and its episode limit
+    system_name: ClassVar[str]
+    gym_id: ClassVar[str]
+    max_episode_steps: ClassVar[int]
 
     def __init__(
         self,
@@ -100,10 +129,17 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         action_high: np.ndarray,
         barrier: Barrier,
         integrator: str,
-        observation_low: np.ndarray,
-        observation_high: np.ndarray,
+        start: Mapping[str, Sequence[float]],
+        observation_low: np.ndarray | None = None,
+        observation_high: np.ndarray | None = None,
+        terminate_unsafe: bool = False,
+        render_mode: str | None = None,
     ) -> None:
         super().__init__()
+        if render_mode is not None:
+            raise ValueError(
+                f"render_mode must be None ({type(self).__name__} does not render), got {render_mode!r}"
+            )
         self.dt = check_positive("dt", dt)
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -113,22 +149,43 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         high = np.asarray(action_high, dtype=np.float64).reshape(m)
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
             raise ValueError(f"action bounds must be finite with low < high, got low={low}, high={high}")
+        obs_low = np.full(n, -np.inf) if observation_low is None else observation_low
+        obs_high = np.full(n, np.inf) if observation_high is None else observation_high
         self.n = n
         self.m = m
         self.integrator = integrator
         self.barrier = barrier
+        self.terminate_unsafe = bool(terminate_unsafe)
         self.action_low = low
         self.action_high = high
         self._u_low = torch.as_tensor(low)
         self._u_high = torch.as_tensor(high)
         self.action_space = spaces.Box(low=low, high=high, shape=(m,), dtype=np.float64)
         self.observation_space = spaces.Box(
-            low=np.asarray(observation_low, dtype=np.float64),
-            high=np.asarray(observation_high, dtype=np.float64),
+            low=np.asarray(obs_low, dtype=np.float64),
+            high=np.asarray(obs_high, dtype=np.float64),
             shape=(n,),
             dtype=np.float64,
         )
+        self.start_low, self.start_high = self._start_box(start)
         self.state: np.ndarray | None = None
+
+    def _start_box(self, start: Mapping[str, Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:
+        """Validate the per-coordinate start ranges: ((n,) low, (n,) high) inside the observation box."""
+        if len(start) != self.n:
+            raise ValueError(
+                f"start needs one (low, high) range per state coordinate ({self.n}), got {start!r}"
+            )
+        low, high = np.empty(self.n), np.empty(self.n)
+        box_low, box_high = self.observation_space.low, self.observation_space.high
+        for i, (name, value) in enumerate(start.items()):
+            low[i], high[i] = check_range(name, value)
+            if not (box_low[i] <= low[i] and high[i] <= box_high[i]):
+                raise ValueError(
+                    f"{name} must lie in the observation bounds [{box_low[i]}, {box_high[i]}] of state "
+                    f"coordinate {i}, got {value!r}"
+                )
+        return low, high
 
     # ---- true dynamics (batched, torch) -------------------------------------------------------------
 
@@ -192,17 +249,24 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     def reward(self, x: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
         """Reward of the transition (x, u) -> x_next: (b,)."""
 
-    @abstractmethod
     def terminal(self, x: Tensor) -> Tensor:
-        """Whether x ends the episode: (b, n) -> (b,) bool."""
+        """Whether x ends the episode: `task_terminal`, or unsafe when terminate_unsafe: (b, n) -> (b,) bool."""
+        done = self.task_terminal(x)
+        if self.terminate_unsafe:
+            done = done | ~self.is_safe(x)
+        return done
+
+    def task_terminal(self, x: Tensor) -> Tensor:
+        """Whether x ends the episode for the task itself: (b, n) -> (b,) bool (default: `goal`)."""
+        return self.goal(x)
 
     def goal(self, x: Tensor) -> Tensor:
         """Whether x is a goal state of the task: (b, n) -> (b,) bool (none by default)."""
         return torch.zeros(x.shape[:-1], dtype=torch.bool)
 
-    @abstractmethod
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """Draw a start state (n,) float64 from rng."""
+        """Draw a start state x_i ~ U(start_low_i, start_high_i), i = 1..n, in order from rng: (n,) float64."""
+        return rng.uniform(self.start_low, self.start_high)
 
     # ---- gymnasium API --------------------------------------------------------------------------------
 

@@ -21,20 +21,20 @@ terminates), else -ε u² with ε = reward_eps and u the applied (clipped) actio
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from typing import ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from safelearn.barriers import HalfSpaceBarrier
-from safelearn.envs.base import ControlAffineEnv, check_positive, check_range
+from safelearn.envs.base import ControlAffineEnv, check_finite, check_nonnegative, check_positive, check_range
+from safelearn.envs.registry import register_system
 
 GOAL_REWARD = 100.0
 
 
+@register_system("mountain_car", gym_id="safelearn/MountainCar-v0", max_episode_steps=999)  # Gym's 999 steps
 class MountainCarEnv(ControlAffineEnv):
     """Mountain Car (4.1)-(4.3) as a control-affine gymnasium environment (n = 2, m = 1).
 
@@ -58,8 +58,6 @@ class MountainCarEnv(ControlAffineEnv):
         render_mode: must be None (no rendering).
     """
 
-    max_episode_steps: ClassVar[int] = 999  # as Gym's MountainCarContinuous-v0
-
     def __init__(
         self,
         alpha: float = 0.0015,
@@ -80,47 +78,22 @@ class MountainCarEnv(ControlAffineEnv):
         start_velocity: Sequence[float] = (0.0, 0.0),
         render_mode: str | None = None,
     ) -> None:
-        if render_mode is not None:
-            raise ValueError(
-                f"render_mode must be None (MountainCarEnv does not render), got {render_mode!r}"
-            )
         self.alpha = check_positive("alpha", alpha)
         self.beta = check_positive("beta", beta)
         self.u_max = check_positive("u_max", u_max)
         self.max_speed = check_positive("max_speed", max_speed, allow_inf=True)
         self.min_position, self.max_position = check_range(
-            "(min_position, max_position)", (min_position, max_position)
+            "(min_position, max_position)", (min_position, max_position), strict=True
         )
-        if not self.min_position < self.max_position:
-            raise ValueError(f"min_position={min_position!r} must be < max_position={max_position!r}")
-        for name, value in (
-            ("x_unsafe", x_unsafe),
-            ("goal_position", goal_position),
-            ("goal_velocity", goal_velocity),
-        ):
-            if not math.isfinite(value):
-                raise ValueError(f"{name} must be finite, got {value!r}")
-        if not self.min_position < goal_position <= self.max_position:
+        self.x_unsafe = check_finite("x_unsafe", x_unsafe)
+        self.goal_position = check_finite("goal_position", goal_position)
+        self.goal_velocity = check_finite("goal_velocity", goal_velocity)
+        if not self.min_position < self.goal_position <= self.max_position:
             raise ValueError(
                 f"goal_position must lie in (min_position, max_position] = ({min_position}, {max_position}], "
                 f"got {goal_position!r}"
             )
-        if not (math.isfinite(reward_eps) and reward_eps >= 0.0):
-            raise ValueError(f"reward_eps must be finite and >= 0, got {reward_eps!r}")
-        self.start_position = check_range("start_position", start_position)
-        self.start_velocity = check_range("start_velocity", start_velocity)
-        if not (self.min_position <= self.start_position[0] and self.start_position[1] <= self.max_position):
-            raise ValueError(
-                f"start_position must lie in [min_position, max_position] = "
-                f"[{min_position}, {max_position}], got {start_position!r}"
-            )
-        if max(abs(v) for v in self.start_velocity) > self.max_speed:
-            raise ValueError(f"start_velocity must lie in [-max_speed, max_speed], got {start_velocity!r}")
-        self.x_unsafe = float(x_unsafe)
-        self.goal_position = float(goal_position)
-        self.goal_velocity = float(goal_velocity)
-        self.reward_eps = float(reward_eps)
-        self.terminate_unsafe = bool(terminate_unsafe)
+        self.reward_eps = check_nonnegative("reward_eps", reward_eps)
         super().__init__(
             n=2,
             m=1,
@@ -131,8 +104,11 @@ class MountainCarEnv(ControlAffineEnv):
                 normal=(1.0, 0.0), offset=self.x_unsafe, k_alpha=k_alpha, relative_degree=2
             ),
             integrator=integrator,
+            start={"start_position": start_position, "start_velocity": start_velocity},
             observation_low=np.array([self.min_position, -self.max_speed]),
             observation_high=np.array([self.max_position, self.max_speed]),
+            terminate_unsafe=terminate_unsafe,
+            render_mode=render_mode,
         )
 
     def drift(self, x: Tensor) -> Tensor:
@@ -162,16 +138,3 @@ class MountainCarEnv(ControlAffineEnv):
         """(4.3): +100 if x_next is a goal state, else -ε‖u‖²: (b,)."""
         cost = -self.reward_eps * (u**2).sum(-1)
         return torch.where(self.goal(x_next), torch.full_like(cost, GOAL_REWARD), cost)
-
-    def terminal(self, x: Tensor) -> Tensor:
-        """Goal reached, or unsafe when terminate_unsafe: (b, 2) -> (b,) bool."""
-        done = self.goal(x)
-        if self.terminate_unsafe:
-            done = done | ~self.is_safe(x)
-        return done
-
-    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """x_1 ~ U(start_position), x_2 ~ U(start_velocity): (2,) float64."""
-        return np.array(
-            [rng.uniform(*self.start_position), rng.uniform(*self.start_velocity)], dtype=np.float64
-        )

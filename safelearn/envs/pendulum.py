@@ -22,16 +22,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from safelearn.barriers import AngularSectorBarrier
-from safelearn.envs.base import ControlAffineEnv, check_positive, check_range
+from safelearn.envs.base import ControlAffineEnv, check_finite, check_positive
+from safelearn.envs.registry import register_system
 
 
+@register_system("pendulum", gym_id="safelearn/Pendulum-v0", max_episode_steps=200)  # as Gym's Pendulum-v1
 class PendulumEnv(ControlAffineEnv):
     """Inverted pendulum (4.4)-(4.6) as a control-affine gymnasium environment (n = 2, m = 1).
 
@@ -58,8 +59,6 @@ class PendulumEnv(ControlAffineEnv):
         render_mode: must be None (no rendering).
     """
 
-    max_episode_steps: ClassVar[int] = 200  # as Gym's Pendulum-v1
-
     def __init__(
         self,
         gravity: float = 10.0,
@@ -80,28 +79,16 @@ class PendulumEnv(ControlAffineEnv):
         start_omega: Sequence[float] = (-0.3, 0.3),
         render_mode: str | None = None,
     ) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (PendulumEnv does not render), got {render_mode!r}")
         self.gravity = check_positive("gravity", gravity)
         self.mass = check_positive("mass", mass)
         self.length = check_positive("length", length)
         self.u_max = check_positive("u_max", u_max)
         self.eps1 = check_positive("eps1", eps1)
         self.eps2 = check_positive("eps2", eps2)
-        if not math.isfinite(theta_ref):
-            raise ValueError(f"theta_ref must be finite, got {theta_ref!r}")
+        self.theta_ref = check_finite("theta_ref", theta_ref)
         if not 0.0 < cone <= math.pi:
             raise ValueError(f"cone must lie in (0, pi], got {cone!r}")
-        self.theta_ref = float(theta_ref)
         self.cone = float(cone)
-        self.start_theta = check_range("start_theta", start_theta)
-        self.start_omega = check_range("start_omega", start_omega)
-        if max(abs(t - self.theta_ref) for t in self.start_theta) > self.cone:
-            raise ValueError(
-                f"start_theta must lie inside the cone [theta_ref - cone, theta_ref + cone] = "
-                f"[{self.theta_ref - self.cone:.4f}, {self.theta_ref + self.cone:.4f}], got {start_theta!r}"
-            )
-        self.terminate_unsafe = bool(terminate_unsafe)
         super().__init__(
             n=2,
             m=1,
@@ -112,9 +99,15 @@ class PendulumEnv(ControlAffineEnv):
                 index=0, center=theta_unsafe, half_width=delta_theta, k_alpha=k_alpha, relative_degree=2
             ),
             integrator=integrator,
-            observation_low=np.array([-np.inf, -np.inf]),
-            observation_high=np.array([np.inf, np.inf]),
+            start={"start_theta": start_theta, "start_omega": start_omega},
+            terminate_unsafe=terminate_unsafe,
+            render_mode=render_mode,
         )
+        if max(abs(self.start_low[0] - self.theta_ref), abs(self.start_high[0] - self.theta_ref)) > self.cone:
+            raise ValueError(
+                f"start_theta must lie inside the cone [theta_ref - cone, theta_ref + cone] = "
+                f"[{self.theta_ref - self.cone:.4f}, {self.theta_ref + self.cone:.4f}], got {start_theta!r}"
+            )
 
     def drift(self, x: Tensor) -> Tensor:
         """f(x) = [ω, -(g/l) sin θ] (4.4): (b, 2) -> (b, 2)."""
@@ -129,13 +122,6 @@ class PendulumEnv(ControlAffineEnv):
         """(4.6) at the next state: ε_1 exp(-ε_2 (θ' - θ_ref)²): (b,)."""
         return self.eps1 * torch.exp(-self.eps2 * (x_next[..., 0] - self.theta_ref) ** 2)
 
-    def terminal(self, x: Tensor) -> Tensor:
-        """Outside the cone |θ - θ_ref| > cone, or unsafe when terminate_unsafe: (b, 2) -> (b,) bool."""
-        done = (x[..., 0] - self.theta_ref).abs() > self.cone
-        if self.terminate_unsafe:
-            done = done | ~self.is_safe(x)
-        return done
-
-    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """θ ~ U(start_theta), ω ~ U(start_omega): (2,) float64."""
-        return np.array([rng.uniform(*self.start_theta), rng.uniform(*self.start_omega)], dtype=np.float64)
+    def task_terminal(self, x: Tensor) -> Tensor:
+        """Outside the cone, |θ - θ_ref| > cone: (b, 2) -> (b,) bool."""
+        return (x[..., 0] - self.theta_ref).abs() > self.cone

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from safelearn.envs import ENVS
+from safelearn.envs import SYSTEMS
 from safelearn.models import OracleModel
 
 DT = torch.float64
@@ -15,9 +15,9 @@ def states(env, b: int = 6) -> torch.Tensor:
     return torch.as_tensor(np.stack([env.sample_initial_state(rng) for _ in range(b)]), dtype=DT) + 0.05
 
 
-@pytest.mark.parametrize("name", sorted(ENVS))
+@pytest.mark.parametrize("name", sorted(SYSTEMS))
 def test_oracle_returns_true_dynamics_and_zero_uncertainty(name):
-    env = ENVS[name]()
+    env = SYSTEMS[name]()
     model = OracleModel(env)
     x = states(env)
     b, n, c = x.shape[0], env.n, 1 + env.m
