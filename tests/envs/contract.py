@@ -20,7 +20,7 @@ from gymnasium.utils.env_checker import check_env
 from torch import Tensor
 from torch.func import jacrev, vmap
 
-from safelearn.barriers import Barrier, HalfSpaceBarrier, true_cbc
+from safelearn.barriers import Barrier, HalfSpaceBarrier, ecbf_invariant, true_cbc
 from safelearn.envs import ControlAffineEnv
 
 System = type[ControlAffineEnv]
@@ -272,7 +272,7 @@ def check_bad_input(cls: System) -> None:
             cls(**kwargs)
 
 
-# ---- barrier and exact CBC ----------------------------------------------------------
+# ---- barrier, exact CBC and ECBF invariant set ----------------------------------------------------------
 
 
 def rk4_trajectory(env: ControlAffineEnv, x0: Tensor, u: Tensor, dt: float, steps: int) -> Tensor:
@@ -370,6 +370,40 @@ def check_true_cbc_relative_degree_one(cls: System, fd_step: float = 1e-3, **kwa
     assert not torch.allclose(true_cbc(barrier, env.drift, env.gain, x, torch.zeros_like(u)), cbc)
 
 
+def check_ecbf_invariant(cls: System, fd_step: float = 1e-3) -> None:
+    """ecbf_invariant margins: ν_0 = h and, for r = 2, ν_1 = ḣ + p_1 h with ḣ by finite differences (any u);
+    the default start box lies inside the invariant set."""
+    env = cls()
+    barrier = env.barrier
+    x, u = probe_states(env, seed=6)
+    check = ecbf_invariant(barrier, env.drift, x)
+    r = barrier.relative_degree
+    assert check.inside.shape == (x.shape[0],) and check.inside.dtype == torch.bool
+    assert check.margins.shape == (x.shape[0], r) and check.poles.shape == (r,)
+    h, hdot, _ = finite_difference_derivatives(barrier, env, x, u, fd_step)
+    torch.testing.assert_close(check.margins[:, 0], h, rtol=0, atol=0)
+    if r == 2:
+        p1, p2 = check.poles
+        if check.real_poles:
+            torch.testing.assert_close(p1 + p2, barrier.k_alpha[1], rtol=1e-12, atol=0)
+            torch.testing.assert_close(p1 * p2, barrier.k_alpha[0], rtol=1e-12, atol=0)
+        expected = hdot + p1 * h
+        torch.testing.assert_close(
+            check.margins[:, 1], expected, rtol=0, atol=1e-8 * expected.abs().max().item()
+        )
+    if check.real_poles:
+        assert torch.equal(check.inside, (check.margins >= 0).all(-1))
+    else:
+        assert not check.inside.any()
+    # the default start box is certified: exploration starts inside the invariant set
+    rng = np.random.default_rng(0)
+    starts = torch.as_tensor(np.stack([env.sample_initial_state(rng) for _ in range(200)]))
+    corners = torch.as_tensor(
+        np.stack(np.meshgrid(*zip(env.start_low, env.start_high, strict=True), indexing="ij"), -1)
+    )
+    assert ecbf_invariant(barrier, env.drift, torch.cat((starts, corners.reshape(-1, env.n)))).inside.all()
+
+
 CONTRACT: tuple[Callable[[System], None], ...] = (
     check_gymnasium_env,
     check_attributes_and_spaces,
@@ -383,4 +417,5 @@ CONTRACT: tuple[Callable[[System], None], ...] = (
     check_barrier_derivatives,
     check_true_cbc,
     check_true_cbc_relative_degree_one,
+    check_ecbf_invariant,
 )

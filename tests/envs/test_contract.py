@@ -15,7 +15,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from safelearn.barriers import HalfSpaceBarrier, true_cbc
+from safelearn.barriers import HalfSpaceBarrier, ecbf_invariant, true_cbc
 from safelearn.envs import SYSTEMS, ControlAffineEnv, register_system, unregister_system
 from safelearn.envs.base import check_finite, check_nonnegative, check_positive
 
@@ -128,3 +128,6 @@ def test_the_system_defined_here_has_the_expected_cbc(slope: System) -> None:
     torch.testing.assert_close(
         true_cbc(env.barrier, env.drift, env.gain, x, u), expected, rtol=1e-12, atol=1e-14
     )
+    check = ecbf_invariant(env.barrier, env.drift, x)  # poles (1, 1): inside iff h >= 0 and -v + h >= 0
+    assert check.inside.tolist() == [True, True, False]
+    torch.testing.assert_close(check.margins[:, 1], -v + (1.0 - q), rtol=0, atol=1e-15)
