@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from experiments.config import ConfigError
+from safelearn.barriers import ecbf_invariant
 from safelearn.envs.base import ControlAffineEnv
 
 START_CHECKS = ("refuse", "warn")
@@ -110,15 +111,3 @@ def invariant_box(
             f"{type(env).__name__} (e.g. at {x}), where the CBF guarantee does not hold",
         )
 
-
-def ecbf_invariant(barrier, drift, x):  # temporary until safelearn.barriers provides it
-    from types import SimpleNamespace
-
-    h = barrier.h(x)
-    if barrier.relative_degree == 1:
-        return SimpleNamespace(inside=h >= 0)
-    k1, k2 = (float(k) for k in barrier.k_alpha)
-    roots = np.roots([1.0, k2, k1])
-    p1 = float(max(-r.real for r in roots))
-    hdot = (barrier.grad(x) * drift(x)).sum(-1)
-    return SimpleNamespace(inside=(h >= 0) & (hdot + p1 * h >= 0))
