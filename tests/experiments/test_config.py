@@ -44,9 +44,18 @@ def test_good_overrides_compose_with_experiment_files():
 
 
 def test_a_multirun_checks_the_experiment_files_sweep_too():
-    assert sweep_overrides(["+experiment=exp1"]) == ["+experiment=exp1", "zeta=0.01,0.1,1,10"]
-    assert sweep_overrides(["+experiment=exp1", "zeta=0.5,2"]) == ["+experiment=exp1", "zeta=0.5,2"]
-    explorers = [
-        c.explorer._target_ for c in check_command_line(sweep_overrides(["+experiment=exp1_episodic"]))
+    seeds = "seed=0,1,2,3,4"
+    assert sweep_overrides(["+experiment=exp1"]) == ["+experiment=exp1", "zeta=0.01,0.1,1,10", seeds]
+    assert sweep_overrides(["+experiment=exp1", "zeta=0.5,2", "seed=0"]) == [
+        "+experiment=exp1",
+        "zeta=0.5,2",
+        "seed=0",
     ]
-    assert [e.rsplit(".", 1)[1] for e in explorers] == ["random_explorer", "ucb", "qp_filter"]
+    configs = check_command_line(sweep_overrides(["+experiment=exp1_episodic"]))
+    explorers = [c.explorer._target_.rsplit(".", 1)[1] for c in configs]
+    assert explorers[:3] == ["random_explorer", "ucb", "qp_filter"] and [c.seed for c in configs[3:]] == [
+        1,
+        2,
+        3,
+        4,
+    ]
