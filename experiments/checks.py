@@ -110,4 +110,3 @@ def invariant_box(
             f"task.{low_key}/{high_key}: exploration would start outside the ECBF invariant set of "
             f"{type(env).__name__} (e.g. at {x}), where the CBF guarantee does not hold",
         )
-

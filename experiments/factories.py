@@ -13,6 +13,7 @@ import numpy as np
 from safelearn.agents import ActorCritic, GaussianActor, LinearCritic, RBFFeatures
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
+from safelearn.exploration.policy import PolicyExplorer
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.exploration.ucb import UCBExplorer
@@ -32,14 +33,28 @@ def oracle(env: ControlAffineEnv) -> OracleModel:
 
 
 def random_explorer(
-    env: ControlAffineEnv, model: DynamicsModel, p: float, zeta: float, bound: str, seed: int, hold: int = 1
+    env: ControlAffineEnv,
+    model: DynamicsModel,
+    p: float,
+    zeta: float,
+    bound: str,
+    seed: int,
+    optimizer: ActorCritic | None = None,
+    hold: int = 1,
 ) -> RandomExplorer:
     """Uniform actions in the box, each held for ``hold`` steps."""
     return RandomExplorer(env.action_low, env.action_high, seed=seed, hold=hold)
 
 
 def ucb(
-    env: ControlAffineEnv, model: DynamicsModel, p: float, zeta: float, bound: str, seed: int, **kwargs: Any
+    env: ControlAffineEnv,
+    model: DynamicsModel,
+    p: float,
+    zeta: float,
+    bound: str,
+    seed: int,
+    optimizer: ActorCritic | None = None,
+    **kwargs: Any,
 ) -> UCBExplorer:
     """Upper-confidence-bound action selection (3.15)-(3.16), verified afterwards by the loop."""
     return UCBExplorer(
@@ -63,13 +78,29 @@ def qp_filter(
     bound: str,
     seed: int,
     base: Any,
+    optimizer: ActorCritic | None = None,
     **kwargs: Any,
 ) -> QPFilter:
     """The CBF-QP safety filter (3.17) around a base explorer (itself a partial factory of this module)."""
-    inner: Explorer = base(env=env, model=model, p=p, zeta=zeta, bound=bound, seed=seed)
+    inner: Explorer = base(env=env, model=model, p=p, zeta=zeta, bound=bound, seed=seed, optimizer=optimizer)
     return QPFilter(
         model, env.barrier, env.action_low, env.action_high, p=p, zeta=zeta, bound=bound, base=inner, **kwargs
     )
+
+
+def policy_explorer(
+    env: ControlAffineEnv,
+    model: DynamicsModel,
+    p: float,
+    zeta: float,
+    bound: str,
+    seed: int,
+    optimizer: ActorCritic | None = None,
+) -> PolicyExplorer:
+    """Samples of the current policy as proposals (needs optimizer=actor_critic)."""
+    if optimizer is None:
+        raise ValueError("explorer=policy proposes the policy's actions and needs optimizer=actor_critic")
+    return PolicyExplorer(optimizer.actor, env.action_low, env.action_high, seed=seed)
 
 
 def actor_critic(

@@ -69,7 +69,9 @@ def build_optimizer(node: Any, env: ControlAffineEnv, seed: int) -> ActorCritic 
 
 def build_explorer(node: Any, ctx: Context, model: DynamicsModel, seed: int) -> Explorer:
     factory = instantiate(_args(node), _convert_="all")
-    return factory(env=ctx.env, model=model, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound, seed=seed)
+    return factory(
+        env=ctx.env, model=model, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound, seed=seed, optimizer=ctx.optimizer
+    )
 
 
 def _built(group: str, make: Any) -> Any:
@@ -84,7 +86,7 @@ def _built(group: str, make: Any) -> Any:
 
 
 def build(cfg: DictConfig) -> Context:
-    """Validate, seed and build env -> model -> explorer, in dependency order."""
+    """Validate, seed and build env -> model -> optimizer -> explorer, in dependency order."""
     validate(cfg)
     torch.manual_seed(cfg.seed)
     config = to_container(cfg)
@@ -105,8 +107,8 @@ def build(cfg: DictConfig) -> Context:
         horizon=int(horizon),
         config=config,
     )
-    ctx.explorer = _built("explorer", lambda: build_explorer(cfg.explorer, ctx, model, cfg.seed))
     ctx.optimizer = _built("optimizer", lambda: build_optimizer(cfg.optimizer, env, cfg.seed))
+    ctx.explorer = _built("explorer", lambda: build_explorer(cfg.explorer, ctx, model, cfg.seed))
     check = cfg.task.get("check")
     if check:
         get_method(check)(_args(cfg.task), ctx)  # raises ConfigError naming the task key

@@ -10,6 +10,7 @@ exp3: model-based) does its policy-optimisation phase and calls `explore_and_ref
 from __future__ import annotations
 
 import io
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,7 +38,7 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
         raise checks.ConfigError(
             "optimizer", "none", "this task optimises a policy: use optimizer=actor_critic"
         )
-    for key in ("n_init", "segment", "hold", "explore_horizon", "eval_starts"):
+    for key in ("n_init", "segment", "hold", "explore_horizon", "eval_starts", "refit_every"):
         checks.integer(params, key)
     checks.integer(params, "patience", optional=True)
     checks.choice(params, "on_infeasible", ON_INFEASIBLE)
@@ -103,6 +104,7 @@ class Session:
             return self._rng.uniform(params["explore_low"], params["explore_high"])
 
         ctx.explorer.reset_stats()
+        start_time = time.perf_counter()
         gathered, stats = explore_episode(
             ctx.env,
             ctx.model,
@@ -120,8 +122,14 @@ class Session:
         self.steps["explore"] += stats.applied
         self.explore_unsafe += stats.unsafe_visits
         self.data = self.data + gathered
-        ctx.model.fit(self.data.X, self.data.U, self.data.Xdot)  # line 16
+        fit_time = time.perf_counter()
+        if episode % params["refit_every"] == 0:  # line 16: retrain the hyperparameters and condition
+            ctx.model.fit(self.data.X, self.data.U, self.data.Xdot)
+        else:  # condition on the new data at the current hyperparameters
+            ctx.model.condition(self.data.X, self.data.U, self.data.Xdot)
         out = stats.metrics()
+        out["time/explore"] = fit_time - start_time
+        out["time/fit"] = time.perf_counter() - fit_time
         out |= namespaced("explorer", {k: float(v) for k, v in ctx.explorer.stats.items()})
         out |= self.model_metrics()
         return out
@@ -137,6 +145,7 @@ class Session:
 
     def evaluate(self) -> dict[str, float]:
         """The current policy's mean action on the true system from the fixed starts (no learning)."""
+        start_time = time.perf_counter()
         result = evaluate_policy(self.ctx.env, self.ctx.optimizer.actor, self.starts, self.ctx.horizon)
         self.steps["eval"] += int(result.steps.sum())
         self.last_eval = result
@@ -145,6 +154,7 @@ class Session:
         valid = torch.cat([torch.ones_like(result.rollout.alive[:1]), result.rollout.alive], 0)
         out = result.metrics()
         out["eval/min_state"] = float(torch.where(valid, states, torch.inf).min())
+        out["time/eval"] = time.perf_counter() - start_time
         return out
 
     def log_episode(self, tracker: Any, episode: int, metrics: dict[str, float]) -> None:

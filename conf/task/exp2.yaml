@@ -14,6 +14,7 @@ hold: ${env.geometry.pairs.hold}
 explore_low: ${env.geometry.explore.low}      # safe exploration (Algorithm 3, lines 6-15) (re)starts here
 explore_high: ${env.geometry.explore.high}
 explore_horizon: 150            # proposals per exploration phase
+refit_every: 1                  # retrain the GP hyperparameters every k episodes (condition only in between)
 patience: 10                    # restart exploration after this many consecutive rejections (null: never)
 on_infeasible: skip             # QP explorer without an admissible action: skip (fail safe) | apply
 start_check: refuse             # exploration box outside the ECBF invariant set: refuse | warn

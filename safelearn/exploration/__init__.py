@@ -5,6 +5,7 @@
 
 from safelearn.exploration.base import Explorer
 from safelearn.exploration.osqp_cuts import CutWorkspace
+from safelearn.exploration.policy import PolicyExplorer
 from safelearn.exploration.qp_filter import QPFilter, QPResult, solve_qp_filter
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.exploration.ucb import UCBExplorer
@@ -13,6 +14,7 @@ __all__ = [
     "EXPLORERS",
     "CutWorkspace",
     "Explorer",
+    "PolicyExplorer",
     "QPFilter",
     "QPResult",
     "RandomExplorer",
@@ -20,4 +22,9 @@ __all__ = [
     "solve_qp_filter",
 ]
 
-EXPLORERS: dict[str, type[Explorer]] = {"random": RandomExplorer, "ucb": UCBExplorer, "qp_filter": QPFilter}
+EXPLORERS: dict[str, type[Explorer]] = {
+    "random": RandomExplorer,
+    "ucb": UCBExplorer,
+    "qp_filter": QPFilter,
+    "policy": PolicyExplorer,
+}

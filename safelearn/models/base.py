@@ -84,6 +84,10 @@ class DynamicsModel(ABC):
         """Number of transitions the belief is conditioned on (none for a model that does not learn)."""
         return 0
 
+    def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
+        """Condition on transitions at the current hyperparameters, without training (default: `fit`)."""
+        return self.fit(X, U, Xdot)
+
     @abstractmethod
     def posterior(self, x: Tensor) -> Posterior:
         """Belief over F at states x of shape (b, n)."""

@@ -8,9 +8,10 @@ import torch
 from torch import Tensor
 
 from safelearn import safety
+from safelearn.agents import GaussianActor, RBFFeatures
 from safelearn.barriers import HalfSpaceBarrier
 from safelearn.envs import MountainCarEnv
-from safelearn.exploration import EXPLORERS, Explorer, QPFilter, RandomExplorer, UCBExplorer
+from safelearn.exploration import EXPLORERS, Explorer, PolicyExplorer, QPFilter, RandomExplorer, UCBExplorer
 from safelearn.exploration.qp_filter import STATUSES
 from safelearn.models import MatrixVariateGP, OracleModel
 from safelearn.models.base import DynamicsModel, Jet, Posterior
@@ -100,7 +101,13 @@ def _factories(env: MountainCarEnv, gp: MatrixVariateGP) -> dict[str, Callable[[
         "qp_filter_m2": lambda s: QPFilter(
             OracleModel(di), di_barrier, [-1.0, -1.0], [1.0, 1.0], 0.9, 0.1, seed=s
         ),
+        "policy": lambda s: PolicyExplorer(_actor(), lo, hi, seed=s),
     }
+
+
+def _actor() -> GaussianActor:
+    states = torch.rand(200, 2, generator=torch.Generator().manual_seed(0), dtype=DT) - 0.5
+    return GaussianActor(RBFFeatures(n_components=40, seed=0).fit(states), 1, seed=0)
 
 
 CONTRACT = [
@@ -113,6 +120,7 @@ CONTRACT = [
     "qp_filter_osqp",
     "qp_filter_ucb",
     "qp_filter_m2",
+    "policy",
 ]
 
 

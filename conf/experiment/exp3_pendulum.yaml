@@ -1,0 +1,25 @@
+# @package _global_
+# Experiment 3 on the inverted pendulum (thesis 4.7, figures 4.15-4.16): model-based, p = 0.95, zeta = 0.1,
+# lam = 0.1, 100 iterations, seeds 0-4. Start near upright (theta in pi +- 0.3), 200-step episodes, the episode
+# ends outside the 135 deg cone or in the unsafe sector [22.5, 67.5] deg (conf/env/pendulum.yaml).
+# python run.py +experiment=exp3_pendulum ; the protocol: python run.py -m +experiment=exp3_pendulum
+defaults:
+  - override /env: pendulum
+  - override /model: mvgp
+  - override /explorer: random
+  - override /optimizer: actor_critic
+  - override /task: exp3
+
+p: 0.95
+zeta: 0.1
+lam: 0.1
+episodes: 100                   # iterations of Algorithm 3
+
+task:
+  n_init: 80
+  explore_horizon: 100
+
+hydra:
+  sweeper:
+    params:
+      seed: 0,1,2,3,4

@@ -1,0 +1,158 @@
+"""Policy optimisation on the learned model: Algorithm 3/4, lines 2–5.
+
+    2  sample T steps from the GP with π_{θ,n−1}:  x_{t+1} = x_t + dt·F̂(x_t)ū_t, F̂ the posterior mean or a draw
+    3  store {x_t, u_t, x_{t+1}, r_{t+1}} in D_model (b rollouts at once, `safelearn.models.rollout.model_rollout`)
+    4  compute c⁽ʳ⁾(x, u) (3.7) for every pair of D_model (one batched `cbc_form` over all visited states)
+    5  update π_θ with the surrogate (3.13): for t = 0..T−1 one batched actor-critic step on the b transitions of
+       step t that are still alive (Algorithm 1's update, b parallel rollouts), repeated for `epochs` passes.
+
+The actions are the policy's raw samples (the log-probability is of the sample; the model and c see the
+box-clipped action, as the true system would). Rollouts start from ``starts``: the initial-state distribution
+(the thesis) or states visited on the true system (branched rollouts, the standard remedy for compounding
+model error).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from safelearn.agents.actor_critic import ActorCritic
+from safelearn.agents.constraint import constraint_fn
+from safelearn.envs.base import ControlAffineEnv
+from safelearn.models.base import DynamicsModel
+from safelearn.models.rollout import Rollout, model_rollout
+from safelearn.safety import CBCForm, cbc_form
+
+
+class ModelUpdate(NamedTuple):
+    """What one model-based policy update did: per-rollout means of the model returns and penalties, the
+    share of model steps with c ≥ 0, the model-predicted unsafe steps, and the time spent in each part."""
+
+    ret: float
+    penalty: float
+    steps: float
+    goal: float
+    unsafe_visits: float
+    violation_rate: float
+    c_failed: int
+    n_failed: int
+    seconds: dict[str, float]
+
+    def metrics(self, prefix: str = "policy") -> dict[str, float]:
+        out = {
+            f"{prefix}/return": self.ret,
+            f"{prefix}/penalty": self.penalty,
+            f"{prefix}/steps": self.steps,
+            f"{prefix}/goal": self.goal,
+            f"{prefix}/unsafe_visits": self.unsafe_visits,
+            f"{prefix}/violation_rate": self.violation_rate,
+            f"{prefix}/c_failed": float(self.c_failed),
+            f"{prefix}/rollouts_failed": float(self.n_failed),
+        }
+        return out | {f"time/{k}": v for k, v in self.seconds.items()}
+
+
+def sampled_rollout(
+    agent: ActorCritic,
+    model: DynamicsModel,
+    env: ControlAffineEnv,
+    starts: Tensor,
+    horizon: int,
+    mode: str,
+    generator: torch.Generator,
+) -> tuple[Rollout, Tensor]:
+    """Lines 2–3: rollouts of the stochastic policy on the model; returns them and the raw samples (T, b, m)."""
+    samples: list[Tensor] = []
+
+    def policy(x: Tensor) -> Tensor:
+        u = agent.actor.sample(x, generator)
+        samples.append(u)
+        return u
+
+    roll = model_rollout(model, env, policy, starts, horizon, mode=mode, generator=generator)
+    raw = torch.zeros_like(roll.actions)
+    running = torch.ones(starts.shape[0], dtype=torch.bool)  # the rollouts the policy was called on at step t
+    for t, u in enumerate(samples):
+        raw[t, running.nonzero().squeeze(1)] = u
+        running = roll.alive[t] & ~roll.terminated[t]
+    return roll, raw
+
+
+def model_policy_update(
+    agent: ActorCritic,
+    model: DynamicsModel,
+    env: ControlAffineEnv,
+    starts: Tensor,
+    *,
+    horizon: int,
+    p: float,
+    zeta: float,
+    bound: str,
+    lam: float,
+    generator: torch.Generator,
+    mode: str = "mean",
+    epochs: int = 1,
+) -> ModelUpdate:
+    """Algorithm 3, lines 2–5, from the b states ``starts`` (module docstring)."""
+    if not isinstance(epochs, int) or epochs < 1:
+        raise ValueError(f"epochs must be an int >= 1; got {epochs!r}")
+    clock = {"rollout": time.perf_counter()}
+    roll, raw = sampled_rollout(agent, model, env, starts, horizon, mode, generator)
+    clock["verification"] = time.perf_counter()
+    alive = roll.alive  # (T, b)
+    T, b = alive.shape
+    flat = roll.states[:-1][alive]  # (N, n) the visited states of D_model
+    form = cbc_form(model, env.barrier, flat)  # line 4, batched
+    applied = roll.actions[alive]  # (N, m) clipped, as the system would see them
+    c_flat = constraint_fn(form, p, zeta, bound)(applied).detach()
+    c = torch.full((T, b), torch.inf, dtype=torch.float64)
+    c[alive] = c_flat
+    index = torch.full((T, b), -1, dtype=torch.long)
+    index[alive] = torch.arange(flat.shape[0])
+    clock["update"] = time.perf_counter()
+    penalty = torch.zeros(b, dtype=torch.float64)
+    c_failed = 0
+    for _ in range(epochs):  # line 5
+        for t in range(T):
+            mask = alive[t]
+            if not bool(mask.any()):
+                break
+            rows = index[t, mask]
+            step_form = CBCForm(*(f[rows] for f in form))
+            constraint = None
+            if agent.reparameterize:
+                fn = constraint_fn(step_form, p, zeta, bound)
+                constraint = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
+            info = agent.update(
+                roll.states[t][mask],
+                raw[t][mask],
+                roll.rewards[t][mask],
+                roll.states[t + 1][mask],
+                roll.terminated[t][mask],
+                c[t][mask],
+                lam,
+                constraint=constraint,
+            )
+            penalty[mask] += info.penalty
+            c_failed += info.n_failed
+    clock["end"] = time.perf_counter()
+    h = env.barrier.h(roll.states[1:][alive])
+    goal = env.goal(roll.states[1:].reshape(-1, env.n)).reshape(T, b) & alive
+    steps = alive.sum(0).double()
+    names = list(clock)
+    seconds = {names[i]: clock[names[i + 1]] - clock[names[i]] for i in range(len(names) - 1)}
+    return ModelUpdate(
+        ret=float((roll.rewards * alive).sum(0).mean()),
+        penalty=float(penalty.mean()) / epochs,
+        steps=float(steps.mean()),
+        goal=float(goal.any(0).double().mean()),
+        unsafe_visits=float((h < 0).sum()) / b,
+        violation_rate=float((c_flat >= 0).double().mean()) if c_flat.numel() else 0.0,
+        c_failed=c_failed,
+        n_failed=roll.n_failed,
+        seconds=seconds,
+    )

@@ -1,0 +1,79 @@
+"""Experiment 3 (model-based) at toy size on both systems, and its input checks."""
+
+from __future__ import annotations
+
+import pytest
+
+from experiments import exp3, runner
+from experiments.config import ConfigError, check_command_line
+from safelearn.tracking import MemoryTracker
+
+TINY = [
+    "episodes=2",
+    "horizon=40",
+    "task.n_init=30",
+    "task.explore_horizon=20",
+    "model.iterations=5",
+    "task.rollouts=4",
+]
+
+
+def context(experiment: str, *overrides: str) -> runner.Context:
+    tiny = [o for o in TINY if not (o.startswith("model.") and "model=oracle" in overrides)]
+    (cfg,) = check_command_line([f"+experiment={experiment}", *tiny, *overrides])
+    return runner.build(cfg)
+
+
+@pytest.mark.parametrize("experiment", ["exp3", "exp3_pendulum"])
+@pytest.mark.parametrize("mode", ["mean", "sample"])
+def test_a_tiny_model_based_run_logs_model_rollouts_and_the_true_system_separately(experiment, mode):
+    ctx = context(
+        experiment, f"task.rollout={mode}", "task.rollout_starts=branch" if mode == "sample" else "seed=1"
+    )
+    tracker = MemoryTracker()
+    summary = exp3.train(ctx, tracker, **runner._args(ctx.config["task"]))
+    for key in (
+        "policy/return",
+        "policy/penalty",
+        "policy/steps",
+        "eval/return",
+        "eval/min_h",
+        "model/rollout_error",
+        "true_steps",
+        "time/rollout",
+        "time/update",
+        "time/verification",
+        "time/fit",
+    ):
+        assert key in tracker.metrics, key
+    assert [s for s, _ in tracker.metrics["model/rollout_error"]] == [0, 1, 2]
+    assert all(
+        v == 0 for _, v in tracker.metrics["true_steps/policy"]
+    )  # the policy never acts on the true system
+    explored = sum(v for _, v in tracker.metrics["explore/applied"])
+    assert summary["summary/true_steps"] == explored
+    assert summary["summary/explore_unsafe_visits"] == 0
+
+
+def test_the_model_based_loop_with_the_oracle_has_no_rollout_error():
+    ctx = context("exp3", "model=oracle")
+    tracker = MemoryTracker()
+    exp3.train(ctx, tracker, **runner._args(ctx.config["task"]))
+    assert all(v < 1e-12 for _, v in tracker.metrics["model/rollout_error"])
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("task.rollout=dream", "task.rollout"),
+        ("task.rollouts=0", "task.rollouts"),
+        ("task.rollout_starts=anywhere", "task.rollout_starts"),
+        ("explorer=policy", None),
+    ],
+)
+def test_bad_values_are_refused_and_the_policy_explorer_builds(override, key):
+    if key is None:
+        assert context("exp3", override).explorer.actor is not None
+        return
+    with pytest.raises(ConfigError, match=f"^{key}"):
+        context("exp3", override)
