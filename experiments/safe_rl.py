@@ -48,6 +48,8 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
     checks.number(params, "multiplier_lr")
     checks.number(params, "violation_budget", 0.0, 1.0)
     checks.integer(params, "trajectory_index", low=0)
+    if params["success_return"] is not None:
+        checks.number(params, "success_return", -float("inf"))
     if params["trajectory_index"] >= env.n:
         raise checks.ConfigError(
             "task.trajectory_index", params["trajectory_index"], f"must be < n = {env.n}"
@@ -163,7 +165,9 @@ class Session:
         metrics |= {f"true_steps/{k}": float(v) for k, v in self.steps.items()}
         metrics["true_steps"] = float(self.steps["policy"] + self.steps["explore"])
         metrics["policy/lam"] = self.lam
-        if np.isnan(self.first_goal) and metrics.get("eval/goal", 0.0) > 0:
+        target = self.params["success_return"]
+        success = metrics.get("eval/goal", 0.0) > 0 if target is None else metrics["eval/return"] >= target
+        if np.isnan(self.first_goal) and success:  # the first evaluation that reaches the goal (or the return)
             self.first_goal = metrics["true_steps"]
         tracker.log_metrics(metrics, step=episode)
         self.rows.append({"episode": episode, **metrics})

@@ -18,6 +18,8 @@ episodes: 100                   # iterations of Algorithm 3
 task:
   n_init: 80
   explore_horizon: 100
+  success_return: 800           # 80 % of the return ceiling eps1 * T = 5 * 200
+  refit_every: 5                # retrain the GP hyperparameters every 5 iterations, condition in between
 
 hydra:
   sweeper:

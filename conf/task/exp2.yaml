@@ -24,3 +24,4 @@ multiplier: fixed               # fixed: lam as given | auto: dual ascent on the
 multiplier_lr: 1.0              # auto: lam += lr * (violation rate - budget) after each episode
 violation_budget: 0.0           # auto: allowed share of policy steps with c >= 0
 trajectory_index: ${env.geometry.trajectory.index}
+success_return: null            # success = the evaluation reaches the goal; or: eval return >= this value
