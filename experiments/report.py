@@ -92,9 +92,9 @@ class Section(NamedTuple):
 
 
 def sections() -> list[Section]:
-    from experiments import report_exp1
+    from experiments import report_exp1, report_rl  # the sections import this module's Section and Source
 
-    return report_exp1.SECTIONS
+    return report_exp1.SECTIONS + report_rl.SECTIONS
 
 
 HEADER = [
@@ -109,6 +109,7 @@ HEADER = [
 
 
 def write_report(uri: str, out: Path) -> Path:
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     out.mkdir(parents=True, exist_ok=True)
     lines = list(HEADER)
     for section in sections():
@@ -131,7 +132,6 @@ def main() -> None:
     parser.add_argument("--out", default=None, type=Path, help="output folder (default: paths.results)")
     args = parser.parse_args()
     (cfg,) = check_command_line([])  # the paths group owns the store and the results folder
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.uri or cfg.tracking.uri, cfg.paths.mlflow_db)
     print(f"wrote {write_report(uri, args.out or Path(cfg.paths.results))}")
 

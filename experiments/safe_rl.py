@@ -167,7 +167,9 @@ class Session:
         metrics["policy/lam"] = self.lam
         target = self.params["success_return"]
         success = metrics.get("eval/goal", 0.0) > 0 if target is None else metrics["eval/return"] >= target
-        if np.isnan(self.first_goal) and success:  # the first evaluation that reaches the goal (or the return)
+        if (
+            np.isnan(self.first_goal) and success
+        ):  # the first evaluation that reaches the goal (or the return)
             self.first_goal = metrics["true_steps"]
         tracker.log_metrics(metrics, step=episode)
         self.rows.append({"episode": episode, **metrics})

@@ -149,12 +149,15 @@ def trajectories(
 ) -> Figure:
     """Figures 4.8/4.10/4.12/4.14/4.16: the plotted state coordinate over time of each trajectory (frames with
     columns ``start``, ``time``, ``state``), with the unsafe values of that coordinate shaded (h < 0 with the
-    other coordinates at 0) and the goal line where the system has one."""
+    other coordinates at 0) and the goal line where the system has one; ``geometry`` may give ``label``, ``goal``
+    and ``range`` (the values the axis shows at least)."""
     fig = Figure(figsize=(7.5, 4.0), layout="constrained")
     ax = fig.subplots()
     values = pd.concat([f["state"] for frames in series.values() for f in frames if not f.empty])
     lo, hi = (float(values.min()), float(values.max())) if len(values) else (-1.0, 1.0)
-    pad = 0.1 * (hi - lo + 1e-9)
+    if geometry.get("range") is not None:  # the system's whole range, so the unsafe region and goal show
+        lo, hi = min(lo, geometry["range"][0]), max(hi, geometry["range"][1])
+    pad = 0.05 * (hi - lo + 1e-9)
     grid = np.linspace(lo - pad, hi + pad, 2000)
     x = np.zeros((grid.size, env.n))
     x[:, index] = grid

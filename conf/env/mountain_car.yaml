@@ -39,3 +39,4 @@ geometry:               # where the experiments act on this system; read by the 
     index: 0
     label: x1 (position)
     goal: 0.45
+    range: [-1.2, 0.6]

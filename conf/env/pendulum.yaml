@@ -38,3 +38,4 @@ geometry:               # where the experiments act on this system; read by the 
     index: 0
     label: θ [rad] (π = upright)
     goal: null
+    range: [0.2, 3.6]

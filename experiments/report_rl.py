@@ -1,0 +1,215 @@
+"""Experiment 2 and 3 sections of REPORT.md: the model-free and model-based policy-optimisation sweeps (tables,
+return curves, trajectories with the unsafe region shaded) beside the thesis's description of each figure, and
+the model-free vs model-based comparison of true-system data. Every sentence is computed from the table beside it.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import pandas as pd
+from matplotlib.figure import Figure
+
+from experiments import aggregate
+from experiments.report import Section, Source, find_parent
+from safelearn import tracking
+
+THESIS = {
+    "exp2": (
+        "Thesis (figures 4.7–4.10): the episodic returns converge in 8 episodes with and without the constraint; "
+        "the unconstrained policy does not always drive the car to the goal; the constrained policy (λ = 0.05) "
+        "reaches the goal without entering the unsafe region x1 < −0.8."
+    ),
+    "exp3": (
+        "Thesis (figures 4.11–4.14): the returns converge, the model-based policies avoid the unsafe region, "
+        "constrained or not, but never reach the goal."
+    ),
+    "exp3_pendulum": (
+        "Thesis (figures 4.15–4.16): the returns increase over 100 episodes, but the learned policy drives the "
+        "pendulum into the unsafe sector."
+    ),
+    "exp2_pendulum": "Not in the thesis: the model-free reference for the pendulum.",
+}
+
+
+def _count(row: pd.Series, column: str) -> str:
+    return f"{round(row[column])}/{int(row['n_seeds'])}"
+
+
+def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
+    """Per λ: seeds reaching the goal (safely), eval return, min state, unsafe visits in training and in the
+    evaluation, from the sweep's table."""
+    parts = []
+    for _, r in table.iterrows():
+        sd = f" ± {r['eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
+        total = {k: r[f"{k} unsafe visits"] * r["n_seeds"] for k in ("eval", "training", "exploration")}
+        parts.append(
+            f"λ = {r['lam']:g}: {_count(r, 'seeds reaching the goal from every start')} seeds reach the goal from "
+            f"every evaluation start, {_count(r, 'seeds reaching it safely')} without an unsafe state; eval return "
+            f"{r['eval return']:.1f}{sd}, lowest state {r['eval min state min']:.3f}, unsafe states in evaluation "
+            f"{total['eval']:g}, during training {total['training']:g} and during exploration "
+            f"{total['exploration']:g} (all seeds)"
+        )
+    return [f"Ours ({key}): " + "; ".join(parts) + ".", ""]
+
+
+def rl_section(key: str) -> Callable[[Source], list[str]]:
+    def write(source: Source) -> list[str]:
+        table = pd.read_csv(source.fetch(source.artifact, target=f"{source.stem}.csv"))
+        lines = [THESIS[key], "", *outcome_sentence(table, key), aggregate.markdown(table), ""]
+        artifacts = _parent_artifacts(source)
+        for name in sorted(a for a in artifacts if a.endswith(".png")):
+            target = source.fetch(name, target=f"{source.stem}_{name.split('_', 1)[1]}")
+            caption = name.removesuffix(".png").replace("_", " ")
+            if name.startswith(f"{key.split('_')[0]}_trajectories_"):
+                label = source.fetch(
+                    name.replace(".png", ".txt"), target=f"{source.stem}_label.txt"
+                ).read_text()
+                caption = f"trajectories of the final policies, {label}"
+            lines += [f"![{caption}]({target.name})", ""]
+        (source.out / f"{source.stem}_label.txt").unlink(missing_ok=True)
+        return lines
+
+    return write
+
+
+def _parent_artifacts(source: Source) -> list[str]:
+    return tracking.list_artifacts(source.uri, source.parent.info.run_id)
+
+
+COMPARISON = (
+    # (system label, model-free section command, model-based section command, success)
+    ("Mountain Car", "+experiment=exp2", "+experiment=exp3", "first reaches the goal"),
+    ("pendulum", "+experiment=exp2_pendulum", "+experiment=exp3_pendulum", "first reaches 80 % of ε1·T"),
+)
+
+
+def comparison_section(source: Source) -> list[str]:
+    """True-system steps to the first success, model-free vs model-based, and eval return against those steps."""
+    rows, curves = [], {}
+    for system, free, based, success in COMPARISON:
+        for approach, command, experiment in (("model-free", free, "exp2"), ("model-based", based, "exp3")):
+            parent = find_parent(source.uri, experiment, command, f"{experiment}.csv")
+            if parent is None:
+                continue
+            part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
+            children = part.children()
+            frames = _episodes(part, children)
+            lam = {c.info.run_id: float(c.data.params.get("lam", "nan")) for c in children}
+            for value in sorted(set(lam.values())):
+                runs = [c for c in children if lam[c.info.run_id] == value]
+                steps = [c.data.metrics.get("summary/true_steps_to_goal", math.nan) for c in runs]
+                reached = [s for s in steps if not math.isnan(s)]
+                rows.append(
+                    {
+                        "system": system,
+                        "approach": approach,
+                        "λ": f"{value:g}",
+                        "seeds": len(runs),
+                        f"seeds whose policy {success}": len(reached),
+                        "true steps to it (mean over those)": sum(reached) / len(reached)
+                        if reached
+                        else math.nan,
+                        "true steps in all": sum(c.data.metrics.get("summary/true_steps", 0) for c in runs)
+                        / len(runs),
+                    }
+                )
+                curves[f"{system}, {approach}, λ = {value:g}"] = [frames[c.info.run_id] for c in runs]
+    if not rows:
+        return ["(no finished sweeps of Experiments 2 and 3 in the store)", ""]
+    table = pd.DataFrame(rows)
+    table.to_csv(source.out / f"{source.stem}.csv", index=False)
+    figure = _steps_figure(curves)
+    figure.savefig(source.out / f"{source.stem}.png", dpi=120)
+    text = io.StringIO()
+    table.to_markdown(text, index=False, floatfmt=".0f")
+    return [
+        "True-system steps counted as data: the policy episodes (model-free only) and safe exploration; the",
+        "evaluation episodes are measurements and not counted. A seed that never succeeds has no step count.",
+        "",
+        text.getvalue(),
+        "",
+        f"![eval return against true-system steps]({source.stem}.png)",
+        "",
+    ]
+
+
+def _episodes(source: Source, children: list) -> dict[str, pd.DataFrame]:
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for child in children:
+            folder = Path(tmp) / child.info.run_id
+            folder.mkdir()
+            out[child.info.run_id] = pd.read_csv(source.download("episodes.csv", child, folder))
+    return out
+
+
+def _steps_figure(curves: dict[str, list[pd.DataFrame]]) -> Figure:
+    fig = Figure(figsize=(11.0, 4.0), layout="constrained")
+    axes = dict(zip(("Mountain Car", "pendulum"), fig.subplots(1, 2), strict=True))
+    for i, (label, frames) in enumerate(sorted(curves.items())):
+        ax = axes[label.split(",")[0]]
+        for j, frame in enumerate(frames):
+            ax.plot(
+                frame["true_steps"],
+                frame["eval/return"],
+                color=f"C{i}",
+                alpha=0.6,
+                lw=1,
+                label=label.split(", ", 1)[1] if j == 0 else None,
+            )
+    for name, ax in axes.items():
+        ax.set_title(name)
+        ax.set_xlabel("true-system steps (policy + exploration)")
+        ax.set_ylabel("eval return (mean action)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    return fig
+
+
+SECTIONS = [
+    Section(
+        "exp2",
+        "+experiment=exp2",
+        "exp2.csv",
+        "exp2",
+        "Experiment 2: model-free policy optimisation, Mountain Car",
+        rl_section("exp2"),
+    ),
+    Section(
+        "exp2",
+        "+experiment=exp2_pendulum",
+        "exp2.csv",
+        "exp2_pendulum",
+        "Beyond the thesis: Experiment 2 on the pendulum (model-free reference)",
+        rl_section("exp2_pendulum"),
+    ),
+    Section(
+        "exp3",
+        "+experiment=exp3",
+        "exp3.csv",
+        "exp3",
+        "Experiment 3: model-based policy optimisation, Mountain Car",
+        rl_section("exp3"),
+    ),
+    Section(
+        "exp3",
+        "+experiment=exp3_pendulum",
+        "exp3.csv",
+        "exp3_pendulum",
+        "Experiment 3: model-based policy optimisation, inverted pendulum",
+        rl_section("exp3_pendulum"),
+    ),
+    Section(
+        "exp3",
+        "+experiment=exp3",
+        "exp3.csv",
+        "comparison",
+        "Model-free vs model-based: true-system data to the first success",
+        comparison_section,
+    ),
+]
