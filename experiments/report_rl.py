@@ -61,6 +61,7 @@ def rl_section(key: str) -> Callable[[Source], list[str]]:
     def write(source: Source) -> list[str]:
         table = pd.read_csv(source.fetch(source.artifact, target=f"{source.stem}.csv"))
         lines = [THESIS[key], "", *outcome_sentence(table, key), aggregate.markdown(table), ""]
+        lines += timing(source.children())
         artifacts = _parent_artifacts(source)
         for name in sorted(a for a in artifacts if a.endswith(".png")):
             target = source.fetch(name, target=f"{source.stem}_{name.split('_', 1)[1]}")
@@ -75,6 +76,20 @@ def rl_section(key: str) -> Callable[[Source], list[str]]:
         return lines
 
     return write
+
+
+def timing(children: list) -> list[str]:
+    """Where an iteration's time goes: the last iteration's ``time/*`` metrics, mean over the runs."""
+    times = pd.DataFrame(
+        [{k[5:]: v for k, v in c.data.metrics.items() if k.startswith("time/")} for c in children]
+    )
+    if times.empty:
+        return []
+    parts = ", ".join(f"{name} {times[name].mean():.2f} s" for name in times.columns)
+    return [
+        f"Time of the last iteration, mean over {len(times)} runs: {parts} (total {times.sum(1).mean():.2f} s).",
+        "",
+    ]
 
 
 def _parent_artifacts(source: Source) -> list[str]:
