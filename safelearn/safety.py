@@ -32,7 +32,7 @@ state is broadcast against many actions and vice versa; everything is float64 to
 
     cbc_form(model, barrier, x) -> CBCForm(c (b, 1+m), Q (b, 1+m, 1+m), L (b, 1+m, 1+m), ok (b,) bool)
     cbc_moments(model, barrier, x, u) -> (mean (b,), var (b,))            NaN where the form is not ok
-    confidence_factor(p, bound="cantelli") -> float                       √(p/(1−p)) or Φ⁻¹(p)
+    confidence_factor(p, bound="cantelli") -> float > 0                   √(p/(1−p)) or Φ⁻¹(p) (p > 0.5)
     chance_constraint(form, u, p, zeta, bound="cantelli") -> (b,)         (3.7); +inf where not computable
     verify(model, barrier, x, u, p, zeta, bound="cantelli") -> Verification(admit, c, mean, var, n_failed)
 
@@ -170,16 +170,23 @@ def confidence_factor(p: float, bound: str = "cantelli") -> float:
             κ = Φ⁻¹(p) (exact for r = 1, where CBC⁽¹⁾ is Gaussian; only a heuristic for r = 2).
 
     Returns:
-        κ as a float.
+        κ > 0 as a float.
 
     Raises:
-        ValueError: p outside (0, 1) or an unknown bound.
+        ValueError: p outside (0, 1), ``bound="gaussian"`` with p <= 0.5 (Φ⁻¹(p) <= 0: more uncertainty would
+            admit more), or an unknown bound.
     """
     p = _check_p(p)
     if bound == "cantelli":
         return (p / (1.0 - p)) ** 0.5
     if bound == "gaussian":
-        return NormalDist().inv_cdf(p)
+        kappa = NormalDist().inv_cdf(p)
+        if not kappa > 0.0:
+            raise ValueError(
+                f"p={p!r} with bound='gaussian' gives a zero or negative confidence factor Φ⁻¹(p) = {kappa:.3g} "
+                "(more uncertainty would admit more); allowed: p > 0.5"
+            )
+        return kappa
     raise ValueError(f"bound must be one of {BOUNDS}; got {bound!r}")
 
 

@@ -459,9 +459,16 @@ def test_confidence_factors() -> None:
     assert confidence_factor(0.95) == pytest.approx(math.sqrt(19.0))
     assert confidence_factor(0.5, "cantelli") == pytest.approx(1.0)
     assert confidence_factor(0.95, "gaussian") == pytest.approx(1.6448536269514722)
-    assert confidence_factor(0.5, "gaussian") == pytest.approx(0.0, abs=1e-15)
-    for p in (0.1, 0.5, 0.9, 0.999):
-        assert confidence_factor(p, "cantelli") > confidence_factor(p, "gaussian")
+    for p in (0.5001, 0.6, 0.9, 0.999):
+        assert confidence_factor(p, "cantelli") > confidence_factor(p, "gaussian") > 0.0
+
+
+@pytest.mark.parametrize("p", [0.5, 0.3, 0.01])
+def test_the_gaussian_factor_refuses_p_at_or_below_one_half(p: float) -> None:
+    # Φ⁻¹(p) <= 0 would turn more uncertainty into more admission: the factor itself refuses it.
+    with pytest.raises(ValueError, match=r"p=.* bound='gaussian'.*p > 0.5"):
+        confidence_factor(p, "gaussian")
+    assert confidence_factor(p, "cantelli") > 0.0
 
 
 def test_chance_constraint_and_verify_agree_with_37(model_for: ModelFactory) -> None:
