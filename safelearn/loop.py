@@ -150,14 +150,17 @@ def explore_episode(
         x = torch.as_tensor(obs, dtype=torch.float64)
         u = explorer.propose(x)  # line 8 (and 13 for a filter)
         check = verify(model, env.barrier, x[None], u[None], p=p, zeta=zeta, bound=bound)  # lines 9-11
-        stats.failed += check.n_failed
+        failed = check.n_failed > 0
         admitted = bool(check.admit[0])
         if explorer.filters:
             status = explorer.last.status
             stats.filtered += status == "solved"
             stats.infeasible += status == "fallback"
-            stats.failed += status == "failed"
+            failed = (
+                failed or status == "failed"
+            )  # one failure per step, whether the filter, the check or both
             admitted = admitted or (status == "fallback" and on_infeasible == "apply" and not check.n_failed)
+        stats.failed += failed
         if not admitted:
             stats.rejected += 1
             continue

@@ -10,8 +10,10 @@ import torch
 
 from safelearn.envs import ENVS
 from safelearn.exploration.base import Explorer
+from safelearn.exploration.qp_filter import QPFilter
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.loop import explore_episode
+from safelearn.models.base import Jet
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
 
@@ -87,6 +89,24 @@ def test_algorithm4_applies_only_verified_or_explicitly_allowed_actions(
     assert stats.infeasible == (5 if status == "fallback" else 0)
     assert stats.failed == (5 if status == "failed" else 0)
     assert stub.resets == 1
+
+
+class _NaNModel(OracleModel):
+    """The oracle with a non-finite posterior mean: every CBC form fails."""
+
+    def jet(self, x: torch.Tensor) -> Jet:
+        jet = super().jet(x)
+        return jet._replace(M=torch.full_like(jet.M, float("nan")))
+
+
+def test_a_failed_step_is_counted_once(car):
+    # The QP filter fails on the non-finite model and the loop's own check fails on it too: one failure per step.
+    model = _NaNModel(car)
+    qp = QPFilter(model, car.barrier, car.action_low, car.action_high, p=0.95, zeta=0.1)
+    _, stats = explore_episode(car, model, qp, p=0.95, zeta=0.1, horizon=5, seed=0)
+    assert qp.stats["qp/failures"] == 5
+    assert (stats.attempts, stats.failed, stats.rejected, stats.applied) == (5, 5, 5, 0)
+    assert stats.metrics()["explore/verify_failures"] == 5
 
 
 def test_the_explorer_is_reset_at_every_start(car):
