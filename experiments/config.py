@@ -1,23 +1,31 @@
 """The config schema and its checks: bad input fails before any work starts, with one line naming the key.
 
 The structured schema (`SafelearnConfig`, registered in Hydra's ConfigStore as ``safelearn_schema``) types the
-top-level knobs, so a typo'd key or a wrong type fails at composition. `validate` checks the values (p in (0, 1),
-ζ ≥ 0, λ ≥ 0, episodes ≥ 1, known names). `check_command_line` composes the config for every value of every
-swept knob from the command line *before* Hydra launches anything, so ``python run.py p=1.5`` or a sweep with
-one bad value exits non-zero with one line and creates no MLflow run.
+top-level knobs, so a typo'd key or a wrong type fails at composition. Hydra's ``+key=value`` append bypasses
+the schema, so `validate` also refuses keys the schema does not have (top level, ``tracking``, ``paths``), then
+checks the values (p in (0, 1), and p > 0.5 with ``bound=gaussian``, ζ ≥ 0, λ ≥ 0, episodes ≥ 1, known names, a
+non-empty experiment name). For the free-form group nodes (env, model, explorer, task) an override must keep the
+kind of the group file's value (a number stays a number), and ``+task.KEY`` must be a parameter the task names
+(a task reads only the keys of its file); the constructors check the rest when the runner builds them.
+`check_command_line` composes the config for every value of every swept knob from the command line *before*
+Hydra launches anything, so ``python run.py p=1.5`` or a sweep with one bad value exits non-zero with one line
+and creates no MLflow run.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.utils import setup_globals
 from hydra.errors import HydraException
+from hydra.utils import get_method
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -25,6 +33,7 @@ from safelearn.safety import BOUNDS
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 GROUPS = ("env", "model", "explorer", "optimizer", "task", "tracking", "paths", "experiment")
+BUILT = ("env", "model", "explorer", "task")  # free-form nodes, each one `_target_` with its arguments
 
 
 class ConfigError(ValueError):
@@ -40,6 +49,7 @@ class TrackingConfig:
     uri: str | None = None
     experiment: str = "default"
     run_name: str | None = None
+    resume: bool = True  # a multirun job reuses a FINISHED run of the same config and code (runner.run)
 
 
 @dataclass
@@ -86,10 +96,34 @@ def _finite(x: float) -> bool:
     return isinstance(x, int | float) and math.isfinite(x)
 
 
+def _field_names(schema: type) -> list[str]:
+    return [f.name for f in fields(schema)]
+
+
+def unknown_keys(cfg: DictConfig) -> None:
+    """Refuse keys the schema does not have: Hydra's ``+key=value`` adds them past the struct check."""
+    known = _field_names(SafelearnConfig)
+    for key in cfg:
+        if key not in known:
+            raise ConfigError(str(key), cfg[key], f"no such config key; top-level keys: {', '.join(known)}")
+    for name, schema in (("tracking", TrackingConfig), ("paths", PathsConfig)):
+        allowed = _field_names(schema)
+        for key in cfg[name]:
+            if key not in allowed:
+                raise ConfigError(
+                    f"{name}.{key}", cfg[name][key], f"no such config key; {name} keys: {', '.join(allowed)}"
+                )
+
+
 def validate(cfg: DictConfig) -> None:
-    """Raise `ConfigError` for the first knob outside its allowed set."""
+    """Raise `ConfigError` for the first key the schema does not have or the first knob outside its allowed set."""
+    unknown_keys(cfg)
     if not (_finite(cfg.p) and 0.0 < cfg.p < 1.0):
         raise ConfigError("p", cfg.p, "must be in the open interval (0, 1)")
+    if cfg.bound == "gaussian" and not cfg.p > 0.5:
+        raise ConfigError(
+            "p", cfg.p, "with bound=gaussian must be > 0.5 (Φ⁻¹(p) <= 0 admits more when less sure)"
+        )
     if not (_finite(cfg.zeta) and cfg.zeta >= 0.0):
         raise ConfigError("zeta", cfg.zeta, "must be a finite number >= 0")
     if not (_finite(cfg.lam) and cfg.lam >= 0.0):
@@ -102,7 +136,9 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError("seed", cfg.seed, "must be an integer >= 0")
     if cfg.bound not in BOUNDS:
         raise ConfigError("bound", cfg.bound, f"allowed: {', '.join(BOUNDS)}")
-    for group in ("env", "model", "explorer", "task"):
+    if not (isinstance(cfg.tracking.experiment, str) and cfg.tracking.experiment.strip()):
+        raise ConfigError("tracking.experiment", repr(cfg.tracking.experiment), "must be a non-empty name")
+    for group in BUILT:
         node = cfg.get(group)
         if node is None or "_target_" not in node:
             raise ConfigError(
@@ -122,21 +158,33 @@ def _describe(error: Exception) -> str:
     return next((ln for ln in lines if "not in struct" in ln or "could not be converted" in ln), lines[0])
 
 
-def sweep_overrides(overrides: list[str]) -> list[str]:
-    """The overrides of a multirun: the command line plus the experiment file's ``hydra.sweeper.params`` for
-    keys the command line does not set (Hydra merges them the same way)."""
+def _compose_with_hydra(overrides: list[str]) -> DictConfig:
+    """The config with its ``hydra`` node, every sweep at its first value."""
     register_schema()
+    setup_globals()  # the ${now:...} resolver of the output directories
     parsed = OverridesParser.create().parse_overrides(overrides)
     first = [f"{o.get_key_element()}={_first(o)}" for o in parsed]
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         try:
-            cfg = compose(config_name="config", overrides=first, return_hydra_config=True)
+            return compose(config_name="config", overrides=first, return_hydra_config=True)
         except (HydraException, OmegaConfBaseException) as error:
             raise _composition_error(error, first) from None
-        node = cfg.hydra.sweeper.get("params")
-        params = OmegaConf.to_container(node) if node is not None else {}
+
+
+def sweep_overrides(overrides: list[str]) -> list[str]:
+    """The overrides of a multirun: the command line plus the experiment file's ``hydra.sweeper.params`` for
+    keys the command line does not set (Hydra merges them the same way)."""
+    node = _compose_with_hydra(overrides).hydra.sweeper.get("params")
+    params = OmegaConf.to_container(node) if node is not None else {}
     given = {o.split("=", 1)[0].lstrip("+~") for o in overrides}
     return overrides + [f"{k}={v}" for k, v in params.items() if k not in given]
+
+
+def output_dir(overrides: list[str], multirun: bool) -> tuple[str, Path]:
+    """The Hydra output directory of the command line, as (key, path): ``hydra.sweep.dir`` for a multirun, else
+    ``hydra.run.dir``."""
+    key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
+    return key, Path(str(OmegaConf.select(_compose_with_hydra(overrides), key)))
 
 
 def check_command_line(overrides: list[str]) -> list[DictConfig]:
@@ -176,7 +224,57 @@ def check_command_line(overrides: list[str]) -> list[DictConfig]:
                 raise _composition_error(error, variant) from None
             validate(cfg)
             composed.append(cfg)
+        inner = [o for o in user if "." in o.key_or_group and o.key_or_group.split(".", 1)[0] in BUILT]
+        defaults = [b for b, o in zip(base, user, strict=True) if o not in inner]
+        files = compose(config_name="config", overrides=defaults) if inner else composed[0]
+    for o in inner:
+        if not o.is_delete():
+            _check_node_override(o, files, composed[0])
     return composed
+
+
+def _kind(value: Any) -> str | None:
+    """The kind of a config value an override must keep: None (anything goes) for null and interpolations."""
+    if value is None or (isinstance(value, str) and "${" in value):
+        return None
+    for kind, types in (("a boolean", bool), ("a number", int | float), ("a string", str), ("a list", list)):
+        if isinstance(value, types):
+            return kind
+    return "a mapping"
+
+
+def _same_kind(default: Any, value: Any) -> bool:
+    kinds = (_kind(default), _kind(value))
+    if None in kinds or kinds[0] != kinds[1]:
+        return None in kinds
+    if kinds[0] == "a list" and default and value:
+        return all(_same_kind(default[0], v) for v in value)
+    return True
+
+
+def _check_node_override(override: Any, files: DictConfig, cfg: DictConfig) -> None:
+    """An override inside a group node keeps the kind of the file's value; ``+task.KEY`` must be a parameter
+    the task function names."""
+    key = override.key_or_group
+    if override.is_add():
+        node, name = key.rsplit(".", 1)
+        target = OmegaConf.select(cfg, f"{node}._target_")
+        if node == "task" and target and name not in inspect.signature(get_method(target)).parameters:
+            raise ConfigError(
+                key,
+                override.value(),
+                f"no such task parameter; the task reads the keys of conf/task/{cfg.task.name}.yaml",
+            )
+        return
+    default = OmegaConf.to_container(files, resolve=True)
+    for part in key.split("."):
+        default = default.get(part) if isinstance(default, dict) else None
+    for value in _sweep_values(override):
+        if not _same_kind(default, value):
+            kind = _kind(default)
+            if kind == "a list" and default:
+                kind = f"a list of {_kind(default[0])}s".replace("a list of a ", "a list of ")
+            raise ConfigError(key, value, f"must be {kind}, like the default {default!r}")
 
 
 def _first(override: Any) -> Any:

@@ -23,6 +23,16 @@ from experiments.config import ConfigError, check_command_line, sweep_overrides
         (["p=abc"], "p", "could not be converted"),
         (["zeta=0.1,-1"], "zeta", ">= 0"),  # every value of a sweep is checked
         (["explorer=random,nope"], "explorer", "unknown explorer"),
+        (["+typo_key=1"], "typo_key", "no such config key"),  # Hydra's append bypasses the struct schema
+        (["+tracking.foo=1"], "tracking.foo", "no such config key; tracking keys"),
+        (["+paths.cache=x"], "paths.cache", "no such config key; paths keys"),
+        (["+experiment=exp1", "+task.n_pair=5"], "task.n_pair", "no such task parameter"),
+        (["tracking.experiment=''"], "tracking.experiment", "non-empty"),
+        (["bound=gaussian", "p=0.3"], "p", "> 0.5"),
+        (["bound=gaussian", "p=0.9,0.5"], "p", "> 0.5"),
+        (["env.alpha=abc"], "env.alpha", "must be a number"),
+        (["env.k_alpha=[a,b]"], "env.k_alpha", "must be a list of numbers"),
+        (["+experiment=exp1_episodic", "task.on_infeasible=1"], "task.on_infeasible", "must be a string"),
     ],
 )
 def test_bad_values_name_the_key(overrides, key, allowed):
@@ -41,6 +51,10 @@ def test_good_overrides_compose_with_experiment_files():
     assert cfg.p == 0.8 and cfg.zeta == 0.1
     (cfg,) = check_command_line(["env=pendulum", "explorer=qp_filter"])
     assert cfg.env._target_.endswith("PendulumEnv")
+    (cfg,) = check_command_line(["env.alpha=3", "bound=gaussian", "p=0.6"])  # an int where a float is: fine
+    assert cfg.env.alpha == 3 and cfg.p == 0.6
+    (cfg,) = check_command_line(["+experiment=exp1_episodic", "task.patience=null", "env.k_alpha=[2,3]"])
+    assert cfg.task.patience is None and list(cfg.env.k_alpha) == [2, 3]
 
 
 def test_a_multirun_checks_the_experiment_files_sweep_too():
