@@ -9,28 +9,44 @@ Store resolution (`resolve_tracking_uri`): an explicit ``uri`` (``tracking.uri=.
 variable ``MLFLOW_TRACKING_URI``, else an embedded sqlite store ``mlflow.db`` in the project directory. A tracking
 server (``http://host:5000``) or a database URI works the same way.
 
+The store is checked and created once, before any run (`open_store`): a missing or unwritable directory, a file
+that is not an sqlite database or a server that does not answer (within seconds, not MLflow's minutes of retries)
+raise `StoreError`, one line naming the URI or the file. MLflow creates and migrates a fresh sqlite database on
+the first client that opens it, and two first clients at once corrupt it, so every client of an sqlite store is
+opened under a file lock beside the database (`store_lock`, ``<db>.lock``).
+
 A multirun is one parent run with one child per job: the launching process creates the store and the parent
 (`start_parent`), and passes the parent's id to the jobs through the environment variable ``SAFELEARN_PARENT_RUN``
-(`PARENT_ENV`), which every joblib/submitit worker inherits. Children carry the ``mlflow.parentRunId`` tag.
+(`PARENT_ENV`), which every joblib/submitit worker inherits. Children carry the ``mlflow.parentRunId`` tag. When
+a job's process is killed its run cannot end itself; the launching process ends the children still RUNNING
+(`end_children`). A job can reuse an earlier run (`find_run`) by copying its metrics and artifacts
+(`Tracker.copy_from`).
 
 `MemoryTracker` has the same interface and keeps everything in memory, for tests and library use without a store.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import subprocess
+import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import mlflow
-from mlflow.entities import Metric, Param, RunTag
+from filelock import FileLock
+from mlflow.entities import Metric, Param, Run, RunTag
 from mlflow.tracking import MlflowClient
+from sqlalchemy.engine import make_url
 
 PARENT_ENV = "SAFELEARN_PARENT_RUN"
+_HTTP_CHECK = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "5"}
 _MAX_METRICS_PER_BATCH = 1000
 _MAX_PARAMS_PER_BATCH = 100
 _MAX_PARAM_LENGTH = 6000
@@ -63,6 +79,101 @@ def git_commit(cwd: str | Path | None = None) -> tuple[str, bool]:
         return sha, bool(dirty)
     except (OSError, subprocess.SubprocessError):
         return "unknown", False
+
+
+def code_version(cwd: str | Path | None = None, exclude: Collection[str] = ()) -> str:
+    """The code a run used: the commit, plus a digest of the uncommitted changes to tracked files (outside the
+    ``exclude`` paths) if there are any."""
+    sha, dirty = git_commit(cwd)
+    if not dirty or sha == "unknown":
+        return sha
+    spec = ["--", ".", *(f":(exclude){p}" for p in exclude)]
+    try:
+        diff = subprocess.run(
+            ["git", "diff", "HEAD", "--binary", *spec], cwd=cwd, capture_output=True, check=True, timeout=60
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return f"{sha}+unknown-changes"
+    return f"{sha}+{hashlib.sha256(diff).hexdigest()[:12]}" if diff else sha
+
+
+class StoreError(RuntimeError):
+    """The tracking store cannot be used; the message is one line naming the URI or the file."""
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of an sqlite URI; None for other stores and in-memory sqlite."""
+    if not uri.startswith("sqlite:"):
+        return None
+    database = make_url(uri).database
+    return Path(database).resolve() if database and database != ":memory:" else None
+
+
+@contextmanager
+def store_lock(uri: str) -> Iterator[None]:
+    """Hold the file lock of an sqlite store (``<db>.lock``; nothing for other stores)."""
+    path = sqlite_path(uri)
+    if path is None:
+        yield
+        return
+    with FileLock(f"{path}.lock"):
+        yield
+
+
+def open_client(uri: str) -> MlflowClient:
+    """An MLflow client; for sqlite under the store lock, as the first client creates and migrates the tables."""
+    with store_lock(uri):
+        return MlflowClient(tracking_uri=uri)
+
+
+def _reason(error: BaseException) -> str:
+    """One short line: the OS error inside a long MLflow/requests message, else the first line."""
+    text = str(error)
+    errno = re.search(r"\[Errno -?\d+\][^'\")\n]*", text)
+    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), type(error).__name__)
+    return errno.group(0).strip() if errno else first[:200]
+
+
+def open_store(uri: str) -> None:
+    """Check that the store at ``uri`` answers, creating and migrating a new sqlite database once.
+
+    A local sqlite store must live in an existing, writable directory (it is never created in a missing one) and
+    be empty or an sqlite database; a server must answer within seconds (no retries for this check).
+
+    Raises:
+        StoreError: one line naming the URI or the file.
+    """
+    path = sqlite_path(uri)
+    if path is not None:
+        if not path.parent.is_dir():
+            raise StoreError(
+                f"tracking store {uri}: directory {path.parent} does not exist (create it first)"
+            )
+        try:
+            tempfile.TemporaryFile(dir=path.parent).close()
+            if path.exists():
+                with path.open("rb+") as db:
+                    head = db.read(16)
+                if head and head != b"SQLite format 3\x00":
+                    raise StoreError(f"tracking store {uri}: {path} is not an SQLite database")
+        except OSError as error:
+            raise StoreError(
+                f"tracking store {uri}: cannot write {error.filename or path}: {error.strerror}"
+            ) from None
+    saved = {k: os.environ.get(k) for k in _HTTP_CHECK}
+    if uri.startswith(("http:", "https:")):
+        os.environ.update(_HTTP_CHECK)
+    try:
+        open_client(uri).search_experiments(max_results=1)
+    except Exception as error:
+        where = "tracking server" if uri.startswith(("http:", "https:")) else "tracking store"
+        raise StoreError(f"{where} {uri} is not usable: {_reason(error)}") from None
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -118,10 +229,11 @@ class MemoryTracker:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
-        self.end(_status_for(exc_type))
+        self.end(status_for(exc_type))
 
 
-def _status_for(exc_type: type[BaseException] | None) -> str:
+def status_for(exc_type: type[BaseException] | None) -> str:
+    """The status of a run whose body raised ``exc_type``: FINISHED (none), KILLED (an interrupt), else FAILED."""
     if exc_type is None:
         return "FINISHED"
     return "KILLED" if issubclass(exc_type, KeyboardInterrupt) else "FAILED"
@@ -152,7 +264,7 @@ class Tracker:
         flush_every: int = 1000,
     ) -> None:
         self.uri = uri
-        self.client = MlflowClient(tracking_uri=uri)
+        self.client = open_client(uri)
         self.experiment_id = ensure_experiment(self.client, experiment, uri, artifact_root)
         all_tags = {k: str(v) for k, v in (tags or {}).items()}
         if parent_run_id:
@@ -197,6 +309,25 @@ class Tracker:
     def log_artifact(self, local_path: str | Path, artifact_path: str | None = None) -> None:
         self.client.log_artifact(self.run_id, str(local_path), artifact_path)
 
+    def copy_from(self, run_id: str, skip: Collection[str] = ()) -> None:
+        """Copy another run's metric histories and artifacts (but the top-level artifacts in ``skip``) here."""
+        for key in self.client.get_run(run_id).data.metrics:
+            self._buffer.extend(self.client.get_metric_history(run_id, key))
+        self.flush()
+        with tempfile.TemporaryDirectory() as tmp:
+            for item in self.client.list_artifacts(run_id):
+                if item.path in skip:
+                    continue
+                local = self.client.download_artifacts(run_id, item.path, tmp)
+                if item.is_dir:
+                    self.client.log_artifacts(self.run_id, local, item.path)
+                else:
+                    self.client.log_artifact(self.run_id, local)
+
+    @property
+    def artifact_uri(self) -> str:
+        return self.client.get_run(self.run_id).info.artifact_uri
+
     def end(self, status: str = "FINISHED") -> None:
         """Flush and terminate the run (idempotent)."""
         if self.status != "RUNNING":
@@ -211,7 +342,7 @@ class Tracker:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
-        self.end(_status_for(exc_type))
+        self.end(status_for(exc_type))
 
 
 def ensure_experiment(
@@ -247,9 +378,9 @@ def start_parent(
     return parent
 
 
-def child_runs(uri: str, parent_run_id: str) -> list[Any]:
+def child_runs(uri: str, parent_run_id: str) -> list[Run]:
     """The child runs of a parent run, oldest first."""
-    client = MlflowClient(tracking_uri=uri)
+    client = open_client(uri)
     parent = client.get_run(parent_run_id)
     runs = client.search_runs(
         [parent.info.experiment_id],
@@ -260,9 +391,24 @@ def child_runs(uri: str, parent_run_id: str) -> list[Any]:
     return list(runs)
 
 
-def iter_runs(uri: str, experiment: str, filter_string: str = "") -> Iterator[Any]:
+def end_children(uri: str, parent_run_id: str, status: str = "KILLED") -> int:
+    """End the children of a parent that are still RUNNING (their process was killed); returns how many."""
+    client = open_client(uri)
+    running = [r for r in child_runs(uri, parent_run_id) if r.info.status == "RUNNING"]
+    for run in running:
+        client.set_terminated(run.info.run_id, status=status)
+    return len(running)
+
+
+def find_run(uri: str, experiment: str, tags: Mapping[str, str]) -> Run | None:
+    """The newest FINISHED run of ``experiment`` that carries all of ``tags``, or None."""
+    conditions = [f"tags.{k} = '{v}'" for k, v in tags.items()] + ["attributes.status = 'FINISHED'"]
+    return next(iter_runs(uri, experiment, " and ".join(conditions), max_results=1), None)
+
+
+def iter_runs(uri: str, experiment: str, filter_string: str = "", max_results: int = 10_000) -> Iterator[Run]:
     """All runs of an experiment matching ``filter_string``, newest first (for report generation)."""
-    client = MlflowClient(tracking_uri=uri)
+    client = open_client(uri)
     found = client.get_experiment_by_name(experiment)
     if found is None:
         return iter(())
@@ -271,17 +417,16 @@ def iter_runs(uri: str, experiment: str, filter_string: str = "") -> Iterator[An
             [found.experiment_id],
             filter_string=filter_string,
             order_by=["attributes.start_time DESC"],
-            max_results=10_000,
+            max_results=max_results,
         )
     )
 
 
 def list_artifacts(uri: str, run_id: str) -> list[str]:
     """Paths of the top-level artifacts of a run."""
-    return [a.path for a in MlflowClient(tracking_uri=uri).list_artifacts(run_id)]
+    return [a.path for a in open_client(uri).list_artifacts(run_id)]
 
 
 def download_artifact(uri: str, run_id: str, path: str, dst: str | Path) -> Path:
     """Download one artifact of a run into ``dst`` and return its local path."""
-    client = MlflowClient(tracking_uri=uri)
-    return Path(client.download_artifacts(run_id, path, str(dst)))
+    return Path(open_client(uri).download_artifacts(run_id, path, str(dst)))

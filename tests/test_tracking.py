@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+
 import pytest
 from mlflow.tracking import MlflowClient
 
@@ -79,3 +81,71 @@ def test_memory_tracker_mirrors_the_interface():
         tr.log_metrics({"a": 2.0}, step=1)
         raise ValueError
     assert tr.status == "FAILED" and tr.metrics == {"a": [(1, 2.0)]}
+
+
+def test_open_store_creates_a_fresh_store_once_and_names_what_is_wrong(tmp_path):
+    db = tmp_path / "fresh.db"
+    tracking.open_store(f"sqlite:///{db}")
+    assert db.exists() and db.read_bytes()[:16] == b"SQLite format 3\x00"
+    assert tracking.sqlite_path(f"sqlite:///{db}") == db and tracking.sqlite_path("http://h:5000") is None
+    tracking.open_store(f"sqlite:///{db}")  # an existing store opens as it is
+    with pytest.raises(tracking.StoreError, match=r"directory .*/missing does not exist"):
+        tracking.open_store(f"sqlite:///{tmp_path / 'missing' / 'x.db'}")
+    assert not (tmp_path / "missing").exists()
+    (tmp_path / "junk.db").write_text("not a database")
+    with pytest.raises(tracking.StoreError, match=r"junk.db is not an SQLite database"):
+        tracking.open_store(f"sqlite:///{tmp_path / 'junk.db'}")
+
+
+def test_end_children_ends_only_the_running_ones(uri, tmp_path, monkeypatch):
+    monkeypatch.delenv(tracking.PARENT_ENV, raising=False)
+    parent = tracking.start_parent(uri, "ends", "sweep", tmp_path, tags={})
+    done = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)
+    done.end()
+    left = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)  # as if its process had been killed
+    assert tracking.end_children(uri, parent.run_id, "KILLED") == 1
+    parent.end("KILLED")
+    client = MlflowClient(tracking_uri=uri)
+    assert client.get_run(done.run_id).info.status == "FINISHED"
+    assert client.get_run(left.run_id).info.status == "KILLED"
+
+
+def test_a_run_is_found_by_its_tags_and_copied_with_histories_and_artifacts(uri, tmp_path):
+    with tracking.Tracker(uri, "copies", artifact_root=tmp_path, tags={"config_key": "k1"}) as source:
+        for step in range(3):
+            source.log_metrics({"a": step * 1.5, "b": -step}, step=step)
+        source.log_text("x", "config.yaml")
+        source.log_text("table", "tables/t.md")
+    failed = tracking.Tracker(uri, "copies", artifact_root=tmp_path, tags={"config_key": "k1"})
+    failed.end("FAILED")  # a run that did not finish is never reused
+    assert tracking.find_run(uri, "copies", {"config_key": "k1"}).info.run_id == source.run_id
+    assert tracking.find_run(uri, "copies", {"config_key": "k2"}) is None
+    with tracking.Tracker(uri, "copies", artifact_root=tmp_path) as copy:
+        copy.copy_from(source.run_id, skip=("config.yaml",))
+    client = MlflowClient(tracking_uri=uri)
+    for key in ("a", "b"):
+        old, new = client.get_metric_history(source.run_id, key), client.get_metric_history(copy.run_id, key)
+        assert [(m.step, m.value) for m in new] == [(m.step, m.value) for m in old]
+    assert [a.path for a in client.list_artifacts(copy.run_id)] == ["tables"]
+    assert [a.path for a in client.list_artifacts(copy.run_id, "tables")] == ["tables/t.md"]
+
+
+def test_code_version_is_the_commit_plus_a_digest_of_uncommitted_changes(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "t.csv").write_text("1\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    sha, _ = tracking.git_commit(tmp_path)
+    assert tracking.code_version(tmp_path) == sha
+    (tmp_path / "results" / "t.csv").write_text("2\n")
+    assert tracking.code_version(tmp_path, exclude=["results"]) == sha  # outputs are not code
+    (tmp_path / "a.py").write_text("x = 2\n")
+    changed = tracking.code_version(tmp_path, exclude=["results"])
+    assert changed.startswith(f"{sha}+") and changed != tracking.code_version(tmp_path)
+    (tmp_path / "a.py").write_text("x = 3\n")
+    assert tracking.code_version(tmp_path, exclude=["results"]) not in (sha, changed)
