@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from experiments.runner import Context
+from experiments.runner import Context, fit_metrics
 from safelearn import plots
 from safelearn.barriers import true_cbc
 from safelearn.envs.base import ControlAffineEnv
@@ -206,6 +206,7 @@ def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
     metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
     metrics["model/rmse"] = grid_error(ctx, model, params)
+    metrics.update(fit_metrics(model))
     metrics["data/n_init"] = float(len(data))
     metrics["pairs/unsafe_share"] = float((~truth.next_safe).double().mean())
     _log_pairs(tracker, pairs, truth, admit)
@@ -244,9 +245,11 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     totals = dict.fromkeys(
         ("unsafe_visits", "rejected", "attempts", "filtered", "infeasible", "failed", "restarts"), 0
     )
-    for episode in tqdm(range(ctx.episodes + 1), desc="exp1 episodes", unit="episode"):
+    desc = f"{type(ctx.env).__name__} {type(explorer).__name__}"
+    for episode in tqdm(range(ctx.episodes + 1), desc=desc, unit="evaluation"):
         metrics, _ = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
         metrics["model/rmse"] = grid_error(ctx, model, params)
+        metrics.update(fit_metrics(model))
         metrics["data/points"] = float(len(data))
         if stats is not None:
             metrics.update(stats.metrics())
@@ -254,7 +257,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         tracker.log_metrics(metrics, step=episode)
         rows.append({"episode": episode, **metrics})
         if episode == ctx.episodes:
-            break
+            continue  # the last evaluation: the loop and its progress bar end here
         explorer.reset_stats()
         gathered, stats = explore_episode(
             ctx.env,

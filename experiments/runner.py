@@ -3,27 +3,50 @@
 Data flows one way: config -> built objects (`build`) -> task -> metrics -> tracker. A task is a function
 ``task(ctx: Context, tracker) -> dict[str, float]`` named by ``cfg.task._target_``; its config may name an
 ``assemble`` function that turns the child runs of a multirun into the parent's tables.
+
+A bad constructor argument is one `ConfigError` line, anything else a traceback (`construct`). Every run is
+tagged ``config_key``: a digest of its resolved config without ``tracking``/``paths`` and of the code version
+(commit + uncommitted changes). A job of a multirun whose key already has a FINISHED run (``tracking.resume``,
+default true) does not recompute: its child run copies that run's metrics and artifacts (tag ``resumed_from``),
+so a rerun of a killed sweep redoes only the unfinished jobs and the parent's table sees every job. At the end
+of every run one line on stdout names the run, its headline metrics and the store.
 """
 
 from __future__ import annotations
 
+import hashlib
+import inspect
+import json
+import linecache
 import os
+import re
 import sys
+import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
 from hydra.utils import get_method, instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from experiments.config import ConfigError, to_container, validate
+from experiments import signals
+from experiments.config import ConfigError, describe_overrides, to_container, validate
 from safelearn import tracking
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
 from safelearn.models.base import DynamicsModel
 
+ROOT = Path(__file__).resolve().parent.parent
+SWEPT_ENV = "SAFELEARN_SWEPT"  # the swept keys of a multirun, set by the launching process (names the jobs)
+_OURS = (str(ROOT / "safelearn"), str(ROOT / "experiments"))
 _NOT_ARGS = ("name", "assemble", "objective")
+_NOISE = ("tracking", "paths")  # where a run is stored, not what it computes
+_BINDING = re.compile(
+    r"unexpected keyword argument|missing \d+ required|takes \d+ positional|multiple values for"
+)
 
 
 @dataclass
@@ -48,42 +71,90 @@ def _args(node: Any) -> dict[str, Any]:
     return {k: v for k, v in data.items() if k not in _NOT_ARGS}
 
 
-def build_env(node: Any) -> ControlAffineEnv:
-    return instantiate(_args(node), _convert_="all")
+def _argument_error(error: BaseException) -> bool:
+    """A bad constructor argument: a ValueError/TypeError from an explicit ``raise`` in safelearn/experiments
+    (the house rule: bad input raises a ValueError naming the argument), or a call with arguments the callee
+    does not take."""
+    if not isinstance(error, ValueError | TypeError) or error.__traceback__ is None:
+        return False
+    tb = error.__traceback__
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    filename = tb.tb_frame.f_code.co_filename
+    if not filename.startswith(_OURS):
+        return False
+    raised = linecache.getline(filename, tb.tb_lineno).lstrip().startswith("raise ")
+    return raised or (isinstance(error, TypeError) and bool(_BINDING.search(str(error))))
 
 
-def build_model(node: Any, env: ControlAffineEnv) -> DynamicsModel:
-    return instantiate(_args(node), _convert_="all")(env=env)
+def _translated(group: str, error: BaseException) -> BaseException:
+    """A `ConfigError` naming the group for an unknown target or a bad argument; else the error itself."""
+    if str(error).startswith("Error locating target"):
+        return ConfigError(group, ..., str(error).split(",")[0])
+    cause = error.__cause__ if isinstance(error, InstantiationException) else error
+    if cause is not None and _argument_error(cause):
+        return ConfigError(group, ..., str(cause).splitlines()[0])
+    return error
 
 
-def build_explorer(node: Any, ctx: Context, model: DynamicsModel, seed: int) -> Explorer:
-    factory = instantiate(_args(node), _convert_="all")
-    return factory(env=ctx.env, model=model, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound, seed=seed)
+def construct(group: str, node: Any, **kwargs: Any) -> Any:
+    """Call the node's ``_target_`` with its arguments and ``kwargs`` (the objects built before it).
 
-
-def _built(group: str, make: Any) -> Any:
-    """Call ``make()``; a bad constructor argument becomes one `ConfigError` naming the group."""
+    Raises:
+        ConfigError: naming the group, for an unknown target or a bad argument (`_argument_error`). Any other
+            error is a bug and propagates with its traceback.
+    """
     try:
-        return make()
+        factory = instantiate(_args(node), _partial_=True, _convert_="all")
+        _bind(group, factory, **kwargs)
+        return factory(**kwargs)
+    except ConfigError:
+        raise
+    except (InstantiationException, ValueError, TypeError) as error:
+        translated = _translated(group, error)
+        if translated is error:
+            raise
+        raise translated from None
+
+
+def build_task(node: Any) -> Any:
+    """The task as a function of (ctx, tracker) with its config arguments bound, checked before any run exists."""
+    try:
+        task = instantiate(_args(node), _partial_=True, _convert_="all")
     except InstantiationException as error:
-        cause = error.__cause__ if error.__cause__ is not None else error
-        raise ConfigError(group, ..., str(cause).splitlines()[0]) from None
-    except (ValueError, TypeError) as error:
-        raise ConfigError(group, ..., str(error).splitlines()[0]) from None
+        translated = _translated("task", error)
+        if translated is error:
+            raise
+        raise translated from None
+    _bind("task", task, None, None)
+    return task
+
+
+def _bind(group: str, factory: Any, *args: Any, **kwargs: Any) -> None:
+    """Refuse a call the target cannot take (an unknown or a missing config key), before making it."""
+    target = getattr(factory, "func", factory)  # hydra's partial: the config's arguments are its keywords
+    args = (*getattr(factory, "args", ()), *args)
+    kwargs = {**getattr(factory, "keywords", {}), **kwargs}
+    try:
+        inspect.signature(target).bind(*args, **kwargs)
+    except TypeError as error:
+        raise ConfigError(group, ..., f"{getattr(target, '__qualname__', 'target')}: {error}") from None
 
 
 def build(cfg: DictConfig) -> Context:
     """Validate, seed and build env -> model -> explorer, in dependency order."""
     validate(cfg)
     torch.manual_seed(cfg.seed)
-    config = to_container(cfg)
-    env = _built("env", lambda: build_env(cfg.env))
-    model = _built("model", lambda: build_model(cfg.model, env))
+    env = construct("env", cfg.env)
+    model = construct("model", cfg.model, env=env)
     horizon = cfg.horizon or env.max_episode_steps
-    ctx = Context(
+    explorer = construct(
+        "explorer", cfg.explorer, env=env, model=model, p=cfg.p, zeta=cfg.zeta, bound=cfg.bound, seed=cfg.seed
+    )
+    return Context(
         env=env,
         model=model,
-        explorer=None,  # type: ignore[arg-type]
+        explorer=explorer,
         seed=cfg.seed,
         p=cfg.p,
         zeta=cfg.zeta,
@@ -91,10 +162,8 @@ def build(cfg: DictConfig) -> Context:
         bound=cfg.bound,
         episodes=cfg.episodes,
         horizon=int(horizon),
-        config=config,
+        config=to_container(cfg),
     )
-    ctx.explorer = _built("explorer", lambda: build_explorer(cfg.explorer, ctx, model, cfg.seed))
-    return ctx
 
 
 def run_tags(cfg: DictConfig) -> dict[str, Any]:
@@ -103,44 +172,121 @@ def run_tags(cfg: DictConfig) -> dict[str, Any]:
     return {"seed": cfg.seed, "task": cfg.task.name, **short}
 
 
-def make_tracker(cfg: DictConfig, parent_run_id: str | None = None) -> tracking.Tracker:
-    uri = tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
-    commit, dirty = tracking.git_commit()
+def config_key(cfg: DictConfig) -> str:
+    """Digest of what a run computes: the resolved config without ``tracking``/``paths``, and the code."""
+    config = {k: v for k, v in to_container(cfg).items() if k not in _NOISE}
+    results = Path(str(cfg.paths.results)).resolve()
+    exclude = [str(results.relative_to(ROOT))] if results.is_relative_to(ROOT) else []
+    code = tracking.code_version(ROOT, exclude=exclude)
+    text = json.dumps({"config": config, "code": code}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def store_uri(cfg: DictConfig) -> str:
+    return tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
+
+
+def make_tracker(
+    cfg: DictConfig,
+    parent_run_id: str | None = None,
+    run_name: str | None = None,
+    tags: dict[str, Any] | None = None,
+) -> tracking.Tracker:
+    commit, dirty = tracking.git_commit(ROOT)
     return tracking.Tracker(
-        uri,
+        store_uri(cfg),
         cfg.tracking.experiment,
-        run_name=cfg.tracking.run_name,
+        run_name=run_name or cfg.tracking.run_name,
         artifact_root=cfg.paths.artifacts,
         parent_run_id=parent_run_id,
-        tags={**run_tags(cfg), "git_commit": commit, "git_dirty": dirty},
+        tags={**run_tags(cfg), "git_commit": commit, "git_dirty": dirty, **(tags or {})},
     )
+
+
+def job_name(cfg: DictConfig) -> str | None:
+    """``tracking.run_name``, else the job's overrides: only the swept ones in a multirun (``zeta=0.1``)."""
+    if cfg.tracking.run_name or not HydraConfig.initialized():
+        return cfg.tracking.run_name
+    swept = os.environ.get(SWEPT_ENV)
+    name = describe_overrides(HydraConfig.get().overrides.task, swept.split(",") if swept else None)
+    return name or None
+
+
+def headline(metrics: dict[str, float], objective: str | None, count: int = 4) -> str:
+    """The objective, then the ``summary/*`` metrics (else the first ones), ``key=value`` to 4 digits."""
+    keys = [objective] if objective in metrics else []
+    rest = [k for k in metrics if k.startswith("summary/") and k not in keys] or [
+        k for k in metrics if k not in keys
+    ]
+    return ", ".join(f"{k}={metrics[k]:.4g}" for k in (keys + rest)[:count])
 
 
 def run(cfg: DictConfig) -> float:
     """One job: build everything (errors here create no run), then run the task under a tracker.
 
+    In a multirun with ``tracking.resume`` a FINISHED run of the same `config_key` is copied instead of
+    recomputed. Ends with one line on stdout: run id, name, status, headline metrics, the store.
+
     Returns:
         The task's objective metric (what a sweep would optimise), NaN if it has none.
     """
+    signals.raise_on_signals()
     try:
         ctx = build(cfg)
-        task = _built("task", lambda: instantiate(_args(cfg.task)))
+        task = build_task(cfg.task)
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
-    parent = os.environ.get(tracking.PARENT_ENV)
-    with make_tracker(cfg, parent_run_id=parent) as tracker:
-        tracker.log_params(ctx.config)
-        tracker.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
-        metrics = task(ctx, tracker)  # the task logs its own metrics
+    uri, parent, key = store_uri(cfg), os.environ.get(tracking.PARENT_ENV), config_key(cfg)
+    earlier = tracking.find_run(uri, cfg.tracking.experiment, {"config_key": key}) if parent else None
+    earlier = earlier if cfg.tracking.resume else None
+    tags = {"config_key": key}
+    if earlier is not None:
+        tags["resumed_from"] = earlier.data.tags.get("resumed_from", earlier.info.run_id)
+    start, name = time.perf_counter(), job_name(cfg)
+    tracker = make_tracker(cfg, parent_run_id=parent, run_name=name, tags=tags)
+    try:
+        with tracker:
+            tracker.log_params(ctx.config)
+            tracker.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
+            if earlier is None:
+                metrics = task(ctx, tracker)  # the task logs its own metrics
+            else:
+                tracker.copy_from(earlier.info.run_id, skip=("config.yaml",))
+                metrics = dict(earlier.data.metrics)
+    except KeyboardInterrupt as stop:
+        print(f"run {tracker.run_id} ({name}) ended KILLED by {stop}", file=sys.stderr, flush=True)
+        raise
     objective = cfg.task.get("objective")
+    how = f"reused {tags['resumed_from']}" if earlier is not None else f"{time.perf_counter() - start:.0f} s"
+    print(
+        f"run {tracker.run_id} ({name or cfg.task.name}) {tracker.status} [{how}]: "
+        f"{headline(metrics, objective)} | store {uri}, experiment {cfg.tracking.experiment}",
+        flush=True,
+    )
     return float(metrics.get(objective, float("nan"))) if objective else float("nan")
 
 
-def assemble(cfg: DictConfig, parent: tracking.Tracker) -> None:
-    """After a multirun: hand the parent and its children to the task's ``assemble`` function, if any."""
-    name = cfg.task.get("assemble")
-    if not name:
-        return
+def assemble(cfg: DictConfig, parent: tracking.Tracker) -> list[Any]:
+    """After a multirun: hand the parent and its children to the task's ``assemble`` function, if any.
+
+    Returns:
+        The parent's child runs (MLflow ``Run`` objects, oldest first).
+    """
     children = tracking.child_runs(parent.uri, parent.run_id)
-    get_method(name)(parent, children, to_container(cfg))
+    name = cfg.task.get("assemble")
+    if name:
+        get_method(name)(parent, children, to_container(cfg))
+    return children
+
+
+def fit_metrics(model: DynamicsModel) -> dict[str, float]:
+    """``model/fit_failed`` and ``model/stopped_early`` of the model's last fit (its ``fit_info``), {} for
+    models that do not train (the oracle)."""
+    info = getattr(model, "fit_info", None)
+    if info is None:
+        return {}
+    return {
+        "model/fit_failed": float(bool(getattr(info, "failed", False))),
+        "model/stopped_early": float(bool(info.stopped_early)),
+    }
