@@ -1,9 +1,11 @@
 """safelearn runner: ``python run.py +experiment=exp1 zeta=0.1``, ``python run.py -m +experiment=exp1``.
 
-Before Hydra launches anything, the command line is composed and checked (`check_command_line`): a bad key or
-value exits with one line and no MLflow run. A multirun (``-m``) gets one parent run, created here in the
-launching process, with one child run per job; afterwards the task's ``assemble`` step writes the sweep's
-tables into the parent.
+Before Hydra launches anything, the command line is composed and checked (`check_command_line`), the objects
+are built once, the output directories are probed and the tracking store is opened (`preflight.check`, which
+creates and migrates a new store): a bad key, value, directory or store exits 2 with one line and no MLflow run.
+A multirun (``-m``) gets one parent run with one child run per job (`experiments.sweep`); afterwards the task's
+``assemble`` step writes the sweep's tables into the parent. SIGINT and SIGTERM end every run KILLED and exit
+128 + the signal number (`experiments.signals`).
 """
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import hydra
 from omegaconf import DictConfig
 
-from experiments import runner
+from experiments import preflight, runner, signals, sweep
 from experiments.config import CONF_DIR, ConfigError, check_command_line, register_schema, sweep_overrides
-from safelearn import tracking
+from safelearn.tracking import StoreError
 
 register_schema()
 
@@ -39,6 +41,7 @@ def cli(argv: list[str]) -> None:
     if any(a in ("-h", "--help", "--hydra-help", "--info", "-c", "--cfg", "--resolve") for a in argv):
         main()
         return
+    signals.raise_on_signals()
     overrides, multirun = _user_overrides(argv)
     try:
         if multirun:
@@ -46,33 +49,20 @@ def cli(argv: list[str]) -> None:
         configs = check_command_line(overrides)
         for cfg in configs:
             runner.build(cfg)  # constructor arguments of env, model and explorer, before any run exists
-    except ConfigError as error:
+            runner.build_task(cfg.task)
+        preflight.check(configs[0], overrides, multirun)
+    except (ConfigError, StoreError) as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
-    if not multirun:
-        main()
-        return
-    cfg = configs[0]
-    uri = tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
-    commit, dirty = tracking.git_commit()
-    swept = " ".join(o for o in overrides if "," in o or "range(" in o or o.startswith("hydra/"))
-    parent = tracking.start_parent(
-        uri,
-        cfg.tracking.experiment,
-        run_name=f"sweep {swept}".strip(),
-        artifact_root=cfg.paths.artifacts,
-        tags={**runner.run_tags(cfg), "git_commit": commit, "git_dirty": dirty, "sweep": swept},
-    )
-    with parent:
-        parent.log_params({"overrides": " ".join(overrides)})
-        try:
+    except KeyboardInterrupt as stop:
+        raise SystemExit(signals.exit_code(stop)) from None
+    try:
+        if multirun:
+            sweep.launch(main, configs, overrides)
+        else:
             main()
-        except SystemExit as done:
-            if done.code not in (0, None):
-                raise
-        finally:
-            os.environ.pop(tracking.PARENT_ENV, None)
-        runner.assemble(cfg, parent)
+    except KeyboardInterrupt as stop:
+        raise SystemExit(signals.exit_code(stop)) from None
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -300,6 +301,29 @@ def _composition_error(error: Exception, overrides: list[str]) -> ConfigError:
                 return ConfigError(key, value, f"no such config key; top-level keys: {known}")
             return ConfigError(key, value, _describe(error))
     return ConfigError("config", " ".join(overrides), _describe(error))
+
+
+def describe_overrides(overrides: Sequence[str], keys: Collection[str] | None = None) -> str:
+    """A run's name from its command line: ``exp1 model=oracle zeta=0.01,0.1`` (the experiment by its name,
+    Hydra's own settings left out); with ``keys``, only the overrides of those keys (a sweep's job: ``zeta=0.1``)."""
+    words = []
+    for item in overrides:
+        key, _, value = item.partition("=")
+        bare = key.lstrip("+~")
+        if (
+            bare == "hydra"
+            or bare.startswith(("hydra.", "hydra/"))
+            or (keys is not None and bare not in keys)
+        ):
+            continue
+        words.append(value if bare == "experiment" else item.lstrip("+"))
+    return " ".join(words)
+
+
+def swept_keys(overrides: Sequence[str]) -> list[str]:
+    """The keys of the overrides that take more than one value (``zeta=0.1,1``, ``seed=range(3)``)."""
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    return [o.key_or_group for o in parsed if o.is_sweep_override()]
 
 
 def to_container(cfg: DictConfig) -> dict[str, Any]:
