@@ -2,46 +2,21 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from mlflow.tracking import MlflowClient
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def run_py(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "SAFELEARN_ROOT": str(tmp_path)}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    env.pop("SAFELEARN_PARENT_RUN", None)
-    return subprocess.run(
-        [sys.executable, str(ROOT / "run.py"), *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-
-
-def all_runs(tmp_path: Path) -> list:
-    db = tmp_path / "mlflow.db"
-    if not db.exists():
-        return []
-    client = MlflowClient(tracking_uri=f"sqlite:///{db}")
-    ids = [e.experiment_id for e in client.search_experiments()]
-    return list(client.search_runs(ids, max_results=1000)) if ids else []
-
-
 @pytest.mark.parametrize("env_name", ["mountain_car", "pendulum"])
-def test_first_run_is_tracked(tmp_path, env_name):
-    out = run_py(tmp_path, f"env={env_name}", "explorer=random", "episodes=2", "horizon=50")
+def test_first_run_is_tracked(run_py, store, env_name):
+    out = run_py(f"env={env_name}", "explorer=random", "episodes=2", "horizon=50")
     assert out.returncode == 0, out.stderr
-    (run,) = all_runs(tmp_path)
+    (run,) = store.runs()
     assert run.info.status == "FINISHED"
     assert run.data.params["episodes"] == "2"
     assert run.data.params["env._target_"].endswith(
@@ -50,26 +25,25 @@ def test_first_run_is_tracked(tmp_path, env_name):
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
     for key in ("rollout/return", "rollout/steps", "rollout/goal", "rollout/unsafe_visits"):
         assert key in run.data.metrics
-    history = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}").get_metric_history(
-        run.info.run_id, "rollout/steps"
-    )
+    history = store.client().get_metric_history(run.info.run_id, "rollout/steps")
     assert [m.step for m in history] == [0, 1]
+    (summary,) = [ln for ln in out.stdout.splitlines() if ln.startswith("run ")]  # the run says what it did
+    assert run.info.run_id in summary and "FINISHED" in summary and store.uri in summary
+    assert "rollout/mean_return=" in summary
+    assert run.info.run_name == f"env={env_name} explorer=random episodes=2 horizon=50"
 
 
-@pytest.mark.parametrize("bad", ["p=1.5", "zeta=-1", "env=nope", "typo_key=1", "env.alpha=abc"])
-def test_bad_input_exits_with_one_line_and_no_run(tmp_path, bad):
-    out = run_py(tmp_path, bad)
-    assert out.returncode != 0
+def test_bad_input_exits_with_one_line_and_no_run(run_py, store):
+    out = run_py("p=1.5")
+    assert out.returncode == 2
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    key = bad.split("=")[0].split(".")[0]  # a bad constructor argument is reported by its group
-    assert len(lines) == 1 and lines[0].startswith(f"error: {key}")
-    assert all_runs(tmp_path) == []
+    assert lines == ["error: p=1.5: must be in the open interval (0, 1)"]
+    assert store.runs() == []
 
 
 @pytest.mark.slow
-def test_multirun_with_joblib_is_one_parent_with_finished_children(tmp_path):
+def test_multirun_with_joblib_is_one_parent_with_finished_children(run_py, store):
     out = run_py(
-        tmp_path,
         "-m",
         "env=mountain_car,pendulum",
         "explorer=random",
@@ -79,24 +53,31 @@ def test_multirun_with_joblib_is_one_parent_with_finished_children(tmp_path):
         "hydra.launcher.n_jobs=2",
     )
     assert out.returncode == 0, out.stderr
-    runs = all_runs(tmp_path)
-    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
-    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
-    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
-    assert len(children) == 2
-    assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parents[0].info.run_id}
+    (parent,) = store.parents()
+    children = store.children()
+    assert parent.info.status == "FINISHED" and len(children) == 2
+    assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parent.info.run_id}
     assert all(c.info.status == "FINISHED" and "rollout/return" in c.data.metrics for c in children)
+    # named by the swept values, children by their overrides; a swept tag lists its values
+    assert parent.info.run_name == "env=mountain_car,pendulum explorer=random episodes=1 horizon=20"
+    assert sorted(c.info.run_name for c in children) == ["env=mountain_car", "env=pendulum"]
+    assert parent.data.tags["env"] == "MountainCarEnv,PendulumEnv" and parent.data.tags["model"] == "mvgp"
+    assert out.stdout.splitlines()[-1].startswith(f"sweep {parent.info.run_id} ")
 
 
 @pytest.mark.slow
-def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path):
+def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, run_py, store):
     tiny = ["task.n_pairs=60", "task.n_init=30", "model.iterations=5"]
-    out = run_py(tmp_path, "-m", "+experiment=exp1", "zeta=0.1,1", *tiny)
+    out = run_py("-m", "+experiment=exp1", "zeta=0.1,1", *tiny)
     assert out.returncode == 0, out.stderr
-    (parent,) = [r for r in all_runs(tmp_path) if "mlflow.parentRunId" not in r.data.tags]
-    assert parent.info.status == "FINISHED"
-    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
-    assert {"table4_3.csv", "table4_3.md"} <= {a.path for a in client.list_artifacts(parent.info.run_id)}
+    (parent,) = store.parents()
+    assert parent.info.status == "FINISHED" and parent.info.run_name.startswith("exp1 zeta=0.1,1 ")
+    assert {"table4_3.csv", "table4_3.md"} <= {
+        a.path for a in store.client().list_artifacts(parent.info.run_id)
+    }
+    assert "table4_3.md" in out.stdout.splitlines()[-1]  # the last line says where the table is
+    for child in store.children(parent):
+        assert {"model/fit_failed", "model/stopped_early"} <= set(child.data.metrics)
     results = tmp_path / "results"
     report = subprocess.run(
         [
@@ -104,7 +85,7 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path):
             "-m",
             "experiments.report",
             "--uri",
-            f"sqlite:///{tmp_path / 'mlflow.db'}",
+            store.uri,
             "--out",
             results,
         ],

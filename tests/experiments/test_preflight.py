@@ -1,0 +1,98 @@
+"""A bad command line, directory or store fails before any work: exit 2, one line naming the key, URI or path,
+and no MLflow run (run.py's `cli` in this process: everything here happens before Hydra starts)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def cli(tmp_path, monkeypatch, capsys):
+    """Call run.py's `cli` with SAFELEARN_ROOT=tmp_path; returns (exit code, non-empty stderr lines)."""
+    spec = importlib.util.spec_from_file_location("safelearn_run", ROOT / "run.py")
+    entry = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(entry)
+    monkeypatch.setenv("SAFELEARN_ROOT", str(tmp_path))
+    for key in ("MLFLOW_TRACKING_URI", "SAFELEARN_PARENT_RUN", "SAFELEARN_SWEPT"):
+        monkeypatch.delenv(key, raising=False)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def call(*args: str) -> tuple[int, list[str]]:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as done:
+            entry.cli(list(args))
+        return done.value.code, [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+
+    yield call
+    for signum, handler in handlers.items():  # cli() makes SIGINT/SIGTERM raise; give pytest its own back
+        signal.signal(signum, handler)
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (["p=1.5"], "error: p=1.5: must be in the open interval (0, 1)"),
+        (["zeta=-1"], "error: zeta=-1.0: must be a finite number >= 0"),
+        (["env=nope"], "error: env=nope: unknown env; allowed: mountain_car, pendulum"),
+        (["+typo_key=1"], "error: typo_key=1: no such config key; top-level keys: seed, p,"),
+        (["+tracking.resum=false"], "error: tracking.resum=False: no such config key; tracking keys:"),
+        (["env.alpha=abc"], "error: env.alpha=abc: must be a number, like the default 0.0015"),
+        (
+            ["+env.colour=red"],
+            "error: env: MountainCarEnv: got an unexpected keyword argument 'colour'",
+        ),
+        (["model.lr=-1"], "error: model: lr must be positive and finite; got -1"),
+        (["bound=gaussian", "p=0.3"], "error: p=0.3: with bound=gaussian must be > 0.5"),
+        (["tracking.experiment=''"], "error: tracking.experiment='': must be a non-empty name"),
+        (["hydra.run.dir=/proc/forbidden"], "error: hydra.run.dir=/proc/forbidden: cannot write in /proc ("),
+        (
+            ["-m", "seed=0,1", "hydra.sweep.dir=/proc/forbidden"],
+            "error: hydra.sweep.dir=/proc/forbidden: cannot",
+        ),
+        (["paths.root=/proc/nope"], "error: paths.root=/proc/nope: cannot write in /proc ("),
+        (["paths.artifacts=/proc/art"], "error: paths.artifacts=/proc/art: cannot write in /proc ("),
+        (
+            ["tracking.uri=sqlite:////nonexistent/dir/x.db"],
+            "error: tracking store sqlite:////nonexistent/dir/x.db: directory /nonexistent/dir does not exist",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_and_no_run(cli, tmp_path, args, line):
+    code, lines = cli(*args)
+    assert code == 2
+    assert len(lines) == 1 and lines[0].startswith(line), lines
+    assert not (tmp_path / "mlflow.db").exists()  # no store, so no run either
+    assert not Path("/nonexistent").exists()  # a store directory is never created
+
+
+def test_an_unreachable_server_fails_within_seconds(cli, tmp_path):
+    start = time.perf_counter()
+    code, lines = cli("tracking.uri=http://127.0.0.1:9")  # nothing listens on the discard port
+    assert time.perf_counter() - start < 20
+    assert code == 2
+    assert lines == [
+        "error: tracking server http://127.0.0.1:9 is not usable: [Errno 111] Connection refused"
+    ]
+    assert "MLFLOW_HTTP_REQUEST_MAX_RETRIES" not in os.environ  # the quick check does not leak into the jobs
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"not a database\n" * 50, b"SQLite format 3\x00" + b"\x13garbage" * 200],
+    ids=["text", "header"],
+)
+def test_a_corrupt_store_is_named(cli, tmp_path, content):
+    db = tmp_path / "mlflow.db"
+    db.write_bytes(content)
+    code, lines = cli("episodes=1")
+    assert code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith(f"error: tracking store sqlite:///{db}") and str(db) in lines[0]
+    assert db.read_bytes() == content  # left as it was
