@@ -1,0 +1,29 @@
+"""The store is created and migrated once: first runs started together on a fresh store all end FINISHED."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+from harness import ROOT, job_env, run_command
+
+
+@pytest.mark.slow
+def test_three_first_runs_at_once_on_a_fresh_store_all_finish(tmp_path, store):
+    assert not store.path.exists()
+    procs = [
+        subprocess.Popen(
+            run_command("env=pendulum", "explorer=random", "episodes=1", "horizon=20", f"seed={seed}"),
+            cwd=ROOT,
+            env=job_env(tmp_path),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for seed in range(3)
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], [err[-2000:] for _, err in outs]
+    runs = store.runs()
+    assert sorted(r.data.tags["seed"] for r in runs) == ["0", "1", "2"]
+    assert all(r.info.status == "FINISHED" for r in runs)
