@@ -305,16 +305,14 @@ def _composition_error(error: Exception, overrides: list[str]) -> ConfigError:
 
 def describe_overrides(overrides: Sequence[str], keys: Collection[str] | None = None) -> str:
     """A run's name from its command line: ``exp1 model=oracle zeta=0.01,0.1`` (the experiment by its name,
-    Hydra's own settings left out); with ``keys``, only the overrides of those keys (a sweep's job: ``zeta=0.1``)."""
+    Hydra's settings and where runs are stored left out); with ``keys``, only the overrides of those keys (a
+    sweep's job: ``zeta=0.1``)."""
     words = []
     for item in overrides:
         key, _, value = item.partition("=")
         bare = key.lstrip("+~")
-        if (
-            bare == "hydra"
-            or bare.startswith(("hydra.", "hydra/"))
-            or (keys is not None and bare not in keys)
-        ):
+        where = bare.split(".", 1)[0].split("/", 1)[0] in ("hydra", "tracking", "paths")
+        if where or (keys is not None and bare not in keys):
             continue
         words.append(value if bare == "experiment" else item.lstrip("+"))
     return " ".join(words)

@@ -213,11 +213,16 @@ def job_name(cfg: DictConfig) -> str | None:
 
 
 def headline(metrics: dict[str, float], objective: str | None, count: int = 4) -> str:
-    """The objective, then the ``summary/*`` metrics (else the first ones), ``key=value`` to 4 digits."""
+    """The objective, then the ``summary/*`` metrics (else those beside the objective, ``next/pct/*``, else the
+    first ones), ``key=value`` to 4 digits."""
     keys = [objective] if objective in metrics else []
-    rest = [k for k in metrics if k.startswith("summary/") and k not in keys] or [
-        k for k in metrics if k not in keys
-    ]
+    family = objective.rsplit("/", 1)[0] + "/" if objective and "/" in objective else None
+    others = [k for k in metrics if k not in keys]
+    rest = (
+        [k for k in others if k.startswith("summary/")]
+        or [k for k in others if family and k.startswith(family)]
+        or others
+    )
     return ", ".join(f"{k}={metrics[k]:.4g}" for k in (keys + rest)[:count])
 
 
