@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PIP     := .venv/bin/pip
 STAMP   := .venv/.installed
 
-.PHONY: setup test test-fast reproduce bench lint format clean
+.PHONY: setup test test-fast reproduce bench lint format clean clean-runs
 
 setup: $(STAMP)
 
@@ -36,6 +36,10 @@ format: $(STAMP)
 	.venv/bin/ruff format .
 	.venv/bin/ruff check --fix .
 
+# The tracked runs (mlflow.db, mlartifacts/) survive `clean`; `clean-runs` deletes every one of them.
 clean:
-	rm -rf .venv outputs multirun mlflow.db mlartifacts .pytest_cache .ruff_cache
+	rm -rf .venv outputs multirun .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+clean-runs:
+	rm -rf mlflow.db mlflow.db.lock mlflow.db-journal mlartifacts

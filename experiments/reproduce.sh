@@ -2,7 +2,14 @@
 # `make reproduce`: every sweep of Experiment 1, then results/ from the MLflow store.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=.venv/bin/python
+PY=${PY:-.venv/bin/python}
+RESULTS="${SAFELEARN_ROOT:-.}/results"   # where experiments.report writes (paths.results)
+
+# Before hours of sweeps: the report at the end must be able to write results/.
+if ! { mkdir -p "$RESULTS" 2>/dev/null && probe=$(mktemp "$RESULTS/.write-check.XXXXXX" 2>/dev/null) && rm -f "$probe"; }; then
+    echo "error: $RESULTS is not writable (make reproduce writes its tables and figures there)" >&2
+    exit 2
+fi
 export OMP_NUM_THREADS=1   # two parallel jobs on two cores: one thread each
 LAUNCH="hydra/launcher=joblib hydra.launcher.n_jobs=2"
 

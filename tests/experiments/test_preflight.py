@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -96,3 +97,19 @@ def test_a_corrupt_store_is_named(cli, tmp_path, content):
     assert code == 2 and len(lines) == 1, lines
     assert lines[0].startswith(f"error: tracking store sqlite:///{db}") and str(db) in lines[0]
     assert db.read_bytes() == content  # left as it was
+
+
+def test_reproduce_checks_that_results_can_be_written_before_any_sweep():
+    # PY=false: were the check missing, the first sweep would fail with exit 1 instead (and run nothing)
+    env = {**os.environ, "SAFELEARN_ROOT": "/proc/nope", "PY": "false"}
+    out = subprocess.run(
+        ["bash", str(ROOT / "experiments" / "reproduce.sh")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    assert out.stderr.splitlines() == [
+        "error: /proc/nope/results is not writable (make reproduce writes its tables and figures there)"
+    ]
