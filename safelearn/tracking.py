@@ -13,7 +13,8 @@ The store is checked and created once, before any run (`open_store`): a missing 
 that is not an sqlite database or a server that does not answer (within seconds, not MLflow's minutes of retries)
 raise `StoreError`, one line naming the URI or the file. MLflow creates and migrates a fresh sqlite database on
 the first client that opens it, and two first clients at once corrupt it, so every client of an sqlite store is
-opened under a file lock beside the database (`store_lock`, ``<db>.lock``).
+opened under a file lock beside the database (`store_lock`, ``<db>.lock``), with SIGINT/SIGTERM held until the
+migration is done.
 
 A multirun is one parent run with one child per job: the launching process creates the store and the parent
 (`start_parent`), and passes the parent's id to the jobs through the environment variable ``SAFELEARN_PARENT_RUN``
@@ -31,8 +32,10 @@ import hashlib
 import json
 import os
 import re
+import signal
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Collection, Iterator, Mapping
 from contextlib import contextmanager
@@ -120,10 +123,33 @@ def store_lock(uri: str) -> Iterator[None]:
         yield
 
 
+@contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM until the block ends (main thread only), then deliver the first one that came."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    held = {
+        s: signal.signal(s, lambda signum, _: pending.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield
+    finally:
+        for signum, handler in held.items():
+            signal.signal(signum, handler)
+        if pending:
+            signal.raise_signal(pending[0])
+
+
 def open_client(uri: str) -> MlflowClient:
-    """An MLflow client; for sqlite under the store lock, as the first client creates and migrates the tables."""
+    """An MLflow client; for sqlite under the store lock and with SIGINT/SIGTERM held, as the first client
+    creates and migrates the tables."""
     with store_lock(uri):
-        return MlflowClient(tracking_uri=uri)
+        if sqlite_path(uri) is None:
+            return MlflowClient(tracking_uri=uri)
+        with _signals_deferred():
+            return MlflowClient(tracking_uri=uri)
 
 
 def _reason(error: BaseException) -> str:

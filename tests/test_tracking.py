@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
+import time
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -149,3 +152,22 @@ def test_code_version_is_the_commit_plus_a_digest_of_uncommitted_changes(tmp_pat
     assert changed.startswith(f"{sha}+") and changed != tracking.code_version(tmp_path)
     (tmp_path / "a.py").write_text("x = 3\n")
     assert tracking.code_version(tmp_path, exclude=["results"]) not in (sha, changed)
+
+
+def test_a_signal_waits_until_the_store_is_open(tmp_path, monkeypatch):
+    # A SIGTERM in the middle of a fresh store's migration would leave it half made: it is held until the end.
+    caught = []
+
+    def client(tracking_uri):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        caught.append(f"opening, handled so far: {len(caught)}")
+        return "client"
+
+    monkeypatch.setattr(tracking, "MlflowClient", client)
+    previous = signal.signal(signal.SIGTERM, lambda *_: caught.append("handled"))
+    try:
+        assert tracking.open_client(f"sqlite:///{tmp_path / 'x.db'}") == "client"
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert caught == ["opening, handled so far: 0", "handled"]
