@@ -4,8 +4,8 @@ Python turns SIGINT (Ctrl-C) into KeyboardInterrupt, but SIGTERM (what ``kill``,
 ends the process at once: no ``finally`` runs, and its MLflow runs stay RUNNING for good. `raise_on_signals`
 makes both raise `Interrupted`, a KeyboardInterrupt, so the tracker's context manager ends the run KILLED. The
 runner installs it in the launching process and in every job (joblib/loky workers, submitit jobs); the launching
-process then stops the workers and ends what they left RUNNING (`experiments.sweep`). A signal that the process
-inherited as ignored (SIG_IGN, e.g. SIGINT of a background job) stays ignored.
+process then stops the workers and ends what they left RUNNING (`experiments.sweep`). This holds for a process
+started in the background of a script too, which inherits SIGINT ignored: ``kill -INT`` still stops it.
 """
 
 from __future__ import annotations
@@ -35,8 +35,7 @@ def raise_on_signals() -> None:
     if threading.current_thread() is not threading.main_thread():
         return
     for signum in SIGNALS:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            signal.signal(signum, _raise)
+        signal.signal(signum, _raise)
 
 
 def exit_code(stop: KeyboardInterrupt) -> int:
