@@ -9,6 +9,8 @@ from pathlib import Path
 from mlflow.entities import Run
 from mlflow.tracking import MlflowClient
 
+from safelearn import tracking
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -34,7 +36,7 @@ class Store:
     def runs(self) -> list[Run]:
         if self.path is not None and not self.path.exists():
             return []
-        client = MlflowClient(tracking_uri=self.uri)
+        client = self.client()
         ids = [e.experiment_id for e in client.search_experiments()]
         return list(client.search_runs(ids, max_results=1000)) if ids else []
 
@@ -46,4 +48,5 @@ class Store:
         return [r for r in kids if parent is None or r.data.tags["mlflow.parentRunId"] == parent.info.run_id]
 
     def client(self) -> MlflowClient:
-        return MlflowClient(tracking_uri=self.uri)
+        """A client under the store's lock: opening a store that run.py is creating must not race with it."""
+        return tracking.open_client(self.uri)
