@@ -13,8 +13,9 @@ The store is checked and created once, before any run (`open_store`): a missing 
 that is not an sqlite database or a server that does not answer (within seconds, not MLflow's minutes of retries)
 raise `StoreError`, one line naming the URI or the file. MLflow creates and migrates a fresh sqlite database on
 the first client that opens it, and two first clients at once corrupt it, so every client of an sqlite store is
-opened under a file lock beside the database (`store_lock`, ``<db>.lock``), with SIGINT/SIGTERM held until the
-migration is done.
+opened under a file lock beside the database (`store_lock`, ``<db>.lock``). SIGINT and SIGTERM are held during
+every call to a database store (they are delivered when it returns): a migration is never cut halfway, and an
+interrupted SQLAlchemy session cannot leave the database locked for the writes that end the runs KILLED.
 
 A multirun is one parent run with one child per job: the launching process creates the store and the parent
 (`start_parent`), and passes the parent's id to the jobs through the environment variable ``SAFELEARN_PARENT_RUN``
@@ -28,6 +29,7 @@ a job's process is killed its run cannot end itself; the launching process ends 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -37,10 +39,10 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Collection, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Collection, Iterator, Mapping
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import mlflow
 from filelock import FileLock
@@ -48,6 +50,7 @@ from mlflow.entities import Metric, Param, Run, RunTag
 from mlflow.tracking import MlflowClient
 from sqlalchemy.engine import make_url
 
+T = TypeVar("T")
 PARENT_ENV = "SAFELEARN_PARENT_RUN"
 _HTTP_CHECK = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "5"}
 _MAX_METRICS_PER_BATCH = 1000
@@ -142,14 +145,28 @@ def _signals_deferred() -> Iterator[None]:
             signal.raise_signal(pending[0])
 
 
+def _uninterrupted(call: Callable[..., T]) -> Callable[..., T]:
+    """Hold SIGINT/SIGTERM during a call to a database store (not a server): an exception raised inside an
+    SQLAlchemy session leaves its connection holding the database lock, and every later write of the process
+    (ending the runs KILLED) then fails with "database is locked". The signal is delivered when the call ends."""
+
+    @functools.wraps(call)
+    def held(first: Any, *args: Any, **kwargs: Any) -> T:
+        with _held(first if isinstance(first, str) else first.uri):
+            return call(first, *args, **kwargs)
+
+    return held
+
+
+def _held(uri: str) -> AbstractContextManager[None]:
+    return nullcontext() if uri.startswith(("http:", "https:")) else _signals_deferred()
+
+
+@_uninterrupted
 def open_client(uri: str) -> MlflowClient:
-    """An MLflow client; for sqlite under the store lock and with SIGINT/SIGTERM held, as the first client
-    creates and migrates the tables."""
+    """An MLflow client; for sqlite under the store lock, as the first client creates and migrates the tables."""
     with store_lock(uri):
-        if sqlite_path(uri) is None:
-            return MlflowClient(tracking_uri=uri)
-        with _signals_deferred():
-            return MlflowClient(tracking_uri=uri)
+        return MlflowClient(tracking_uri=uri)
 
 
 def _reason(error: BaseException) -> str:
@@ -186,11 +203,12 @@ def open_store(uri: str) -> None:
             raise StoreError(
                 f"tracking store {uri}: cannot write {error.filename or path}: {error.strerror}"
             ) from None
-    saved = {k: os.environ.get(k) for k in _HTTP_CHECK}
+    saved = {k: os.environ.get(k) for k in _HTTP_CHECK}  # the check only: jobs keep MLflow's retries
     if uri.startswith(("http:", "https:")):
         os.environ.update(_HTTP_CHECK)
     try:
-        open_client(uri).search_experiments(max_results=1)
+        with _held(uri):
+            open_client(uri).search_experiments(max_results=1)
     except Exception as error:
         where = "tracking server" if uri.startswith(("http:", "https:")) else "tracking store"
         raise StoreError(f"{where} {uri} is not usable: {_reason(error)}") from None
@@ -290,22 +308,25 @@ class Tracker:
         flush_every: int = 1000,
     ) -> None:
         self.uri = uri
-        self.client = open_client(uri)
-        self.experiment_id = ensure_experiment(self.client, experiment, uri, artifact_root)
         all_tags = {k: str(v) for k, v in (tags or {}).items()}
         if parent_run_id:
             all_tags["mlflow.parentRunId"] = parent_run_id
-        run = self.client.create_run(self.experiment_id, run_name=run_name, tags=all_tags)
+        with _held(uri):
+            self.client = open_client(uri)
+            self.experiment_id = ensure_experiment(self.client, experiment, uri, artifact_root)
+            run = self.client.create_run(self.experiment_id, run_name=run_name, tags=all_tags)
         self.run_id: str = run.info.run_id
         self.status = "RUNNING"
         self._buffer: list[Metric] = []
         self._flush_every = flush_every
 
+    @_uninterrupted
     def log_params(self, params: Mapping[str, Any]) -> None:
         items = [Param(k, v) for k, v in flatten(params).items()]
         for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):
             self.client.log_batch(self.run_id, params=items[i : i + _MAX_PARAMS_PER_BATCH])
 
+    @_uninterrupted
     def set_tags(self, tags: Mapping[str, Any]) -> None:
         items = [RunTag(k, str(v)) for k, v in tags.items()]
         for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):
@@ -318,6 +339,7 @@ class Tracker:
         if len(self._buffer) >= self._flush_every:
             self.flush()
 
+    @_uninterrupted
     def flush(self) -> None:
         while self._buffer:
             chunk, self._buffer = (
@@ -326,15 +348,19 @@ class Tracker:
             )
             self.client.log_batch(self.run_id, metrics=chunk)
 
+    @_uninterrupted
     def log_text(self, text: str, artifact_file: str) -> None:
         self.client.log_text(self.run_id, text, artifact_file)
 
+    @_uninterrupted
     def log_figure(self, figure: Any, artifact_file: str) -> None:
         self.client.log_figure(self.run_id, figure, artifact_file)
 
+    @_uninterrupted
     def log_artifact(self, local_path: str | Path, artifact_path: str | None = None) -> None:
         self.client.log_artifact(self.run_id, str(local_path), artifact_path)
 
+    @_uninterrupted
     def copy_from(self, run_id: str, skip: Collection[str] = ()) -> None:
         """Copy another run's metric histories and artifacts (but the top-level artifacts in ``skip``) here."""
         for key in self.client.get_run(run_id).data.metrics:
@@ -351,9 +377,11 @@ class Tracker:
                     self.client.log_artifact(self.run_id, local)
 
     @property
+    @_uninterrupted
     def artifact_uri(self) -> str:
         return self.client.get_run(self.run_id).info.artifact_uri
 
+    @_uninterrupted
     def end(self, status: str = "FINISHED") -> None:
         """Flush and terminate the run (idempotent)."""
         if self.status != "RUNNING":
@@ -404,6 +432,7 @@ def start_parent(
     return parent
 
 
+@_uninterrupted
 def child_runs(uri: str, parent_run_id: str) -> list[Run]:
     """The child runs of a parent run, oldest first."""
     client = open_client(uri)
@@ -417,6 +446,7 @@ def child_runs(uri: str, parent_run_id: str) -> list[Run]:
     return list(runs)
 
 
+@_uninterrupted
 def end_children(uri: str, parent_run_id: str, status: str = "KILLED") -> int:
     """End the children of a parent that are still RUNNING (their process was killed); returns how many."""
     client = open_client(uri)
@@ -426,12 +456,14 @@ def end_children(uri: str, parent_run_id: str, status: str = "KILLED") -> int:
     return len(running)
 
 
+@_uninterrupted
 def find_run(uri: str, experiment: str, tags: Mapping[str, str]) -> Run | None:
     """The newest FINISHED run of ``experiment`` that carries all of ``tags``, or None."""
     conditions = [f"tags.{k} = '{v}'" for k, v in tags.items()] + ["attributes.status = 'FINISHED'"]
     return next(iter_runs(uri, experiment, " and ".join(conditions), max_results=1), None)
 
 
+@_uninterrupted
 def iter_runs(uri: str, experiment: str, filter_string: str = "", max_results: int = 10_000) -> Iterator[Run]:
     """All runs of an experiment matching ``filter_string``, newest first (for report generation)."""
     client = open_client(uri)
@@ -448,11 +480,13 @@ def iter_runs(uri: str, experiment: str, filter_string: str = "", max_results: i
     )
 
 
+@_uninterrupted
 def list_artifacts(uri: str, run_id: str) -> list[str]:
     """Paths of the top-level artifacts of a run."""
     return [a.path for a in open_client(uri).list_artifacts(run_id)]
 
 
+@_uninterrupted
 def download_artifact(uri: str, run_id: str, path: str, dst: str | Path) -> Path:
     """Download one artifact of a run into ``dst`` and return its local path."""
     return Path(open_client(uri).download_artifacts(run_id, path, str(dst)))

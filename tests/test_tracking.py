@@ -154,20 +154,28 @@ def test_code_version_is_the_commit_plus_a_digest_of_uncommitted_changes(tmp_pat
     assert tracking.code_version(tmp_path, exclude=["results"]) not in (sha, changed)
 
 
-def test_a_signal_waits_until_the_store_is_open(tmp_path, monkeypatch):
-    # A SIGTERM in the middle of a fresh store's migration would leave it half made: it is held until the end.
+def test_a_signal_waits_until_a_store_call_returns(uri, tmp_path, monkeypatch):
+    # A SIGTERM inside a migration would leave the store half made, inside an SQLAlchemy session it would leave
+    # the database locked for the writes that end the runs KILLED: it is delivered when the call returns.
     caught = []
 
-    def client(tracking_uri):
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0.05)
-        caught.append(f"opening, handled so far: {len(caught)}")
-        return "client"
+    def signalled(result):
+        def call(*_, **__):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+            caught.append(f"in the call, handled so far: {caught.count('handled')}")
+            return result
 
-    monkeypatch.setattr(tracking, "MlflowClient", client)
+        return call
+
     previous = signal.signal(signal.SIGTERM, lambda *_: caught.append("handled"))
     try:
+        tracker = tracking.Tracker(uri, "held", artifact_root=tmp_path)
+        monkeypatch.setattr(tracker.client, "log_batch", signalled(None))
+        tracker.set_tags({"a": 1})
+        monkeypatch.setattr(tracking, "MlflowClient", signalled("client"))
         assert tracking.open_client(f"sqlite:///{tmp_path / 'x.db'}") == "client"
     finally:
         signal.signal(signal.SIGTERM, previous)
-    assert caught == ["opening, handled so far: 0", "handled"]
+    assert caught == ["in the call, handled so far: 0", "handled", "in the call, handled so far: 1", "handled"]
+    tracker.end()
