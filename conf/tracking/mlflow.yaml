@@ -3,3 +3,4 @@
 uri: null
 experiment: ${task.name}
 run_name: null
+resume: true   # a multirun job whose config and code match a FINISHED run copies it instead of recomputing

@@ -52,11 +52,8 @@ def server(tmp_path_factory):
                 time.sleep(0.5)
         yield Store(uri), root / "art"
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)  # the test's own throw-away server (a graceful stop takes ~20 s)
+        proc.wait(timeout=30)
 
 
 def sweep(tmp_path: Path, uri: str, *args: str) -> subprocess.CompletedProcess[str]:

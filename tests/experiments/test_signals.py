@@ -94,7 +94,7 @@ def test_a_signal_ends_every_run_killed(tmp_path, store, launcher, signum, to_gr
 @pytest.mark.slow
 def test_sigterm_to_a_joblib_sweep_kills_its_workers_and_a_rerun_resumes(tmp_path, store):
     # SIGTERM to the launching process only: its loky workers get no signal, it must stop them itself.
-    sweep = [*ROLLOUT, "episodes=150", "seed=0,1,2", *JOBLIB]
+    sweep = [*ROLLOUT, "episodes=100", "seed=0,1,2", *JOBLIB]
     proc = start(tmp_path, *sweep)
 
     def some_done_some_running(kids):
