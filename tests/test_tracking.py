@@ -177,5 +177,10 @@ def test_a_signal_waits_until_a_store_call_returns(uri, tmp_path, monkeypatch):
         assert tracking.open_client(f"sqlite:///{tmp_path / 'x.db'}") == "client"
     finally:
         signal.signal(signal.SIGTERM, previous)
-    assert caught == ["in the call, handled so far: 0", "handled", "in the call, handled so far: 1", "handled"]
+    assert caught == [
+        "in the call, handled so far: 0",
+        "handled",
+        "in the call, handled so far: 1",
+        "handled",
+    ]
     tracker.end()
