@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +11,7 @@ from omegaconf import OmegaConf
 
 from experiments import runner
 from experiments.config import ConfigError, check_command_line
+from safelearn import tracking
 
 
 @pytest.mark.parametrize(("env", "steps"), [("mountain_car", 999), ("pendulum", 200)])
@@ -79,3 +82,37 @@ def test_fit_metrics_read_the_models_last_fit():
     assert runner.fit_metrics(ctx.model) == {"model/fit_failed": 0.0, "model/stopped_early": 0.0}
     (cfg,) = check_command_line(["model=oracle"])
     assert runner.fit_metrics(runner.build(cfg).model) == {}
+
+
+def test_a_sweep_job_reuses_a_finished_run_of_its_config_unless_told_not_to(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SAFELEARN_ROOT", str(tmp_path))
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    tracking.open_store(store)
+    overrides = ["env=pendulum", "explorer=random", "episodes=1", "horizon=5"]
+    try:
+        (cfg,) = check_command_line(overrides)
+        runner.run(cfg)  # a single run: computed
+        parent = tracking.start_parent(store, "rollout", "sweep", tmp_path / "art", tags={})
+        runner.run(cfg)  # a job of a sweep: reused
+        (cfg,) = check_command_line([*overrides, "tracking.resume=false"])
+        runner.run(cfg)  # opted out: computed again
+        (cfg,) = check_command_line([*overrides, "seed=1"])
+        runner.run(cfg)  # another config: computed
+        parent.end()
+    finally:
+        monkeypatch.delenv(tracking.PARENT_ENV, raising=False)
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+    first, *children = sorted(tracking.iter_runs(store, "rollout"), key=lambda r: r.info.start_time)
+    children = [c for c in children if c.info.run_id != parent.run_id]
+    assert [c.data.tags.get("resumed_from") for c in children] == [first.info.run_id, None, None]
+    assert (
+        children[0].data.tags["config_key"]
+        == children[1].data.tags["config_key"]
+        == first.data.tags["config_key"]
+    )
+    assert children[2].data.tags["config_key"] != first.data.tags["config_key"]
+    assert children[0].data.metrics == first.data.metrics
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("run ")]
+    assert len(lines) == 4 and f"reused {first.info.run_id}" in lines[1]

@@ -122,14 +122,3 @@ def test_sigterm_to_a_joblib_sweep_kills_its_workers_and_a_rerun_resumes(tmp_pat
         assert child.data.tags["resumed_from"] == source.info.run_id
         assert child.data.metrics == source.data.metrics
     assert f"{len(reused)} reused" in rerun.stdout.splitlines()[-1]
-
-    no_resume = subprocess.run(
-        run_command(*sweep[:-2], "seed=0", "tracking.resume=false"),  # opt out: computed again
-        cwd=ROOT,
-        env=job_env(tmp_path),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert no_resume.returncode == 0, no_resume.stderr
-    assert "0 reused" in no_resume.stdout.splitlines()[-1]
