@@ -20,7 +20,7 @@ import torch
 
 from experiments import aggregate, checks
 from experiments.exp1 import seed_data
-from experiments.runner import Context, build_env
+from experiments.runner import Context, construct, fit_metrics
 from safelearn import plots
 from safelearn.agents import LagrangeMultiplier, save_policy
 from safelearn.agents.episodes import Evaluation, evaluate_policy
@@ -137,13 +137,7 @@ class Session:
         return out
 
     def model_metrics(self) -> dict[str, float]:
-        model = self.ctx.model
-        info = getattr(model, "fit_info", None)
-        out = {"model/num_points": float(model.num_points), "model/num_dropped": float(model.num_dropped)}
-        if info is not None:
-            out["model/stopped_early"] = float(info.stopped_early)
-            out["model/fit_failed"] = float(getattr(info, "failed", False))
-        return out
+        return fit_metrics(self.ctx.model)
 
     def evaluate(self) -> dict[str, float]:
         """The current policy's mean action on the true system from the fixed starts (no learning)."""
@@ -290,7 +284,7 @@ def _sweep_figures(
         paths.setdefault(label, {})[f"seed {child.data.params.get('seed')}"] = _artifact_frame(
             parent, child, "trajectories.csv"
         )
-    env = build_env(config["env"])
+    env = construct("env", config["env"])
     geometry = config["env"].get("geometry", {}).get("trajectory", {})
     index = int(config["task"]["trajectory_index"])
     title = f"{name}: {type(env).__name__}"
