@@ -17,7 +17,7 @@ from experiments.config import ConfigError, check_command_line, sweep_overrides
         (["episodes=0"], "episodes", ">= 1"),
         (["bound=chebyshev"], "bound", "cantelli, gaussian"),
         (["env=nope"], "env", "mountain_car, pendulum"),
-        (["explorer=greedy"], "explorer", "qp_filter, random, ucb"),
+        (["explorer=greedy"], "explorer", "policy, qp_filter, qp_policy, random, ucb"),
         (["typo_key=1"], "typo_key", "no such config key"),
         (["env.alpah=3"], "env.alpah", "no such config key"),
         (["p=abc"], "p", "could not be converted"),

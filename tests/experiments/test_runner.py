@@ -75,13 +75,19 @@ def test_a_bad_constructor_argument_is_one_config_line(overrides, message):
 def test_fit_metrics_read_the_models_last_fit():
     (cfg,) = check_command_line(["model.iterations=3"])
     ctx = runner.build(cfg)
-    assert runner.fit_metrics(ctx.model) == {}  # not fitted yet
+    empty = {"model/num_points": 0.0, "model/num_dropped": 0.0}
+    assert runner.fit_metrics(ctx.model) == empty  # not fitted yet
     X = torch.tensor([[-0.5, 0.0], [-0.6, 0.01], [-0.7, -0.01]], dtype=torch.float64)
     U = torch.tensor([[0.5], [-0.5], [1.0]], dtype=torch.float64)
     ctx.model.fit(X, U, ctx.env.xdot(X, U))
-    assert runner.fit_metrics(ctx.model) == {"model/fit_failed": 0.0, "model/stopped_early": 0.0}
+    assert runner.fit_metrics(ctx.model) == {
+        "model/num_points": 3.0,
+        "model/num_dropped": 0.0,
+        "model/fit_failed": 0.0,
+        "model/stopped_early": 0.0,
+    }
     (cfg,) = check_command_line(["model=oracle"])
-    assert runner.fit_metrics(runner.build(cfg).model) == {}
+    assert runner.fit_metrics(runner.build(cfg).model) == empty
 
 
 def test_a_sweep_job_reuses_a_finished_run_of_its_config_unless_told_not_to(tmp_path, monkeypatch, capsys):

@@ -88,6 +88,7 @@ def test_a_joblib_sweep_reports_to_a_tracking_server(tmp_path, server):
         store.uri,
         "+experiment=exp1",
         "zeta=0.1,1",
+        "seed=0",
         *tiny,
         "hydra/launcher=joblib",
         "hydra.launcher.n_jobs=2",
