@@ -36,7 +36,7 @@ from safelearn.envs.base import ControlAffineEnv
 from safelearn.loop import ON_INFEASIBLE, Transitions, explore_episode
 from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced
 from safelearn.models.oracle import OracleModel
-from safelearn.safety import verify
+from safelearn.safety import cbc_moments, verify
 
 # Thesis tables 4.3 and 4.4 (percent of all 500 pairs): reject safe, reject unsafe, admit unsafe, admit safe.
 # The thesis has them for Mountain Car only; other systems get no thesis columns.
@@ -191,7 +191,9 @@ def evaluate(
 ) -> tuple[dict[str, float], Tensor]:
     """Verify every pair; confusion (both labels, both normalisations) and calibration as flat metrics."""
     check = verify(model, ctx.env.barrier, pairs.X, pairs.U, p=p, zeta=zeta, bound=ctx.bound)
+    _, var = cbc_moments(model, ctx.env.barrier, pairs.X, pairs.U)
     out: dict[str, float] = {"verify/failures": float(check.n_failed)}
+    out["verify/cbc_std"] = float(var.clamp_min(0).sqrt().nanmean())  # posterior std of CBC on the pair set
     for name, label in (("next", truth.next_safe), ("cbc", truth.cbc_safe)):
         conf = Confusion.of(check.admit, label)
         out.update(namespaced(f"{name}/pct", conf.percent_of_all()))

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# `make reproduce`: every sweep of Experiment 1, then results/ from the MLflow store.
+# `make reproduce`: every sweep of Experiments 1-3 (seeds 0-4 each), then results/ from the MLflow store.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -12,10 +12,16 @@ if ! { mkdir -p "$RESULTS" 2>/dev/null && probe=$(mktemp "$RESULTS/.write-check.
 fi
 export OMP_NUM_THREADS=1   # two parallel jobs on two cores: one thread each
 LAUNCH="hydra/launcher=joblib hydra.launcher.n_jobs=2"
+START=$(date +%s)
+trap 'echo "make reproduce: $(( $(date +%s) - START )) s of wall time"' EXIT
 
 $PY run.py -m +experiment=exp1 $LAUNCH                  # Table 4.3 (zeta sweep, GP model)
 $PY run.py -m +experiment=exp1_p $LAUNCH                # Table 4.4 (p sweep, GP model)
 $PY run.py -m +experiment=exp1 model=oracle $LAUNCH     # Table 4.3 with the true dynamics
 $PY run.py -m +experiment=exp1_episodic $LAUNCH         # figure 4.6 and the explorer comparison
-$PY run.py -m +experiment=explore_pendulum $LAUNCH       # the same protocol where the QP filter has authority
+$PY run.py -m +experiment=explore_pendulum $LAUNCH      # the same protocol where the QP filter has authority
+$PY run.py -m +experiment=exp2 $LAUNCH                  # figures 4.7-4.10: model-free, lam = 0 and 0.05
+$PY run.py -m +experiment=exp2_pendulum $LAUNCH         # model-free reference on the pendulum (beyond the thesis)
+$PY run.py -m +experiment=exp3 $LAUNCH                  # figures 4.11-4.14: model-based, lam = 0 and 0.05
+$PY run.py -m +experiment=exp3_pendulum $LAUNCH         # figures 4.15-4.16: model-based pendulum, lam = 0.1
 $PY -m experiments.report
