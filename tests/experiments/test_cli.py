@@ -94,3 +94,44 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, ru
     assert (results / "table4_3.png").exists() and (results / "table4_3_pairs.png").exists()
     assert "seeds 0, 1" in text
     assert "no finished sweep of this command" in text  # a section whose exact command has no sweep says so
+
+
+TINY_RL = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", ["exp2", "exp3"])
+def test_a_policy_optimisation_sweep_leaves_its_table_and_figures(run_py, store, experiment):
+    out = run_py(
+        "-m",
+        f"+experiment={experiment}",
+        "seed=0,1",
+        *TINY_RL,
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    (parent,) = store.parents()
+    children = store.children(parent)
+    assert parent.info.status == "FINISHED" and all(c.info.status == "FINISHED" for c in children)
+    assert len(children) == 4  # lam = 0, 0.05
+    name = experiment
+    artifacts = {a.path for a in store.client().list_artifacts(parent.info.run_id)}
+    assert {f"{name}.csv", f"{name}.md", f"{name}_returns.png", f"{name}_trajectories_0.png"} <= artifacts
+    for child in children:
+        assert {"policy/return", "eval/return", "eval/min_h", "true_steps", "summary/eval_goal"} <= set(
+            child.data.metrics
+        )
+        assert "policy.pt" in {a.path for a in store.client().list_artifacts(child.info.run_id)}
+
+
+@pytest.mark.parametrize("bad", ["lam=-1", "optimizer=nope", "optimizer.gamma=2"])
+def test_bad_policy_optimisation_input_is_one_line_and_no_run(run_py, store, bad):
+    out = run_py("+experiment=exp2", bad)
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert (
+        out.returncode == 2
+        and len(lines) == 1
+        and lines[0].startswith(f"error: {bad.split('.')[0].split('=')[0]}")
+    )
+    assert store.runs() == []
