@@ -20,6 +20,10 @@ task:
   success_return: 800           # 80 % of the return ceiling eps1 * T = 5 * 200
   refit_every: 5
 
+optimizer:                      # the thesis's 4e-5 / 1e-5 do not learn in 8 episodes (README): the rates that do
+  actor_lr: 1.0e-3
+  critic_lr: 1.0e-2
+
 hydra:
   sweeper:
     params:

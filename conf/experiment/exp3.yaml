@@ -16,6 +16,12 @@ zeta: 0.1
 lam: 0.05
 episodes: 8                     # iterations of Algorithm 3
 
+optimizer:                      # the thesis's 4e-5 / 1e-5 do not learn in 8 episodes (README): the rates that do
+  actor_lr: 1.0e-3
+  critic_lr: 1.0e-2
+task:
+  epochs: 3                     # passes of actor-critic updates over each iteration's model data
+
 hydra:
   sweeper:
     params:

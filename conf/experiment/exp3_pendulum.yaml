@@ -16,10 +16,15 @@ lam: 0.1
 episodes: 100                   # iterations of Algorithm 3
 
 task:
+  epochs: 3                     # passes of actor-critic updates over each iteration's model data
   n_init: 80
   explore_horizon: 100
   success_return: 800           # 80 % of the return ceiling eps1 * T = 5 * 200
   refit_every: 5                # retrain the GP hyperparameters every 5 iterations, condition in between
+
+optimizer:                      # the thesis's 4e-5 / 1e-5 do not learn in 8 episodes (README): the rates that do
+  actor_lr: 1.0e-3
+  critic_lr: 1.0e-2
 
 hydra:
   sweeper:
