@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pandas as pd
 
-from experiments import report_exp1
+from experiments import report_exp1, report_rl
 from experiments.report import normalise
 from safelearn.metrics import CLASSES
 
@@ -60,3 +60,24 @@ def test_sweeps_are_selected_by_their_exact_command():
         "model=oracle +experiment=exp1"
     )
     assert normalise("+experiment=exp1") != normalise("+experiment=exp1 model=oracle")
+
+
+def test_outcome_sentence_reads_the_right_columns():
+    row = {
+        "lam": 0.05,
+        "n_seeds": 5,
+        "seeds reaching the goal from every start": 4.0,
+        "seeds reaching it safely": 1.0,
+        "eval return": 61.25,
+        "eval return sd": 3.5,
+        "eval min state min": -0.912,
+        "eval unsafe visits": 2.0,
+        "training unsafe visits": 30.0,
+        "exploration unsafe visits": 0.0,
+    }
+    (text, _) = report_rl.outcome_sentence(pd.DataFrame([row]), "exp2")
+    assert (
+        "λ = 0.05: 4/5 seeds reach the goal from every evaluation start, 1/5 without an unsafe state" in text
+    )
+    assert "eval return 61.2 ± 3.5, lowest state -0.912" in text
+    assert "unsafe states in evaluation 10, during training 150 and during exploration 0 (all seeds)" in text
