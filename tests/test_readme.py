@@ -1,4 +1,4 @@
-"""The README's Python example runs as written."""
+"""The README's safety-API example runs as written."""
 
 from __future__ import annotations
 
@@ -10,8 +10,15 @@ import torch
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
+def _section(title: str) -> str:
+    text = README.read_text()
+    start = text.index(f"## {title}\n")
+    end = text.find("\n## ", start + 1)
+    return text[start : end if end > 0 else None]
+
+
 def test_readme_safety_example_runs():
-    (block,) = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    (block,) = re.findall(r"```python\n(.*?)```", _section("The safety API"), flags=re.S)
     scope: dict = {}
     exec(compile(block, str(README), "exec"), scope)
     assert scope["check"].admit.shape == (2,) and scope["check"].admit.dtype == torch.bool
