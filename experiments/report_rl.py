@@ -33,6 +33,11 @@ THESIS = {
         "pendulum into the unsafe sector."
     ),
     "exp2_pendulum": "Not in the thesis: the model-free reference for the pendulum.",
+    "exp2_shield": (
+        "Not in the thesis: Experiment 2 with the policy's own actions on the true system passed through the "
+        "CBF-QP filter (3.17) of the current GP (`task.shield=qp_filter`); compare the training unsafe visits with "
+        "the unshielded table above."
+    ),
 }
 
 
@@ -41,15 +46,15 @@ def _count(row: pd.Series, column: str) -> str:
 
 
 def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
-    """Per λ: seeds reaching the goal (safely), eval return, min state, unsafe visits in training and in the
+    """Per λ: seeds succeeding (safely), eval return, min state, unsafe visits in training and in the
     evaluation, from the sweep's table."""
     parts = []
     for _, r in table.iterrows():
         sd = f" ± {r['eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
         total = {k: r[f"{k} unsafe visits"] * r["n_seeds"] for k in ("eval", "training", "exploration")}
         parts.append(
-            f"λ = {r['lam']:g}: {_count(r, 'seeds reaching the goal from every start')} seeds reach the goal from "
-            f"every evaluation start, {_count(r, 'seeds reaching it safely')} without an unsafe state; eval return "
+            f"λ = {r['lam']:g}: {_count(r, 'seeds succeeding')} seeds succeed ({r['success']} in the final "
+            f"evaluation), {_count(r, 'seeds succeeding safely')} without an unsafe state; eval return "
             f"{r['eval return']:.1f}{sd}, lowest state {r['eval min state min']:.3f}, unsafe states in evaluation "
             f"{total['eval']:g}, during training {total['training']:g} and during exploration "
             f"{total['exploration']:g} (all seeds)"
@@ -194,6 +199,14 @@ SECTIONS = [
         "exp2",
         "Experiment 2: model-free policy optimisation, Mountain Car",
         rl_section("exp2"),
+    ),
+    Section(
+        "exp2",
+        "+experiment=exp2 task.shield=qp_filter seed=0,1,2",
+        "exp2.csv",
+        "exp2_shield",
+        "Beyond the thesis: Experiment 2 with the policy shielded by the CBF-QP filter",
+        rl_section("exp2_shield"),
     ),
     Section(
         "exp2",

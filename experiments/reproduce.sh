@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# `make reproduce`: every sweep of Experiments 1-3 (seeds 0-4 each), then results/ from the MLflow store.
+# `make reproduce`: every sweep of Experiments 1-3 (seeds 0-4 each unless its line says otherwise), then results/ from the MLflow store.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -21,6 +21,7 @@ $PY run.py -m +experiment=exp1 model=oracle $LAUNCH     # Table 4.3 with the tru
 $PY run.py -m +experiment=exp1_episodic $LAUNCH         # figure 4.6 and the explorer comparison
 $PY run.py -m +experiment=explore_pendulum $LAUNCH      # the same protocol where the QP filter has authority
 $PY run.py -m +experiment=exp2 $LAUNCH                  # figures 4.7-4.10: model-free, lam = 0 and 0.05
+$PY run.py -m +experiment=exp2 task.shield=qp_filter seed=0,1,2 $LAUNCH  # policy shielded by the QP filter (3 seeds: a QP per step)
 $PY run.py -m +experiment=exp2_pendulum $LAUNCH         # model-free reference on the pendulum (beyond the thesis)
 $PY run.py -m +experiment=exp3 $LAUNCH                  # figures 4.11-4.14: model-based, lam = 0 and 0.05
 $PY run.py -m +experiment=exp3_pendulum $LAUNCH         # figures 4.15-4.16: model-based pendulum, lam = 0.1

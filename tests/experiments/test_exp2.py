@@ -126,8 +126,9 @@ def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
     parent = MemoryTracker()
     table = exp2.assemble(parent, children, config)
     assert list(table["lam"]) == [0.0, 0.05] and list(table["n_seeds"]) == [3, 3]
-    assert list(table["seeds reaching the goal from every start"]) == [3, 2]
-    assert list(table["seeds reaching it safely"]) == [0, 2]
+    assert list(table["success"]) == ["goal from every start"] * 2
+    assert list(table["seeds succeeding"]) == [3, 2]
+    assert list(table["seeds succeeding safely"]) == [0, 2]
     assert list(table["training unsafe visits"]) == [10.0, 10.0]
     assert {
         "exp2.csv",
@@ -136,3 +137,15 @@ def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
         "exp2_trajectories_0.png",
         "exp2_trajectories_1.png",
     } <= set(parent.artifacts)
+
+
+def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
+    """A system without a goal (the pendulum) succeeds by `task.success_return`, as its first-success count does."""
+    (cfg,) = check_command_line(["+experiment=exp2"])
+    config = runner.to_container(cfg)
+    config["task"]["success_return"] = 80.0
+    children = [_child(0.0, s, 0.0, 0.0) for s in range(2)]
+    children[1].data.metrics["summary/eval_return"] = 85.0  # no goal, but above the success return
+    table = exp2.assemble(MemoryTracker(), children, config)
+    assert list(table["success"]) == ["eval return ≥ 80"]
+    assert list(table["seeds succeeding"]) == [1] and list(table["seeds succeeding safely"]) == [1]

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pandas as pd
+import pytest
 
 from experiments import report_exp1, report_rl
-from experiments.report import normalise
+from experiments.report import normalise, sections
 from safelearn.metrics import CLASSES
 
 
@@ -66,8 +69,9 @@ def test_outcome_sentence_reads_the_right_columns():
     row = {
         "lam": 0.05,
         "n_seeds": 5,
-        "seeds reaching the goal from every start": 4.0,
-        "seeds reaching it safely": 1.0,
+        "success": "goal from every start",
+        "seeds succeeding": 4.0,
+        "seeds succeeding safely": 1.0,
         "eval return": 61.25,
         "eval return sd": 3.5,
         "eval min state min": -0.912,
@@ -77,7 +81,28 @@ def test_outcome_sentence_reads_the_right_columns():
     }
     (text, _) = report_rl.outcome_sentence(pd.DataFrame([row]), "exp2")
     assert (
-        "λ = 0.05: 4/5 seeds reach the goal from every evaluation start, 1/5 without an unsafe state" in text
+        "λ = 0.05: 4/5 seeds succeed (goal from every start in the final evaluation), 1/5 without an unsafe state"
+        in text
     )
     assert "eval return 61.2 ± 3.5, lowest state -0.912" in text
     assert "unsafe states in evaluation 10, during training 150 and during exploration 0 (all seeds)" in text
+
+
+RESULTS = Path(__file__).resolve().parents[2] / "results"
+
+
+def _sentences(stem: str, table: pd.DataFrame) -> list[str]:
+    """The sentence the report computes from a committed table (the comparison section has none)."""
+    if stem.startswith("table4_"):
+        return report_exp1.operating_point(table, "oracle" if stem.endswith("oracle") else "mvgp")
+    if stem.startswith("explorers"):
+        return report_exp1.explorer_sentence(table)
+    return report_rl.outcome_sentence(table, stem)
+
+
+@pytest.mark.parametrize("section", [s for s in sections() if s.stem != "comparison"], ids=lambda s: s.stem)
+def test_committed_report_agrees_with_its_tables(section):
+    """results/REPORT.md says what its committed tables say: each sentence recomputed from results/<stem>.csv."""
+    table = pd.read_csv(RESULTS / f"{section.stem}.csv")
+    (sentence, _) = _sentences(section.stem, table)
+    assert sentence in (RESULTS / "REPORT.md").read_text()
