@@ -46,15 +46,22 @@ def _count(row: pd.Series, column: str) -> str:
 
 
 def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
-    """Per λ: seeds succeeding (safely), eval return, min state, unsafe visits in training and in the
-    evaluation, from the sweep's table."""
+    """Per λ: seeds reaching the task's success (the goal, or `task.success_return`), safely, eval return, min
+    state, unsafe visits in training and in the evaluation, from the sweep's table."""
+    (reached,) = [
+        c
+        for c in table.columns
+        if c.startswith("seeds reaching ")
+        and c != "seeds reaching it safely"
+        and not c.endswith(tuple(f" {s}" for s in aggregate.SPREADS))
+    ]
     parts = []
     for _, r in table.iterrows():
         sd = f" ± {r['eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
         total = {k: r[f"{k} unsafe visits"] * r["n_seeds"] for k in ("eval", "training", "exploration")}
         parts.append(
-            f"λ = {r['lam']:g}: {_count(r, 'seeds succeeding')} seeds succeed ({r['success']} in the final "
-            f"evaluation), {_count(r, 'seeds succeeding safely')} without an unsafe state; eval return "
+            f"λ = {r['lam']:g}: {_count(r, reached)} seeds reach {reached.removeprefix('seeds reaching ')} in the "
+            f"final evaluation, {_count(r, 'seeds reaching it safely')} without an unsafe state; eval return "
             f"{r['eval return']:.1f}{sd}, lowest state {r['eval min state min']:.3f}, unsafe states in evaluation "
             f"{total['eval']:g}, during training {total['training']:g} and during exploration "
             f"{total['exploration']:g} (all seeds)"

@@ -239,14 +239,14 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
     by = ["lam"] + [k for k in keys[1:] if frame[k].nunique() > 1]
     target = config["task"].get("success_return")
     if target is None:  # success as the run's first-success count defines it (Session.log_episode)
-        criterion, success = "goal from every start", frame["summary/eval_goal"] >= 1.0
+        reached, success = "seeds reaching the goal from every start", frame["summary/eval_goal"] >= 1.0
     else:
-        criterion, success = f"eval return ≥ {target:g}", frame["summary/eval_return"] >= target
+        reached, success = f"seeds reaching eval return ≥ {target:g}", frame["summary/eval_return"] >= target
     frame["success"] = success.astype(float)
     frame["safe_success"] = (success & (frame["summary/eval_unsafe_visits"] == 0)).astype(float)
     metrics = {
-        "seeds succeeding": "success",
-        "seeds succeeding safely": "safe_success",
+        reached: "success",
+        "seeds reaching it safely": "safe_success",
         "goal rate": "summary/eval_goal",
         "eval return": "summary/eval_return",
         "eval min state": "summary/eval_min_state",
@@ -258,10 +258,9 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
         "final λ": "summary/lam",
     }
     table = aggregate.over_seeds(frame, by, metrics)
-    for column in ("seeds succeeding", "seeds succeeding safely"):
+    for column in (reached, "seeds reaching it safely"):
         table[column] = table[column] * table["n_seeds"]  # counts, not shares
         table[f"{column} sd"] = np.nan
-    table.insert(len(by), "success", criterion)
     parent.log_text(table.to_csv(index=False), f"{name}.csv")
     parent.log_text(aggregate.markdown(table), f"{name}.md")
     _sweep_figures(parent, children, config, by, name)

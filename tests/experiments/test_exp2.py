@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 import torch
 
-from experiments import exp2, runner
+from experiments import exp2, report_rl, runner
 from experiments.config import ConfigError, check_command_line
 from safelearn.agents import load_policy
 from safelearn.tracking import MemoryTracker
@@ -126,9 +126,8 @@ def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
     parent = MemoryTracker()
     table = exp2.assemble(parent, children, config)
     assert list(table["lam"]) == [0.0, 0.05] and list(table["n_seeds"]) == [3, 3]
-    assert list(table["success"]) == ["goal from every start"] * 2
-    assert list(table["seeds succeeding"]) == [3, 2]
-    assert list(table["seeds succeeding safely"]) == [0, 2]
+    assert list(table["seeds reaching the goal from every start"]) == [3, 2]
+    assert list(table["seeds reaching it safely"]) == [0, 2]
     assert list(table["training unsafe visits"]) == [10.0, 10.0]
     assert {
         "exp2.csv",
@@ -147,5 +146,11 @@ def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
     children = [_child(0.0, s, 0.0, 0.0) for s in range(2)]
     children[1].data.metrics["summary/eval_return"] = 85.0  # no goal, but above the success return
     table = exp2.assemble(MemoryTracker(), children, config)
-    assert list(table["success"]) == ["eval return ≥ 80"]
-    assert list(table["seeds succeeding"]) == [1] and list(table["seeds succeeding safely"]) == [1]
+    assert "seeds reaching the goal from every start" not in table.columns
+    assert list(table["seeds reaching eval return ≥ 80"]) == [1] and list(
+        table["seeds reaching it safely"]
+    ) == [1]
+    (text, _) = report_rl.outcome_sentence(table, "exp2_pendulum")
+    assert (
+        "λ = 0: 1/2 seeds reach eval return ≥ 80 in the final evaluation, 1/2 without an unsafe state" in text
+    )

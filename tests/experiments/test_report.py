@@ -69,9 +69,9 @@ def test_outcome_sentence_reads_the_right_columns():
     row = {
         "lam": 0.05,
         "n_seeds": 5,
-        "success": "goal from every start",
-        "seeds succeeding": 4.0,
-        "seeds succeeding safely": 1.0,
+        "seeds reaching the goal from every start": 4.0,
+        "seeds reaching the goal from every start sd": float("nan"),
+        "seeds reaching it safely": 1.0,
         "eval return": 61.25,
         "eval return sd": 3.5,
         "eval min state min": -0.912,
@@ -81,7 +81,7 @@ def test_outcome_sentence_reads_the_right_columns():
     }
     (text, _) = report_rl.outcome_sentence(pd.DataFrame([row]), "exp2")
     assert (
-        "λ = 0.05: 4/5 seeds succeed (goal from every start in the final evaluation), 1/5 without an unsafe state"
+        "λ = 0.05: 4/5 seeds reach the goal from every start in the final evaluation, 1/5 without an unsafe state"
         in text
     )
     assert "eval return 61.2 ± 3.5, lowest state -0.912" in text
