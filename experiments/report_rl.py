@@ -153,7 +153,8 @@ def comparison_section(source: Source) -> list[str]:
     figure = _steps_figure(curves)
     figure.savefig(source.out / f"{source.stem}.png", dpi=120)
     text = io.StringIO()
-    table.to_markdown(text, index=False, floatfmt=".0f")
+    cells = table.map(lambda v: ("–" if math.isnan(v) else f"{v:.0f}") if isinstance(v, float) else v)
+    cells.to_markdown(text, index=False, disable_numparse=True)  # λ stays "0.05", not a number rounded to 0
     return [
         "True-system steps counted as data: the policy episodes (model-free only) and safe exploration; the",
         "evaluation episodes are measurements and not counted. A seed that never succeeds has no step count.",
