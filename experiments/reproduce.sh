@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# `make reproduce`: every sweep of Experiments 1-3 (seeds 0-4 each unless its line says otherwise), then results/ from the MLflow store.
+# `make reproduce`: every sweep of Experiments 1-3 (seeds 0-4 unless its line says otherwise), then results/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}

@@ -238,7 +238,7 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
     frame["lam"] = frame["lam"].astype(float)
     by = ["lam"] + [k for k in keys[1:] if frame[k].nunique() > 1]
     target = config["task"].get("success_return")
-    if target is None:  # success as the run's first-success count defines it (Session.log_episode)
+    if target is None:  # a system without a goal (the pendulum) succeeds by its return, as in log_episode
         reached, success = "seeds reaching the goal from every start", frame["summary/eval_goal"] >= 1.0
     else:
         reached, success = f"seeds reaching eval return ≥ {target:g}", frame["summary/eval_return"] >= target
