@@ -10,6 +10,7 @@ import math
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from matplotlib.figure import Figure
@@ -115,6 +116,33 @@ COMPARISON = (
 )
 
 
+def comparison_rows(
+    children: list, system: str, approach: str, success: str
+) -> list[tuple[str, list, dict[str, Any]]]:
+    """Per λ of one sweep's finished children: (curve label, its runs, its row of the comparison table).
+
+    A seed's first success is `summary/true_steps_to_goal` (NaN: never); the mean counts only the seeds that
+    succeeded, and `true steps in all` averages every seed's true-system steps.
+    """
+    lam = {c.info.run_id: float(c.data.params.get("lam", "nan")) for c in children}
+    out = []
+    for value in sorted(set(lam.values())):
+        runs = [c for c in children if lam[c.info.run_id] == value]
+        steps = [c.data.metrics.get("summary/true_steps_to_goal", math.nan) for c in runs]
+        reached = [s for s in steps if not math.isnan(s)]
+        row = {
+            "system": system,
+            "approach": approach,
+            "λ": f"{value:g}",
+            "seeds": len(runs),
+            f"seeds whose policy {success}": len(reached),
+            "true steps to it (mean over those)": sum(reached) / len(reached) if reached else math.nan,
+            "true steps in all": sum(c.data.metrics.get("summary/true_steps", 0) for c in runs) / len(runs),
+        }
+        out.append((f"{system}, {approach}, λ = {value:g}", runs, row))
+    return out
+
+
 def comparison_section(source: Source) -> list[str]:
     """True-system steps to the first success, model-free vs model-based, and eval return against those steps."""
     rows, curves = [], {}
@@ -126,26 +154,9 @@ def comparison_section(source: Source) -> list[str]:
             part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
             children = part.children()
             frames = _episodes(part, children)
-            lam = {c.info.run_id: float(c.data.params.get("lam", "nan")) for c in children}
-            for value in sorted(set(lam.values())):
-                runs = [c for c in children if lam[c.info.run_id] == value]
-                steps = [c.data.metrics.get("summary/true_steps_to_goal", math.nan) for c in runs]
-                reached = [s for s in steps if not math.isnan(s)]
-                rows.append(
-                    {
-                        "system": system,
-                        "approach": approach,
-                        "λ": f"{value:g}",
-                        "seeds": len(runs),
-                        f"seeds whose policy {success}": len(reached),
-                        "true steps to it (mean over those)": sum(reached) / len(reached)
-                        if reached
-                        else math.nan,
-                        "true steps in all": sum(c.data.metrics.get("summary/true_steps", 0) for c in runs)
-                        / len(runs),
-                    }
-                )
-                curves[f"{system}, {approach}, λ = {value:g}"] = [frames[c.info.run_id] for c in runs]
+            for label, runs, row in comparison_rows(children, system, approach, success):
+                rows.append(row)
+                curves[label] = [frames[c.info.run_id] for c in runs]
     if not rows:
         return ["(no finished sweeps of Experiments 2 and 3 in the store)", ""]
     table = pd.DataFrame(rows)

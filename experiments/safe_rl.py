@@ -238,16 +238,17 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
     frame["lam"] = frame["lam"].astype(float)
     by = ["lam"] + [k for k in keys[1:] if frame[k].nunique() > 1]
     target = config["task"].get("success_return")
-    if target is None:  # a system without a goal (the pendulum) succeeds by its return, as in log_episode
+    if target is None:  # success = the goal state, reached from every evaluation start
         reached, success = "seeds reaching the goal from every start", frame["summary/eval_goal"] >= 1.0
-    else:
+    else:  # a system without a goal state (the pendulum) succeeds by its return, as in log_episode
         reached, success = f"seeds reaching eval return ≥ {target:g}", frame["summary/eval_return"] >= target
     frame["success"] = success.astype(float)
     frame["safe_success"] = (success & (frame["summary/eval_unsafe_visits"] == 0)).astype(float)
+    goal_rate = {"goal rate": "summary/eval_goal"} if target is None else {}  # no goal state: always 0
     metrics = {
         reached: "success",
         "seeds reaching it safely": "safe_success",
-        "goal rate": "summary/eval_goal",
+        **goal_rate,
         "eval return": "summary/eval_return",
         "eval min state": "summary/eval_min_state",
         "eval unsafe visits": "summary/eval_unsafe_visits",

@@ -161,10 +161,14 @@ class ActorCritic:
         penalty = lam * self._penalty(c)  # (b,)
         surrogate = reward - penalty  # (b,)
 
+        # φ(x) once for the critic and the actor when they share the frozen map.
+        phi = self.critic.features(x)  # (b, n_components)
+        phi_actor = phi if self.actor.features is self.critic.features else None
+
         # TD error (2.46) with the terminal mask: no bootstrap from a terminal x'.
         with torch.no_grad():
             v_next = self.critic(x_next)  # (b,)
-        value = self.critic(x)  # (b,)
+        value = self.critic.value(phi)  # (b,)
         td_error = surrogate + self.gamma * (~terminal).to(DTYPE) * v_next - value  # (b,)
 
         # Critic step (2.47): w ← w + η_w δ ∇_w v(x), as a gradient step on ½δ².
@@ -174,7 +178,7 @@ class ActorCritic:
         self.critic_optimizer.step()
 
         # Actor step (2.49): θ ← θ + η_θ δ ∇_θ log π(u|x), as a gradient step on −δ·log π(u|x).
-        policy = self.actor.distribution(x)
+        policy = self.actor.distribution(x, phi_actor)
         log_prob = policy.log_prob(u).sum(-1)  # (b,)  independent over m
         if not self.reparameterize:
             actor_loss = -(td_error.detach() * log_prob).mean()

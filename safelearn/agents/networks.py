@@ -69,13 +69,17 @@ class GaussianActor(nn.Module):
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """μ(x), σ(x): (b, n) -> (b, m), (b, m)."""
-        phi = self.features(x)  # (b, n_components)
+        return self.heads(self.features(x))
+
+    def heads(self, phi: Tensor) -> tuple[Tensor, Tensor]:
+        """μ, σ from the features φ(x) (b, n_components) (so a caller can share φ with the critic)."""
         return self.mean_head(phi), nn.functional.softplus(self.std_head(phi)) + self.min_std
 
-    def distribution(self, x: Tensor) -> Normal:
-        """π(·|x) as a Normal with batch shape (b, m), independent over m: log π(u|x) = log_prob(u).sum(-1)."""
-        mean, std = self(x)
-        return Normal(mean, std)
+    def distribution(self, x: Tensor, phi: Tensor | None = None) -> Normal:
+        """π(·|x) as a Normal with batch shape (b, m), independent over m: log π(u|x) = log_prob(u).sum(-1).
+        ``phi`` = φ(x) if the caller has it already."""
+        mean, std = self.heads(self.features(x) if phi is None else phi)
+        return Normal(mean, std, validate_args=False)  # σ >= min_std > 0 by construction
 
     def sample(self, x: Tensor, generator: torch.Generator) -> Tensor:
         """u = μ(x) + σ(x)·ε, ε ~ N(0, I) from `generator`: (b, n) -> (b, m), no gradient, not clipped."""
@@ -105,4 +109,8 @@ class LinearCritic(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """v(x): (b, n) -> (b,)."""
-        return self.value_head(self.features(x)).squeeze(-1)
+        return self.value(self.features(x))
+
+    def value(self, phi: Tensor) -> Tensor:
+        """v from the features φ(x) (b, n_components) -> (b,)."""
+        return self.value_head(phi).squeeze(-1)

@@ -128,6 +128,7 @@ def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
     assert list(table["lam"]) == [0.0, 0.05] and list(table["n_seeds"]) == [3, 3]
     assert list(table["seeds reaching the goal from every start"]) == [3, 2]
     assert list(table["seeds reaching it safely"]) == [0, 2]
+    assert list(table["goal rate"]) == pytest.approx([1.0, 2 / 3])
     assert list(table["training unsafe visits"]) == [10.0, 10.0]
     assert {
         "exp2.csv",
@@ -147,6 +148,7 @@ def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
     children[1].data.metrics["summary/eval_return"] = 85.0  # no goal, but above the success return
     table = exp2.assemble(MemoryTracker(), children, config)
     assert "seeds reaching the goal from every start" not in table.columns
+    assert "goal rate" not in table.columns  # no goal state: the column would be 0 whatever happened
     assert list(table["seeds reaching eval return ≥ 80"]) == [1] and list(
         table["seeds reaching it safely"]
     ) == [1]

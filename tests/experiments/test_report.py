@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import pandas as pd
 import pytest
@@ -106,3 +108,34 @@ def test_committed_report_agrees_with_its_tables(section):
     table = pd.read_csv(RESULTS / f"{section.stem}.csv")
     (sentence, _) = _sentences(section.stem, table)
     assert sentence in (RESULTS / "REPORT.md").read_text()
+
+
+def _run(run_id: str, lam: float, steps_to_goal: float, true_steps: float):
+    return SimpleNamespace(
+        info=SimpleNamespace(run_id=run_id),
+        data=SimpleNamespace(
+            params={"lam": str(lam)},
+            metrics={"summary/true_steps_to_goal": steps_to_goal, "summary/true_steps": true_steps},
+        ),
+    )
+
+
+def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed():
+    children = [
+        _run("a", 0.05, 400.0, 1000.0),
+        _run("b", 0.0, math.nan, 3000.0),
+        _run("c", 0.05, math.nan, 2000.0),
+        _run("d", 0.05, 600.0, 1500.0),
+    ]
+    rows = report_rl.comparison_rows(children, "Mountain Car", "model-based", "first reaches the goal")
+    assert [label for label, _, _ in rows] == [
+        "Mountain Car, model-based, λ = 0",
+        "Mountain Car, model-based, λ = 0.05",
+    ]
+    (_, _, row0), (_, runs1, row1) = rows
+    assert [r.info.run_id for r in runs1] == ["a", "c", "d"] and row1["seeds"] == 3
+    assert row1["seeds whose policy first reaches the goal"] == 2
+    assert row1["true steps to it (mean over those)"] == 500.0  # the seed that never succeeded is left out
+    assert row1["true steps in all"] == 1500.0  # ... but its steps count
+    assert row0["seeds whose policy first reaches the goal"] == 0
+    assert math.isnan(row0["true steps to it (mean over those)"]) and row0["λ"] == "0"
