@@ -81,7 +81,11 @@ class Source:
 
 
 class Section(NamedTuple):
-    """A report section: the sweep (experiment, exact command, artifact) and the function that writes it."""
+    """A report section: the sweep (experiment, exact command, artifact) and the function that writes it.
+
+    A ``combined`` section draws on several sweeps: it names their commands and runs itself, and the report
+    prints neither the command nor the provenance of the sweep that selects it.
+    """
 
     experiment: str
     command: str
@@ -89,6 +93,7 @@ class Section(NamedTuple):
     stem: str
     title: str
     write: Callable[[Source], list[str]]
+    combined: bool = False
 
 
 def sections() -> list[Section]:
@@ -113,14 +118,17 @@ def write_report(uri: str, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     lines = list(HEADER)
     for section in sections():
-        lines += [f"## {section.title}", "", f"`python run.py -m {section.command}`", ""]
+        lines += [f"## {section.title}", ""]
+        if not section.combined:
+            lines += [f"`python run.py -m {section.command}`", ""]
         parent = find_parent(uri, section.experiment, section.command, section.artifact)
         if parent is None:
             lines += ["(no finished sweep of this command found in the store)", ""]
             continue
         source = Source(uri, parent, out, section.stem, section.artifact)
         lines += section.write(source)
-        lines += [source.provenance(), ""]
+        if not section.combined:
+            lines += [source.provenance(), ""]
     report = out / "REPORT.md"
     report.write_text("\n".join(lines))
     return report

@@ -145,13 +145,14 @@ def comparison_rows(
 
 def comparison_section(source: Source) -> list[str]:
     """True-system steps to the first success, model-free vs model-based, and eval return against those steps."""
-    rows, curves = [], {}
+    rows, curves, sources = [], {}, []
     for system, free, based, success in COMPARISON:
         for approach, command, experiment in (("model-free", free, "exp2"), ("model-based", based, "exp3")):
             parent = find_parent(source.uri, experiment, command, f"{experiment}.csv")
             if parent is None:
                 continue
             part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
+            sources.append(f"- {system}, {approach}: `python run.py -m {command}`; {part.provenance()}")
             children = part.children()
             frames = _episodes(part, children)
             for label, runs, row in comparison_rows(children, system, approach, success):
@@ -173,6 +174,10 @@ def comparison_section(source: Source) -> list[str]:
         text.getvalue(),
         "",
         f"![eval return against true-system steps]({source.stem}.png)",
+        "",
+        "From the sweeps of the sections above:",
+        "",
+        *sources,
         "",
     ]
 
@@ -258,5 +263,6 @@ SECTIONS = [
         "comparison",
         "Model-free vs model-based: true-system data to the first success",
         comparison_section,
+        combined=True,
     ),
 ]

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pandas as pd
 import pytest
 
-from experiments import report_exp1, report_rl
+from experiments import report, report_exp1, report_rl
 from experiments.report import normalise, sections
 from safelearn.metrics import CLASSES
 
@@ -139,3 +139,18 @@ def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed()
     assert row1["true steps in all"] == 1500.0  # ... but its steps count
     assert row0["seeds whose policy first reaches the goal"] == 0
     assert math.isnan(row0["true steps to it (mean over those)"]) and row0["λ"] == "0"
+
+
+def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
+    """The comparison draws on four sweeps: the report prints neither its selecting command nor that one parent."""
+    monkeypatch.setattr(report, "find_parent", lambda *args: SimpleNamespace())
+    monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
+    single = report.Section("exp2", "+experiment=exp2", "exp2.csv", "a", "Single", lambda s: ["body a"])
+    combined = report.Section(
+        "exp3", "+experiment=exp3", "exp3.csv", "b", "Combined", lambda s: ["body b"], combined=True
+    )
+    monkeypatch.setattr(report, "sections", lambda: [single, combined])
+    text = report.write_report("sqlite:///unused.db", tmp_path).read_text()
+    first, second = text.split("## Combined")
+    assert "`python run.py -m +experiment=exp2`" in first and "PROVENANCE" in first
+    assert "body b" in second and "python run.py" not in second and "PROVENANCE" not in second
