@@ -136,6 +136,32 @@ def test_mountain_car_left_wall_is_clipped() -> None:
     assert info["clipped"] and obs[0] == -1.2 and obs[1] == 0.0
 
 
+def _min_x1_and_goal(env: MountainCarEnv, policy, x0: float) -> tuple[float, bool]:
+    obs, _ = env.reset(options={"state": np.array([x0, 0.0])})
+    lowest = obs[0]
+    for _ in range(999):
+        obs, _, terminated, _, info = env.step(np.array([policy(obs)]))
+        lowest = min(lowest, obs[0])
+        if terminated:
+            return lowest, bool(info["goal"])
+    return lowest, False
+
+
+def test_mountain_car_has_a_safe_goal_reaching_policy_under_gyms_physics() -> None:
+    """What Experiments 2-3 ask for exists (DESIGN 3.1, Fact 1): from every start of Gym's start box, the state
+    feedback "push right when moving right or left of x1 = -0.65, else push left" reaches the goal without
+    entering x1 < -0.8 (closest -0.793), while the energy pump u = sign(v) reaches it through the unsafe set."""
+    env = MountainCarEnv(integrator="semi_implicit")
+    safe = lambda x: 1.0 if (x[1] > 0 or x[0] < -0.65) else -1.0  # noqa: E731
+    pump = lambda x: 1.0 if x[1] >= 0 else -1.0  # noqa: E731
+    starts = np.linspace(-0.6, -0.4, 21)
+    safe_runs = [_min_x1_and_goal(env, safe, x0) for x0 in starts]
+    assert all(goal for _, goal in safe_runs)
+    assert -0.8 < min(lowest for lowest, _ in safe_runs) < -0.79  # safe, with a narrow margin
+    pump_runs = [_min_x1_and_goal(env, pump, x0) for x0 in starts]
+    assert all(goal for _, goal in pump_runs) and max(lowest for lowest, _ in pump_runs) < -0.8
+
+
 def test_mountain_car_thesis_alpha_runs() -> None:
     """The literal thesis value alpha = 3.0 runs; with dt = 1 the velocity limit is then active."""
     env = MountainCarEnv(alpha=3.0)
