@@ -246,9 +246,7 @@ class QPFilter(Explorer):
             raise ValueError(f"zeta must be finite and >= 0; got {zeta!r}")
         self.model, self.barrier = model, barrier
         self.p, self.zeta, self.bound = p, float(zeta), bound
-        self.kappa = safety.confidence_factor(p, bound)
-        if self.kappa < 0:  # the Gaussian quantile of p < 0.5: the constraint would not be a convex cone
-            raise ValueError(f"p={p} with bound={bound!r} gives a negative confidence factor; use p >= 0.5")
+        self.kappa = safety.confidence_factor(p, bound)  # > 0, or ValueError (gaussian with p <= 0.5)
         self.base = base if base is not None else RandomExplorer(self.low, self.high, seed)
         if self.base.m != self.m:
             raise ValueError(f"base explorer has m={self.base.m}; the filter's box has m={self.m}")
