@@ -5,15 +5,20 @@ differ across the jobs list their values), tells the jobs its id and the swept k
 (`tracking.PARENT_ENV`, `runner.SWEPT_ENV`; every joblib/submitit worker inherits them), runs Hydra, and then
 the task's assemble step, which sees every child (reused ones too). When the sweep is interrupted (SIGINT or
 SIGTERM) or fails, joblib has already killed its loky workers, so their runs cannot end themselves: the children
-still RUNNING are ended from here with the parent's status (KILLED on a signal). It ends with one line naming
+still RUNNING are ended from here with the parent's status (KILLED on a signal); submitit_local jobs, which would
+outlive the launcher, are sent SIGTERM first and end their own runs KILLED. It ends with one line naming
 the parent run and where its table is.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig
@@ -33,6 +38,36 @@ def parent_tags(configs: list[DictConfig]) -> dict[str, str]:
             if str(value) not in values[key]:
                 values[key].append(str(value))
     return {key: ",".join(v) for key, v in values.items()}
+
+
+def _local_job_controllers() -> list[int]:
+    """PIDs of the submitit_local job controllers this process started (Linux /proc; none elsewhere)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # state, ppid, ...
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == os.getpid() and fields[0] != "Z" and b"submitit.local._local" in cmdline:
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def stop_local_jobs(timeout: float = 60.0) -> int:
+    """SIGTERM the submitit_local jobs of an interrupted sweep and wait for them to end; returns how many.
+
+    joblib stops its own workers, but a submitit_local job is a controller process that outlives the launcher.
+    Its controller forwards SIGTERM to the job, whose runs then end KILLED themselves (`experiments.signals`).
+    """
+    pids = _local_job_controllers()
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    while set(pids) & set(_local_job_controllers()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return len(pids)
 
 
 def _run_jobs(main: Callable[[], Any]) -> None:
@@ -66,6 +101,7 @@ def launch(main: Callable[[], Any], configs: list[DictConfig], overrides: list[s
                 _run_jobs(main)
             except BaseException as error:
                 status = tracking.status_for(type(error))
+                stop_local_jobs()  # before ending what is left RUNNING: a live job would overwrite it
                 ended = tracking.end_children(uri, parent.run_id, status)
                 if isinstance(error, KeyboardInterrupt):
                     print(

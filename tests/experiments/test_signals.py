@@ -13,6 +13,7 @@ from harness import ROOT, Store, job_env, run_command
 
 ROLLOUT = ["-m", "env=pendulum", "explorer=random", "horizon=200"]
 JOBLIB = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
+SUBMITIT = ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10"]
 
 
 def group_members(pgid: int) -> list[int]:
@@ -80,8 +81,9 @@ def assert_all_ended_killed(store: Store) -> None:
         (JOBLIB, signal.SIGINT, True),  # Ctrl-C: every process of the group, the loky workers too
         ([], signal.SIGTERM, False),  # kill PID with the basic launcher: the job runs in that process
         ([], signal.SIGINT, True),
+        (SUBMITIT, signal.SIGTERM, False),  # the job controllers would outlive the launcher
     ],
-    ids=["joblib-SIGINT-group", "basic-SIGTERM", "basic-SIGINT-group"],
+    ids=["joblib-SIGINT-group", "basic-SIGTERM", "basic-SIGINT-group", "submitit-SIGTERM"],
 )
 def test_a_signal_ends_every_run_killed(tmp_path, store, launcher, signum, to_group):
     proc = start(tmp_path, *ROLLOUT, "episodes=1000000", "seed=0,1", *launcher)
