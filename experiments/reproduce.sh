@@ -14,15 +14,20 @@ export OMP_NUM_THREADS=1   # two parallel jobs on two cores: one thread each
 LAUNCH="hydra/launcher=joblib hydra.launcher.n_jobs=2"
 START=$(date +%s)
 trap 'echo "make reproduce: $(( $(date +%s) - START )) s of wall time"' EXIT
+sweep() {   # one multirun, then its wall time
+    local t0=$(date +%s)
+    $PY run.py -m "$@" $LAUNCH
+    echo "make reproduce: $* took $(( $(date +%s) - t0 )) s"
+}
 
-$PY run.py -m +experiment=exp1 $LAUNCH                  # Table 4.3 (zeta sweep, GP model)
-$PY run.py -m +experiment=exp1_p $LAUNCH                # Table 4.4 (p sweep, GP model)
-$PY run.py -m +experiment=exp1 model=oracle $LAUNCH     # Table 4.3 with the true dynamics
-$PY run.py -m +experiment=exp1_episodic $LAUNCH         # figure 4.6 and the explorer comparison
-$PY run.py -m +experiment=explore_pendulum $LAUNCH      # the same protocol where the QP filter has authority
-$PY run.py -m +experiment=exp2 $LAUNCH                  # figures 4.7-4.10: model-free, lam = 0 and 0.05
-$PY run.py -m +experiment=exp2 task.shield=qp_filter seed=0,1,2 $LAUNCH  # policy shielded by the QP filter (3 seeds: a QP per step)
-$PY run.py -m +experiment=exp2_pendulum $LAUNCH         # model-free reference on the pendulum (beyond the thesis)
-$PY run.py -m +experiment=exp3 $LAUNCH                  # figures 4.11-4.14: model-based, lam = 0 and 0.05
-$PY run.py -m +experiment=exp3_pendulum $LAUNCH         # figures 4.15-4.16: model-based pendulum, lam = 0.1
+sweep +experiment=exp1                  # Table 4.3 (zeta sweep, GP model)
+sweep +experiment=exp1_p                # Table 4.4 (p sweep, GP model)
+sweep +experiment=exp1 model=oracle     # Table 4.3 with the true dynamics
+sweep +experiment=exp1_episodic         # figure 4.6 and the explorer comparison
+sweep +experiment=explore_pendulum      # the same protocol where the QP filter has authority
+sweep +experiment=exp2                  # figures 4.7-4.10: model-free, lam = 0 and 0.05
+sweep +experiment=exp2 task.shield=qp_filter seed=0,1,2  # policy shielded by the QP filter (3 seeds: a QP per step)
+sweep +experiment=exp2_pendulum         # model-free reference on the pendulum (beyond the thesis)
+sweep +experiment=exp3                  # figures 4.11-4.14: model-based, lam = 0 and 0.05
+sweep +experiment=exp3_pendulum         # figures 4.15-4.16: model-based pendulum, lam = 0.1
 $PY -m experiments.report

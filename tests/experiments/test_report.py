@@ -154,3 +154,13 @@ def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
     first, second = text.split("## Combined")
     assert "`python run.py -m +experiment=exp2`" in first and "PROVENANCE" in first
     assert "body b" in second and "python run.py" not in second and "PROVENANCE" not in second
+
+
+def test_make_reproduce_runs_every_command_the_report_selects():
+    """The report finds each sweep by its exact command: a section whose command reproduce.sh does not run would
+    print "no finished sweep" after hours of sweeps."""
+    script = (RESULTS.parent / "experiments" / "reproduce.sh").read_text().splitlines()
+    run = {
+        normalise(line.split("#")[0].removeprefix("sweep ")) for line in script if line.startswith("sweep ")
+    }
+    assert {normalise(s.command) for s in sections()} <= run
