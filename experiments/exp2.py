@@ -22,27 +22,15 @@ from tqdm import tqdm
 from experiments import safe_rl
 from experiments.runner import Context
 from safelearn.agents.episodes import policy_episode
-from safelearn.exploration.qp_filter import QPFilter
 
 
 def check_params(params: dict[str, Any], ctx: Context) -> None:
     safe_rl.check_common(params, ctx)
 
 
-def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
-    """The CBF-QP filter (3.17) the policy's own actions pass through, or None (the thesis)."""
-    if params["shield"] == "none":
-        return None
-    env = ctx.env
-    return QPFilter(
-        ctx.model, env.barrier, env.action_low, env.action_high, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound
-    )
-
-
 def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     """Model-free Algorithm 3 with the policy trained on the true system (module docstring)."""
     session = safe_rl.Session(ctx, params)
-    shield = shield_for(ctx, params)
     generator = torch.Generator().manual_seed(ctx.seed + 3)
     name = type(ctx.env).__name__
     session.log_episode(tracker, 0, session.evaluate() | session.model_metrics())  # the initial policy
@@ -58,7 +46,7 @@ def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
             horizon=ctx.horizon,
             generator=generator,
             seed=ctx.seed * 1000 + episode,
-            shield=shield,
+            shield=session.shield,
         )
         session.steps["policy"] += run.steps
         session.policy_unsafe += run.unsafe_visits

@@ -5,6 +5,11 @@ assembled table and figures.
 A `Session` holds one run's state: the GP and its data D_true (seed data, then what safe exploration gathers),
 the fixed evaluation starts, the true-system step counters, and the per-episode rows. The task (exp2: model-free,
 exp3: model-based) does its policy-optimisation phase and calls `explore_and_refit`, `evaluate` and `log_episode`.
+
+``shield=qp_filter`` (beyond the thesis) builds the CBF-QP filter (3.17) of the current GP once: Experiment 2
+passes the policy's training actions through it, and in both experiments the final policy is evaluated twice,
+as learned (``summary/eval_*``) and deployed behind the filter (``summary/shielded_eval_*``, with its repairs
+and fallbacks), so the table shows what the policy learned and what the shielded system does.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from experiments.runner import Context, construct, fit_metrics
 from safelearn import plots
 from safelearn.agents import LagrangeMultiplier, save_policy
 from safelearn.agents.episodes import Evaluation, evaluate_policy
+from safelearn.exploration.qp_filter import QPFilter
 from safelearn.loop import ON_INFEASIBLE, Transitions, explore_episode
 from safelearn.metrics import namespaced
 
@@ -44,6 +50,11 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
     checks.choice(params, "on_infeasible", ON_INFEASIBLE)
     checks.choice(params, "start_check", checks.START_CHECKS)
     checks.choice(params, "shield", SHIELDS)
+    if params["shield_k_alpha"] is not None:
+        try:
+            env.barrier.with_gains(params["shield_k_alpha"])
+        except (ValueError, TypeError) as error:
+            raise checks.ConfigError("task.shield_k_alpha", params["shield_k_alpha"], str(error)) from None
     checks.choice(params, "multiplier", MULTIPLIERS)
     checks.number(params, "multiplier_lr")
     checks.number(params, "violation_budget", 0.0, 1.0)
@@ -74,6 +85,7 @@ class Session:
     policy_unsafe: int = 0
     first_goal: float = float("nan")
     last_eval: Evaluation | None = None
+    shield: QPFilter | None = field(init=False)
 
     def __post_init__(self) -> None:
         ctx = self.ctx
@@ -93,6 +105,7 @@ class Session:
             init=ctx.lam,
         )
         self._rng = np.random.default_rng(ctx.seed + 2)
+        self.shield = shield_for(ctx, self.params)
 
     @property
     def lam(self) -> float:
@@ -204,8 +217,36 @@ class Session:
             "summary/eval_steps": float(self.steps["eval"]),
             "summary/lam": self.lam,
         }
+        if self.shield is not None:  # the final policy deployed behind the CBF-QP filter
+            shielded = evaluate_policy(ctx.env, ctx.optimizer.actor, self.starts, ctx.horizon, self.shield)
+            self.steps["eval"] += int(shielded.steps.sum())
+            summary["summary/eval_steps"] = float(self.steps["eval"])
+            summary |= {
+                f"summary/shielded_eval_{k.removeprefix('eval/')}": v
+                for k, v in shielded.metrics("eval").items()
+                if k.removeprefix("eval/") in ("return", "goal", "unsafe_visits", "min_h")
+            }
+            summary["summary/shield_repairs"] = float(shielded.shield_repairs)
+            summary["summary/shield_fallbacks"] = float(shielded.shield_fallbacks)
+            tracker.log_text(
+                trajectory_frame(shielded, params["trajectory_index"], ctx.env.dt).to_csv(index=False),
+                "trajectories_shielded.csv",
+            )
         tracker.log_metrics(summary)
         return summary
+
+
+def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
+    """The CBF-QP filter (3.17) of the current belief that the policy's actions pass through, or None (the
+    thesis), with the system's ECBF gains or ``shield_k_alpha``. It reads ``ctx.model`` at every call, so it
+    follows the GP's refits."""
+    if params["shield"] == "none":
+        return None
+    env, gains = ctx.env, params["shield_k_alpha"]
+    barrier = env.barrier if gains is None else env.barrier.with_gains(gains)
+    return QPFilter(
+        ctx.model, barrier, env.action_low, env.action_high, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound
+    )
 
 
 def trajectory_frame(result: Evaluation | None, index: int, dt: float) -> pd.DataFrame:
@@ -258,8 +299,18 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
         "true steps to first goal": "summary/true_steps_to_goal",
         "final λ": "summary/lam",
     }
+    if "summary/shielded_eval_return" in frame.columns:  # task.shield: the final policy behind the filter
+        frame["shielded_safe"] = (frame["summary/shielded_eval_unsafe_visits"] == 0).astype(float)
+        metrics |= {
+            "shielded: seeds without an unsafe state": "shielded_safe",
+            "shielded eval return": "summary/shielded_eval_return",
+            "shielded eval unsafe visits": "summary/shielded_eval_unsafe_visits",
+            "shield repairs": "summary/shield_repairs",
+            "shield fallbacks": "summary/shield_fallbacks",
+        }
     table = aggregate.over_seeds(frame, by, metrics)
-    for column in (reached, "seeds reaching it safely"):
+    counts = [reached, "seeds reaching it safely"] + [c for c in metrics if c.startswith("shielded: seeds")]
+    for column in counts:
         table[column] = table[column] * table["n_seeds"]  # counts, not shares
         table[f"{column} sd"] = np.nan
     parent.log_text(table.to_csv(index=False), f"{name}.csv")

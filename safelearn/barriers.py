@@ -17,9 +17,10 @@ Shapes: states x (b, n), actions u (b, m); h (b,), ∇h (b, n), ∇²h (b, n, n)
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import NamedTuple, Self
 
 import numpy as np
 import torch
@@ -116,6 +117,13 @@ class Barrier:
         self.k_alpha = torch.as_tensor(
             np.asarray(k_alpha.detach().cpu() if isinstance(k_alpha, Tensor) else k_alpha, dtype=np.float64)
         )
+
+    def with_gains(self, k_alpha: Sequence[float] | Tensor) -> Self:
+        """The same h with other ECBF gains (validated): e.g. slower poles for a safety filter whose actuator
+        cannot brake within the few steps the system's own gains allow."""
+        other = copy.copy(self)
+        Barrier.__init__(other, k_alpha, self.relative_degree)
+        return other
 
     def h(self, x: Tensor) -> Tensor:
         """Barrier value h(x): (b, n) -> (b,)."""

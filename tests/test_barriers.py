@@ -412,3 +412,15 @@ def test_exact_cbc_keeps_the_invariant_set_safe_but_not_a_fast_start_outside_it(
     h = exact_cbc_closed_loop(env, torch.cat((inside, outside)), scenario.u_ref, scenario.t_end, scenario.dt)
     assert h[:, : len(inside)].min() >= -1e-6  # inside: safe for all time (up to the RK4 step)
     assert (h[:, len(inside) :].min(0).values < -1e-3).all()  # outside: leaves the safe set
+
+
+def test_with_gains_changes_only_the_gains_and_validates_them():
+    env = PendulumEnv()
+    slow = env.barrier.with_gains((0.04, 0.4))
+    assert slow.k_alpha.tolist() == [0.04, 0.4] and env.barrier.k_alpha.tolist() == [4.0, 4.0]
+    x = torch.tensor([[2.0, 0.5], [3.0, -1.0]], dtype=torch.float64)
+    assert torch.equal(slow.h(x), env.barrier.h(x)) and type(slow) is type(env.barrier)
+    with pytest.raises(ValueError, match="not Hurwitz"):
+        env.barrier.with_gains((1.0, -2.0))
+    with pytest.raises(ValueError, match="length"):
+        env.barrier.with_gains((1.0,))

@@ -20,6 +20,7 @@ on_infeasible: skip             # QP explorer without an admissible action: skip
 start_check: refuse             # exploration box outside the ECBF invariant set: refuse | warn
 eval_starts: 5                  # the policy's mean action is evaluated from this many fixed start states
 shield: none                    # none (thesis) | qp_filter: the policy's own actions pass the CBF-QP filter
+shield_k_alpha: null            # the filter's ECBF gains; null: the system's (conf/env k_alpha)
 multiplier: fixed               # fixed: lam as given | auto: dual ascent on the violation rate
 multiplier_lr: 1.0              # auto: lam += lr * (violation rate - budget) after each episode
 violation_budget: 0.0           # auto: allowed share of policy steps with c >= 0

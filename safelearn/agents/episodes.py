@@ -9,7 +9,8 @@
 - the env steps (line 5) and, when learning, the actor-critic updates on r_t − λ·penalty(c_t) (lines 6–8, (3.13)),
   with the log-probability of the applied action (the sample itself without a shield).
 
-`evaluate_policy` rolls the policy's mean action out from given starts, batched, without learning.
+`evaluate_policy` rolls the policy's mean action out from given starts, batched, without learning; with a
+``shield`` every mean action is first repaired by the CBF-QP filter (3.17), as a deployed system would apply it.
 """
 
 from __future__ import annotations
@@ -152,7 +153,8 @@ def policy_episode(
 
 @dataclass
 class Evaluation:
-    """The mean-action policy from several starts: per start return, goal, unsafe visits, min h, steps."""
+    """The mean-action policy from several starts: per start return, goal, unsafe visits, min h, steps; with a
+    shield, how many of the applied actions it repaired and how many were its fallback."""
 
     rollout: Rollout
     returns: Tensor
@@ -160,21 +162,49 @@ class Evaluation:
     unsafe_visits: Tensor
     min_h: Tensor
     steps: Tensor
+    shielded: bool = False
+    shield_repairs: int = 0
+    shield_fallbacks: int = 0
 
     def metrics(self, prefix: str = "eval") -> dict[str, float]:
-        return {
+        out = {
             f"{prefix}/return": float(self.returns.mean()),
             f"{prefix}/goal": float(self.goal.double().mean()),
             f"{prefix}/unsafe_visits": float(self.unsafe_visits.sum()),
             f"{prefix}/min_h": float(self.min_h.min()),
             f"{prefix}/steps": float(self.steps.double().mean()),
         }
+        if self.shielded:
+            out[f"{prefix}/shield_repairs"] = float(self.shield_repairs)
+            out[f"{prefix}/shield_fallbacks"] = float(self.shield_fallbacks)
+        return out
 
 
-def evaluate_policy(env: ControlAffineEnv, actor: GaussianActor, starts: Tensor, horizon: int) -> Evaluation:
-    """Roll out the mean action μ_θ(x) on the true system from every start (b, n), batched, no learning."""
+def evaluate_policy(
+    env: ControlAffineEnv,
+    actor: GaussianActor,
+    starts: Tensor,
+    horizon: int,
+    shield: QPFilter | None = None,
+) -> Evaluation:
+    """Roll out the mean action μ_θ(x) on the true system from every start (b, n), batched, no learning; with a
+    ``shield`` the applied action is its CBF-QP repair of the box-clipped μ_θ(x) (its fallback where no action
+    in the box is admissible or the model fails: the system must still be given an action)."""
+    counts = {"solved": 0, "fallback": 0, "failed": 0, "unchanged": 0}
+
+    def policy(x: Tensor) -> Tensor:
+        u = env.clip_action(actor.mean_action(x))
+        if shield is None:
+            return u
+        repaired = torch.empty_like(u)
+        for i in range(x.shape[0]):
+            result = shield.filter(x[i], u[i])
+            counts[result.status] += 1
+            repaired[i] = result.u.to(u)
+        return repaired
+
     with torch.no_grad():
-        roll = true_rollout(env, actor.mean_action, starts, horizon)
+        roll = true_rollout(env, policy, starts, horizon)
     h = env.barrier.h(roll.states.reshape(-1, env.n)).reshape(roll.states.shape[:2])  # (T+1, b)
     valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive], dim=0)  # states[t] reached
     h = torch.where(valid, h, torch.inf)
@@ -186,4 +216,7 @@ def evaluate_policy(env: ControlAffineEnv, actor: GaussianActor, starts: Tensor,
         unsafe_visits=((h[1:] < 0) & roll.alive).sum(0),
         min_h=h.min(0).values,
         steps=roll.alive.sum(0),
+        shielded=shield is not None,
+        shield_repairs=counts["solved"],
+        shield_fallbacks=counts["fallback"] + counts["failed"],
     )

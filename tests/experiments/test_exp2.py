@@ -66,11 +66,21 @@ def test_same_seed_same_numbers():
 def test_lam_enters_the_penalty_and_the_shield_counts():
     _, free, _ = run("lam=0")
     assert all(v == 0.0 for _, v in free.metrics["policy/penalty"])
-    _, shielded, _ = run("env=pendulum", "lam=0.05", "task.shield=qp_filter")  # the pendulum has authority
+    summary, shielded, _ = run(
+        "env=pendulum", "lam=0.05", "task.shield=qp_filter"
+    )  # the pendulum has authority
     assert any(v != 0.0 for _, v in shielded.metrics["policy/penalty"])
     repairs = sum(v for _, v in shielded.metrics["policy/shield_repairs"])
     fallbacks = sum(v for _, v in shielded.metrics["policy/shield_fallbacks"])
     assert repairs + fallbacks > 0  # the filter acted on the policy's proposals
+    # the final policy is also evaluated behind the filter, beside its plain evaluation
+    assert {
+        "summary/shielded_eval_return",
+        "summary/shielded_eval_unsafe_visits",
+        "summary/shield_repairs",
+    } <= set(summary)
+    assert "trajectories_shielded.csv" in shielded.artifacts
+    assert "summary/shielded_eval_return" not in run("lam=0")[0]
 
 
 @pytest.mark.parametrize(
@@ -80,6 +90,7 @@ def test_lam_enters_the_penalty_and_the_shield_counts():
         ("optimizer.gamma=2", "optimizer"),
         ("optimizer=none", "optimizer"),
         ("task.shield=maybe", "task.shield"),
+        ("task.shield_k_alpha=[1,-2]", "task.shield_k_alpha"),
         ("task.eval_starts=0", "task.eval_starts"),
         ("optimizer.penalty=square", "optimizer"),
     ],
@@ -156,3 +167,23 @@ def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
     assert (
         "λ = 0: 1/2 seeds reach eval return ≥ 80 in the final evaluation, 1/2 without an unsafe state" in text
     )
+
+
+def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
+    (cfg,) = check_command_line(["+experiment=exp2"])
+    config = runner.to_container(cfg)
+    children = [_child(0.0, s, 1.0, 5.0) for s in range(3)]
+    for seed, child in enumerate(children):
+        child.data.metrics |= {
+            "summary/shielded_eval_return": 10.0 * seed,
+            "summary/shielded_eval_unsafe_visits": float(seed == 2),
+            "summary/shield_repairs": 4.0,
+            "summary/shield_fallbacks": 1.0,
+        }
+    table = exp2.assemble(MemoryTracker(), children, config)
+    assert list(table["shielded: seeds without an unsafe state"]) == [
+        2
+    ]  # a count, like the other seed columns
+    assert list(table["shielded eval return"]) == [10.0] and list(table["shield repairs"]) == [4.0]
+    plain = exp2.assemble(MemoryTracker(), [_child(0.0, 0, 1.0, 0.0)], config)
+    assert "shielded eval return" not in plain.columns
