@@ -67,6 +67,15 @@ def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
             f"{total['eval']:g}, during training {total['training']:g} and during exploration "
             f"{total['exploration']:g} (all seeds)"
         )
+        if "shielded eval return" in table.columns and not pd.isna(r["shielded eval return"]):
+            shielded_sd = f" ± {r['shielded eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
+            parts[-1] += (
+                f"; deployed behind the CBF-QP filter, {_count(r, 'shielded: seeds without an unsafe state')} "
+                f"seeds without an unsafe state (unsafe states {r['shielded eval unsafe visits'] * r['n_seeds']:g}),"
+                f" eval return {r['shielded eval return']:.1f}{shielded_sd}, "
+                f"{r['shield repairs'] * r['n_seeds']:g} repairs and {r['shield fallbacks'] * r['n_seeds']:g} "
+                "fallbacks (all seeds)"
+            )
     return [f"Ours ({key}): " + "; ".join(parts) + ".", ""]
 
 

@@ -88,6 +88,20 @@ def test_outcome_sentence_reads_the_right_columns():
     )
     assert "eval return 61.2 ± 3.5, lowest state -0.912" in text
     assert "unsafe states in evaluation 10, during training 150 and during exploration 0 (all seeds)" in text
+    assert "CBF-QP" not in text  # no shield, no shielded clause
+    row |= {
+        "shielded: seeds without an unsafe state": 3.0,
+        "shielded eval return": 42.25,
+        "shielded eval return sd": 1.5,
+        "shielded eval unsafe visits": 0.4,
+        "shield repairs": 7.0,
+        "shield fallbacks": 0.2,
+    }
+    (text, _) = report_rl.outcome_sentence(pd.DataFrame([row]), "exp2")
+    assert (
+        "deployed behind the CBF-QP filter, 3/5 seeds without an unsafe state (unsafe states 2), eval return "
+        "42.2 ± 1.5, 35 repairs and 1 fallbacks (all seeds)" in text
+    )
 
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
