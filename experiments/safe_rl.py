@@ -328,17 +328,20 @@ def _group_label(params: dict[str, str], by: list[str]) -> str:
 def _sweep_figures(
     parent: Any, children: list[Any], config: dict[str, Any], by: list[str], name: str
 ) -> None:
-    """Episodic returns (mean and band over seeds per group) and each seed's final trajectory per group."""
+    """Episodic returns (mean and band over seeds per group) and each seed's final trajectory per group, also
+    behind the CBF-QP filter where the runs evaluated it (``task.shield``)."""
     curves: dict[str, list[pd.DataFrame]] = {}
     paths: dict[str, dict[str, pd.DataFrame]] = {}
     for child in children:
         if child.info.status != "FINISHED":
             continue
         label = _group_label(child.data.params, by)
+        seed = f"seed {child.data.params.get('seed')}"
         curves.setdefault(label, []).append(_artifact_frame(parent, child, "episodes.csv"))
-        paths.setdefault(label, {})[f"seed {child.data.params.get('seed')}"] = _artifact_frame(
-            parent, child, "trajectories.csv"
-        )
+        paths.setdefault(label, {})[seed] = _artifact_frame(parent, child, "trajectories.csv")
+        if "summary/shielded_eval_return" in child.data.metrics:
+            shielded = f"{label}, behind the CBF-QP filter"
+            paths.setdefault(shielded, {})[seed] = _artifact_frame(parent, child, "trajectories_shielded.csv")
     env = construct("env", config["env"])
     geometry = config["env"].get("geometry", {}).get("trajectory", {})
     index = int(config["task"]["trajectory_index"])

@@ -173,6 +173,7 @@ def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
     (cfg,) = check_command_line(["+experiment=exp2"])
     config = runner.to_container(cfg)
     children = [_child(0.0, s, 1.0, 5.0) for s in range(3)]
+    path = pd.DataFrame({"start": [0, 0], "step": [0, 1], "time": [0.0, 1.0], "state": [-0.5, -0.55]})
     for seed, child in enumerate(children):
         child.data.metrics |= {
             "summary/shielded_eval_return": 10.0 * seed,
@@ -180,7 +181,11 @@ def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
             "summary/shield_repairs": 4.0,
             "summary/shield_fallbacks": 1.0,
         }
-    table = exp2.assemble(MemoryTracker(), children, config)
+        MemoryTracker.runs[child.info.run_id].log_text(path.to_csv(index=False), "trajectories_shielded.csv")
+    parent = MemoryTracker()
+    table = exp2.assemble(parent, children, config)
+    assert parent.artifacts["exp2_trajectories_1.txt"] == "λ = 0.0, behind the CBF-QP filter"
+    assert "exp2_trajectories_1.png" in parent.artifacts
     assert list(table["shielded: seeds without an unsafe state"]) == [
         2
     ]  # a count, like the other seed columns
