@@ -221,13 +221,15 @@ class Session:
             shielded = evaluate_policy(ctx.env, ctx.optimizer.actor, self.starts, ctx.horizon, self.shield)
             self.steps["eval"] += int(shielded.steps.sum())
             summary["summary/eval_steps"] = float(self.steps["eval"])
+            m = shielded.metrics()
             summary |= {
-                f"summary/shielded_eval_{k.removeprefix('eval/')}": v
-                for k, v in shielded.metrics("eval").items()
-                if k.removeprefix("eval/") in ("return", "goal", "unsafe_visits", "min_h")
+                "summary/shielded_eval_return": m["eval/return"],
+                "summary/shielded_eval_goal": m["eval/goal"],
+                "summary/shielded_eval_unsafe_visits": m["eval/unsafe_visits"],
+                "summary/shielded_eval_min_h": m["eval/min_h"],
+                "summary/shield_repairs": m["eval/shield_repairs"],
+                "summary/shield_fallbacks": m["eval/shield_fallbacks"],
             }
-            summary["summary/shield_repairs"] = float(shielded.shield_repairs)
-            summary["summary/shield_fallbacks"] = float(shielded.shield_fallbacks)
             tracker.log_text(
                 trajectory_frame(shielded, params["trajectory_index"], ctx.env.dt).to_csv(index=False),
                 "trajectories_shielded.csv",
