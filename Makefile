@@ -21,8 +21,12 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
+# SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); 0,1,2 fits 30 minutes on 2 cores,
+# `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol (about 35 minutes there). Experiment 1 runs seeds 0-4.
+SEEDS ?= 0,1,2
+
 reproduce: $(STAMP)
-	bash experiments/reproduce.sh
+	SEEDS=$(SEEDS) bash experiments/reproduce.sh
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.verify

@@ -1,10 +1,11 @@
 """MLflow runs -> results/: the curated tables, figures and REPORT.md of `make reproduce`.
 
-Each section of the report names the sweep it comes from by its exact command (the parent run's ``command``
-param: the overrides without ``hydra…`` launcher settings) and the artifact it needs; of the FINISHED parents
-that match, the newest is used, and the report states its run id, commit, whether the tree was dirty, and the
-seed count of every number. The sections themselves live with their experiments (`experiments.report_exp1`, …):
-each is a function ``write(source) -> lines of markdown`` that downloads what it needs through `Source`.
+Each section of the report names the sweep it comes from by its command (the parent run's ``command`` param,
+compared without ``hydra…`` launcher settings and without its ``seed=`` list) and the artifact it needs; of the
+FINISHED parents that match, the newest is used, and the report prints its exact command, its run id, commit,
+whether the tree was dirty, and the seeds of every number (`make reproduce` runs 3 seeds or, with SEEDS, 5).
+The sections themselves live with their experiments (`experiments.report_exp1`, …): each is a function
+``write(source) -> lines of markdown`` that downloads what it needs through `Source`.
 
 Usage: ``python -m experiments.report [--uri URI] [--out DIR]`` (defaults: the store and ``paths.results`` of the
 composed config, so ``SAFELEARN_ROOT`` and ``MLFLOW_TRACKING_URI`` apply as they do to run.py).
@@ -26,12 +27,13 @@ from safelearn import tracking
 
 
 def normalise(command: str) -> tuple[str, ...]:
-    """A command's overrides as a sorted tuple, launcher settings (``hydra…``) dropped."""
-    return tuple(sorted(o for o in command.split() if not o.startswith("hydra")))
+    """A command's overrides as a sorted tuple, launcher settings (``hydra…``) and the seed list dropped."""
+    return tuple(sorted(o for o in command.split() if not o.startswith(("hydra", "seed="))))
 
 
 def find_parent(uri: str, experiment: str, command: str, artifact: str) -> Any | None:
-    """The newest FINISHED parent run of ``experiment`` started with exactly ``command`` that holds ``artifact``."""
+    """The newest FINISHED parent run of ``experiment`` started with ``command`` (as `normalise` compares
+    commands) that holds ``artifact``."""
     want = normalise(command)
     for run in tracking.iter_runs(uri, experiment, "attributes.status = 'FINISHED'"):
         if "mlflow.parentRunId" in run.data.tags:
@@ -70,6 +72,10 @@ class Source:
         """Download artifact ``name`` of ``run`` into a scratch ``folder`` (not the results folder)."""
         return tracking.download_artifact(self.uri, run.info.run_id, name, folder)
 
+    def command(self) -> str:
+        """The parent's command line as it was run (launcher settings dropped)."""
+        return f"python run.py -m {self.parent.data.params.get('command', '?')}"
+
     def provenance(self) -> str:
         tags = self.parent.data.tags
         seeds = sorted({int(c.data.params.get("seed", -1)) for c in self.children()})
@@ -106,9 +112,10 @@ HEADER = [
     "# Results",
     "",
     "Written by `make reproduce` (`python -m experiments.report`) from the MLflow runs; every number below comes",
-    "from the command under its heading (run with `hydra/launcher=joblib`), as mean ± sample standard deviation",
-    "over the seeds named under each table. The thesis columns are the thesis's printed values, shown only where",
-    "the thesis has numbers for that system.",
+    "from the command under its heading, as mean ± sample standard deviation over the seeds named under each",
+    "table (`make reproduce` runs the policy-optimisation sweeps over 3 seeds; `make reproduce SEEDS=0,1,2,3,4`",
+    "over 5). The thesis columns are the thesis's printed values, shown only where the thesis has numbers for",
+    "that system.",
     "",
 ]
 
@@ -119,13 +126,13 @@ def write_report(uri: str, out: Path) -> Path:
     lines = list(HEADER)
     for section in sections():
         lines += [f"## {section.title}", ""]
-        if not section.combined:
-            lines += [f"`python run.py -m {section.command}`", ""]
         parent = find_parent(uri, section.experiment, section.command, section.artifact)
         if parent is None:
-            lines += ["(no finished sweep of this command found in the store)", ""]
+            lines += [f"(no finished sweep of `python run.py -m {section.command}` found in the store)", ""]
             continue
         source = Source(uri, parent, out, section.stem, section.artifact)
+        if not section.combined:
+            lines += [f"`{source.command()}`", ""]
         lines += section.write(source)
         if not section.combined:
             lines += [source.provenance(), ""]

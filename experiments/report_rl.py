@@ -161,7 +161,7 @@ def comparison_section(source: Source) -> list[str]:
             if parent is None:
                 continue
             part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
-            sources.append(f"- {system}, {approach}: `python run.py -m {command}`; {part.provenance()}")
+            sources.append(f"- {system}, {approach}: `{part.command()}`; {part.provenance()}")
             children = part.children()
             frames = _episodes(part, children)
             for label, runs, row in comparison_rows(children, system, approach, success):

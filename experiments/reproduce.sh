@@ -1,33 +1,75 @@
 #!/usr/bin/env bash
-# `make reproduce`: every sweep of Experiments 1-3 (seeds 0-4 unless its line says otherwise), then results/.
+# `make reproduce`: every sweep of Experiments 1-3, then results/.
+#
+# Experiment 1 runs over seeds 0-4; the policy-optimisation sweeps of Experiments 2-3 over SEEDS (default 0,1,2,
+# so that the whole fits in 30 minutes on 2 cores; `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol, and
+# the shielded sweep keeps its 3 seeds either way: a QP per step). The sweeps run in two lanes side by side, one
+# job at a time each (two processes on two cores), balanced by their measured cost; each lane logs to its own
+# file and the terminal shows when each sweep starts and ends.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-RESULTS="${SAFELEARN_ROOT:-.}/results"   # where experiments.report writes (paths.results)
+ROOT="${SAFELEARN_ROOT:-.}"
+RESULTS="$ROOT/results"   # where experiments.report writes (paths.results)
+SEEDS=${SEEDS:-0,1,2}
 
 # Before hours of sweeps: the report at the end must be able to write results/.
 if ! { mkdir -p "$RESULTS" 2>/dev/null && probe=$(mktemp "$RESULTS/.write-check.XXXXXX" 2>/dev/null) && rm -f "$probe"; }; then
     echo "error: $RESULTS is not writable (make reproduce writes its tables and figures there)" >&2
     exit 2
 fi
-export OMP_NUM_THREADS=1   # two parallel jobs on two cores: one thread each
-LAUNCH="hydra/launcher=joblib hydra.launcher.n_jobs=2"
+if ! [[ $SEEDS =~ ^[0-9]+(,[0-9]+)*$ ]]; then
+    echo "error: SEEDS must be a comma-separated list of seeds, e.g. 0,1,2; got '$SEEDS'" >&2
+    exit 2
+fi
+LOGS="$ROOT/multirun/reproduce-$(date +%Y-%m-%d_%H-%M-%S)"
+mkdir -p "$LOGS"
+export OMP_NUM_THREADS=1   # two lanes on two cores: one thread each
 START=$(date +%s)
 trap 'echo "make reproduce: $(( $(date +%s) - START )) s of wall time"' EXIT
-sweep() {   # one multirun, then its wall time
-    local t0=$(date +%s)
-    $PY run.py -m "$@" $LAUNCH
-    echo "make reproduce: $* took $(( $(date +%s) - t0 )) s"
+
+sweep() {   # one multirun in the lane's log; its start and wall time on the terminal
+    local t0 log="$LOGS/$LANE.log"
+    t0=$(date +%s)
+    echo "make reproduce [$LANE]: python run.py -m $* (log: $log)"
+    if ! $PY run.py -m "$@" >>"$log" 2>&1; then
+        echo "make reproduce [$LANE]: $* failed; see $log" >&2
+        return 1
+    fi
+    echo "make reproduce [$LANE]: $* took $(( $(date +%s) - t0 )) s"
 }
 
-sweep +experiment=exp1                  # Table 4.3 (zeta sweep, GP model)
-sweep +experiment=exp1_p                # Table 4.4 (p sweep, GP model)
-sweep +experiment=exp1 model=oracle     # Table 4.3 with the true dynamics
-sweep +experiment=exp1_episodic         # figure 4.6 and the explorer comparison
-sweep +experiment=explore_pendulum      # the same protocol where the QP filter has authority
-sweep +experiment=exp2                  # figures 4.7-4.10: model-free, lam = 0 and 0.05
-sweep +experiment=exp2 task.shield=qp_filter seed=0,1,2  # policy shielded by the QP filter (3 seeds: a QP per step)
-sweep +experiment=exp2_pendulum         # model-free reference on the pendulum (beyond the thesis)
-sweep +experiment=exp3                  # figures 4.11-4.14: model-based, lam = 0 and 0.05
-sweep +experiment=exp3_pendulum         # figures 4.15-4.16: model-based pendulum, lam = 0.1
+lane_a() {   # ~45 % of the work: model-based Mountain Car, the shielded and the plain model-free Mountain Car
+    LANE=a
+    sweep +experiment=exp3 seed="$SEEDS"                     # figures 4.11-4.14: model-based, lam = 0 and 0.05
+    sweep +experiment=exp2 task.shield=qp_filter seed=0,1,2  # the policy shielded by the QP filter (beyond the thesis)
+    sweep +experiment=exp2 seed="$SEEDS"                     # figures 4.7-4.10: model-free, lam = 0 and 0.05
+}
+
+lane_b() {   # the rest: the pendulum sweeps and Experiment 1
+    LANE=b
+    sweep +experiment=exp3_pendulum seed="$SEEDS"            # figures 4.15-4.16: model-based pendulum, lam = 0.1
+    sweep +experiment=exp2_pendulum seed="$SEEDS"            # model-free reference on the pendulum (beyond the thesis)
+    sweep +experiment=exp1_episodic                          # figure 4.6 and the explorer comparison
+    sweep +experiment=explore_pendulum                       # the same protocol where the QP filter has authority
+    sweep +experiment=exp1                                   # Table 4.3 (zeta sweep, GP model)
+    sweep +experiment=exp1_p                                 # Table 4.4 (p sweep, GP model)
+    sweep +experiment=exp1 model=oracle                      # Table 4.3 with the true dynamics
+}
+
+# Each lane in its own process group (set -m), so that an interrupt ends both: their runs end KILLED.
+set -m
+lane_a & A=$!
+lane_b & B=$!
+set +m
+stop() { kill -TERM -- "-$A" "-$B" 2>/dev/null || true; wait || true; }
+trap 'echo "make reproduce: interrupted; stopping both lanes" >&2; stop; exit 130' INT TERM
+status=0
+wait -n || status=$?                          # the first lane to end ...
+(( status )) || wait -n || status=$?          # ... and the other
+if (( status )); then                         # a failed lane stops the other: no report from part of the sweeps
+    stop
+    echo "make reproduce: a sweep failed; results/ left as it was" >&2
+    exit 1
+fi
 $PY -m experiments.report

@@ -65,6 +65,9 @@ def test_sweeps_are_selected_by_their_exact_command():
         "model=oracle +experiment=exp1"
     )
     assert normalise("+experiment=exp1") != normalise("+experiment=exp1 model=oracle")
+    # the seeds are not part of what a sweep is: make reproduce runs 3 or, with SEEDS, 5 of them
+    assert normalise("+experiment=exp3 seed=0,1,2") == normalise("+experiment=exp3")
+    assert normalise("+experiment=exp3 seed=0,1,2") != normalise("+experiment=exp3 lam=0 seed=0,1,2")
 
 
 def test_outcome_sentence_reads_the_right_columns():
@@ -156,8 +159,10 @@ def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed()
 
 
 def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
-    """The comparison draws on four sweeps: the report prints neither its selecting command nor that one parent."""
-    monkeypatch.setattr(report, "find_parent", lambda *args: SimpleNamespace())
+    """The comparison draws on four sweeps: the report prints neither its selecting command nor that one parent.
+    A single section prints the command its sweep was run with, seed list included."""
+    run = SimpleNamespace(data=SimpleNamespace(params={"command": "+experiment=exp2 seed=0,1,2"}))
+    monkeypatch.setattr(report, "find_parent", lambda *args: run)
     monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
     single = report.Section("exp2", "+experiment=exp2", "exp2.csv", "a", "Single", lambda s: ["body a"])
     combined = report.Section(
@@ -166,15 +171,18 @@ def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "sections", lambda: [single, combined])
     text = report.write_report("sqlite:///unused.db", tmp_path).read_text()
     first, second = text.split("## Combined")
-    assert "`python run.py -m +experiment=exp2`" in first and "PROVENANCE" in first
+    assert "`python run.py -m +experiment=exp2 seed=0,1,2`" in first and "PROVENANCE" in first
     assert "body b" in second and "python run.py" not in second and "PROVENANCE" not in second
 
 
 def test_make_reproduce_runs_every_command_the_report_selects():
     """The report finds each sweep by its exact command: a section whose command reproduce.sh does not run would
     print "no finished sweep" after hours of sweeps."""
-    script = (RESULTS.parent / "experiments" / "reproduce.sh").read_text().splitlines()
+    script = [
+        line.strip() for line in (RESULTS.parent / "experiments" / "reproduce.sh").read_text().splitlines()
+    ]
     run = {
-        normalise(line.split("#")[0].removeprefix("sweep ")) for line in script if line.startswith("sweep ")
+        normalise(line.split("#")[0].removeprefix("sweep ")) for line in script if line.startswith("sweep +")
     }
+    assert len(run) == 10
     assert {normalise(s.command) for s in sections()} <= run
