@@ -296,7 +296,7 @@ def assemble(cfg: DictConfig, parent: tracking.Tracker) -> list[Any]:
     """After a multirun: hand the parent and its children to the task's ``assemble`` function, if any.
 
     Returns:
-        The parent's child runs (MLflow ``Run`` objects, oldest first).
+        The parent's child runs (MLflow ``Run`` objects, by name: `safelearn.tracking.child_runs`).
     """
     children = tracking.child_runs(parent.uri, parent.run_id)
     name = cfg.task.get("assemble")

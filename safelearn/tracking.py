@@ -463,7 +463,10 @@ def start_parent(
 
 @_uninterrupted
 def child_runs(uri: str, parent_run_id: str) -> list[Run]:
-    """The child runs of a parent run, oldest first."""
+    """The child runs of a parent run by name (the swept values), oldest first among equal names.
+
+    By name, not by start time: a table aggregated from them then sums its seeds in the same order however the
+    jobs were launched (two joblib workers, one lane, a resume), and agrees to the last bit."""
     client = open_client(uri)
     parent = client.get_run(parent_run_id)
     runs = client.search_runs(
@@ -472,7 +475,7 @@ def child_runs(uri: str, parent_run_id: str) -> list[Run]:
         order_by=["attributes.start_time ASC"],
         max_results=10_000,
     )
-    return list(runs)
+    return sorted(runs, key=lambda run: run.info.run_name or "")  # stable: oldest first among equal names
 
 
 @_uninterrupted

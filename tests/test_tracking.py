@@ -50,15 +50,18 @@ def test_children_are_found_under_their_parent(uri, tmp_path, monkeypatch):
     monkeypatch.delenv(tracking.PARENT_ENV, raising=False)
     parent = tracking.start_parent(uri, "t", "sweep", tmp_path, tags={})
     assert tracking.os.environ[tracking.PARENT_ENV] == parent.run_id
-    for _ in range(2):
-        with tracking.Tracker(uri, "t", parent_run_id=parent.run_id):
+    for name in ("seed=1", "seed=0", "seed=1"):
+        with tracking.Tracker(uri, "t", run_name=name, parent_run_id=parent.run_id):
             pass
     with tracking.Tracker(uri, "t"):
         pass
     parent.end()
     monkeypatch.delenv(tracking.PARENT_ENV)
     kids = tracking.child_runs(uri, parent.run_id)
-    assert len(kids) == 2 and all(k.info.status == "FINISHED" for k in kids)
+    assert len(kids) == 3 and all(k.info.status == "FINISHED" for k in kids)
+    # by name, whatever order the jobs started in (a table sums its seeds in one order); equal names oldest first
+    assert [k.info.run_name for k in kids] == ["seed=0", "seed=1", "seed=1"]
+    assert kids[1].info.start_time <= kids[2].info.start_time
 
 
 def test_uri_resolution_prefers_explicit_then_environment(monkeypatch, tmp_path):
