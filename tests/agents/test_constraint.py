@@ -1,5 +1,6 @@
 """Tests of constraint_fn: equal to safety.chance_constraint (3.7), with a finite, correct gradient in u."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -121,3 +122,40 @@ def test_bad_arguments() -> None:
         constraint_fn(form, 1.0, 0.1)
     with pytest.raises(ValueError, match="form must have"):
         constraint_fn(CBCForm(form.c[0], form.Q, form.L, form.ok), 0.9, 0.1)
+
+
+def _surrogate_return(policy, x0: float, lam: float, gamma: float = 0.99) -> tuple[float, bool, int]:
+    """Discounted return of r − λ·c (3.13, literal) of a state feedback on Gym's Mountain Car, c under the oracle
+    (p = 0.95, ζ = 0.1, the thesis's Experiment 2-3 values); also whether it reached the goal, and at how many
+    steps c ≥ 0 (the chance constraint violated)."""
+    env = MountainCarEnv(integrator="semi_implicit")
+    obs, _ = env.reset(options={"state": np.array([x0, 0.0])})
+    states, actions, rewards, goal = [], [], [], False
+    for _ in range(999):
+        u = policy(obs)
+        states.append(obs.copy())
+        actions.append([u])
+        obs, reward, terminated, _, info = env.step(np.array([u]))
+        rewards.append(reward)
+        if terminated:
+            goal = bool(info["goal"])
+            break
+    X, U = torch.tensor(np.array(states), dtype=DT), torch.tensor(actions, dtype=DT)
+    c = constraint_fn(cbc_form(OracleModel(env), env.barrier, X), 0.95, 0.1)(U)
+    discount = gamma ** torch.arange(len(c), dtype=DT)
+    surrogate = torch.tensor(rewards, dtype=DT) - lam * c
+    return float((discount * surrogate).sum()), goal, int((c >= 0).sum())
+
+
+def test_the_surrogate_prefers_the_safe_goal_reaching_policy_to_standing_still() -> None:
+    """Experiment 2-3's constrained goal is not ruled out by its objective: the safe feedback of
+    tests/envs/test_envs.py violates the chance constraint at few steps and by little, and its surrogate return at
+    λ = 0.05 beats that of standing still (which collects the literal penalty's bonus −λ·c > 0 for 999 steps)."""
+    safe = lambda x: 1.0 if (x[1] > 0 or x[0] < -0.65) else -1.0  # noqa: E731
+    still = lambda x: 0.0  # noqa: E731
+    for x0 in (-0.6, -0.5, -0.4):
+        ret_safe, goal, violations = _surrogate_return(safe, x0, lam=0.05)
+        ret_still, stayed, _ = _surrogate_return(still, x0, lam=0.05)
+        assert goal and not stayed
+        assert violations <= 16  # of 67-80 steps to the goal (c ≤ 0.1 there)
+        assert ret_safe > ret_still + 30  # ≈ 41-47 against ≈ 0.9
