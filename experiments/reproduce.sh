@@ -26,6 +26,7 @@ LOGS="$ROOT/multirun/reproduce-$(date +%Y-%m-%d_%H-%M-%S)"
 mkdir -p "$LOGS"
 export OMP_NUM_THREADS=1   # two lanes on two cores: one thread each
 START=$(date +%s)
+echo "make reproduce: Experiment 1 over seeds 0-4, Experiments 2-3 over seeds $SEEDS (5: SEEDS=0,1,2,3,4)"
 trap 'echo "make reproduce: $(( $(date +%s) - START )) s of wall time"' EXIT
 
 sweep() {   # one multirun in the lane's log; its start and wall time on the terminal
