@@ -93,7 +93,8 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, ru
     assert list(table["n_seeds"]) == [2, 2]
     assert (results / "table4_3.png").exists() and (results / "table4_3_pairs.png").exists()
     assert "seeds 0, 1" in text
-    assert "no finished sweep of this command" in text  # a section whose exact command has no sweep says so
+    # a section whose command has no sweep says so, and names the command
+    assert "(no finished sweep of `python run.py -m +experiment=exp1` found in the store)" in text
 
 
 TINY_RL = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
