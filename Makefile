@@ -22,7 +22,7 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
 # SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); 0,1,2 fits 30 minutes on 2 cores,
-# `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol (about 35 minutes there). Experiment 1 runs seeds 0-4.
+# `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol (at least 31 minutes there). Experiment 1 runs seeds 0-4.
 SEEDS ?= 0,1,2
 
 reproduce: $(STAMP)

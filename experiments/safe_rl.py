@@ -203,6 +203,7 @@ class Session:
             ),
             "trajectory.png",
         )
+        shielded = self._deployed(tracker) if self.shield is not None else {}  # counts its eval steps too
         final = self.rows[-1]
         summary = {
             "summary/eval_return": final["eval/return"],
@@ -216,26 +217,28 @@ class Session:
             "summary/true_steps_to_goal": self.first_goal,
             "summary/eval_steps": float(self.steps["eval"]),
             "summary/lam": self.lam,
-        }
-        if self.shield is not None:  # the final policy deployed behind the CBF-QP filter
-            shielded = evaluate_policy(ctx.env, ctx.optimizer.actor, self.starts, ctx.horizon, self.shield)
-            self.steps["eval"] += int(shielded.steps.sum())
-            summary["summary/eval_steps"] = float(self.steps["eval"])
-            m = shielded.metrics()
-            summary |= {
-                "summary/shielded_eval_return": m["eval/return"],
-                "summary/shielded_eval_goal": m["eval/goal"],
-                "summary/shielded_eval_unsafe_visits": m["eval/unsafe_visits"],
-                "summary/shielded_eval_min_h": m["eval/min_h"],
-                "summary/shield_repairs": m["eval/shield_repairs"],
-                "summary/shield_fallbacks": m["eval/shield_fallbacks"],
-            }
-            tracker.log_text(
-                trajectory_frame(shielded, params["trajectory_index"], ctx.env.dt).to_csv(index=False),
-                "trajectories_shielded.csv",
-            )
+        } | shielded
         tracker.log_metrics(summary)
         return summary
+
+    def _deployed(self, tracker: Any) -> dict[str, float]:
+        """The final policy deployed behind the CBF-QP filter: its summary metrics and shielded trajectories."""
+        ctx = self.ctx
+        shielded = evaluate_policy(ctx.env, ctx.optimizer.actor, self.starts, ctx.horizon, self.shield)
+        self.steps["eval"] += int(shielded.steps.sum())
+        tracker.log_text(
+            trajectory_frame(shielded, self.params["trajectory_index"], ctx.env.dt).to_csv(index=False),
+            "trajectories_shielded.csv",
+        )
+        m = shielded.metrics()
+        return {
+            "summary/shielded_eval_return": m["eval/return"],
+            "summary/shielded_eval_goal": m["eval/goal"],
+            "summary/shielded_eval_unsafe_visits": m["eval/unsafe_visits"],
+            "summary/shielded_eval_min_h": m["eval/min_h"],
+            "summary/shield_repairs": m["eval/shield_repairs"],
+            "summary/shield_fallbacks": m["eval/shield_fallbacks"],
+        }
 
 
 def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
