@@ -35,6 +35,8 @@ geometry:               # where the experiments act on this system; read by the 
   features:             # the policy's feature map is fitted on states drawn from this box (the observation box)
     low: [-1.2, -0.07]
     high: [0.6, 0.07]
+  evaluation:           # the policy's mean action is evaluated on the true system from an even grid of the start box
+    grid: [21, 1]               # x1 = -0.6 ... -0.4 in steps of 0.01, v = 0
   trajectory:           # what the trajectory figures plot (thesis figures 4.8, 4.10, 4.12, 4.14)
     index: 0
     label: x1 (position)

@@ -34,6 +34,8 @@ geometry:               # where the experiments act on this system; read by the 
   features:             # theta inside the 135 deg cone about upright, |omega| <= 8 rad/s
     low: [0.7853981633974483, -8.0]
     high: [5.497787143782138, 8.0]
+  evaluation:           # the policy's mean action is evaluated on the true system from an even grid of the start box
+    grid: [15, 7]               # 105 starts: theta = pi +- 0.3 (15 values), omega = +-0.3 (7 values)
   trajectory:           # thesis figure 4.16
     index: 0
     label: θ [rad] (π = upright)

@@ -268,6 +268,21 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         """Draw a start state x_i ~ U(start_low_i, start_high_i), i = 1..n, in order from rng: (n,) float64."""
         return rng.uniform(self.start_low, self.start_high)
 
+    def start_grid(self, counts: Sequence[int]) -> Tensor:
+        """Evenly spaced start states over the start box: counts[i] values of coordinate i (1: the midpoint,
+        also the only value of a coordinate whose range is a point), all combinations: (Π counts, n) float64,
+        the last coordinate varying fastest."""
+        counts = [int(c) for c in counts]
+        if len(counts) != self.n or any(c < 1 for c in counts):
+            raise ValueError(f"counts must be {self.n} integers >= 1 (one per state coordinate); got {counts!r}")
+        axes = [
+            torch.linspace(float(lo), float(hi), c, dtype=torch.float64)
+            if c > 1
+            else torch.tensor([0.5 * (lo + hi)], dtype=torch.float64)
+            for lo, hi, c in zip(self.start_low, self.start_high, counts, strict=True)
+        ]
+        return torch.cartesian_prod(*axes).reshape(-1, self.n)
+
     # ---- gymnasium API --------------------------------------------------------------------------------
 
     def reset(

@@ -197,3 +197,18 @@ def test_pendulum_semi_implicit_update() -> None:
     u = torch.tensor([[1.5]], dtype=torch.float64)
     omega = 0.2 + 0.05 * (-10.0 * math.sin(3.0) + 1.5)
     torch.testing.assert_close(env.next_state(x, u), torch.tensor([[3.0 + 0.05 * omega, omega]]).double())
+
+
+def test_start_grid_spans_the_start_box_evenly() -> None:
+    grid = MountainCarEnv().start_grid([21, 1])
+    assert grid.shape == (21, 2)
+    torch.testing.assert_close(grid[:, 0], torch.linspace(-0.6, -0.4, 21, dtype=torch.float64))
+    assert bool((grid[:, 1] == 0).all())
+    pendulum = PendulumEnv().start_grid([15, 7])
+    assert pendulum.shape == (105, 2)
+    assert pendulum[:, 0].unique().numel() == 15 and pendulum[:, 1].unique().numel() == 7
+    torch.testing.assert_close(pendulum.min(0).values, torch.tensor([math.pi - 0.3, -0.3], dtype=torch.float64))
+    torch.testing.assert_close(pendulum.max(0).values, torch.tensor([math.pi + 0.3, 0.3], dtype=torch.float64))
+    assert PendulumEnv().start_grid([1, 1]).tolist() == [[math.pi, 0.0]]
+    with pytest.raises(ValueError, match="one per state coordinate"):
+        MountainCarEnv().start_grid([21])
