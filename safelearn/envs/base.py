@@ -274,7 +274,9 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         the last coordinate varying fastest."""
         counts = [int(c) for c in counts]
         if len(counts) != self.n or any(c < 1 for c in counts):
-            raise ValueError(f"counts must be {self.n} integers >= 1 (one per state coordinate); got {counts!r}")
+            raise ValueError(
+                f"counts must be {self.n} integers >= 1 (one per state coordinate); got {counts!r}"
+            )
         axes = [
             torch.linspace(float(lo), float(hi), c, dtype=torch.float64)
             if c > 1

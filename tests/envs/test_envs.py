@@ -207,8 +207,12 @@ def test_start_grid_spans_the_start_box_evenly() -> None:
     pendulum = PendulumEnv().start_grid([15, 7])
     assert pendulum.shape == (105, 2)
     assert pendulum[:, 0].unique().numel() == 15 and pendulum[:, 1].unique().numel() == 7
-    torch.testing.assert_close(pendulum.min(0).values, torch.tensor([math.pi - 0.3, -0.3], dtype=torch.float64))
-    torch.testing.assert_close(pendulum.max(0).values, torch.tensor([math.pi + 0.3, 0.3], dtype=torch.float64))
+    torch.testing.assert_close(
+        pendulum.min(0).values, torch.tensor([math.pi - 0.3, -0.3], dtype=torch.float64)
+    )
+    torch.testing.assert_close(
+        pendulum.max(0).values, torch.tensor([math.pi + 0.3, 0.3], dtype=torch.float64)
+    )
     assert PendulumEnv().start_grid([1, 1]).tolist() == [[math.pi, 0.0]]
     with pytest.raises(ValueError, match="one per state coordinate"):
         MountainCarEnv().start_grid([21])
