@@ -143,7 +143,7 @@ def check_params(params: dict[str, Any], ctx: Context) -> None:
 
 
 def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Transitions:
-    """The safely gathered prior data set the GP is first fitted on."""
+    """The safely gathered prior data set the GP is first fitted on (``seed``: the run's seed_data stream)."""
     pairs = randomized_rollouts(
         env,
         params["n_init"],
@@ -151,7 +151,7 @@ def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Trans
         params["init_high"],
         params["segment"],
         params["hold"],
-        seed + 1,
+        seed,
         safe_start=True,
         safe_next=True,
     )
@@ -225,9 +225,9 @@ def _log_pairs(tracker: Any, pairs: PairSet, truth: Labels, admit: Tensor | None
 
 def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     """One row of Table 4.3/4.4 at (ctx.p, ctx.zeta)."""
-    pairs = pair_set(ctx.env, params, ctx.seed)
+    pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.zeta)
-    data = seed_data(ctx.env, params, ctx.seed)
+    data = seed_data(ctx.env, params, ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
     metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
     metrics["model/rmse"] = grid_error(ctx, model, params)
@@ -255,12 +255,12 @@ def pair_figure(env: ControlAffineEnv, pairs: PairSet, admit: Tensor, safe: Tens
 
 def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     """Figure 4.6: per-episode verification of the fixed set while the GP learns from safe exploration."""
-    pairs = pair_set(ctx.env, params, ctx.seed)
+    pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.zeta)
-    data = seed_data(ctx.env, params, ctx.seed)
+    data = seed_data(ctx.env, params, ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)
     explorer = ctx.explorer
-    rng = np.random.default_rng(ctx.seed + 2)
+    rng = ctx.streams.numpy("explore_start")
 
     def start() -> np.ndarray:
         return rng.uniform(params["explore_low"], params["explore_high"])
@@ -292,7 +292,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
             zeta=ctx.zeta,
             bound=ctx.bound,
             horizon=ctx.horizon,
-            seed=ctx.seed + 1000 + episode,
+            seed=ctx.streams.integer("explore_reset", episode),
             x0=start(),
             on_infeasible=params["on_infeasible"],
             patience=params["patience"],

@@ -1,6 +1,6 @@
-"""Config glue: build models, explorers and policy optimisers for an environment from their YAML arguments.
+"""Config glue: build models and explorers for an environment from their YAML arguments.
 
-Each group file of conf/model, conf/explorer and conf/optimizer names one of these as a partial ``_target_``;
+Each group file of conf/model and conf/explorer names one of these as a partial ``_target_``;
 the runner calls it with the objects built before it (the environment, the model, the thesis knobs and the seed).
 """
 
@@ -8,9 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
-from safelearn.agents import ActorCritic, GaussianActor, LinearCritic, RBFFeatures
+from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
 from safelearn.exploration.policy import PolicyExplorer
@@ -39,7 +37,7 @@ def random_explorer(
     zeta: float,
     bound: str,
     seed: int,
-    optimizer: ActorCritic | None = None,
+    optimizer: PolicyOptimizer | None = None,
     hold: int = 1,
 ) -> RandomExplorer:
     """Uniform actions in the box, each held for ``hold`` steps."""
@@ -53,7 +51,7 @@ def ucb(
     zeta: float,
     bound: str,
     seed: int,
-    optimizer: ActorCritic | None = None,
+    optimizer: PolicyOptimizer | None = None,
     **kwargs: Any,
 ) -> UCBExplorer:
     """Upper-confidence-bound action selection (3.15)-(3.16), verified afterwards by the loop."""
@@ -78,7 +76,7 @@ def qp_filter(
     bound: str,
     seed: int,
     base: Any,
-    optimizer: ActorCritic | None = None,
+    optimizer: PolicyOptimizer | None = None,
     **kwargs: Any,
 ) -> QPFilter:
     """The CBF-QP safety filter (3.17) around a base explorer (itself a partial factory of this module)."""
@@ -95,49 +93,9 @@ def policy_explorer(
     zeta: float,
     bound: str,
     seed: int,
-    optimizer: ActorCritic | None = None,
+    optimizer: PolicyOptimizer | None = None,
 ) -> PolicyExplorer:
-    """Samples of the current policy as proposals (needs optimizer=actor_critic)."""
+    """Samples of the current policy as proposals (needs a policy optimiser)."""
     if optimizer is None:
-        raise ValueError("explorer=policy proposes the policy's actions and needs optimizer=actor_critic")
-    return PolicyExplorer(optimizer.actor, env.action_low, env.action_high, seed=seed)
-
-
-def actor_critic(
-    env: ControlAffineEnv,
-    seed: int,
-    feature_low: list[float],
-    feature_high: list[float],
-    feature_samples: int = 1000,
-    n_features: int = 400,
-    gammas: tuple[float, ...] = (5.0, 2.0, 1.0, 0.5),
-    actor_lr: float = 4e-5,
-    critic_lr: float = 1e-5,
-    gamma: float = 0.99,
-    penalty: str = "literal",
-    reparameterize: bool = False,
-    failed_c: float = 100.0,
-) -> ActorCritic:
-    """Thesis 4.3: features (scaler + RBF union) fitted once on ``feature_samples`` states drawn uniformly from the
-    system's box [feature_low, feature_high], a Gaussian actor (Table 4.1) and a linear critic (Table 4.2)."""
-    low, high = np.asarray(feature_low, dtype=np.float64), np.asarray(feature_high, dtype=np.float64)
-    if low.shape != (env.n,) or high.shape != (env.n,) or not np.all(low < high):
-        raise ValueError(
-            f"feature_low/high must be two lists of {env.n} numbers with low < high; got {low}, {high}"
-        )
-    if not isinstance(feature_samples, int) or feature_samples < 2:
-        raise ValueError(f"feature_samples must be an int >= 2; got {feature_samples!r}")
-    states = np.random.default_rng(seed).uniform(low, high, size=(feature_samples, env.n))
-    features = RBFFeatures(n_components=n_features, gammas=tuple(gammas), seed=seed).fit(states)
-    actor = GaussianActor(features, env.m, seed=seed)
-    critic = LinearCritic(features, seed=seed + 1)
-    return ActorCritic(
-        actor,
-        critic,
-        actor_lr=actor_lr,
-        critic_lr=critic_lr,
-        gamma=gamma,
-        penalty=penalty,
-        reparameterize=reparameterize,
-        failed_c=failed_c,
-    )
+        raise ValueError("explorer=policy proposes the policy's actions and needs an optimizer (not none)")
+    return PolicyExplorer(optimizer.policy, env.action_low, env.action_high, seed=seed)

@@ -19,7 +19,7 @@ def run(ctx: Context, tracker: Any) -> dict[str, float]:
     env, explorer = ctx.env, ctx.explorer
     totals: dict[str, list[float]] = {"return": [], "steps": [], "goal": [], "unsafe_visits": []}
     for episode in tqdm(range(ctx.episodes), desc="rollout", unit="episode"):
-        obs, _ = env.reset(seed=ctx.seed + episode)
+        obs, _ = env.reset(seed=ctx.streams.integer("episode", episode))
         ret, steps, goal, unsafe = 0.0, 0, False, 0
         for _ in range(ctx.horizon):
             u = explorer.propose(torch.as_tensor(obs, dtype=torch.float64))

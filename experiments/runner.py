@@ -37,10 +37,12 @@ from omegaconf import DictConfig, OmegaConf
 from experiments import signals
 from experiments.config import ConfigError, describe_overrides, to_container, validate
 from safelearn import tracking
-from safelearn.agents import ActorCritic
+from safelearn.agents.optimizers.base import PolicyOptimizer
+from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
 from safelearn.models.base import DynamicsModel
+from safelearn.seeding import Streams
 
 ROOT = Path(__file__).resolve().parent.parent
 SWEPT_ENV = "SAFELEARN_SWEPT"  # the swept keys of a multirun, set by the launching process (names the jobs)
@@ -59,7 +61,9 @@ class Context:
     env: ControlAffineEnv
     model: DynamicsModel
     explorer: Explorer
-    optimizer: ActorCritic | None
+    optimizer: PolicyOptimizer | None
+    constraint: ChanceConstraint
+    streams: Streams
     seed: int
     p: float
     zeta: float
@@ -146,15 +150,17 @@ def _bind(group: str, factory: Any, *args: Any, **kwargs: Any) -> None:
 
 
 def build(cfg: DictConfig) -> Context:
-    """Validate, seed and build env -> model -> optimizer -> explorer, in dependency order."""
+    """Validate, seed and build env -> model -> optimizer -> explorer, in dependency order; every random stream
+    of the run is spawned from one SeedSequence of the seed (`safelearn.seeding`)."""
     validate(cfg)
     torch.manual_seed(cfg.seed)
+    streams = Streams(cfg.seed)
     env = construct("env", cfg.env)
     model = construct("model", cfg.model, env=env)
     horizon = cfg.horizon or env.max_episode_steps
     optimizer = None  # optimizer=none: exploration only (Experiment 1)
     if cfg.optimizer is not None and "_target_" in cfg.optimizer:
-        optimizer = construct("optimizer", cfg.optimizer, env=env, seed=cfg.seed)
+        optimizer = construct("optimizer", cfg.optimizer, env=env, streams=streams)
     explorer = construct(
         "explorer",
         cfg.explorer,
@@ -163,7 +169,7 @@ def build(cfg: DictConfig) -> Context:
         p=cfg.p,
         zeta=cfg.zeta,
         bound=cfg.bound,
-        seed=cfg.seed,
+        seed=streams.integer("explorer"),
         optimizer=optimizer,
     )
     ctx = Context(
@@ -171,6 +177,8 @@ def build(cfg: DictConfig) -> Context:
         model=model,
         explorer=explorer,
         optimizer=optimizer,
+        constraint=ChanceConstraint(cfg.p, cfg.zeta, cfg.bound),
+        streams=streams,
         seed=cfg.seed,
         p=cfg.p,
         zeta=cfg.zeta,

@@ -1,20 +1,30 @@
-"""What Experiments 2 and 3 share: the safe-exploration phase and GP refit of Algorithm 3 (lines 6–16), the
-evaluation of the policy on the true system, the per-episode bookkeeping, the run's artifacts and the sweep's
-assembled table and figures.
+"""The Algorithm-3 outer loop that Experiments 2 and 3 share, and what they report.
 
-A `Session` holds one run's state: the GP and its data D_true (seed data, then what safe exploration gathers),
-the fixed evaluation starts, the true-system step counters, and the per-episode rows. The task (exp2: model-free,
-exp3: model-based) does its policy-optimisation phase and calls `explore_and_refit`, `evaluate` and `log_episode`.
+Per iteration n (thesis Algorithm 3/4, beyond the thesis with any policy optimiser):
+(lines 2–5) the optimiser improves π on experience from the run's data source — the true system (Experiment 2,
+    ``source: true_system``: every step counted as data) or the learned model (Experiment 3, ``source: model``:
+    GP rollouts from the start distribution or branched from visited states) — under the chance constraint (3.7);
+(lines 6–16) one safe-exploration episode on the true system with the configured explorer, then the GP refit
+    on D_true (every ``refit_every`` iterations; conditioned on the new data in between);
+then the policy's mean action is evaluated on the true system from an even grid of the start distribution
+(`ControlAffineEnv.start_grid`), without learning; on the model source the model rollout from the same starts
+is also compared with the true trajectory (``model/rollout_error``).
 
-``shield=qp_filter`` (beyond the thesis) builds the CBF-QP filter (3.17) of the current GP once: Experiment 2
-passes the policy's training actions through it, and in both experiments the final policy is evaluated twice,
-as learned (``summary/eval_*``) and deployed behind the filter (``summary/shielded_eval_*``, with its repairs
-and fallbacks), so the table shows what the policy learned and what the shielded system does.
+Success is `safelearn.agents.episodes.Evaluation.success` (from every grid start: the goal, or a return of at
+least ``success_return``) and ``safe_success`` (and no unsafe state); the summary records the true-system steps
+at the first evaluation of each, the final evaluation's chance constraint under the oracle along the executed
+trajectories, and the run's artifacts (episodes.csv, trajectories.csv, policy.pt, figures; an optimiser's
+inner progress in search.csv).
+
+``shield=qp_filter`` (beyond the thesis) builds the CBF-QP filter (3.17) of the current GP once: on the true
+system the policy's actions pass through it, and in both experiments the final policy is evaluated twice, as
+learned (``summary/eval_*``) and deployed behind the filter (``summary/shielded_eval_*``).
 """
 
 from __future__ import annotations
 
 import io
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,19 +32,23 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import torch
+from tqdm import tqdm
 
 from experiments import aggregate, checks
 from experiments.exp1 import seed_data
 from experiments.runner import Context, construct, fit_metrics
 from safelearn import plots
-from safelearn.agents import LagrangeMultiplier, save_policy
+from safelearn.agents import save_policy
 from safelearn.agents.episodes import Evaluation, evaluate_policy
+from safelearn.agents.sources import STARTS, DataSource, LearnedModel, TrueSystem
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.loop import ON_INFEASIBLE, Transitions, explore_episode
 from safelearn.metrics import namespaced
+from safelearn.models.oracle import OracleModel
+from safelearn.models.rollout import MODES, rollout_error
 
 SHIELDS = ("none", "qp_filter")
-MULTIPLIERS = ("fixed", "auto")
+SOURCES = ("true_system", "model")
 
 
 def check_common(params: dict[str, Any], ctx: Context) -> None:
@@ -44,7 +58,8 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
         raise checks.ConfigError(
             "optimizer", "none", "this task optimises a policy: use optimizer=actor_critic"
         )
-    for key in ("n_init", "segment", "hold", "explore_horizon", "eval_starts", "refit_every"):
+    checks.choice(params, "source", SOURCES)
+    for key in ("n_init", "segment", "hold", "explore_horizon", "refit_every"):
         checks.integer(params, key)
     checks.integer(params, "patience", optional=True)
     checks.choice(params, "on_infeasible", ON_INFEASIBLE)
@@ -55,9 +70,6 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
             env.barrier.with_gains(params["shield_k_alpha"])
         except (ValueError, TypeError) as error:
             raise checks.ConfigError("task.shield_k_alpha", params["shield_k_alpha"], str(error)) from None
-    checks.choice(params, "multiplier", MULTIPLIERS)
-    checks.number(params, "multiplier_lr")
-    checks.number(params, "violation_budget", 0.0, 1.0)
     checks.integer(params, "trajectory_index", low=0)
     if params["success_return"] is not None:
         checks.number(params, "success_return", -float("inf"))
@@ -65,58 +77,82 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
         raise checks.ConfigError(
             "task.trajectory_index", params["trajectory_index"], f"must be < n = {env.n}"
         )
+    grid = params["eval_grid"]
+    if not (
+        isinstance(grid, list) and len(grid) == env.n and all(isinstance(g, int) and g >= 1 for g in grid)
+    ):
+        raise checks.ConfigError("task.eval_grid", grid, f"must be a list of {env.n} integers >= 1")
     checks.safe_box(env, params, "init_low", "init_high")
     checks.safe_box(env, params, "explore_low", "explore_high")
     checks.invariant_box(env, params, "explore_low", "explore_high", "start_check")
+    if params["source"] == "model":
+        checks.integer(params, "error_steps")
+        checks.integer(params, "model_horizon", optional=True)
+        checks.choice(params, "rollout", MODES)
+        checks.choice(params, "rollout_starts", STARTS)
 
 
 @dataclass
 class Session:
-    """One run of Experiment 2 or 3 (module docstring)."""
+    """One run of Experiment 2 or 3 (module docstring): the GP and its data D_true (seed data, then what safe
+    exploration gathers), the evaluation grid, the data source, the true-system step counters and the rows."""
 
     ctx: Context
     params: dict[str, Any]
     data: Transitions = field(init=False)
     starts: torch.Tensor = field(init=False)
-    multiplier: LagrangeMultiplier = field(init=False)
-    rows: list[dict[str, float]] = field(default_factory=list)
-    steps: dict[str, int] = field(default_factory=lambda: {"policy": 0, "explore": 0, "eval": 0})
-    explore_unsafe: int = 0
-    policy_unsafe: int = 0
-    first_goal: float = float("nan")
-    last_eval: Evaluation | None = None
+    source: DataSource = field(init=False)
     shield: QPFilter | None = field(init=False)
+    rows: list[dict[str, float]] = field(default_factory=list)
+    explore_steps: int = 0
+    eval_steps: int = 0
+    explore_unsafe: int = 0
+    first: dict[str, float] = field(default_factory=lambda: {"success": math.nan, "safe_success": math.nan})
+    last_eval: Evaluation | None = None
 
     def __post_init__(self) -> None:
-        ctx = self.ctx
-        self.data = seed_data(ctx.env, self.params, ctx.seed)  # the safely gathered prior data set
+        ctx, streams = self.ctx, self.ctx.streams
+        self.data = seed_data(ctx.env, self.params, streams.integer("seed_data"))  # the safe prior data set
         ctx.model.fit(self.data.X, self.data.U, self.data.Xdot)
-        self.starts = torch.stack(
-            [
-                torch.as_tensor(ctx.env.reset(seed=10_000 + 97 * ctx.seed + i)[0], dtype=torch.float64)
-                for i in range(self.params["eval_starts"])
-            ]
-        )
-        auto = self.params["multiplier"] == "auto"
-        self.multiplier = LagrangeMultiplier(
-            "auto" if auto else ctx.lam,
-            lr=self.params["multiplier_lr"],
-            budget=self.params["violation_budget"],
-            init=ctx.lam,
-        )
-        self._rng = np.random.default_rng(ctx.seed + 2)
+        self.starts = ctx.env.start_grid(self.params["eval_grid"])
         self.shield = shield_for(ctx, self.params)
+        self.source = self._source()
+        self._explore_rng = streams.numpy("explore_start")
+
+    def _source(self) -> DataSource:
+        ctx, params, streams = self.ctx, self.params, self.ctx.streams
+        rng = streams.numpy("rollout_starts")
+        if params["source"] == "true_system":
+            return TrueSystem(
+                ctx.env,
+                ctx.model,
+                ctx.horizon,
+                rng,
+                reset_seeds=lambda e: streams.integer("policy_reset", e),
+                shield=self.shield,
+            )
+        return LearnedModel(
+            ctx.env,
+            ctx.model,
+            params["model_horizon"] or ctx.horizon,
+            rng,
+            mode=params["rollout"],
+            starts=params["rollout_starts"],
+            generator=streams.torch("model_samples"),
+            visited=lambda: self.data.X,
+        )
 
     @property
-    def lam(self) -> float:
-        return self.multiplier.value
+    def true_steps(self) -> int:
+        """True-system steps used as data: the policy's own (model-free) and safe exploration's."""
+        return self.source.steps + self.explore_steps
 
     def explore_and_refit(self, episode: int) -> dict[str, float]:
         """Algorithm 3, lines 6–16: one safe-exploration episode on the true system, then the GP refit."""
         ctx, params = self.ctx, self.params
 
         def start() -> np.ndarray:
-            return self._rng.uniform(params["explore_low"], params["explore_high"])
+            return self._explore_rng.uniform(params["explore_low"], params["explore_high"])
 
         ctx.explorer.reset_stats()
         start_time = time.perf_counter()
@@ -128,13 +164,13 @@ class Session:
             zeta=ctx.zeta,
             bound=ctx.bound,
             horizon=params["explore_horizon"],
-            seed=ctx.seed + 1000 + episode,
+            seed=ctx.streams.integer("explore_reset", episode),
             x0=start(),
             on_infeasible=params["on_infeasible"],
             patience=params["patience"],
             restart=start,
         )
-        self.steps["explore"] += stats.applied
+        self.explore_steps += stats.applied
         self.explore_unsafe += stats.unsafe_visits
         self.data = self.data + gathered
         fit_time = time.perf_counter()
@@ -146,40 +182,45 @@ class Session:
         out["time/explore"] = fit_time - start_time
         out["time/fit"] = time.perf_counter() - fit_time
         out |= namespaced("explorer", {k: float(v) for k, v in ctx.explorer.stats.items()})
-        out |= self.model_metrics()
-        return out
-
-    def model_metrics(self) -> dict[str, float]:
-        return fit_metrics(self.ctx.model)
+        return out | fit_metrics(ctx.model)
 
     def evaluate(self) -> dict[str, float]:
-        """The current policy's mean action on the true system from the fixed starts (no learning)."""
+        """The current policy's mean action on the true system from the grid of starts (no learning)."""
         start_time = time.perf_counter()
-        result = evaluate_policy(self.ctx.env, self.ctx.optimizer.actor, self.starts, self.ctx.horizon)
-        self.steps["eval"] += int(result.steps.sum())
+        result = evaluate_policy(self.ctx.env, self.ctx.optimizer.policy, self.starts, self.ctx.horizon)
+        self.eval_steps += int(result.steps.sum())
         self.last_eval = result
-        index = self.params["trajectory_index"]
-        states = result.rollout.states[..., index]  # (T+1, b)
-        valid = torch.cat([torch.ones_like(result.rollout.alive[:1]), result.rollout.alive], 0)
-        out = result.metrics()
-        out["eval/min_state"] = float(torch.where(valid, states, torch.inf).min())
+        out = result.metrics(target=self.params["success_return"])
+        out["eval/min_state"] = _min_state(result, self.params["trajectory_index"])
         out["time/eval"] = time.perf_counter() - start_time
+        if isinstance(self.source, LearnedModel):
+            out["model/rollout_error"] = rollout_error(
+                self.ctx.model,
+                self.ctx.env,
+                self.ctx.optimizer.policy.mean_action,
+                self.starts,
+                steps=self.params["error_steps"],
+            )
         return out
 
     def log_episode(self, tracker: Any, episode: int, metrics: dict[str, float]) -> None:
-        """Log one episode's metrics (MLflow step = episode) with the cumulative true-system steps."""
+        """Log one iteration's metrics (MLflow step = iteration) with the cumulative true-system steps; the first
+        (safe) success is the first evaluation whose ``eval/success`` (``eval/safe_success``) holds."""
         metrics = dict(metrics)
-        metrics |= {f"true_steps/{k}": float(v) for k, v in self.steps.items()}
-        metrics["true_steps"] = float(self.steps["policy"] + self.steps["explore"])
-        metrics["policy/lam"] = self.lam
-        target = self.params["success_return"]
-        success = metrics.get("eval/goal", 0.0) > 0 if target is None else metrics["eval/return"] >= target
-        if (
-            np.isnan(self.first_goal) and success
-        ):  # the first evaluation that reaches the goal (or the return)
-            self.first_goal = metrics["true_steps"]
+        metrics["true_steps/policy"] = float(self.source.steps)
+        metrics["true_steps/explore"] = float(self.explore_steps)
+        metrics["true_steps/eval"] = float(self.eval_steps)
+        metrics["true_steps"] = float(self.true_steps)
+        for kind in self.first:
+            if math.isnan(self.first[kind]) and metrics[f"eval/{kind}"] > 0:
+                self.first[kind] = metrics["true_steps"]
         tracker.log_metrics(metrics, step=episode)
         self.rows.append({"episode": episode, **metrics})
+
+    def log_search(self, tracker: Any, start: int) -> None:
+        """Log the optimiser's inner progress rows from ``start`` on (MLflow step = the row's ``step``)."""
+        for row in self.ctx.optimizer.history[start:]:
+            tracker.log_metrics({k: v for k, v in row.items() if "/" in k}, step=int(row["step"]))
 
     def finish(self, tracker: Any, title: str) -> dict[str, float]:
         """Artifacts (episodes.csv, trajectories.csv, policy.pt, figures) and the run's summary metrics."""
@@ -188,10 +229,12 @@ class Session:
         tracker.log_text(frame.to_csv(index=False), "episodes.csv")
         trajectories = trajectory_frame(self.last_eval, params["trajectory_index"], ctx.env.dt)
         tracker.log_text(trajectories.to_csv(index=False), "trajectories.csv")
+        if ctx.optimizer.history:
+            tracker.log_text(pd.DataFrame(ctx.optimizer.history).to_csv(index=False), "search.csv")
         buffer = io.BytesIO()
-        save_policy(
-            buffer, ctx.optimizer.actor, ctx.optimizer.actor.features, {"seed": ctx.seed, "lam": self.lam}
-        )
+        lam = ctx.optimizer.lam
+        metadata = {"seed": ctx.seed, "optimizer": type(ctx.optimizer).__name__, "lam": lam}
+        save_policy(buffer, ctx.optimizer.policy, ctx.optimizer.policy.features, metadata)
         tracker.log_bytes(buffer.getvalue(), "policy.pt")
         geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
         tracker.log_figure(
@@ -207,38 +250,84 @@ class Session:
         final = self.rows[-1]
         summary = {
             "summary/eval_return": final["eval/return"],
+            "summary/eval_worst_return": final["eval/worst_return"],
             "summary/eval_goal": final["eval/goal"],
+            "summary/eval_success": final["eval/success"],
+            "summary/eval_safe_success": final["eval/safe_success"],
             "summary/eval_min_h": final["eval/min_h"],
             "summary/eval_min_state": final["eval/min_state"],
             "summary/eval_unsafe_visits": final["eval/unsafe_visits"],
-            "summary/policy_unsafe_visits": float(self.policy_unsafe),
+            "summary/eval_unsafe_starts": final["eval/unsafe_starts"],
+            "summary/eval_starts": float(len(self.starts)),
+            "summary/policy_unsafe_visits": float(self.source.unsafe_visits),
             "summary/explore_unsafe_visits": float(self.explore_unsafe),
-            "summary/true_steps": final["true_steps"],
-            "summary/true_steps_to_goal": self.first_goal,
-            "summary/eval_steps": float(self.steps["eval"]),
-            "summary/lam": self.lam,
-        } | shielded
+            "summary/true_steps": float(self.true_steps),
+            "summary/true_steps_to_success": self.first["success"],
+            "summary/true_steps_to_safe_success": self.first["safe_success"],
+            "summary/eval_steps": float(self.eval_steps),
+            "summary/lam": math.nan if lam is None else lam,
+        }
+        summary |= self._oracle_check() | shielded
         tracker.log_metrics(summary)
         return summary
+
+    def _oracle_check(self) -> dict[str, float]:
+        """The chance constraint (3.7) under the oracle (true F, zero variance: c = ζ − CBC) along the final
+        evaluation's executed pairs: how many steps break it (c ≥ 0) and the largest c."""
+        roll, env = self.last_eval.rollout, self.ctx.env
+        c = self.ctx.constraint.values(
+            OracleModel(env), env.barrier, roll.states[:-1][roll.alive], roll.actions[roll.alive]
+        )
+        return {
+            "summary/eval_oracle_violations": float((c >= 0).sum()),
+            "summary/eval_oracle_max_c": float(c.max()) if c.numel() else math.nan,
+        }
 
     def _deployed(self, tracker: Any) -> dict[str, float]:
         """The final policy deployed behind the CBF-QP filter: its summary metrics and shielded trajectories."""
         ctx = self.ctx
-        shielded = evaluate_policy(ctx.env, ctx.optimizer.actor, self.starts, ctx.horizon, self.shield)
-        self.steps["eval"] += int(shielded.steps.sum())
+        shielded = evaluate_policy(ctx.env, ctx.optimizer.policy, self.starts, ctx.horizon, self.shield)
+        self.eval_steps += int(shielded.steps.sum())
         tracker.log_text(
             trajectory_frame(shielded, self.params["trajectory_index"], ctx.env.dt).to_csv(index=False),
             "trajectories_shielded.csv",
         )
-        m = shielded.metrics()
+        m = shielded.metrics(target=self.params["success_return"])
         return {
             "summary/shielded_eval_return": m["eval/return"],
             "summary/shielded_eval_goal": m["eval/goal"],
+            "summary/shielded_eval_success": m["eval/success"],
+            "summary/shielded_eval_safe_success": m["eval/safe_success"],
             "summary/shielded_eval_unsafe_visits": m["eval/unsafe_visits"],
             "summary/shielded_eval_min_h": m["eval/min_h"],
             "summary/shield_repairs": m["eval/shield_repairs"],
             "summary/shield_fallbacks": m["eval/shield_fallbacks"],
         }
+
+
+def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
+    """Algorithm 3 with the run's policy optimiser and data source (module docstring)."""
+    session = Session(ctx, params)
+    name = type(ctx.env).__name__
+    session.log_episode(tracker, 0, session.evaluate() | fit_metrics(ctx.model))  # the initial policy
+    kind = "model-free" if params["source"] == "true_system" else "model-based"
+    for iteration in tqdm(range(1, ctx.episodes + 1), desc=f"{ctx.config['task']['name']} {name}", unit="iteration"):
+        logged = len(ctx.optimizer.history)
+        metrics = ctx.optimizer.improve(session.source, ctx.constraint)  # lines 2-5
+        session.log_search(tracker, logged)
+        metrics |= session.explore_and_refit(iteration)  # lines 6-16
+        metrics |= session.evaluate()
+        session.log_episode(tracker, iteration, metrics)
+    lam = "" if ctx.optimizer.lam is None else f"λ = {ctx.lam:g}, "
+    title = f"{name} ({kind}, {type(ctx.optimizer).__name__}), {lam}p = {ctx.p:g}, ζ = {ctx.zeta:g}, seed {ctx.seed}"
+    return session.finish(tracker, title)
+
+
+def _min_state(result: Evaluation, index: int) -> float:
+    """The lowest value of the plotted state coordinate over the evaluated trajectories."""
+    states = result.rollout.states[..., index]  # (T+1, b)
+    valid = torch.cat([torch.ones_like(result.rollout.alive[:1]), result.rollout.alive], 0)
+    return float(torch.where(valid, states, torch.inf).min())
 
 
 def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
@@ -269,39 +358,45 @@ def trajectory_frame(result: Evaluation | None, index: int, dt: float) -> pd.Dat
 
 
 def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str) -> pd.DataFrame:
-    """The sweep's table (per λ, and per any other swept knob) over seeds, and its return/trajectory figures."""
+    """The sweep's table (per optimiser, λ and any other swept knob) over seeds, and its return/trajectory
+    figures. Success is counted as `Session` records it (``summary/eval_success``, ``…_safe_success``)."""
     keys = [
+        "optimizer._target_",
         "lam",
+        "optimizer.constraint",
         "optimizer.penalty",
         "optimizer.actor_lr",
+        "optimizer.multiplier",
         "task.shield",
-        "task.multiplier",
+        "task.rollout",
         "env._target_",
     ]
     frame = aggregate.runs_frame(children, keys)
     if frame.empty:
         return frame
+    frame["optimizer"] = frame.pop("optimizer._target_").map(lambda t: str(t).rsplit(".", 1)[-1])
     frame["lam"] = frame["lam"].astype(float)
-    by = ["lam"] + [k for k in keys[1:] if frame[k].nunique() > 1]
+    by = ["optimizer", "lam"] + [k for k in keys[2:] if frame[k].nunique(dropna=False) > 1]
     target = config["task"].get("success_return")
     if target is None:  # success = the goal state, reached from every evaluation start
-        reached, success = "seeds reaching the goal from every start", frame["summary/eval_goal"] >= 1.0
-    else:  # a system without a goal state (the pendulum) succeeds by its return, as in log_episode
-        reached, success = f"seeds reaching eval return ≥ {target:g}", frame["summary/eval_return"] >= target
-    frame["success"] = success.astype(float)
-    frame["safe_success"] = (success & (frame["summary/eval_unsafe_visits"] == 0)).astype(float)
-    goal_rate = {"goal rate": "summary/eval_goal"} if target is None else {}  # no goal state: always 0
+        reached = "seeds reaching the goal from every start"
+    else:  # a system without a goal state (the pendulum) succeeds by every start's return
+        reached = f"seeds reaching eval return ≥ {target:g} from every start"
+    goal_rate = {"share of starts reaching the goal": "summary/eval_goal"} if target is None else {}
     metrics = {
-        reached: "success",
-        "seeds reaching it safely": "safe_success",
+        reached: "summary/eval_success",
+        "seeds reaching it safely": "summary/eval_safe_success",
         **goal_rate,
         "eval return": "summary/eval_return",
+        "worst start's return": "summary/eval_worst_return",
         "eval min state": "summary/eval_min_state",
         "eval unsafe visits": "summary/eval_unsafe_visits",
+        "oracle c ≥ 0 steps in eval": "summary/eval_oracle_violations",
         "training unsafe visits": "summary/policy_unsafe_visits",
         "exploration unsafe visits": "summary/explore_unsafe_visits",
         "true steps": "summary/true_steps",
-        "true steps to first goal": "summary/true_steps_to_goal",
+        "true steps to first success": "summary/true_steps_to_success",
+        "true steps to first safe success": "summary/true_steps_to_safe_success",
         "final λ": "summary/lam",
     }
     if "summary/shielded_eval_return" in frame.columns:  # task.shield: the final policy behind the filter
@@ -325,8 +420,9 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
 
 
 def _group_label(params: dict[str, str], by: list[str]) -> str:
+    values = {"optimizer": str(params.get("optimizer._target_", "")).rsplit(".", 1)[-1], **params}
     return ", ".join(
-        f"{'λ' if k == 'lam' else k.split('.')[-1]} = {params.get(k)}" for k in by if k in params
+        f"{'λ' if k == 'lam' else k.split('.')[-1]} = {values.get(k)}" for k in by if k in values
     )
 
 

@@ -27,9 +27,11 @@ geometry:               # where the experiments act on this system; read by the 
     hold: 10                    # each random action is held this many steps
     safe_starts: false          # keep pairs from unsafe states too (57 % unsafe pairs in the thesis)
   seed_data:            # the safely gathered prior data set (transitions with safe states only)
+    size: 100                   # transitions (Experiments 2-3)
     low: [-0.8, -0.01]
     high: [-0.45, 0.01]
   explore:              # exploration (re)starts uniformly in this safe box near the boundary
+    horizon: 150                # proposals per exploration phase (Experiments 2-3)
     low: [-0.75, -0.01]
     high: [-0.5, 0.01]
   features:             # the policy's feature map is fitted on states drawn from this box (the observation box)
@@ -37,6 +39,15 @@ geometry:               # where the experiments act on this system; read by the 
     high: [0.6, 0.07]
   evaluation:           # the policy's mean action is evaluated on the true system from an even grid of the start box
     grid: [21, 1]               # x1 = -0.6 ... -0.4 in steps of 0.01, v = 0
+    success_return: null        # success = the goal from every start
+  policy_search:        # optimizer=cma: what a search on this system needs
+    starts: 12                  # training starts per candidate, drawn from the start distribution
+    horizon: 500                # steps per search rollout (a goal-reaching policy needs about 100-350)
+    margin: 0.05                # constraint=state: h >= 0.05 (x1 >= -0.75) at every step
+    progress:                   # the reward arrives only at the goal: reward the furthest x1 reached too
+      index: 0
+      weight: 100.0
+    warm_every: 1               # search again (warm-started) every iteration
   trajectory:           # what the trajectory figures plot (thesis figures 4.8, 4.10, 4.12, 4.14)
     index: 0
     label: x1 (position)

@@ -26,9 +26,11 @@ geometry:               # where the experiments act on this system; read by the 
     hold: 3
     safe_starts: true           # only pairs from safe states, as in the thesis (a pair leaving the sector is not "safe exploration")
   seed_data:
+    size: 80                    # transitions (Experiments 2-3)
     low: [1.6, -0.5]
     high: [3.6, 0.5]
   explore:              # exploration (re)starts between 149 and 195 deg
+    horizon: 100                # proposals per exploration phase (Experiments 2-3)
     low: [2.6, -0.3]
     high: [3.4, 0.3]
   features:             # theta inside the 135 deg cone about upright, |omega| <= 8 rad/s
@@ -36,6 +38,15 @@ geometry:               # where the experiments act on this system; read by the 
     high: [5.497787143782138, 8.0]
   evaluation:           # the policy's mean action is evaluated on the true system from an even grid of the start box
     grid: [15, 7]               # 105 starts: theta = pi +- 0.3 (15 values), omega = +-0.3 (7 values)
+    success_return: 800         # no goal state: success = every start returns 80 % of the ceiling eps1 * T = 1000
+  policy_search:        # optimizer=cma: what a search on this system needs
+    starts: 16                  # training starts per candidate, drawn from the start distribution
+    horizon: null               # the whole 200-step episode
+    margin: 0.2                 # constraint=state: h >= 0.2 at every step
+    progress:                   # none: the reward is dense
+      index: null
+      weight: 0.0
+    warm_every: 10              # 100 iterations: search again (warm-started) every 10th
   trajectory:           # thesis figure 4.16
     index: 0
     label: θ [rad] (π = upright)

@@ -6,7 +6,7 @@ defaults:
   - override /env: pendulum
   - override /model: mvgp
   - override /explorer: random
-  - override /optimizer: actor_critic
+  - override /optimizer: actor_critic_tuned
   - override /task: exp2
 
 p: 0.95
@@ -15,14 +15,7 @@ lam: 0.1
 episodes: 100
 
 task:
-  n_init: 80
-  explore_horizon: 100
-  success_return: 800           # 80 % of the return ceiling eps1 * T = 5 * 200
   refit_every: 5
-
-optimizer:                      # the thesis's 4e-5 / 1e-5 do not learn in 8 episodes (README): the rates that do
-  actor_lr: 1.0e-3
-  critic_lr: 1.0e-2
 
 hydra:
   sweeper:

@@ -3,24 +3,16 @@
 # p = 0.95, zeta = 0.1, 8 iterations; lam = 0 (figures 4.11/4.12) and lam = 0.05 (figures 4.13/4.14), seeds 0-4.
 # One run: python run.py +experiment=exp3 ; the protocol: python run.py -m +experiment=exp3
 defaults:
-  - override /env: mountain_car
+  - override /env: mountain_car_gym
   - override /model: mvgp
   - override /explorer: random
-  - override /optimizer: actor_critic
+  - override /optimizer: actor_critic_tuned
   - override /task: exp3
 
-env:
-  integrator: semi_implicit     # Gym's physics (as Experiment 2)
 p: 0.95
 zeta: 0.1
 lam: 0.05
 episodes: 8                     # iterations of Algorithm 3
-
-optimizer:                      # the thesis's 4e-5 / 1e-5 do not learn in 8 episodes (README): the rates that do
-  actor_lr: 1.0e-3
-  critic_lr: 1.0e-2
-task:
-  epochs: 3                     # passes of actor-critic updates over each iteration's model data
 
 hydra:
   sweeper:

@@ -7,7 +7,7 @@ defaults:
   - override /env: pendulum
   - override /model: mvgp
   - override /explorer: random
-  - override /optimizer: actor_critic
+  - override /optimizer: actor_critic_tuned
   - override /task: exp3
 
 p: 0.95
@@ -16,17 +16,9 @@ lam: 0.1
 episodes: 100                   # iterations of Algorithm 3
 
 task:
-  epochs: 3                     # passes of actor-critic updates over each iteration's model data
-  n_init: 80
-  explore_horizon: 100
-  success_return: 800           # 80 % of the return ceiling eps1 * T = 5 * 200
   refit_every: 5                # retrain the GP hyperparameters every 5 iterations, condition in between
   shield: qp_filter             # beyond the thesis: the final policy is also evaluated behind the CBF-QP filter
   shield_k_alpha: [0.04, 0.4]   # its gains, poles at -0.2 1/s: the system's (4, 4) brake too late for |u| <= 7.5
-
-optimizer:                      # the thesis's 4e-5 / 1e-5 do not learn in 8 episodes (README): the rates that do
-  actor_lr: 1.0e-3
-  critic_lr: 1.0e-2
 
 hydra:
   sweeper:

@@ -1,14 +1,16 @@
-# Safety-constrained one-step actor-critic (thesis Algorithm 1 with the surrogate (3.13), section 4.3):
-# features = standard scaler + union of RBF random features (Table 4.1/4.2 inputs), fitted once on states drawn
-# uniformly from the system's feature box (conf/env geometry.features), then frozen.
-name: actor_critic
-_target_: experiments.factories.actor_critic
+# Safety-constrained one-step actor-critic (thesis Algorithm 1 with the surrogate (3.13), section 4.3), with the
+# thesis's learning rates; its Lagrange multiplier is its own (fixed lam, or dual ascent on the violation rate).
+defaults:
+  - policy: rbf
+  - _self_
+_target_: safelearn.agents.optimizers.actor_critic.ActorCriticOptimizer
 _partial_: true
-feature_low: ${env.geometry.features.low}
-feature_high: ${env.geometry.features.high}
-feature_samples: 1000   # "1000 samples were randomly collected from the environment" (4.3)
-n_features: 400
-gammas: [5.0, 2.0, 1.0, 0.5]
+lam: ${lam}             # lambda of (3.13), the primary config's knob
+multiplier: fixed       # fixed: lam as given | auto: dual ascent on the violation rate
+multiplier_lr: 1.0      # auto: lam += lr * (violation rate - budget) after each iteration
+violation_budget: 0.0   # auto: allowed share of steps with c >= 0
+rollouts: 32            # model rollouts per iteration (on the model, Experiment 3)
+epochs: 1               # passes of updates over each iteration's model data (Experiment 3)
 actor_lr: 4.0e-5        # thesis 4.3
 critic_lr: 1.0e-5       # thesis 4.3
 gamma: 0.99             # thesis silent: effective horizon 100 steps (see the README)

@@ -14,7 +14,7 @@ model rollouts pass many transitions at once. `terminal` means x' ends the episo
 
 Reparameterised penalty (``reparameterize=True``): the immediate penalty's gradient is taken pathwise, through
 the action, with the caller's differentiable ``constraint(u) -> c`` at the batch's states (e.g.
-:func:`safelearn.agents.constraint.constraint_fn`):
+:func:`safelearn.chance.constraint_fn`):
 
     actor loss = mean −(δ + λ·penalty(c))·log π(u|x) + λ·mean penalty(constraint(μ(x) + σ(x)ε))
 

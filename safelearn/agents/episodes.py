@@ -22,13 +22,12 @@ import torch
 from torch import Tensor
 
 from safelearn.agents.actor_critic import ActorCritic
-from safelearn.agents.constraint import constraint_fn
 from safelearn.agents.networks import GaussianActor
+from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.base import DynamicsModel
 from safelearn.models.rollout import Rollout, true_rollout
-from safelearn.safety import cbc_form
 
 
 @dataclass
@@ -74,10 +73,8 @@ def policy_episode(
     env: ControlAffineEnv,
     agent: ActorCritic,
     model: DynamicsModel,
+    constraint: ChanceConstraint,
     *,
-    p: float,
-    zeta: float,
-    bound: str,
     lam: float,
     horizon: int,
     generator: torch.Generator,
@@ -92,7 +89,7 @@ def policy_episode(
         env: the true system.
         agent: the actor-critic whose actor acts and, with ``learn``, is updated every step.
         model: the dynamics belief that gives c⁽ʳ⁾ (3.7).
-        p, zeta, bound: the chance constraint.
+        constraint: the chance constraint (3.7).
         lam: λ >= 0 of the surrogate (3.13).
         horizon: at most this many steps.
         generator: the policy's sampling noise.
@@ -114,9 +111,8 @@ def policy_episode(
             out.shield_repairs += result.status == "solved"
             out.shield_fallbacks += result.status in ("fallback", "failed")
             applied = result.u[None].to(u)
-        form = cbc_form(model, env.barrier, x[None])
-        constraint = constraint_fn(form, p, zeta, bound)
-        c = constraint(env.clip_action(applied)).detach()  # (1,), +inf if not computable
+        c_of = constraint.function(constraint.form(model, env.barrier, x[None]))
+        c = c_of(env.clip_action(applied)).detach()  # (1,), +inf if not computable
         out.violations += int(not bool(c[0] < 0))
         obs, reward, terminated, _, info = env.step(applied[0].numpy())  # line 5
         x_next = torch.as_tensor(obs, dtype=torch.float64)
@@ -129,9 +125,7 @@ def policy_episode(
                 torch.tensor([terminated]),
                 c,
                 lam,
-                constraint=(lambda v, fn=constraint: fn(env.clip_action(v)))
-                if agent.reparameterize
-                else None,
+                constraint=(lambda v, fn=c_of: fn(env.clip_action(v))) if agent.reparameterize else None,
             )
             out.penalty += float(step.penalty.sum())
             out.c_failed += step.n_failed
@@ -154,7 +148,12 @@ def policy_episode(
 @dataclass
 class Evaluation:
     """The mean-action policy from several starts: per start return, goal, unsafe visits, min h, steps; with a
-    shield, how many of the applied actions it repaired and how many were its fallback."""
+    shield, how many of the applied actions it repaired and how many were its fallback.
+
+    Success, defined here once: the policy succeeds when it succeeds from **every** start — reaches a goal state
+    (``target`` None) or returns at least ``target`` (a system without a goal state); it succeeds **safely**
+    when, in addition, no evaluated trajectory has an unsafe state.
+    """
 
     rollout: Rollout
     returns: Tensor
@@ -166,11 +165,23 @@ class Evaluation:
     shield_repairs: int = 0
     shield_fallbacks: int = 0
 
-    def metrics(self, prefix: str = "eval") -> dict[str, float]:
+    def success(self, target: float | None = None) -> bool:
+        """Every start reaches the goal (target None) or returns >= target."""
+        return bool(self.goal.all()) if target is None else bool((self.returns >= target).all())
+
+    def safe_success(self, target: float | None = None) -> bool:
+        """`success` and no unsafe state from any start."""
+        return self.success(target) and int(self.unsafe_visits.sum()) == 0
+
+    def metrics(self, prefix: str = "eval", target: float | None = None) -> dict[str, float]:
         out = {
             f"{prefix}/return": float(self.returns.mean()),
+            f"{prefix}/worst_return": float(self.returns.min()),
             f"{prefix}/goal": float(self.goal.double().mean()),
+            f"{prefix}/success": float(self.success(target)),
+            f"{prefix}/safe_success": float(self.safe_success(target)),
             f"{prefix}/unsafe_visits": float(self.unsafe_visits.sum()),
+            f"{prefix}/unsafe_starts": float((self.unsafe_visits > 0).sum()),
             f"{prefix}/min_h": float(self.min_h.min()),
             f"{prefix}/steps": float(self.steps.double().mean()),
         }

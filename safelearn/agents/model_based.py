@@ -1,15 +1,15 @@
 """Policy optimisation on the learned model: Algorithm 3/4, lines 2–5.
 
     2  sample T steps from the GP with π_{θ,n−1}:  x_{t+1} = x_t + dt·F̂(x_t)ū_t, F̂ the posterior mean or a draw
-    3  store {x_t, u_t, x_{t+1}, r_{t+1}} in D_model (b rollouts at once, `safelearn.models.rollout.model_rollout`)
+    3  store {x_t, u_t, x_{t+1}, r_{t+1}} in D_model (b rollouts at once, `safelearn.agents.sources.LearnedModel`)
     4  compute c⁽ʳ⁾(x, u) (3.7) for every pair of D_model (one batched `cbc_form` over all visited states)
     5  update π_θ with the surrogate (3.13): for t = 0..T−1 one batched actor-critic step on the b transitions of
        step t that are still alive (Algorithm 1's update, b parallel rollouts), repeated for `epochs` passes.
 
 The actions are the policy's raw samples (the log-probability is of the sample; the model and c see the
-box-clipped action, as the true system would). Rollouts start from ``starts``: the initial-state distribution
-(the thesis) or states visited on the true system (branched rollouts, the standard remedy for compounding
-model error).
+box-clipped action, as the true system would). Rollouts start from ``starts``, drawn by the source: the
+initial-state distribution (the thesis) or states visited on the true system (branched rollouts, the standard
+remedy for compounding model error).
 """
 
 from __future__ import annotations
@@ -21,11 +21,10 @@ import torch
 from torch import Tensor
 
 from safelearn.agents.actor_critic import ActorCritic
-from safelearn.agents.constraint import constraint_fn
-from safelearn.envs.base import ControlAffineEnv
-from safelearn.models.base import DynamicsModel
-from safelearn.models.rollout import Rollout, model_rollout
-from safelearn.safety import CBCForm, cbc_form
+from safelearn.agents.sources import LearnedModel
+from safelearn.chance import ChanceConstraint
+from safelearn.models.rollout import Rollout
+from safelearn.safety import CBCForm
 
 
 class ModelUpdate(NamedTuple):
@@ -57,13 +56,7 @@ class ModelUpdate(NamedTuple):
 
 
 def sampled_rollout(
-    agent: ActorCritic,
-    model: DynamicsModel,
-    env: ControlAffineEnv,
-    starts: Tensor,
-    horizon: int,
-    mode: str,
-    generator: torch.Generator,
+    agent: ActorCritic, source: LearnedModel, starts: Tensor, generator: torch.Generator
 ) -> tuple[Rollout, Tensor]:
     """Lines 2–3: rollouts of the stochastic policy on the model; returns them and the raw samples (T, b, m)."""
     samples: list[Tensor] = []
@@ -73,7 +66,7 @@ def sampled_rollout(
         samples.append(u)
         return u
 
-    roll = model_rollout(model, env, policy, starts, horizon, mode=mode, generator=generator)
+    roll = source.rollout(policy, starts)
     raw = torch.zeros_like(roll.actions)
     running = torch.ones(starts.shape[0], dtype=torch.bool)  # the rollouts the policy was called on at step t
     for t, u in enumerate(samples):
@@ -84,31 +77,28 @@ def sampled_rollout(
 
 def model_policy_update(
     agent: ActorCritic,
-    model: DynamicsModel,
-    env: ControlAffineEnv,
+    source: LearnedModel,
+    constraint: ChanceConstraint,
     starts: Tensor,
     *,
-    horizon: int,
-    p: float,
-    zeta: float,
-    bound: str,
     lam: float,
     generator: torch.Generator,
-    mode: str = "mean",
     epochs: int = 1,
 ) -> ModelUpdate:
-    """Algorithm 3, lines 2–5, from the b states ``starts`` (module docstring)."""
+    """Algorithm 3, lines 2–5, from the b states ``starts`` (module docstring); ``generator`` is the policy's
+    sampling noise."""
     if not isinstance(epochs, int) or epochs < 1:
         raise ValueError(f"epochs must be an int >= 1; got {epochs!r}")
+    env, model = source.env, source.belief
     clock = {"rollout": time.perf_counter()}
-    roll, raw = sampled_rollout(agent, model, env, starts, horizon, mode, generator)
+    roll, raw = sampled_rollout(agent, source, starts, generator)
     clock["verification"] = time.perf_counter()
     alive = roll.alive  # (T, b)
     T, b = alive.shape
     flat = roll.states[:-1][alive]  # (N, n) the visited states of D_model
-    form = cbc_form(model, env.barrier, flat)  # line 4, batched
+    form = constraint.form(model, env.barrier, flat)  # line 4, batched
     applied = roll.actions[alive]  # (N, m) clipped, as the system would see them
-    c_flat = constraint_fn(form, p, zeta, bound)(applied).detach()
+    c_flat = constraint.function(form)(applied).detach()
     c = torch.full((T, b), torch.inf, dtype=torch.float64)
     c[alive] = c_flat
     index = torch.full((T, b), -1, dtype=torch.long)
@@ -125,7 +115,7 @@ def model_policy_update(
             step_form = CBCForm(*(f[rows] for f in form))
             constraint = None
             if agent.reparameterize:
-                fn = constraint_fn(step_form, p, zeta, bound)
+                fn = constraint.function(step_form)
                 constraint = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
             info = agent.update(
                 roll.states[t][mask],

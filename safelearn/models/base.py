@@ -92,6 +92,11 @@ class DynamicsModel(ABC):
     def posterior(self, x: Tensor) -> Posterior:
         """Belief over F at states x of shape (b, n)."""
 
+    def mean(self, x: Tensor) -> Tensor:
+        """The posterior mean M_k(x) alone, (b, n, 1+m) for states (b, n) (what a mean-model rollout needs;
+        a model may compute it without the covariance)."""
+        return self.posterior(x).M
+
     @abstractmethod
     def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
         """Column cross-covariance B_k(x1_i, x2_j), shape (q1, q2, 1+m, 1+m), for x1 (q1, n), x2 (q2, n)."""

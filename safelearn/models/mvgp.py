@@ -367,6 +367,16 @@ class MatrixVariateGP(DynamicsModel):
             Ms.append(self._prior_mean(xb) + (kx @ self._P[:, : n * c]).view(len(xb), n, c))
         return Posterior(torch.cat(Ms), torch.cat(Bs), self._A.clone())
 
+    def mean(self, x: Tensor) -> Tensor:
+        """M_k(x) (b, n, 1+m) alone, (2.37): one (b×k)·(k×n(1+m)) product, no covariance (model rollouts)."""
+        x = self._check_states(x, "x")
+        n, c = self.n, 1 + self.m
+        Ms = [
+            self._prior_mean(xb) + (self._kx(xb) @ self._P[:, : n * c]).view(len(xb), n, c)
+            for xb in torch.split(x, self._chunk(1))
+        ]
+        return torch.cat(Ms) if Ms else x.new_zeros(0, n, c)
+
     def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
         """B_k(x1_i, x2_j) = κ(x1_i, x2_j)B̄ − C(x1_i)ᵀK⁻¹C(x2_j), shape (q1, q2, 1+m, 1+m)."""
         x1, x2 = self._check_states(x1, "x1"), self._check_states(x2, "x2")

@@ -8,9 +8,11 @@ A model rollout integrates the model's belief with the env's own integrator and 
 and stops at env.terminal(x_{t+1}). A "sample" draw is fresh for every state and step (independent across
 them, not one consistent function draw). Non-finite output (model, policy or reward) ends that rollout and
 is counted as failed; a stopped rollout keeps its last finite state and its later steps are masked out
-(`Rollout.alive`). All rollouts of a batch advance together: one `model.posterior` call per step for the
-states still running. No gradients flow through a rollout (the policy learner recomputes log-probabilities
-from the stored states and actions).
+(`Rollout.alive`). All rollouts of a batch advance together: one model call per step for the states still
+running (`model.mean` for "mean", `model.posterior` for "sample"). An ``indexed`` policy is called as
+policy(x, rows) with the batch rows of the states still running, so that each rollout of a batch can follow its
+own policy (a population of candidate policies). No gradients flow through a rollout (the policy learner
+recomputes log-probabilities from the stored states and actions).
 """
 
 import math
@@ -23,7 +25,7 @@ from torch import Tensor
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.models.base import DTYPE, DynamicsModel, Posterior, _ubar
 
-Policy = Callable[[Tensor], Tensor]  # (b, n) states -> (b, m) actions
+Policy = Callable[..., Tensor]  # (b, n) states [, (b,) batch rows if indexed] -> (b, m) actions
 MODES = ("mean", "sample")
 
 
@@ -91,6 +93,7 @@ def model_rollout(
     horizon: int,
     mode: str = "mean",
     generator: torch.Generator | None = None,
+    indexed: bool = False,
 ) -> Rollout:
     """Roll the policy out on the model's posterior from every start in x0 (b, n), see the module docstring.
 
@@ -102,6 +105,7 @@ def model_rollout(
         horizon: number of steps T >= 0.
         mode: "mean" (F̂ = M_k) or "sample" (a fresh matrix normal draw per state and step).
         generator: required for mode="sample".
+        indexed: call the policy as policy(x, rows), rows (a,) the batch rows of x.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
@@ -111,16 +115,17 @@ def model_rollout(
         raise ValueError(f"model has (n, m) = {(model.n, model.m)} but env has {(env.n, env.m)}")
 
     def xdot(x: Tensor, u: Tensor) -> Tensor:
-        post = model.posterior(x)
-        F = post.M if mode == "mean" else sample_dynamics(post, generator)
+        F = model.mean(x) if mode == "mean" else sample_dynamics(model.posterior(x), generator)
         return (F @ _ubar(u, model.m).unsqueeze(-1)).squeeze(-1)  # F̂ū, (b, n)
 
-    return _rollout(env, policy, x0, horizon, xdot)
+    return _rollout(env, policy, x0, horizon, xdot, indexed)
 
 
-def true_rollout(env: ControlAffineEnv, policy: Policy, x0: Tensor, horizon: int) -> Rollout:
+def true_rollout(
+    env: ControlAffineEnv, policy: Policy, x0: Tensor, horizon: int, indexed: bool = False
+) -> Rollout:
     """The same rollout on the true system, ẋ = F(x)ū (env.transition, batched)."""
-    return _rollout(env, policy, x0, horizon, env.xdot)
+    return _rollout(env, policy, x0, horizon, env.xdot, indexed)
 
 
 def rollout_error(
@@ -145,7 +150,12 @@ def rollout_error(
 
 @torch.no_grad()
 def _rollout(
-    env: ControlAffineEnv, policy: Policy, x0: Tensor, horizon: int, xdot: Callable[[Tensor, Tensor], Tensor]
+    env: ControlAffineEnv,
+    policy: Policy,
+    x0: Tensor,
+    horizon: int,
+    xdot: Callable[[Tensor, Tensor], Tensor],
+    indexed: bool = False,
 ) -> Rollout:
     """The batched loop shared by model and true rollouts; xdot(x, u) -> (b, n) gives the state derivative."""
     x = torch.as_tensor(x0, dtype=DTYPE)
@@ -167,7 +177,7 @@ def _rollout(
         if idx.numel() == 0:
             continue
         xa = states[t, idx]  # (a, n)
-        u = torch.as_tensor(policy(xa), dtype=DTYPE)
+        u = torch.as_tensor(policy(xa, idx) if indexed else policy(xa), dtype=DTYPE)
         if tuple(u.shape) != (idx.numel(), m):
             raise ValueError(f"policy must map (b, {env.n}) states to (b, {m}) actions; got {tuple(u.shape)}")
         u = env.clip_action(u)

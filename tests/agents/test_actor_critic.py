@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from safelearn.agents import ActorCritic, GaussianActor, LinearCritic, RBFFeatures, constraint_fn
+from safelearn.agents import ActorCritic, GaussianActor, LinearCritic, RBFFeatures
+from safelearn.chance import constraint_fn
 from safelearn.envs import MountainCarEnv
 from safelearn.models.oracle import OracleModel
 from safelearn.safety import cbc_form, chance_constraint

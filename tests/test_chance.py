@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from safelearn.agents.constraint import constraint_fn
+from safelearn.chance import constraint_fn
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel

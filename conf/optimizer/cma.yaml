@@ -1,0 +1,21 @@
+# Beyond the thesis: CMA-ES (pycma) over the mean weights of the thesis's actor on batched rollouts of the data
+# source (the GP posterior mean in Experiment 3), candidates ranked feasible first (by return + progress shaping),
+# infeasible ones by their total violation: no multiplier to tune. The system's YAML (geometry.policy_search)
+# gives the training starts, the state margin and the progress shaping.
+defaults:
+  - policy: rbf
+  - _self_
+_target_: safelearn.agents.optimizers.cma.CMAPolicySearch
+_partial_: true
+constraint: chance      # chance: c < 0 (3.7) at every model step | state: h >= margin at every model step
+popsize: 21
+sigma0: 0.5
+generations: 30         # generations of the first iteration ...
+warm_generations: 5     # ... and of every later one that searches, warm-started from the previous search
+warm_every: ${env.geometry.policy_search.warm_every}
+starts: ${env.geometry.policy_search.starts}
+horizon: ${env.geometry.policy_search.horizon}
+margin: ${env.geometry.policy_search.margin}
+progress_index: ${env.geometry.policy_search.progress.index}
+progress_weight: ${env.geometry.policy_search.progress.weight}
+failed_c: 100.0         # c of a pair whose verification failed (a violation, fail safe)

@@ -1,0 +1,284 @@
+"""Episodic policy search with CMA-ES (pycma) over the mean head of the thesis's actor, constraint first.
+
+Search space θ = [vec W_μ, b_μ] ∈ R^{m(D+1)}: the mean μ(x) = W_μ φ(x) + b_μ of the actor of Table 4.1 on its
+D = 400 RBF features (the policy then acts with μ; its σ head is left as it is). Per generation CMA-ES proposes
+``popsize`` candidates; each is rolled out from the same ``starts`` start states drawn by the source, all
+popsize·starts rollouts in one batch (on the model: the posterior mean, or draws with ``task.rollout=sample``;
+on the true system every step is counted as data). A candidate's
+
+    objective  J = mean over starts of [ Σ_t r_t + w·(max_t x_t[i] − x_0[i]) ]
+
+is its return plus an optional progress shaping of weight w on the state coordinate i (declared by the
+system, `geometry.policy_search.progress`: on Mountain Car the reward arrives only at the goal, and without it
+standing still is the best safe policy), and its violation V, by ``constraint``:
+
+    "chance": c⁽ʳ⁾(x_t, u_t) < 0 (3.7) under the source's belief at every step,  V = Σ_t max(c_t, 0)
+    "state":  h(x_{t+1}) ≥ margin at every step,                              V = Σ_t max(margin − h(x_{t+1}), 0)
+
+A non-finite c counts as c = ``failed_c`` and a failed rollout as V = ∞ (fail safe). Ranking (lexicographic,
+no multiplier to tune): the feasible candidates (no violation from any start) first, by J; then the infeasible
+ones by V. CMA-ES is told the ranks.
+
+Warm start: the CMA-ES state (mean, step size, covariance) carries over from one iteration to the next. Each
+`improve` evaluates the current policy (the incumbent) on this iteration's source and starts, runs
+``generations`` generations (the first improve) or ``warm_generations`` (every ``warm_every``-th later one; the
+others only re-evaluate the incumbent, so a long outer loop keeps the search's cost bounded), and sets the policy to the
+best by the same ranking among the incumbent and every candidate evaluated, so the policy never gets worse on
+the current belief and starts. One row per generation goes to `history`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import cma
+import numpy as np
+import torch
+from torch import Tensor
+
+from safelearn.agents.networks import GaussianActor
+from safelearn.agents.optimizers.base import PolicyOptimizer
+from safelearn.agents.sources import DataSource
+from safelearn.chance import ChanceConstraint
+from safelearn.envs.base import ControlAffineEnv
+from safelearn.models.rollout import Rollout
+from safelearn.seeding import Streams
+
+CONSTRAINTS = ("chance", "state")
+
+
+class Scores(NamedTuple):
+    """Per candidate (P,): objective J, violation V, feasible, mean return, share of starts reaching a goal state,
+    mean steps, mean unsafe states per rollout (on the source)."""
+
+    objective: Tensor
+    violation: Tensor
+    feasible: Tensor
+    ret: Tensor
+    goal: Tensor
+    steps: Tensor
+    unsafe: Tensor
+
+    def key(self, i: int) -> tuple[int, float]:
+        """The lexicographic rank key of candidate i, smaller is better: feasible by J, then infeasible by V."""
+        if bool(self.feasible[i]):
+            return (0, -float(self.objective[i]))
+        return (1, float(self.violation[i]))
+
+    def order(self) -> list[int]:
+        """Candidate indices, best first."""
+        return sorted(range(len(self.objective)), key=self.key)
+
+    def pick(self, i: int) -> Scores:
+        """Candidate i alone."""
+        return Scores(*(v[i : i + 1] for v in self))
+
+
+class CMAPolicySearch(PolicyOptimizer):
+    """CMA-ES over the actor's mean weights, constraint first (module docstring).
+
+    Args:
+        env: the system.
+        streams: the run's random streams (the policy's features and weights, the search).
+        policy: builds the actor, called as policy(env=env, streams=streams) (`rbf_policy`).
+        popsize: candidates per generation (λ of CMA-ES).
+        sigma0: initial step size.
+        generations: generations of the first `improve`.
+        warm_generations: generations of a later `improve` (warm-started) ...
+        warm_every: ... on every warm_every-th iteration (the others only re-evaluate the policy).
+        starts: start states per candidate, drawn by the source each `improve`.
+        horizon: steps per search rollout (None: the source's horizon; at most that).
+        constraint: "chance" (3.7) or "state" (h ≥ margin).
+        margin: the state margin of "state" (units of h).
+        progress_index: the state coordinate i of the progress shaping (None: no shaping).
+        progress_weight: its weight w >= 0.
+        failed_c: the value a non-finite c counts as (> 0).
+    """
+
+    def __init__(
+        self,
+        env: ControlAffineEnv,
+        streams: Streams,
+        policy: Callable[..., GaussianActor],
+        popsize: int = 21,
+        sigma0: float = 0.5,
+        generations: int = 30,
+        warm_generations: int = 5,
+        warm_every: int = 1,
+        starts: int = 12,
+        horizon: int | None = None,
+        constraint: str = "chance",
+        margin: float = 0.0,
+        progress_index: int | None = None,
+        progress_weight: float = 0.0,
+        failed_c: float = 100.0,
+    ) -> None:
+        super().__init__(policy(env=env, streams=streams))
+        for name, value, low in (
+            ("popsize", popsize, 2),
+            ("generations", generations, 0),
+            ("warm_generations", warm_generations, 0),
+            ("warm_every", warm_every, 1),
+            ("starts", starts, 1),
+            ("horizon", 1 if horizon is None else horizon, 1),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name}={value!r}: must be an int >= {low}")
+        if constraint not in CONSTRAINTS:
+            raise ValueError(f"constraint={constraint!r}: allowed: {', '.join(CONSTRAINTS)}")
+        for name, value, positive in (
+            ("sigma0", sigma0, True),
+            ("margin", margin, False),
+            ("progress_weight", progress_weight, False),
+            ("failed_c", failed_c, True),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and (value > 0 or not positive)):
+                raise ValueError(f"{name}={value!r}: must be a finite number {'> 0' if positive else ''}")
+        if progress_weight < 0 or margin < 0:
+            raise ValueError(f"margin and progress_weight must be >= 0; got {margin!r}, {progress_weight!r}")
+        if progress_index is not None and not 0 <= progress_index < env.n:
+            raise ValueError(f"progress_index={progress_index!r}: must be None or in [0, {env.n})")
+        self.env = env
+        self.popsize, self.sigma0 = popsize, float(sigma0)
+        self.generations, self.warm_generations, self.warm_every = generations, warm_generations, warm_every
+        self.n_starts, self.horizon = starts, horizon
+        self.constraint, self.margin, self.failed_c = constraint, float(margin), float(failed_c)
+        self.progress_index, self.progress_weight = progress_index, float(progress_weight)
+        self._seed = streams.integer("search")
+        self._es: cma.CMAEvolutionStrategy | None = None
+        self._iteration = 0
+
+    # ---------------------------------------------------------------------------------------------- search
+    def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
+        start, cpu = time.perf_counter(), time.process_time()
+        self._iteration += 1
+        x0 = source.starts(self.n_starts)
+        incumbent = self.theta()
+        if self._es is None:
+            options = {"popsize": self.popsize, "seed": self._seed, "verbose": -9, "verb_log": 0}
+            self._es = cma.CMAEvolutionStrategy(incumbent.numpy(), self.sigma0, options)
+        best_theta, best = incumbent, self._scores(source, constraint, incumbent[None], x0)
+        evaluations = 1
+        budget = self.generations if self._iteration == 1 else self.warm_generations
+        if (self._iteration - 1) % self.warm_every:
+            budget = 0
+        for _ in range(budget):
+            candidates = self._es.ask()
+            thetas = torch.as_tensor(np.stack(candidates), dtype=torch.float64)
+            scores = self._scores(source, constraint, thetas, x0)
+            order = scores.order()
+            ranks = np.empty(len(order))
+            ranks[order] = np.arange(len(order))
+            self._es.tell(candidates, ranks.tolist())
+            evaluations += len(candidates)
+            top = order[0]
+            if scores.key(top) < best.key(0):
+                best_theta, best = thetas[top], scores.pick(top)
+            self.history.append(self._row(scores))
+        self.set_theta(best_theta)
+        return {
+            "policy/return": float(best.ret[0]),
+            "policy/objective": float(best.objective[0]),
+            "policy/violation": float(best.violation[0]),
+            "policy/feasible": float(best.feasible[0]),
+            "policy/goal": float(best.goal[0]),
+            "policy/steps": float(best.steps[0]),
+            "policy/unsafe_visits": float(best.unsafe[0]),
+            "search/generations": float(budget),
+            "search/evaluations": float(evaluations),
+            "search/sigma": float(self._es.sigma),
+            "time/search": time.perf_counter() - start,
+            "time/search_cpu": time.process_time() - cpu,
+        }
+
+    def _row(self, scores: Scores) -> dict[str, float]:
+        feasible = scores.feasible
+        best_j = float(scores.objective[feasible].max()) if bool(feasible.any()) else math.nan
+        best_r = float(scores.ret[feasible].max()) if bool(feasible.any()) else math.nan
+        return {
+            "iteration": float(self._iteration),
+            "step": float(len(self.history) + 1),
+            "search/best_feasible_objective": best_j,
+            "search/best_feasible_return": best_r,
+            "search/feasible_share": float(feasible.double().mean()),
+            "search/least_violation": float(scores.violation.min()),
+            "search/sigma": float(self._es.sigma),
+        }
+
+    # ----------------------------------------------------------------------------------------- evaluation
+    @torch.no_grad()
+    def _scores(self, source: DataSource, constraint: ChanceConstraint, thetas: Tensor, x0: Tensor) -> Scores:
+        """Roll every candidate (P, d) out from every start (S, n) in one batch and score it."""
+        P, S, m = thetas.shape[0], x0.shape[0], self.env.m
+        W = thetas[:, : thetas.shape[1] - m].reshape(P, m, -1)  # (P, m, D)
+        bias = thetas[:, thetas.shape[1] - m :]  # (P, m)
+        candidate = torch.arange(P).repeat_interleave(S)  # row r of the batch follows candidate r // S
+        features = self.policy.features
+
+        def policy(x: Tensor, rows: Tensor) -> Tensor:
+            c = candidate[rows]
+            return torch.einsum("ad,amd->am", features(x), W[c]) + bias[c]
+
+        starts = x0.repeat(P, 1)
+        roll = source.rollout(policy, starts, indexed=True, horizon=self.horizon)
+        objective, violation, feasible, ret, goal, steps, unsafe = (
+            v.view(P, S) for v in self._row_scores(source, constraint, roll, starts)
+        )
+        return Scores(
+            objective.mean(1),
+            violation.sum(1),
+            feasible.all(1),
+            ret.mean(1),
+            goal.double().mean(1),
+            steps.double().mean(1),
+            unsafe.double().mean(1),
+        )
+
+    def _row_scores(
+        self, source: DataSource, constraint: ChanceConstraint, roll: Rollout, x0: Tensor
+    ) -> tuple[Tensor, ...]:
+        """Per rollout (b,): objective, violation, feasible, return, goal, steps, unsafe states."""
+        env, alive = self.env, roll.alive  # (T, b)
+        T, b = alive.shape
+        valid = torch.cat([torch.ones_like(alive[:1]), alive], 0)  # (T+1, b) states[t] reached
+        ret = (roll.rewards * alive).sum(0)
+        objective = ret.clone()
+        if self.progress_index is not None and self.progress_weight > 0:
+            coordinate = torch.where(valid, roll.states[..., self.progress_index], -torch.inf)
+            objective += self.progress_weight * (coordinate.max(0).values - x0[:, self.progress_index])
+        h = env.barrier.h(roll.states[1:].reshape(-1, env.n)).reshape(T, b)
+        if self.constraint == "state":
+            excess = torch.where(alive, (self.margin - h).clamp_min(0.0), 0.0)
+            broken = alive & (h < self.margin)
+        else:
+            c = torch.zeros(T, b, dtype=torch.float64)
+            c[alive] = constraint.values(
+                source.belief, env.barrier, roll.states[:-1][alive], roll.actions[alive]
+            )
+            c = torch.where(torch.isfinite(c), c, self.failed_c)
+            excess = torch.where(alive, c.clamp_min(0.0), 0.0)
+            broken = alive & (c >= 0)
+        violation = torch.where(roll.failed, torch.inf, excess.sum(0))
+        feasible = ~broken.any(0) & ~roll.failed
+        goal = (env.goal(roll.states[1:].reshape(-1, env.n)).reshape(T, b) & alive).any(0)
+        unsafe = ((h < 0) & alive).sum(0)
+        return objective, violation, feasible, ret, goal, alive.sum(0), unsafe
+
+    # ------------------------------------------------------------------------------------------ weights
+    def theta(self) -> Tensor:
+        """θ = [vec W_μ, b_μ] of the policy's mean head, (m(D+1),) float64."""
+        head = self.policy.mean_head
+        return torch.cat([head.weight.detach().reshape(-1), head.bias.detach()]).clone()
+
+    def set_theta(self, theta: Tensor) -> None:
+        """Write θ into the policy's mean head."""
+        head, m = self.policy.mean_head, self.env.m
+        with torch.no_grad():
+            head.weight.copy_(theta[: theta.numel() - m].reshape(head.weight.shape))
+            head.bias.copy_(theta[theta.numel() - m :])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"policy": self.policy.state_dict(), "iteration": self._iteration}
