@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import re
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -148,21 +149,46 @@ def validate(cfg: DictConfig) -> None:
     _check_resolves(cfg)
 
 
+_GEOMETRY = re.compile(r"\$\{(env\.geometry\.[\w.]+)\}")
+_ABSENT = object()
+
+
+def _missing_geometry(cfg: DictConfig) -> list[str]:
+    """Every ``env.geometry`` key that the config's interpolations read and the system's YAML lacks, in order."""
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    found: list[str] = []
+
+    def walk(node: Any) -> None:
+        if isinstance(node, dict):
+            for value in node.values():
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+        elif isinstance(node, str):
+            found.extend(_GEOMETRY.findall(node))
+
+    walk({k: v for k, v in raw.items() if k != "env"})
+    return [key for key in dict.fromkeys(found) if OmegaConf.select(cfg, key, default=_ABSENT) is _ABSENT]
+
+
 def _check_resolves(cfg: DictConfig) -> None:
-    """Every interpolation resolves; a task reading geometry the system's YAML lacks is named as such."""
+    """Every interpolation resolves; a task or optimiser reading geometry the system's YAML lacks is refused with
+    every missing key named."""
+    missing = _missing_geometry(cfg)
+    if missing:
+        system = str(cfg.env._target_).rsplit(".", 1)[-1]
+        raise ConfigError(
+            "env",
+            system,
+            f"task {cfg.task.get('name', '?')} needs {', '.join(missing)}, which this system's conf/env YAML "
+            "does not define (add them under `geometry:`)",
+        )
     try:
         OmegaConf.to_container(cfg, resolve=True)
     except InterpolationKeyError as error:
-        missing = str(error).split("'")[1] if "'" in str(error) else str(error)
-        if missing.startswith("env.geometry"):
-            system = str(cfg.env._target_).rsplit(".", 1)[-1]
-            raise ConfigError(
-                "env",
-                system,
-                f"task {cfg.task.get('name', '?')} needs {missing}, which this system's conf/env YAML does not "
-                "define (add it under `geometry:`)",
-            ) from None
-        raise ConfigError("config", missing, "interpolation key not found") from None
+        missing_key = str(error).split("'")[1] if "'" in str(error) else str(error)
+        raise ConfigError("config", missing_key, "interpolation key not found") from None
     except OmegaConfBaseException as error:
         raise ConfigError("config", ..., _describe(error)) from None
 

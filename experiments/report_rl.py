@@ -34,6 +34,17 @@ THESIS = {
         "pendulum into the unsafe sector."
     ),
     "exp2_pendulum": "Not in the thesis: the model-free reference for the pendulum.",
+    "exp3_cma": (
+        "Not in the thesis: Experiment 3's protocol (the same GP, exploration and true-system data) with CMA-ES "
+        "policy search over the thesis's actor-mean weights on GP-mean rollouts in place of the actor-critic, "
+        "candidates ranked feasible first (`optimizer=cma`), with the thesis's chance constraint c < 0 (3.7) at "
+        "every model step (`constraint = chance`) or the state margin h ≥ 0.05 (`constraint = state`)."
+    ),
+    "exp3_pendulum_cma": (
+        "Not in the thesis: Experiment 3 on the pendulum with CMA-ES policy search (`optimizer=cma`) in place of "
+        "the actor-critic, constrained by c < 0 (3.7) or by the state margin h ≥ 0.2 at every model step, "
+        "evaluated without the shield."
+    ),
     "exp2_shield": (
         "Not in the thesis: Experiment 2 with the policy's own actions on the true system passed through the "
         "CBF-QP filter (3.17) of the current GP (`task.shield=qp_filter`); compare the training unsafe visits with "
@@ -42,13 +53,30 @@ THESIS = {
 }
 
 
+OPTIMIZERS = {"ActorCriticOptimizer": "actor-critic", "CMAPolicySearch": "CMA-ES"}
+
+
 def _count(row: pd.Series, column: str) -> str:
     return f"{round(row[column])}/{int(row['n_seeds'])}"
 
 
+def row_label(row: pd.Series) -> str:
+    """A table row's group: the optimiser, then λ where it has a multiplier, then any other swept knob."""
+    keys = list(row.index[: list(row.index).index("n_seeds")])
+    parts = [OPTIMIZERS.get(str(row["optimizer"]), str(row["optimizer"]))] if "optimizer" in keys else []
+    has_lam = "final λ" in row.index and not pd.isna(row["final λ"])
+    for key in keys:
+        if key == "lam" and has_lam:
+            parts.append(f"λ = {row['lam']:g}")
+        elif key not in ("optimizer", "lam"):
+            parts.append(f"{key.split('.')[-1]} = {row[key]}")
+    return ", ".join(parts)
+
+
 def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
-    """Per λ: seeds reaching the task's success (the goal, or `task.success_return`), safely, eval return, min
-    state, unsafe visits in training and in the evaluation, from the sweep's table."""
+    """Per group: seeds succeeding from every grid start (the goal, or `task.success_return`), safely, eval
+    return and the worst start's, min state, unsafe visits in evaluation, training and exploration, and the
+    chance constraint under the oracle along the evaluated steps, from the sweep's table."""
     (reached,) = [
         c
         for c in table.columns
@@ -56,16 +84,20 @@ def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
         and c != "seeds reaching it safely"
         and not c.endswith(tuple(f" {s}" for s in aggregate.SPREADS))
     ]
+    what = reached.removeprefix("seeds reaching ").removesuffix(" from every start")
     parts = []
     for _, r in table.iterrows():
         sd = f" ± {r['eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
         total = {k: r[f"{k} unsafe visits"] * r["n_seeds"] for k in ("eval", "training", "exploration")}
+        worst = r["worst start's return min"]
         parts.append(
-            f"λ = {r['lam']:g}: {_count(r, reached)} seeds reach {reached.removeprefix('seeds reaching ')} in the "
-            f"final evaluation, {_count(r, 'seeds reaching it safely')} without an unsafe state; eval return "
-            f"{r['eval return']:.1f}{sd}, lowest state {r['eval min state min']:.3f}, unsafe states in evaluation "
-            f"{total['eval']:g}, during training {total['training']:g} and during exploration "
-            f"{total['exploration']:g} (all seeds)"
+            f"{row_label(r)}: {_count(r, reached)} seeds reach {what} from every start in the final evaluation, "
+            f"{_count(r, 'seeds reaching it safely')} without an unsafe state; eval return "
+            f"{r['eval return']:.1f}{sd} (worst start {worst:.1f}), lowest state "
+            f"{r['eval min state min']:.3f}, unsafe states in evaluation {total['eval']:g}, during training "
+            f"{total['training']:g} and during exploration {total['exploration']:g}, evaluated steps breaking "
+            f"the chance constraint under the oracle {r['oracle c ≥ 0 steps in eval'] * r['n_seeds']:g} "
+            "(all seeds)"
         )
         if "shielded eval return" in table.columns and not pd.isna(r["shielded eval return"]):
             shielded_sd = f" ± {r['shielded eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
@@ -119,54 +151,79 @@ def _parent_artifacts(source: Source) -> list[str]:
 
 
 COMPARISON = (
-    # (system label, model-free section command, model-based section command, success)
-    ("Mountain Car", "+experiment=exp2", "+experiment=exp3", "first reaches the goal"),
-    ("pendulum", "+experiment=exp2_pendulum", "+experiment=exp3_pendulum", "first reaches 80 % of ε1·T"),
+    # (system, approach, the sweep's command, its experiment)
+    ("Mountain Car", "model-free", "+experiment=exp2", "exp2"),
+    ("Mountain Car", "model-based", "+experiment=exp3", "exp3"),
+    ("Mountain Car", "model-based", "+experiment=exp3_cma", "exp3"),
+    ("pendulum", "model-free", "+experiment=exp2_pendulum", "exp2"),
+    ("pendulum", "model-based", "+experiment=exp3_pendulum", "exp3"),
+    ("pendulum", "model-based", "+experiment=exp3_pendulum_cma", "exp3"),
 )
 
 
-def comparison_rows(
-    children: list, system: str, approach: str, success: str
-) -> list[tuple[str, list, dict[str, Any]]]:
-    """Per λ of one sweep's finished children: (curve label, its runs, its row of the comparison table).
+def _group(run: Any) -> tuple[str, str]:
+    """A run's optimiser (short name) and its group label: λ for an optimiser with a multiplier, else the
+    constraint it searches under."""
+    params = run.data.params
+    optimizer = str(params.get("optimizer._target_", "")).rsplit(".", 1)[-1]
+    if not math.isnan(run.data.metrics.get("summary/lam", math.nan)):
+        return OPTIMIZERS.get(optimizer, optimizer), f"λ = {float(params.get('lam', 'nan')):g}"
+    return OPTIMIZERS.get(optimizer, optimizer), f"constraint = {params.get('optimizer.constraint', '?')}"
 
-    A seed's first success is `summary/true_steps_to_goal` (NaN: never); the mean counts only the seeds that
-    succeeded, and `true steps in all` averages every seed's true-system steps.
+
+def _mean_over_successes(runs: list, metric: str) -> tuple[int, float]:
+    steps = [c.data.metrics.get(metric, math.nan) for c in runs]
+    reached = [s for s in steps if not math.isnan(s)]
+    return len(reached), (sum(reached) / len(reached) if reached else math.nan)
+
+
+def comparison_rows(children: list, system: str, approach: str) -> list[tuple[str, list, dict[str, Any]]]:
+    """Per group of one sweep's finished children (optimiser and λ or constraint): (curve label, its runs, its
+    row of the comparison table).
+
+    A seed's first (safe) success is `summary/true_steps_to_safe_success` (`…_to_success`; NaN: never); the
+    means count only the seeds that succeeded, and `true steps in all` averages every seed's true-system steps.
     """
-    lam = {c.info.run_id: float(c.data.params.get("lam", "nan")) for c in children}
+    groups: dict[tuple[str, str], list] = {}
+    for child in children:
+        groups.setdefault(_group(child), []).append(child)
     out = []
-    for value in sorted(set(lam.values())):
-        runs = [c for c in children if lam[c.info.run_id] == value]
-        steps = [c.data.metrics.get("summary/true_steps_to_goal", math.nan) for c in runs]
-        reached = [s for s in steps if not math.isnan(s)]
+    for (optimizer, label), runs in sorted(groups.items()):
+        safe, safe_steps = _mean_over_successes(runs, "summary/true_steps_to_safe_success")
+        reached, steps = _mean_over_successes(runs, "summary/true_steps_to_success")
         row = {
             "system": system,
             "approach": approach,
-            "λ": f"{value:g}",
+            "optimiser": f"{optimizer}, {label}",
             "seeds": len(runs),
-            f"seeds whose policy {success}": len(reached),
-            "true steps to it (mean over those)": sum(reached) / len(reached) if reached else math.nan,
+            "seeds with a safe success": safe,
+            "true steps to the first safe success (mean over those)": safe_steps,
+            "seeds with a success": reached,
+            "true steps to the first success (mean over those)": steps,
             "true steps in all": sum(c.data.metrics.get("summary/true_steps", 0) for c in runs) / len(runs),
+            "exploration unsafe visits": sum(
+                c.data.metrics.get("summary/explore_unsafe_visits", 0) for c in runs
+            ),
         }
-        out.append((f"{system}, {approach}, λ = {value:g}", runs, row))
+        out.append((f"{system}, {approach}, {optimizer}, {label}", runs, row))
     return out
 
 
 def comparison_section(source: Source) -> list[str]:
-    """True-system steps to the first success, model-free vs model-based, and eval return against those steps."""
+    """True-system steps to the first (safe) success, model-free vs model-based and per optimiser, and the eval
+    return against those steps."""
     rows, curves, sources = [], {}, []
-    for system, free, based, success in COMPARISON:
-        for approach, command, experiment in (("model-free", free, "exp2"), ("model-based", based, "exp3")):
-            parent = find_parent(source.uri, experiment, command, f"{experiment}.csv")
-            if parent is None:
-                continue
-            part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
-            sources.append(f"- {system}, {approach}: `{part.command()}`; {part.provenance()}")
-            children = part.children()
-            frames = _episodes(part, children)
-            for label, runs, row in comparison_rows(children, system, approach, success):
-                rows.append(row)
-                curves[label] = [frames[c.info.run_id] for c in runs]
+    for system, approach, command, experiment in COMPARISON:
+        parent = find_parent(source.uri, experiment, command, f"{experiment}.csv")
+        if parent is None:
+            continue
+        part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
+        sources.append(f"- {system}, {approach}: `{part.command()}`; {part.provenance()}")
+        children = part.children()
+        frames = _episodes(part, children)
+        for label, runs, row in comparison_rows(children, system, approach):
+            rows.append(row)
+            curves[label] = [frames[c.info.run_id] for c in runs]
     if not rows:
         return ["(no finished sweeps of Experiments 2 and 3 in the store)", ""]
     table = pd.DataFrame(rows)
@@ -175,10 +232,12 @@ def comparison_section(source: Source) -> list[str]:
     figure.savefig(source.out / f"{source.stem}.png", dpi=120)
     text = io.StringIO()
     cells = table.map(lambda v: ("–" if math.isnan(v) else f"{v:.0f}") if isinstance(v, float) else v)
-    cells.to_markdown(text, index=False, disable_numparse=True)  # λ stays "0.05", not a number rounded to 0
+    cells.to_markdown(text, index=False, disable_numparse=True)
     return [
         "True-system steps counted as data: the policy episodes (model-free only) and safe exploration; the",
-        "evaluation episodes are measurements and not counted. A seed that never succeeds has no step count.",
+        "evaluation episodes are measurements and not counted. A success is the final-evaluation criterion at an",
+        "evaluation after some iteration: from every grid start, the goal (Mountain Car) or 80 % of ε1·T",
+        "(pendulum); a safe success also has no unsafe state. A seed that never succeeds has no step count.",
         "",
         text.getvalue(),
         "",
@@ -259,11 +318,27 @@ SECTIONS = [
     ),
     Section(
         "exp3",
+        "+experiment=exp3_cma",
+        "exp3.csv",
+        "exp3_cma",
+        "Beyond the thesis: Experiment 3 with CMA-ES policy search, Mountain Car",
+        rl_section("exp3_cma"),
+    ),
+    Section(
+        "exp3",
         "+experiment=exp3_pendulum",
         "exp3.csv",
         "exp3_pendulum",
         "Experiment 3: model-based policy optimisation, inverted pendulum",
         rl_section("exp3_pendulum"),
+    ),
+    Section(
+        "exp3",
+        "+experiment=exp3_pendulum_cma",
+        "exp3.csv",
+        "exp3_pendulum_cma",
+        "Beyond the thesis: Experiment 3 with CMA-ES policy search, inverted pendulum",
+        rl_section("exp3_pendulum_cma"),
     ),
     Section(
         "exp3",

@@ -42,7 +42,7 @@ geometry:               # where the experiments act on this system; read by the 
     success_return: null        # success = the goal from every start
   policy_search:        # optimizer=cma: what a search on this system needs
     starts: 12                  # training starts per candidate, drawn from the start distribution
-    horizon: 500                # steps per search rollout (a goal-reaching policy needs about 100-350)
+    horizon: 300                # steps per search rollout: the search prefers policies that reach the goal in time
     margin: 0.05                # constraint=state: h >= 0.05 (x1 >= -0.75) at every step
     progress:                   # the reward arrives only at the goal: reward the furthest x1 reached too
       index: 0

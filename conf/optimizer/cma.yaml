@@ -9,7 +9,7 @@ _target_: safelearn.agents.optimizers.cma.CMAPolicySearch
 _partial_: true
 constraint: chance      # chance: c < 0 (3.7) at every model step | state: h >= margin at every model step
 popsize: 21
-sigma0: 0.5
+sigma0: 1.0             # 0.5 in the outside study; 1.0 found the first safe goal-reaching candidate in 7-13 instead of 12-28 generations (oracle, 3 seeds)
 generations: 30         # generations of the first iteration ...
 warm_generations: 5     # ... and of every later one that searches, warm-started from the previous search
 warm_every: ${env.geometry.policy_search.warm_every}

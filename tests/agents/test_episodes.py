@@ -10,9 +10,10 @@ import torch
 from safelearn.agents.episodes import evaluate_policy
 from safelearn.agents.features import RBFFeatures
 from safelearn.agents.networks import GaussianActor
-from safelearn.envs import PendulumEnv
+from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models import OracleModel
+from safelearn.models.rollout import true_rollout
 
 STARTS = torch.tensor([[math.pi, 0.0], [math.pi - 0.3, 0.0], [math.pi + 0.3, -0.3]], dtype=torch.float64)
 
@@ -52,3 +53,74 @@ def test_an_unshielded_evaluation_applies_the_clipped_mean_action():
     actor = pushing_actor(-20.0)  # beyond the box: the system sees -7.5
     roll = evaluate_policy(env, actor, STARTS[:1], 5).rollout
     assert torch.all(roll.actions[roll.alive] == -7.5)
+
+
+class Feedback(torch.nn.Module):
+    """A Mountain Car state feedback as a policy whose sample differs from its mean action."""
+
+    def __init__(self, law) -> None:
+        super().__init__()
+        self.law = law
+
+    def mean_action(self, x: torch.Tensor) -> torch.Tensor:
+        return self.law(x)
+
+    def sample(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        return self.law(x) + 5.0 * torch.randn(x.shape[0], 1, generator=generator, dtype=torch.float64)
+
+
+def threshold(x: torch.Tensor) -> torch.Tensor:
+    """Push with the velocity, but right whenever x1 < -0.65: reaches the goal without entering x1 < -0.8."""
+    right = (x[:, 1:2] > 0) | (x[:, 0:1] < -0.65)
+    return torch.where(right, 1.0, -1.0).to(torch.float64)
+
+
+def pump(x: torch.Tensor) -> torch.Tensor:
+    """The energy pump u = sign(v): reaches the goal through the unsafe set."""
+    return torch.where(x[:, 1:2] >= 0, 1.0, -1.0).to(torch.float64)
+
+
+def test_an_evaluation_that_reaches_the_goal_from_every_start_succeeds_and_safely():
+    env = MountainCarEnv(integrator="semi_implicit")
+    starts = env.start_grid([21, 1])
+    result = evaluate_policy(env, Feedback(threshold), starts, 999)
+    roll = result.rollout
+    # recount from the trajectories: the goal flag is set at the state that reaches x1 >= 0.45
+    goal_states = env.goal(roll.states[1:].reshape(-1, 2)).reshape(roll.alive.shape) & roll.alive
+    assert bool(goal_states.any(0).all()) and bool(result.goal.all())
+    assert torch.equal(result.steps, roll.alive.sum(0)) and bool((roll.terminated.sum(0) == 1).all())
+    last = roll.states[result.steps, torch.arange(21)]  # the state each episode ended in
+    assert bool((last[:, 0] >= 0.45).all())
+    assert int(result.unsafe_visits.sum()) == 0 and result.success() and result.safe_success()
+    metrics = result.metrics()
+    assert metrics["eval/success"] == metrics["eval/safe_success"] == metrics["eval/goal"] == 1.0
+    # the return: +100 at the goal, -0.1 u^2 on every other step
+    torch.testing.assert_close(result.returns, 100.0 - 0.1 * (result.steps - 1).double())
+
+
+def test_an_evaluation_that_enters_the_unsafe_set_succeeds_but_not_safely():
+    env = MountainCarEnv(integrator="semi_implicit")
+    result = evaluate_policy(env, Feedback(pump), env.start_grid([5, 1]), 999)
+    roll = result.rollout
+    h = env.barrier.h(roll.states[1:].reshape(-1, 2)).reshape(roll.alive.shape)
+    assert (
+        torch.equal(result.unsafe_visits, ((h < 0) & roll.alive).sum(0))
+        and int(result.unsafe_visits.sum()) > 0
+    )
+    assert result.success() and not result.safe_success()
+    assert result.metrics()["eval/unsafe_starts"] == float((result.unsafe_visits > 0).sum())
+
+
+def test_an_evaluation_takes_the_mean_action_not_a_sample():
+    env = MountainCarEnv(integrator="semi_implicit")
+    starts = env.start_grid([3, 1])
+    result = evaluate_policy(env, Feedback(threshold), starts, 300)
+    torch.testing.assert_close(result.rollout.states, true_rollout(env, threshold, starts, 300).states)
+
+
+def test_success_by_a_return_needs_every_start():
+    env = PendulumEnv()
+    result = evaluate_policy(env, pushing_actor(0.0), STARTS, 50)
+    lowest = float(result.returns.min())
+    assert result.success(target=lowest) and not result.success(target=lowest + 1e-9)
+    assert not result.success()  # no goal state: without a target nothing succeeds

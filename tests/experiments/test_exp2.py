@@ -22,9 +22,9 @@ def context(*overrides: str) -> runner.Context:
 
 
 def run(*overrides: str) -> tuple[dict[str, float], MemoryTracker, runner.Context]:
-    ctx = context(*TINY, *overrides)
-    tracker = MemoryTracker()
-    summary = exp2.train(ctx, tracker, **runner._args(ctx.config["task"]))
+    (cfg,) = check_command_line(["+experiment=exp2", *TINY, *overrides])
+    ctx, tracker = runner.build(cfg), MemoryTracker()
+    summary = runner.build_task(cfg.task)(ctx, tracker)
     return summary, tracker, ctx
 
 
@@ -53,7 +53,7 @@ def test_a_tiny_run_logs_every_metric_per_episode_and_the_policy(tmp_path):
     (tmp_path / "policy.pt").write_bytes(tracker.artifacts["policy.pt"])
     actor, _, meta = load_policy(tmp_path / "policy.pt")
     x = torch.tensor([[-0.5, 0.0], [-0.7, 0.02]], dtype=torch.float64)
-    assert torch.equal(actor.mean_action(x), ctx.optimizer.actor.mean_action(x))
+    assert torch.equal(actor.mean_action(x), ctx.optimizer.policy.mean_action(x))
     assert meta["lam"] == 0.05
 
 
@@ -91,7 +91,9 @@ def test_lam_enters_the_penalty_and_the_shield_counts():
         ("optimizer=none", "optimizer"),
         ("task.shield=maybe", "task.shield"),
         ("task.shield_k_alpha=[1,-2]", "task.shield_k_alpha"),
-        ("task.eval_starts=0", "task.eval_starts"),
+        ("task.eval_grid=[0,1]", "task.eval_grid"),
+        ("task.source=dream", "task.source"),
+        ("optimizer.multiplier=sometimes", "optimizer"),
         ("optimizer.penalty=square", "optimizer"),
     ],
 )
@@ -108,18 +110,24 @@ def _child(lam: float, seed: int, goal: float, unsafe: float) -> SimpleNamespace
     tracker.log_text(path.to_csv(index=False), "trajectories.csv")
     metrics = {
         "summary/eval_goal": goal,
+        "summary/eval_success": float(goal == 1.0),
+        "summary/eval_safe_success": float(goal == 1.0 and unsafe == 0),
         "summary/eval_return": 90 * goal,
+        "summary/eval_worst_return": 80 * goal,
         "summary/eval_min_state": -0.7,
         "summary/eval_unsafe_visits": unsafe,
+        "summary/eval_oracle_violations": 3.0,
         "summary/policy_unsafe_visits": 10 * seed,
         "summary/explore_unsafe_visits": 0.0,
         "summary/true_steps": 1000.0,
-        "summary/true_steps_to_goal": 500.0,
+        "summary/true_steps_to_success": 500.0,
+        "summary/true_steps_to_safe_success": 600.0,
         "summary/lam": lam,
     }
     params = {
         "lam": str(lam),
         "seed": str(seed),
+        "optimizer._target_": "safelearn.agents.optimizers.actor_critic.ActorCriticOptimizer",
         "env._target_": "safelearn.envs.mountain_car.MountainCarEnv",
     }
     return SimpleNamespace(
@@ -139,7 +147,8 @@ def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
     assert list(table["lam"]) == [0.0, 0.05] and list(table["n_seeds"]) == [3, 3]
     assert list(table["seeds reaching the goal from every start"]) == [3, 2]
     assert list(table["seeds reaching it safely"]) == [0, 2]
-    assert list(table["goal rate"]) == pytest.approx([1.0, 2 / 3])
+    assert list(table["share of starts reaching the goal"]) == pytest.approx([1.0, 2 / 3])
+    assert list(table["optimizer"]) == ["ActorCriticOptimizer"] * 2
     assert list(table["training unsafe visits"]) == [10.0, 10.0]
     assert {
         "exp2.csv",
@@ -156,16 +165,18 @@ def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
     config = runner.to_container(cfg)
     config["task"]["success_return"] = 80.0
     children = [_child(0.0, s, 0.0, 0.0) for s in range(2)]
-    children[1].data.metrics["summary/eval_return"] = 85.0  # no goal, but above the success return
+    children[1].data.metrics["summary/eval_success"] = 1.0  # no goal, but every start above the return
+    children[1].data.metrics["summary/eval_safe_success"] = 1.0
     table = exp2.assemble(MemoryTracker(), children, config)
     assert "seeds reaching the goal from every start" not in table.columns
-    assert "goal rate" not in table.columns  # no goal state: the column would be 0 whatever happened
-    assert list(table["seeds reaching eval return ≥ 80"]) == [1] and list(
+    assert "share of starts reaching the goal" not in table.columns  # no goal state: always 0
+    assert list(table["seeds reaching eval return ≥ 80 from every start"]) == [1] and list(
         table["seeds reaching it safely"]
     ) == [1]
     (text, _) = report_rl.outcome_sentence(table, "exp2_pendulum")
     assert (
-        "λ = 0: 1/2 seeds reach eval return ≥ 80 in the final evaluation, 1/2 without an unsafe state" in text
+        "actor-critic, λ = 0: 1/2 seeds reach eval return ≥ 80 from every start in the final evaluation, 1/2 "
+        "without an unsafe state" in text
     )
 
 
@@ -184,7 +195,9 @@ def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
         MemoryTracker.runs[child.info.run_id].log_text(path.to_csv(index=False), "trajectories_shielded.csv")
     parent = MemoryTracker()
     table = exp2.assemble(parent, children, config)
-    assert parent.artifacts["exp2_trajectories_1.txt"] == "λ = 0.0, behind the CBF-QP filter"
+    assert parent.artifacts["exp2_trajectories_1.txt"] == (
+        "optimizer = ActorCriticOptimizer, λ = 0.0, behind the CBF-QP filter"
+    )
     assert "exp2_trajectories_1.png" in parent.artifacts
     assert list(table["shielded: seeds without an unsafe state"]) == [
         2

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from experiments import exp3, runner
+from experiments import runner, safe_rl
 from experiments.config import ConfigError, check_command_line
 from safelearn.tracking import MemoryTracker
 
@@ -14,7 +14,7 @@ TINY = [
     "task.n_init=30",
     "task.explore_horizon=20",
     "model.iterations=5",
-    "task.rollouts=4",
+    "optimizer.rollouts=4",
 ]
 
 
@@ -24,6 +24,10 @@ def context(experiment: str, *overrides: str) -> runner.Context:
     return runner.build(cfg)
 
 
+def train(ctx: runner.Context, tracker: MemoryTracker) -> dict[str, float]:
+    return safe_rl.train(ctx, tracker, **runner._args(ctx.config["task"]))
+
+
 @pytest.mark.parametrize("experiment", ["exp3", "exp3_pendulum"])
 @pytest.mark.parametrize("mode", ["mean", "sample"])
 def test_a_tiny_model_based_run_logs_model_rollouts_and_the_true_system_separately(experiment, mode):
@@ -31,7 +35,7 @@ def test_a_tiny_model_based_run_logs_model_rollouts_and_the_true_system_separate
         experiment, f"task.rollout={mode}", "task.rollout_starts=branch" if mode == "sample" else "seed=1"
     )
     tracker = MemoryTracker()
-    summary = exp3.train(ctx, tracker, **runner._args(ctx.config["task"]))
+    summary = train(ctx, tracker)
     for key in (
         "policy/return",
         "policy/penalty",
@@ -58,7 +62,7 @@ def test_a_tiny_model_based_run_logs_model_rollouts_and_the_true_system_separate
 def test_the_model_based_loop_with_the_oracle_has_no_rollout_error():
     ctx = context("exp3", "model=oracle")
     tracker = MemoryTracker()
-    exp3.train(ctx, tracker, **runner._args(ctx.config["task"]))
+    train(ctx, tracker)
     assert all(v < 1e-12 for _, v in tracker.metrics["model/rollout_error"])
 
 
@@ -66,14 +70,15 @@ def test_the_model_based_loop_with_the_oracle_has_no_rollout_error():
     ("override", "key"),
     [
         ("task.rollout=dream", "task.rollout"),
-        ("task.rollouts=0", "task.rollouts"),
+        ("optimizer.rollouts=0", "optimizer"),
         ("task.rollout_starts=anywhere", "task.rollout_starts"),
         ("explorer=policy", None),
     ],
 )
 def test_bad_values_are_refused_and_the_policy_explorer_builds(override, key):
     if key is None:
-        assert context("exp3", override).explorer.actor is not None
+        ctx = context("exp3", override)
+        assert ctx.explorer.actor is ctx.optimizer.policy
         return
     with pytest.raises(ConfigError, match=f"^{key}"):
         context("exp3", override)

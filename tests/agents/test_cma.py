@@ -1,0 +1,156 @@
+"""CMA-ES policy search: the lexicographic ranking, the two constraint forms against hand computation, the
+search space (the actor's mean head), warm starts, the schedule, and a search that solves Mountain Car."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import pytest
+import torch
+
+from safelearn.agents.optimizers.cma import CMAPolicySearch, Scores
+from safelearn.agents.policy import rbf_policy
+from safelearn.agents.sources import LearnedModel
+from safelearn.chance import ChanceConstraint
+from safelearn.envs import MountainCarEnv
+from safelearn.models.oracle import OracleModel
+from safelearn.models.rollout import true_rollout
+from safelearn.seeding import Streams
+
+DT = torch.float64
+ENV = MountainCarEnv(integrator="semi_implicit")
+POLICY = functools.partial(rbf_policy, low=[-1.2, -0.07], high=[0.6, 0.07])
+CONSTRAINT = ChanceConstraint(0.95, 0.1)
+
+
+def search(seed: int = 0, **kwargs) -> CMAPolicySearch:
+    options = {"popsize": 6, "generations": 2, "starts": 3, "horizon": 40, "margin": 0.05} | kwargs
+    return CMAPolicySearch(ENV, Streams(seed), POLICY, **options)
+
+
+def source(seed: int = 0, horizon: int = 999) -> LearnedModel:
+    return LearnedModel(ENV, OracleModel(ENV), horizon, Streams(seed).numpy("rollout_starts"))
+
+
+def scores(objective, violation, feasible) -> Scores:
+    n = len(objective)
+    zeros = torch.zeros(n, dtype=DT)
+    return Scores(
+        torch.tensor(objective, dtype=DT),
+        torch.tensor(violation, dtype=DT),
+        torch.tensor(feasible),
+        zeros,
+        zeros,
+        zeros,
+        zeros,
+    )
+
+
+def test_candidates_rank_feasible_first_by_objective_then_infeasible_by_violation():
+    s = scores([5.0, 9.0, 100.0, 7.0, 200.0], [0.0, 0.0, 0.3, 0.0, 0.1], [True, True, False, True, False])
+    assert s.order() == [1, 3, 0, 4, 2]  # a large objective does not buy an infeasible candidate a place
+    assert s.key(4) < s.key(2) and s.key(0) < s.key(4)
+    assert s.pick(3).objective.tolist() == [7.0]
+
+
+def test_theta_is_the_mean_head_and_round_trips():
+    opt = search()
+    theta = opt.theta()
+    assert theta.shape == (401,)  # 400 RBF weights + the bias of the one action
+    new = torch.linspace(-1, 1, 401, dtype=DT)
+    opt.set_theta(new)
+    torch.testing.assert_close(opt.theta(), new)
+    x = torch.tensor([[-0.5, 0.0]], dtype=DT)
+    phi = opt.policy.features(x)
+    torch.testing.assert_close(opt.policy.mean_action(x), phi @ new[:400, None] + new[400])
+
+
+def test_the_state_constraint_and_the_objective_match_a_hand_computation():
+    opt = search(constraint="state", progress_index=0, progress_weight=10.0)
+    x0 = torch.tensor([[-0.55, 0.0], [-0.78, -0.02]], dtype=DT)
+    theta = opt.theta()[None]
+    s = opt._scores(source(), CONSTRAINT, theta, x0)
+    roll = true_rollout(ENV, opt.policy.mean_action, x0, 40)  # the oracle model is the true system
+    h = ENV.barrier.h(roll.states[1:].reshape(-1, 2)).reshape(40, 2)
+    violation = (0.05 - h).clamp_min(0)[roll.alive].sum()
+    ret = (roll.rewards * roll.alive).sum(0)
+    progress = 10.0 * (roll.states[..., 0].max(0).values - x0[:, 0])
+    torch.testing.assert_close(s.violation, violation[None])
+    torch.testing.assert_close(s.objective, (ret + progress).mean()[None])
+    assert bool(s.feasible[0]) == bool((h[roll.alive] >= 0.05).all())
+    assert not bool(s.feasible[0])  # the start at -0.78 is already inside the margin
+
+
+def test_the_chance_constraint_counts_every_model_step():
+    opt = search(constraint="chance")
+    x0 = torch.tensor([[-0.5, 0.0], [-0.76, -0.03]], dtype=DT)
+    s = opt._scores(source(), CONSTRAINT, opt.theta()[None], x0)
+    roll = true_rollout(ENV, opt.policy.mean_action, x0, 40)
+    c = CONSTRAINT.values(
+        OracleModel(ENV), ENV.barrier, roll.states[:-1][roll.alive], roll.actions[roll.alive]
+    )
+    torch.testing.assert_close(s.violation, c.clamp_min(0).sum()[None])
+    assert bool(s.feasible[0]) == bool((c < 0).all())
+    assert int((c >= 0).sum()) > 0  # moving left near the boundary breaks (3.7)
+
+
+def test_a_failed_rollout_is_infeasible_with_infinite_violation():
+    class Broken(OracleModel):
+        def mean(self, x):
+            return torch.full((x.shape[0], 2, 2), math.nan, dtype=DT)
+
+    opt = search(constraint="state")
+    src = LearnedModel(ENV, Broken(ENV), 20, Streams(0).numpy("rollout_starts"))
+    s = opt._scores(src, CONSTRAINT, opt.theta()[None], torch.tensor([[-0.5, 0.0]], dtype=DT))
+    assert not bool(s.feasible[0]) and math.isinf(float(s.violation[0]))
+
+
+def test_an_improvement_never_ranks_below_the_incumbent_and_warm_starts_follow_the_schedule():
+    opt = search(generations=3, warm_generations=1, warm_every=2, constraint="state")
+    src = source(horizon=40)
+    first = opt.improve(src, CONSTRAINT)
+    assert first["search/generations"] == 3 and len(opt.history) == 3
+    es = opt._es
+    second = opt.improve(src, CONSTRAINT)  # iteration 2: (2 - 1) % 2 != 0, only re-evaluates
+    assert second["search/generations"] == 0 and len(opt.history) == 3 and opt._es is es
+    third = opt.improve(src, CONSTRAINT)  # iteration 3 searches again, from the same CMA-ES state
+    assert third["search/generations"] == 1 and len(opt.history) == 4 and opt._es is es
+    assert [r["iteration"] for r in opt.history] == [1.0, 1.0, 1.0, 3.0]
+    assert [r["step"] for r in opt.history] == [1.0, 2.0, 3.0, 4.0]
+    # the incumbent is among the candidates: the result never ranks below it on the same starts
+    opt2 = search(seed=1, generations=2, constraint="state")
+    x0 = source(seed=1).starts(3)
+    before = opt2._scores(source(seed=1, horizon=40), CONSTRAINT, opt2.theta()[None], x0)
+    opt2.improve(source(seed=1, horizon=40), CONSTRAINT)  # draws the same starts from the same stream
+    after = opt2._scores(source(seed=1, horizon=40), CONSTRAINT, opt2.theta()[None], x0)
+    assert after.key(0) <= before.key(0)
+
+
+@pytest.mark.parametrize(("name", "value"), [("popsize", 1), ("constraint", "soft"), ("sigma0", 0.0)])
+def test_bad_settings_are_refused(name, value):
+    with pytest.raises(ValueError, match=name):
+        search(**{name: value})
+
+
+def test_the_search_finds_a_safe_goal_reaching_mountain_car_policy_under_the_oracle():
+    """The issue's fact, at a small budget: the per-step chance constraint admits a goal-reaching policy, and the
+    search finds one that reaches the goal from 21 grid starts on the true system without entering x1 < -0.8."""
+    opt = CMAPolicySearch(
+        ENV,
+        Streams(1),
+        POLICY,
+        sigma0=1.0,
+        generations=15,
+        starts=12,
+        horizon=300,
+        progress_index=0,
+        progress_weight=100.0,
+    )
+    metrics = opt.improve(source(seed=1), CONSTRAINT)
+    assert metrics["policy/feasible"] == 1.0 and metrics["policy/goal"] == 1.0
+    roll = true_rollout(ENV, opt.policy.mean_action, ENV.start_grid([21, 1]), 999)
+    reached = (ENV.goal(roll.states[1:].reshape(-1, 2)).reshape(roll.alive.shape) & roll.alive).any(0)
+    valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive])
+    assert bool(reached.all())
+    assert float(torch.where(valid, roll.states[..., 0], torch.inf).min()) > -0.8

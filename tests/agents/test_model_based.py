@@ -1,0 +1,110 @@
+"""The actor-critic's updates on the true system and on the model (Algorithm 3, lines 2–5): the terminal flag of
+the TD target, λ in the surrogate, and what the update is given, recorded at the update itself."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+
+from safelearn.agents.actor_critic import ActorCritic
+from safelearn.agents.episodes import policy_episode
+from safelearn.agents.model_based import model_policy_update
+from safelearn.agents.networks import LinearCritic
+from safelearn.agents.policy import rbf_policy
+from safelearn.agents.sources import LearnedModel
+from safelearn.chance import ChanceConstraint
+from safelearn.envs import MountainCarEnv
+from safelearn.models.oracle import OracleModel
+from safelearn.seeding import Streams
+
+DT = torch.float64
+ENV = MountainCarEnv(integrator="semi_implicit")
+CONSTRAINT = ChanceConstraint(0.95, 0.1)
+
+
+def agent(seed: int = 0, push: float | None = None) -> ActorCritic:
+    actor = rbf_policy(ENV, Streams(seed), low=[-1.2, -0.07], high=[0.6, 0.07], n_features=40)
+    if push is not None:  # a policy that pushes with mean `push` and small noise
+        with torch.no_grad():
+            actor.mean_head.weight.zero_()
+            actor.mean_head.bias.fill_(push)
+            actor.std_head.weight.zero_()
+            actor.std_head.bias.fill_(-5.0)
+    return ActorCritic(actor, LinearCritic(actor.features, seed=1), actor_lr=1e-2, critic_lr=1e-2)
+
+
+def recorded(learner: ActorCritic) -> list[dict]:
+    """Record every update's batch and the critic's v(x), v(x') before it."""
+    calls, update = [], learner.update
+
+    def spy(x, u, reward, x_next, terminal, c, lam, constraint=None):
+        with torch.no_grad():
+            values = (learner.critic(x).clone(), learner.critic(x_next).clone())
+        info = update(x, u, reward, x_next, terminal, c, lam, constraint=constraint)
+        calls.append({"terminal": terminal, "c": c, "lam": lam, "v": values, "reward": reward, "info": info})
+        return info
+
+    learner.update = spy
+    return calls
+
+
+def test_a_policy_episode_that_reaches_the_goal_ends_with_a_terminal_update_without_bootstrap():
+    learner = agent(push=1.0)
+    calls = recorded(learner)
+    run = policy_episode(
+        ENV,
+        learner,
+        OracleModel(ENV),
+        CONSTRAINT,
+        lam=0.0,
+        horizon=50,
+        generator=torch.Generator(),
+        x0=np.array([0.30, 0.03]),
+    )
+    assert run.goal and run.steps == len(calls) < 50
+    assert [bool(c["terminal"][0]) for c in calls] == [False] * (len(calls) - 1) + [True]
+    last = calls[-1]
+    v_x, _ = last["v"]
+    torch.testing.assert_close(last["info"].td_error, last["reward"] - v_x)  # no γ·v(x') at the goal
+    first = calls[0]
+    v_x, v_next = first["v"]
+    torch.testing.assert_close(first["info"].td_error, first["reward"] + 0.99 * v_next - v_x)
+
+
+def test_lam_enters_the_model_based_update():
+    starts = torch.tensor([[-0.75, -0.03], [-0.5, 0.0]], dtype=DT)
+    weights = []
+    for lam in (0.0, 2.0):
+        learner = agent(seed=3)
+        calls = recorded(learner)
+        source = LearnedModel(ENV, OracleModel(ENV), 30, np.random.default_rng(0))
+        update = model_policy_update(
+            learner, source, CONSTRAINT, starts, lam=lam, generator=torch.Generator().manual_seed(0)
+        )
+        assert all(call["lam"] == lam for call in calls) and len(calls) == 30
+        for call in calls:  # the penalty the critic sees is λ·c of (3.13), literal
+            torch.testing.assert_close(call["info"].penalty, lam * call["c"])
+        assert (update.penalty != 0) == (lam > 0)
+        weights.append(learner.actor.mean_head.weight.detach().clone())
+    assert not torch.equal(weights[0], weights[1])
+
+
+def test_model_rollouts_pass_their_terminal_steps_to_the_update():
+    learner = agent(push=1.0)
+    calls = recorded(learner)
+    starts = torch.tensor([[0.30, 0.03], [-0.5, 0.0]], dtype=DT)  # the first reaches the goal soon
+    source = LearnedModel(ENV, OracleModel(ENV), 10, np.random.default_rng(0))
+    model_policy_update(learner, source, CONSTRAINT, starts, lam=0.0, generator=torch.Generator())
+    flags = [call["terminal"].tolist() for call in calls]
+    assert flags[0] == [False, False] and [True] in [f[:1] for f in flags if len(f) == 2]
+    done = next(i for i, f in enumerate(flags) if f[0])
+    assert all(len(f) == 1 and f == [False] for f in flags[done + 1 :])  # the finished rollout drops out
+
+
+def test_the_policy_search_and_the_actor_critic_share_the_policy_builder():
+    build = functools.partial(rbf_policy, low=[-1.2, -0.07], high=[0.6, 0.07])
+    a, b = build(env=ENV, streams=Streams(5)), build(env=ENV, streams=Streams(5))
+    x = torch.tensor([[-0.5, 0.01]], dtype=DT)
+    assert torch.equal(a.mean_action(x), b.mean_action(x)) and a.features.n_components == 400

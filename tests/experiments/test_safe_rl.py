@@ -1,0 +1,182 @@
+"""The shared Algorithm-3 loop's bookkeeping, recomputed independently: true-system steps and unsafe states from
+the env itself, the first (safe) success from the logged episodes, the shield's repairs from the filter, and
+the switches (source, rollout mode, system settings) reaching what they configure."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import pandas as pd
+import pytest
+import torch
+
+from experiments import runner, safe_rl
+from experiments.config import ConfigError, check_command_line, group_options
+from safelearn.agents.networks import GaussianActor
+from safelearn.agents.optimizers.base import PolicyOptimizer
+from safelearn.agents.sources import DataSource, LearnedModel
+from safelearn.chance import ChanceConstraint
+from safelearn.tracking import MemoryTracker
+
+TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
+
+
+def build(*overrides: str, experiment: str = "exp2") -> tuple[runner.Context, dict]:
+    (cfg,) = check_command_line([f"+experiment={experiment}", *TINY, *overrides])
+    ctx = runner.build(cfg)
+    return ctx, runner._args(ctx.config["task"])
+
+
+class CountingEnv:
+    """Counts every true-system step taken through env.step (policy episodes and exploration; the evaluation
+    rolls out in batch and does not step the env) and the unsafe states those steps reach."""
+
+    def __init__(self, env) -> None:
+        self.steps = self.unsafe = 0
+        self.env, self._step = env, env.step
+        env.step = self
+
+    def __call__(self, action):
+        out = self._step(action)
+        self.steps += 1
+        self.unsafe += not bool(self.env.is_safe(torch.as_tensor(out[0])[None])[0])
+        return out
+
+
+def test_true_steps_and_unsafe_visits_are_what_the_env_saw():
+    """Policy episodes from the unsafe boundary and an exploration that applies the QP's fallback (on_infeasible=
+    apply) outside the ECBF invariant set both enter the unsafe set: every counter must agree with the env."""
+    with pytest.warns(UserWarning, match="invariant"):
+        ctx, params = build(
+            "lam=0",
+            "env.start_position=[-0.79,-0.78]",
+            "env.start_velocity=[-0.04,-0.03]",
+            "explorer=qp_filter",
+            "task.on_infeasible=apply",
+            "task.start_check=warn",
+            "task.explore_low=[-0.79,-0.07]",
+            "task.explore_high=[-0.78,-0.06]",
+        )
+    counter, tracker = CountingEnv(ctx.env), MemoryTracker()
+    summary = safe_rl.train(ctx, tracker, **params)
+    episodes = pd.read_csv(io.StringIO(tracker.artifacts["episodes.csv"]))
+    policy_unsafe, explore_unsafe = (
+        episodes["policy/unsafe_visits"].sum(),
+        episodes["explore/unsafe_visits"].sum(),
+    )
+    assert policy_unsafe > 0 and explore_unsafe > 0
+    assert summary["summary/policy_unsafe_visits"] == policy_unsafe
+    assert summary["summary/explore_unsafe_visits"] == explore_unsafe
+    assert counter.unsafe == policy_unsafe + explore_unsafe
+    assert summary["summary/true_steps"] == counter.steps
+    assert counter.steps == episodes["policy/steps"].sum() + episodes["explore/applied"].sum()
+    assert list(episodes["true_steps"]) == list(
+        episodes["true_steps/policy"] + episodes["true_steps/explore"]
+    )
+
+
+def test_the_model_based_loop_takes_only_exploration_steps_on_the_true_system():
+    ctx, params = build("optimizer.rollouts=3", experiment="exp3")
+    counter, tracker = CountingEnv(ctx.env), MemoryTracker()
+    summary = safe_rl.train(ctx, tracker, **params)
+    episodes = pd.read_csv(io.StringIO(tracker.artifacts["episodes.csv"]))
+    assert summary["summary/true_steps"] == counter.steps == episodes["explore/applied"].sum() > 0
+    assert (episodes["true_steps/policy"] == 0).all() and summary["summary/policy_unsafe_visits"] == 0
+
+
+class ThresholdActor(GaussianActor):
+    """A Gaussian actor whose mean is the safe goal-reaching Mountain Car feedback once ``on`` is set."""
+
+    on = False
+
+    def forward(self, x):
+        mean, std = super().forward(x)
+        if not self.on:
+            return mean, std
+        right = (x[:, 1:2] > 0) | (x[:, 0:1] < -0.65)
+        return torch.where(right, 1.0, -1.0).to(mean), std
+
+
+class SwitchOn(PolicyOptimizer):
+    """Improves nothing until its second improvement, which switches the policy to the threshold feedback."""
+
+    def __init__(self, policy: GaussianActor) -> None:
+        policy.__class__ = ThresholdActor
+        super().__init__(policy)
+        self.calls = 0
+
+    def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
+        self.calls += 1
+        self.policy.on = self.calls >= 2
+        return {"policy/switched": float(self.policy.on)}
+
+
+def test_the_first_success_is_the_true_steps_at_the_first_evaluation_that_succeeds():
+    ctx, params = build("episodes=3", "horizon=999", experiment="exp3")
+    ctx.optimizer = SwitchOn(ctx.optimizer.policy)
+    tracker = MemoryTracker()
+    summary = safe_rl.train(ctx, tracker, **params)
+    episodes = pd.read_csv(io.StringIO(tracker.artifacts["episodes.csv"]))
+    assert list(episodes["eval/success"]) == [0.0, 0.0, 1.0, 1.0]  # from iteration 2 on, every grid start
+    assert list(episodes["eval/safe_success"]) == [0.0, 0.0, 1.0, 1.0]
+    first = episodes.loc[episodes["eval/success"] == 1.0, "true_steps"].iloc[0]
+    assert summary["summary/true_steps_to_success"] == first == episodes["true_steps"][2] > 0
+    assert summary["summary/true_steps_to_safe_success"] == first
+    assert summary["summary/eval_success"] == summary["summary/eval_safe_success"] == 1.0
+    assert summary["summary/eval_starts"] == 21 and summary["summary/eval_goal"] == 1.0
+    assert summary["summary/eval_oracle_violations"] >= 0 and math.isfinite(
+        summary["summary/eval_oracle_max_c"]
+    )
+
+
+def test_a_policy_that_never_succeeds_has_no_first_success():
+    ctx, params = build("episodes=1")
+    summary = safe_rl.train(ctx, MemoryTracker(), **params)
+    assert summary["summary/eval_success"] == 0.0
+    assert math.isnan(summary["summary/true_steps_to_success"])
+    assert math.isnan(summary["summary/true_steps_to_safe_success"])
+
+
+@pytest.mark.parametrize("mode", ["mean", "sample"])
+def test_the_rollout_switch_reaches_the_model_rollouts(mode):
+    ctx, params = build(f"task.rollout={mode}", "task.rollout_starts=branch", experiment="exp3")
+    session = safe_rl.Session(ctx, params)
+    source = session.source
+    assert isinstance(source, LearnedModel) and source.mode == mode and source.start_kind == "branch"
+    x0 = session.data.X[:4]
+    a = source.rollout(ctx.optimizer.policy.mean_action, x0)
+    b = source.rollout(ctx.optimizer.policy.mean_action, x0)
+    assert torch.equal(a.states, b.states) == (mode == "mean")  # sampled rollouts draw F afresh
+
+
+@pytest.mark.parametrize("system", [name for name in group_options("env")])
+def test_an_experiment_keeps_each_systems_own_settings(system):
+    """System-specific settings live in the system's YAML: Experiments 2-3 run Mountain Car with Gym's update
+    through mountain_car_gym.yaml, and any other system keeps the integrator its own YAML gives."""
+    from omegaconf import OmegaConf
+
+    from experiments.config import CONF_DIR
+
+    own = OmegaConf.load(CONF_DIR / "env" / f"{system}.yaml")
+    for experiment in ("exp2", "exp3"):
+        (cfg,) = check_command_line([f"+experiment={experiment}", f"env={system}"])
+        expected = own.get("integrator", "semi_implicit" if system == "mountain_car_gym" else None)
+        assert cfg.env.integrator == expected, (system, experiment)
+        assert cfg.task.success_return == cfg.env.geometry.evaluation.success_return
+    (cfg,) = check_command_line(["+experiment=exp2"])
+    assert cfg.env.integrator == "semi_implicit"
+
+
+def test_a_system_without_the_geometry_an_experiment_needs_is_refused_naming_every_key():
+    with pytest.raises(ConfigError) as error:
+        check_command_line(["+experiment=exp3", "~env.geometry.evaluation", "~env.geometry.explore"])
+    message = str(error.value)
+    for key in (
+        "evaluation.grid",
+        "evaluation.success_return",
+        "explore.low",
+        "explore.high",
+        "explore.horizon",
+    ):
+        assert f"env.geometry.{key}" in message
