@@ -311,7 +311,9 @@ def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     name = type(ctx.env).__name__
     session.log_episode(tracker, 0, session.evaluate() | fit_metrics(ctx.model))  # the initial policy
     kind = "model-free" if params["source"] == "true_system" else "model-based"
-    for iteration in tqdm(range(1, ctx.episodes + 1), desc=f"{ctx.config['task']['name']} {name}", unit="iteration"):
+    for iteration in tqdm(
+        range(1, ctx.episodes + 1), desc=f"{ctx.config['task']['name']} {name}", unit="iteration"
+    ):
         logged = len(ctx.optimizer.history)
         metrics = ctx.optimizer.improve(session.source, ctx.constraint)  # lines 2-5
         session.log_search(tracker, logged)
