@@ -184,5 +184,5 @@ def test_make_reproduce_runs_every_command_the_report_selects():
     run = {
         normalise(line.split("#")[0].removeprefix("sweep ")) for line in script if line.startswith("sweep +")
     }
-    assert len(run) == 10
+    assert len(run) == 12
     assert {normalise(s.command) for s in sections()} <= run

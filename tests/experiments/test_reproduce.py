@@ -41,7 +41,7 @@ def test_every_sweep_runs_then_the_report_with_the_seeds_given(tmp_path):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     made = calls(tmp_path)
-    assert made[-1] == "-m experiments.report" and len(made) == 11
+    assert made[-1] == "-m experiments.report" and len(made) == 13
     sweeps = made[:-1]
     for line in sweeps:
         shielded = "task.shield=qp_filter" in line
@@ -49,7 +49,7 @@ def test_every_sweep_runs_then_the_report_with_the_seeds_given(tmp_path):
             assert line.endswith("seed=0,1,2" if shielded else "seed=0,1,2,3,4"), line
         else:  # Experiment 1 keeps its own seeds 0-4
             assert "seed=" not in line, line
-    assert sum(" took " in line for line in out.splitlines()) == 10
+    assert sum(" took " in line for line in out.splitlines()) == 12
     assert "s of wall time" in out.splitlines()[-1]
 
 
