@@ -32,8 +32,9 @@ from experiments import aggregate, checks
 from experiments.runner import Context, fit_metrics
 from safelearn import plots
 from safelearn.barriers import true_cbc
+from safelearn.data import PairSet, randomized_rollouts, seed_data
 from safelearn.envs.base import ControlAffineEnv
-from safelearn.loop import ON_INFEASIBLE, Transitions, explore_episode
+from safelearn.loop import ON_INFEASIBLE, Exploration, explore_episode
 from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced
 from safelearn.models.oracle import OracleModel
 from safelearn.safety import cbc_moments, verify
@@ -54,77 +55,6 @@ THESIS_TABLE_44 = {
 THESIS = {"MountainCarEnv": {"zeta": THESIS_TABLE_43, "p": THESIS_TABLE_44}}
 
 
-class PairSet(NamedTuple):
-    """The fixed verification set: states X (N, n), actions U (N, m), true next states Xnext (N, n)."""
-
-    X: Tensor
-    U: Tensor
-    Xnext: Tensor
-
-    def frame(self) -> pd.DataFrame:
-        n, m = self.X.shape[1], self.U.shape[1]
-        data = torch.cat([self.X, self.U, self.Xnext], dim=1).numpy()
-        cols = [f"x{i + 1}" for i in range(n)] + [f"u{j + 1}" for j in range(m)]
-        cols += [f"next_x{i + 1}" for i in range(n)]
-        return pd.DataFrame(data, columns=cols)
-
-
-def randomized_rollouts(
-    env: ControlAffineEnv,
-    n_steps: int,
-    start_low: list[float],
-    start_high: list[float],
-    segment: int,
-    hold: int,
-    seed: int,
-    policy_low: list[float] | None = None,
-    policy_high: list[float] | None = None,
-    safe_start: bool = False,
-    safe_next: bool = False,
-) -> PairSet:
-    """Steps of a randomized policy on the true system: segments of ``segment`` steps from starts uniform in
-    [start_low, start_high], actions uniform in [policy_low, policy_high] (default: the action box), each held
-    for ``hold`` steps; clipped transitions are skipped, and so are transitions from an unsafe state
-    (``safe_start``) or into one (``safe_next``) (seeded, reproducible)."""
-    rng = np.random.default_rng(seed)
-    low, high = np.asarray(start_low, dtype=np.float64), np.asarray(start_high, dtype=np.float64)
-    if low.shape != (env.n,) or high.shape != (env.n,) or np.any(low > high):
-        raise ValueError(f"start box must be two length-{env.n} lists with low <= high, got {low}, {high}")
-    u_low = env.action_low if policy_low is None else np.asarray(policy_low, dtype=np.float64)
-    u_high = env.action_high if policy_high is None else np.asarray(policy_high, dtype=np.float64)
-    if u_low.shape != (env.m,) or u_high.shape != (env.m,) or np.any(u_low > u_high):
-        raise ValueError(
-            f"policy box must be two length-{env.m} lists with low <= high, got {u_low}, {u_high}"
-        )
-    X, U, Xn = [], [], []
-    count, segments, max_segments = 0, 0, 20 * (n_steps // segment + 1)
-    while count < n_steps:
-        segments += 1
-        if segments > max_segments:
-            raise RuntimeError(
-                f"gathered only {count} of {n_steps} usable transitions in {max_segments} segments: the start "
-                "box or the policy drives almost every step into a state limit (or out of the safe set)"
-            )
-        x = torch.as_tensor(rng.uniform(low, high), dtype=torch.float64)[None]
-        u = None
-        for t in range(segment):
-            if t % hold == 0:
-                u = torch.as_tensor(rng.uniform(u_low, u_high), dtype=torch.float64)[None]
-            step = env.transition(x, u)
-            keep = not bool(step.clipped[0])
-            keep = keep and (not safe_start or bool(env.is_safe(x)[0]))
-            keep = keep and (not safe_next or bool(env.is_safe(step.state)[0]))
-            if keep:
-                X.append(x[0])
-                U.append(step.action[0])
-                Xn.append(step.state[0])
-                count += 1
-                if count == n_steps:
-                    break
-            x = step.state
-    return PairSet(torch.stack(X), torch.stack(U), torch.stack(Xn))
-
-
 def check_params(params: dict[str, Any], ctx: Context) -> None:
     """Every task key of `table_row` and `episodic`, against the system, before any run exists."""
     env = ctx.env
@@ -142,20 +72,7 @@ def check_params(params: dict[str, Any], ctx: Context) -> None:
         checks.invariant_box(env, params, "explore_low", "explore_high", "start_check")
 
 
-def seed_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Transitions:
-    """The safely gathered prior data set the GP is first fitted on (``seed``: the run's seed_data stream)."""
-    pairs = randomized_rollouts(
-        env,
-        params["n_init"],
-        params["init_low"],
-        params["init_high"],
-        params["segment"],
-        params["hold"],
-        seed,
-        safe_start=True,
-        safe_next=True,
-    )
-    return Transitions(pairs.X, pairs.U, (pairs.Xnext - pairs.X) / env.dt)
+SEED_DATA = ("n_init", "init_low", "init_high", "segment", "hold")  # the task keys of `seed_data`
 
 
 def pair_set(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> PairSet:
@@ -227,7 +144,7 @@ def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     """One row of Table 4.3/4.4 at (ctx.p, ctx.zeta)."""
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.zeta)
-    data = seed_data(ctx.env, params, ctx.streams.integer("seed_data"))
+    data = seed_data(ctx.env, *(params[k] for k in SEED_DATA), ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
     metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
     metrics["model/rmse"] = grid_error(ctx, model, params)
@@ -257,7 +174,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     """Figure 4.6: per-episode verification of the fixed set while the GP learns from safe exploration."""
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.zeta)
-    data = seed_data(ctx.env, params, ctx.streams.integer("seed_data"))
+    data = seed_data(ctx.env, *(params[k] for k in SEED_DATA), ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)
     explorer = ctx.explorer
     rng = ctx.streams.numpy("explore_start")
@@ -265,6 +182,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     def start() -> np.ndarray:
         return rng.uniform(params["explore_low"], params["explore_high"])
 
+    settings = Exploration(ctx.horizon, params["on_infeasible"], params["patience"], restart=start)
     rows = []
     stats = None
     totals = dict.fromkeys(
@@ -288,15 +206,10 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
             ctx.env,
             model,
             explorer,
-            p=ctx.p,
-            zeta=ctx.zeta,
-            bound=ctx.bound,
-            horizon=ctx.horizon,
+            ctx.constraint,
+            settings,
             seed=ctx.streams.integer("explore_reset", episode),
             x0=start(),
-            on_infeasible=params["on_infeasible"],
-            patience=params["patience"],
-            restart=start,
         )
         for key in totals:
             totals[key] += getattr(stats, key)

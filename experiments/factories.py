@@ -9,9 +9,10 @@ from __future__ import annotations
 from typing import Any
 
 from safelearn.agents.optimizers.base import PolicyOptimizer
+from safelearn.agents.policy_explorer import PolicyExplorer
+from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.base import Explorer
-from safelearn.exploration.policy import PolicyExplorer
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.exploration.ucb import UCBExplorer
@@ -33,9 +34,7 @@ def oracle(env: ControlAffineEnv) -> OracleModel:
 def random_explorer(
     env: ControlAffineEnv,
     model: DynamicsModel,
-    p: float,
-    zeta: float,
-    bound: str,
+    constraint: ChanceConstraint,
     seed: int,
     optimizer: PolicyOptimizer | None = None,
     hold: int = 1,
@@ -47,9 +46,7 @@ def random_explorer(
 def ucb(
     env: ControlAffineEnv,
     model: DynamicsModel,
-    p: float,
-    zeta: float,
-    bound: str,
+    constraint: ChanceConstraint,
     seed: int,
     optimizer: PolicyOptimizer | None = None,
     **kwargs: Any,
@@ -61,9 +58,7 @@ def ucb(
         env.action_high,
         seed=seed,
         barrier=env.barrier,
-        p=p,
-        zeta=zeta,
-        bound=bound,
+        constraint=constraint,
         **kwargs,
     )
 
@@ -71,27 +66,21 @@ def ucb(
 def qp_filter(
     env: ControlAffineEnv,
     model: DynamicsModel,
-    p: float,
-    zeta: float,
-    bound: str,
+    constraint: ChanceConstraint,
     seed: int,
     base: Any,
     optimizer: PolicyOptimizer | None = None,
     **kwargs: Any,
 ) -> QPFilter:
     """The CBF-QP safety filter (3.17) around a base explorer (itself a partial factory of this module)."""
-    inner: Explorer = base(env=env, model=model, p=p, zeta=zeta, bound=bound, seed=seed, optimizer=optimizer)
-    return QPFilter(
-        model, env.barrier, env.action_low, env.action_high, p=p, zeta=zeta, bound=bound, base=inner, **kwargs
-    )
+    inner: Explorer = base(env=env, model=model, constraint=constraint, seed=seed, optimizer=optimizer)
+    return QPFilter(model, env.barrier, env.action_low, env.action_high, constraint, base=inner, **kwargs)
 
 
 def policy_explorer(
     env: ControlAffineEnv,
     model: DynamicsModel,
-    p: float,
-    zeta: float,
-    bound: str,
+    constraint: ChanceConstraint,
     seed: int,
     optimizer: PolicyOptimizer | None = None,
 ) -> PolicyExplorer:

@@ -22,7 +22,7 @@ def run(ctx: Context, tracker: Any) -> dict[str, float]:
         obs, _ = env.reset(seed=ctx.streams.integer("episode", episode))
         ret, steps, goal, unsafe = 0.0, 0, False, 0
         for _ in range(ctx.horizon):
-            u = explorer.propose(torch.as_tensor(obs, dtype=torch.float64))
+            u = explorer.propose(torch.as_tensor(obs, dtype=torch.float64)).u
             obs, reward, terminated, _, info = env.step(u.numpy().astype(env.action_space.dtype))
             ret += float(reward)
             steps += 1

@@ -161,14 +161,13 @@ def build(cfg: DictConfig) -> Context:
     optimizer = None  # optimizer=none: exploration only (Experiment 1)
     if cfg.optimizer is not None and "_target_" in cfg.optimizer:
         optimizer = construct("optimizer", cfg.optimizer, env=env, streams=streams)
+    constraint = ChanceConstraint(cfg.p, cfg.zeta, cfg.bound)  # the run's one chance constraint (3.7)
     explorer = construct(
         "explorer",
         cfg.explorer,
         env=env,
         model=model,
-        p=cfg.p,
-        zeta=cfg.zeta,
-        bound=cfg.bound,
+        constraint=constraint,
         seed=streams.integer("explorer"),
         optimizer=optimizer,
     )
@@ -177,7 +176,7 @@ def build(cfg: DictConfig) -> Context:
         model=model,
         explorer=explorer,
         optimizer=optimizer,
-        constraint=ChanceConstraint(cfg.p, cfg.zeta, cfg.bound),
+        constraint=constraint,
         streams=streams,
         seed=cfg.seed,
         p=cfg.p,

@@ -35,14 +35,15 @@ import torch
 from tqdm import tqdm
 
 from experiments import aggregate, checks
-from experiments.exp1 import seed_data
+from experiments.exp1 import SEED_DATA
 from experiments.runner import Context, construct, fit_metrics
 from safelearn import plots
 from safelearn.agents import save_policy
 from safelearn.agents.episodes import Evaluation, evaluate_policy
 from safelearn.agents.sources import STARTS, DataSource, LearnedModel, TrueSystem
+from safelearn.data import Transitions, seed_data
 from safelearn.exploration.qp_filter import QPFilter
-from safelearn.loop import ON_INFEASIBLE, Transitions, explore_episode
+from safelearn.loop import ON_INFEASIBLE, Exploration, explore_episode
 from safelearn.metrics import namespaced
 from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import MODES, rollout_error
@@ -112,7 +113,8 @@ class Session:
 
     def __post_init__(self) -> None:
         ctx, streams = self.ctx, self.ctx.streams
-        self.data = seed_data(ctx.env, self.params, streams.integer("seed_data"))  # the safe prior data set
+        prior = (self.params[k] for k in SEED_DATA)
+        self.data = seed_data(ctx.env, *prior, streams.integer("seed_data"))  # the safely gathered prior data
         ctx.model.fit(self.data.X, self.data.U, self.data.Xdot)
         self.starts = ctx.env.start_grid(self.params["eval_grid"])
         self.shield = shield_for(ctx, self.params)
@@ -156,19 +158,15 @@ class Session:
 
         ctx.explorer.reset_stats()
         start_time = time.perf_counter()
+        settings = Exploration(params["explore_horizon"], params["on_infeasible"], params["patience"], start)
         gathered, stats = explore_episode(
             ctx.env,
             ctx.model,
             ctx.explorer,
-            p=ctx.p,
-            zeta=ctx.zeta,
-            bound=ctx.bound,
-            horizon=params["explore_horizon"],
+            ctx.constraint,
+            settings,
             seed=ctx.streams.integer("explore_reset", episode),
             x0=start(),
-            on_infeasible=params["on_infeasible"],
-            patience=params["patience"],
-            restart=start,
         )
         self.explore_steps += stats.applied
         self.explore_unsafe += stats.unsafe_visits
@@ -340,9 +338,7 @@ def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
         return None
     env, gains = ctx.env, params["shield_k_alpha"]
     barrier = env.barrier if gains is None else env.barrier.with_gains(gains)
-    return QPFilter(
-        ctx.model, barrier, env.action_low, env.action_high, p=ctx.p, zeta=ctx.zeta, bound=ctx.bound
-    )
+    return QPFilter(ctx.model, barrier, env.action_low, env.action_high, ctx.constraint)
 
 
 def trajectory_frame(result: Evaluation | None, index: int, dt: float) -> pd.DataFrame:

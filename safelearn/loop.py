@@ -2,15 +2,15 @@
 Algorithm 4 (filter, apply the repaired action).
 
 Per step t of an episode (thesis Algorithms 3–4, lines 7–18):
-- the explorer proposes u_t ~ π_exp(x_t) (line 8);
-- Algorithm 3 (explorer.filters is False): the pair is verified with c⁽ʳ⁾(x_t, u_t) < 0 (3.7) (lines 9–11);
-  only an admitted action is applied to the true system (line 12), otherwise nothing is applied and the state
-  stays x_t (the thesis's simulation semantics; on hardware this needs a backup policy, thesis 3.4.3);
-- Algorithm 4 (explorer.filters is True): the explorer already repaired u_t with the CBF-QP (3.17) (line 13).
-  The loop still verifies the repaired action under its own (p, ζ) and applies it when admitted (line 16), so
-  its guarantee never rests on the filter's internals. When the QP fell back (no admissible action in the box),
-  ``on_infeasible`` decides: ``"skip"`` (default, fail safe) or ``"apply"`` (the thesis's literal line 16). A
-  failed filter (non-finite model or inputs) is never applied. All of these are counted.
+- the explorer proposes u_t ~ π_exp(x_t) (line 8), a `Proposal` with its status;
+- Algorithm 3 (status "proposed"): the pair is verified with c⁽ʳ⁾(x_t, u_t) < 0 (3.7) (lines 9–11); only an
+  admitted action is applied to the true system (line 12), otherwise nothing is applied and the state stays x_t
+  (the thesis's simulation semantics; on hardware this needs a backup policy, thesis 3.4.3);
+- Algorithm 4 (a filter's status): the explorer already repaired u_t with the CBF-QP (3.17) (line 13). The loop
+  still verifies the repaired action under the run's chance constraint and applies it when admitted (line 16),
+  so its guarantee never rests on the filter's internals. When the QP fell back (no admissible action in the
+  box), ``on_infeasible`` decides: ``"skip"`` (default, fail safe) or ``"apply"`` (the thesis's literal line 16).
+  A failed filter (non-finite model or inputs) is never applied. All of these are counted.
 
 A state at which nothing is admitted would hold the episode forever (every action is rejected, the state stays).
 With ``patience`` set, after that many consecutive unapplied proposals the episode restarts from
@@ -24,38 +24,19 @@ Only applied transitions are gathered, as (x, u, ẋ) with ẋ the forward finit
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from safelearn.chance import ChanceConstraint
+from safelearn.data import Transitions
 from safelearn.envs.base import ControlAffineEnv
-from safelearn.exploration.base import Explorer
+from safelearn.exploration.base import Explorer, Proposal
 from safelearn.models.base import DynamicsModel
-from safelearn.safety import verify
 
 ON_INFEASIBLE = ("skip", "apply")
-
-
-class Transitions(NamedTuple):
-    """Gathered GP data: states X (k, n), actions U (k, m), derivative targets Xdot (k, n)."""
-
-    X: Tensor
-    U: Tensor
-    Xdot: Tensor
-
-    @classmethod
-    def empty(cls, n: int, m: int) -> Transitions:
-        z = torch.zeros
-        return cls(z(0, n, dtype=torch.float64), z(0, m, dtype=torch.float64), z(0, n, dtype=torch.float64))
-
-    def __add__(self, other: Transitions) -> Transitions:  # type: ignore[override]
-        return Transitions(*(torch.cat([a, b]) for a, b in zip(self, other, strict=True)))
-
-    def __len__(self) -> int:  # type: ignore[override]
-        return int(self.X.shape[0])
 
 
 @dataclass
@@ -93,92 +74,119 @@ class EpisodeStats:
         }
 
 
+@dataclass
+class Exploration:
+    """One exploration episode's settings (module docstring).
+
+    Attributes:
+        horizon: T, the number of proposals (attempts) in the episode.
+        on_infeasible: Algorithm 4 only: ``"skip"`` or ``"apply"`` an action the QP could not make admissible.
+        patience: consecutive unapplied proposals before a restart (None: never, the thesis's semantics).
+        restart: draws the state to restart from; without it, running out of patience ends the episode.
+    """
+
+    horizon: int
+    on_infeasible: str = "skip"
+    patience: int | None = None
+    restart: Callable[[], np.ndarray] | None = None
+
+    def __post_init__(self) -> None:
+        if self.on_infeasible not in ON_INFEASIBLE:
+            raise ValueError(f"on_infeasible={self.on_infeasible!r}: allowed: {', '.join(ON_INFEASIBLE)}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon={self.horizon}: must be >= 1")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError(f"patience={self.patience}: must be None or >= 1")
+
+
+@dataclass
+class _Gathered:
+    X: list[Tensor] = field(default_factory=list)
+    U: list[Tensor] = field(default_factory=list)
+    Xdot: list[Tensor] = field(default_factory=list)
+
+    def transitions(self, n: int, m: int) -> Transitions:
+        if not self.X:
+            return Transitions.empty(n, m)
+        return Transitions(torch.stack(self.X), torch.stack(self.U), torch.stack(self.Xdot))
+
+
+def admitted(
+    proposal: Proposal,
+    model: DynamicsModel,
+    env: ControlAffineEnv,
+    x: Tensor,
+    constraint: ChanceConstraint,
+    settings: Exploration,
+    stats: EpisodeStats,
+) -> bool:
+    """Lines 9–11 (and 13–16): whether the proposal is applied; counts rejections, repairs and failures."""
+    check = constraint.verify(model, env.barrier, x[None], proposal.u[None])
+    failed, admit = check.n_failed > 0, bool(check.admit[0])
+    if proposal.filtered:
+        stats.filtered += proposal.status == "solved"
+        stats.infeasible += proposal.status == "fallback"
+        failed = failed or proposal.status == "failed"  # one failure per step, the filter's or the check's
+        apply = settings.on_infeasible == "apply" and not check.n_failed
+        admit = admit or (proposal.status == "fallback" and apply)
+    stats.failed += failed
+    stats.rejected += not admit
+    return admit
+
+
 def explore_episode(
     env: ControlAffineEnv,
     model: DynamicsModel,
     explorer: Explorer,
+    constraint: ChanceConstraint,
+    settings: Exploration,
     *,
-    p: float,
-    zeta: float,
-    bound: str = "cantelli",
-    horizon: int,
     seed: int,
     x0: np.ndarray | None = None,
-    on_infeasible: str = "skip",
-    patience: int | None = None,
-    restart: Callable[[], np.ndarray] | None = None,
 ) -> tuple[Transitions, EpisodeStats]:
     """Run one episode of safe exploration on the true system (Algorithm 3 or 4, lines 6–18).
 
     Args:
         env: the true system.
         model: the dynamics belief used for verification.
-        explorer: proposes actions; ``explorer.filters`` selects Algorithm 4.
-        p, zeta, bound: the chance constraint (3.4)–(3.7).
-        horizon: T, the number of proposals (attempts) in the episode.
+        explorer: proposes actions (a filter's status selects Algorithm 4).
+        constraint: the chance constraint (3.4)–(3.7).
+        settings: the episode's horizon, infeasible rule, patience and restarts.
         seed: seeds the environment's reset.
         x0: start state (default: the environment's initial-state distribution).
-        on_infeasible: Algorithm 4 only: ``"skip"`` or ``"apply"`` an action the QP could not make admissible.
-        patience: consecutive unapplied proposals before a restart (None: never, the thesis's semantics).
-        restart: draws the state to restart from; without it, running out of patience ends the episode.
 
     Returns:
         The applied, non-clipped transitions, and the episode's counters.
     """
-    if on_infeasible not in ON_INFEASIBLE:
-        raise ValueError(f"on_infeasible={on_infeasible!r}: allowed: {', '.join(ON_INFEASIBLE)}")
-    if horizon < 1:
-        raise ValueError(f"horizon={horizon}: must be >= 1")
-    if patience is not None and patience < 1:
-        raise ValueError(f"patience={patience}: must be None or >= 1")
     options = {"state": np.asarray(x0, dtype=np.float64)} if x0 is not None else None
     obs, _ = env.reset(seed=seed, options=options)
     explorer.reset()
-    stats = EpisodeStats()
-    X, U, Xdot = [], [], []
-    streak = 0  # consecutive proposals not applied
-    for _ in range(horizon):
-        if patience is not None and streak >= patience:
-            if restart is None:
+    stats, gathered, streak = EpisodeStats(), _Gathered(), 0  # streak: consecutive proposals not applied
+    for _ in range(settings.horizon):
+        if settings.patience is not None and streak >= settings.patience:
+            if settings.restart is None:
                 break
-            obs, _ = env.reset(options={"state": np.asarray(restart(), dtype=np.float64)})
+            obs, _ = env.reset(options={"state": np.asarray(settings.restart(), dtype=np.float64)})
             explorer.reset()
-            stats.restarts += 1
-            streak = 0
+            stats.restarts, streak = stats.restarts + 1, 0
         stats.attempts += 1
-        streak += 1
         x = torch.as_tensor(obs, dtype=torch.float64)
-        u = explorer.propose(x)  # line 8 (and 13 for a filter)
-        check = verify(model, env.barrier, x[None], u[None], p=p, zeta=zeta, bound=bound)  # lines 9-11
-        failed = check.n_failed > 0
-        admitted = bool(check.admit[0])
-        if explorer.filters:
-            status = explorer.last.status
-            stats.filtered += status == "solved"
-            stats.infeasible += status == "fallback"
-            failed = (
-                failed or status == "failed"
-            )  # one failure per step, whether the filter, the check or both
-            admitted = admitted or (status == "fallback" and on_infeasible == "apply" and not check.n_failed)
-        stats.failed += failed
-        if not admitted:
-            stats.rejected += 1
+        proposal = explorer.propose(x)  # line 8 (and 13 for a filter)
+        if not admitted(proposal, model, env, x, constraint, settings, stats):
+            streak += 1
             continue
-        action = u.detach().numpy().astype(env.action_space.dtype)
-        obs, reward, terminated, _, info = env.step(action)  # line 12 / 16: sample the true dynamics
-        stats.applied += 1
-        streak = 0
-        stats.ret += float(reward)
+        obs, reward, terminated, _, info = env.step(
+            proposal.u.detach().numpy().astype(env.action_space.dtype)
+        )
+        stats.applied, stats.ret, streak = stats.applied + 1, stats.ret + float(reward), 0  # line 12 / 16
         stats.unsafe_visits += not info["safe"]
         if info["clipped"]:
             stats.clipped += 1
-        else:  # line 13 / 17: store the transition
-            X.append(x)
-            U.append(torch.as_tensor(info["action"], dtype=torch.float64))  # the applied (clipped) action
-            Xdot.append(torch.as_tensor(info["xdot"], dtype=torch.float64))
+        else:  # line 13 / 17: store the transition (the applied, clipped action)
+            gathered.X.append(x)
+            gathered.U.append(torch.as_tensor(info["action"], dtype=torch.float64))
+            gathered.Xdot.append(torch.as_tensor(info["xdot"], dtype=torch.float64))
         if terminated:
             stats.goal = info["goal"]
             break
-    if not X:
-        return Transitions.empty(env.n, env.m), stats
-    return Transitions(torch.stack(X), torch.stack(U), torch.stack(Xdot)), stats
+    return gathered.transitions(env.n, env.m), stats

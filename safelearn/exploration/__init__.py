@@ -1,11 +1,11 @@
-"""Safe-exploration action selection (thesis 3.4): one interface, `Explorer.propose(x) -> u`.
+"""Safe-exploration action selection (thesis 3.4): one interface, `Explorer.propose(x) -> Proposal(u, status)`.
 
-`EXPLORERS` maps a short name to the class, for configs and for the contract tests.
+`EXPLORERS` maps a short name to the class, for configs and for the contract tests (the policy's own samples,
+`safelearn.agents.policy_explorer.PolicyExplorer`, explore too; they live with the policy).
 """
 
-from safelearn.exploration.base import Explorer
+from safelearn.exploration.base import Explorer, Proposal
 from safelearn.exploration.osqp_cuts import CutWorkspace
-from safelearn.exploration.policy import PolicyExplorer
 from safelearn.exploration.qp_filter import QPFilter, QPResult, solve_qp_filter
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.exploration.ucb import UCBExplorer
@@ -14,7 +14,7 @@ __all__ = [
     "EXPLORERS",
     "CutWorkspace",
     "Explorer",
-    "PolicyExplorer",
+    "Proposal",
     "QPFilter",
     "QPResult",
     "RandomExplorer",
@@ -26,5 +26,4 @@ EXPLORERS: dict[str, type[Explorer]] = {
     "random": RandomExplorer,
     "ucb": UCBExplorer,
     "qp_filter": QPFilter,
-    "policy": PolicyExplorer,
 }

@@ -1,18 +1,38 @@
-"""The explorer interface: one method, propose(x) -> u (DESIGN §1, thesis 3.4.1).
+"""The explorer interface: one method, propose(x) -> Proposal(u, status) (DESIGN §1, thesis 3.4.1).
 
-An explorer turns the current state into the action to try on the true system. Explorers with
-`filters = False` return a candidate that the loop still has to verify (Algorithm 3); explorers with
-`filters = True` return an action already repaired by a safety filter (Algorithm 4).
+An explorer turns the current state into the action to try on the true system and says what happened to it:
+status "proposed" is a candidate the loop still has to verify (Algorithm 3); a safety filter returns an action
+already repaired by the CBF-QP (Algorithm 4) with the QP's outcome as the status ("unchanged", "solved",
+"fallback", "failed", `safelearn.exploration.qp_filter`).
 """
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
 BoxLike = float | Sequence[float] | np.ndarray | Tensor
+PROPOSED = "proposed"
+
+
+class Proposal(NamedTuple):
+    """An explorer's action at one state and what happened to it.
+
+    Attributes:
+        u: (m,) float64 action inside the box.
+        status: "proposed" (to be verified, Algorithm 3) or a filter's outcome (Algorithm 4).
+    """
+
+    u: Tensor
+    status: str = PROPOSED
+
+    @property
+    def filtered(self) -> bool:
+        """The action comes from a safety filter (Algorithm 4), not a bare proposal (Algorithm 3)."""
+        return self.status != PROPOSED
 
 
 class Explorer(ABC):
@@ -23,10 +43,8 @@ class Explorer(ABC):
         high: (m,) float64 upper action bounds.
         m: action dimension.
         stats: namespaced counters (e.g. "qp/solves"); reset by `reset_stats`.
-        filters: True if `propose` already returns a safety-filtered action (Algorithm 4).
     """
 
-    filters: bool = False
     stat_keys: tuple[str, ...] = ()
 
     def __init__(self, low: BoxLike, high: BoxLike) -> None:
@@ -36,15 +54,8 @@ class Explorer(ABC):
         self.reset_stats()
 
     @abstractmethod
-    def propose(self, x: Tensor) -> Tensor:
-        """Action to try at state x.
-
-        Args:
-            x: (n,) float64 state.
-
-        Returns:
-            (m,) float64 action inside [low, high].
-        """
+    def propose(self, x: Tensor) -> Proposal:
+        """Action to try at state x (n,) float64, with its status: a `Proposal` ((m,) action inside the box)."""
 
     def reset(self) -> None:  # noqa: B027 - an optional hook, a no-op unless an explorer keeps episode state
         """Forget per-episode state (e.g. a held random action); counters and random streams are kept."""

@@ -14,7 +14,7 @@ strictly admitted (c < 0) despite rounding.
 Solvers: "closed_form" (m = 1), the exact projection of `cone.Cone1D`; "osqp" (any m), the cutting planes of
 `osqp_cuts`; "auto" is the closed form iff m = 1.
 
-Fallback rule (the loop can read it from QPResult.status):
+Fallback rule (`QPResult.status`, and the status of the filter's `Proposal`):
     "unchanged": u_ref lies in the box and already satisfies c(u_ref) ≤ −margin; it is returned bit for bit.
     "solved":    the returned u satisfies c(u) ≤ −margin (checked by evaluating c) and is the projection of
                  u_ref (if the cutting planes did not certify within max_iter, or osqp failed, the boundary
@@ -40,9 +40,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safelearn import safety
 from safelearn.barriers import Barrier
-from safelearn.exploration.base import BoxLike, Explorer, as_box, as_state, increment
+from safelearn.chance import ChanceConstraint
+from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_box, as_state, increment
 from safelearn.exploration.cone import Cone, Cone1D, box_argmin
 from safelearn.exploration.osqp_cuts import CutWorkspace, cutting_planes
 from safelearn.exploration.random_action import RandomExplorer
@@ -196,18 +196,16 @@ def _ref_tensor(u_ref: Tensor | np.ndarray) -> Tensor:
 
 
 class QPFilter(Explorer):
-    """Safety filter around another explorer: u = CBF-QP(base.propose(x)) at every call, (3.17).
+    """Safety filter around another explorer: u = CBF-QP(base.propose(x).u) at every call, (3.17).
 
-    (c, L) = safety.cbc_form(model, barrier, x) and κ = safety.confidence_factor(p, bound) give the cone of
-    (3.7); `solve_qp_filter` does the rest. The last result (with its status) is kept in `last`.
+    (c, L) = constraint.form(model, barrier, x) and κ = constraint.kappa give the cone of (3.7);
+    `solve_qp_filter` does the rest. `propose` returns the repaired action with the QP's status.
 
     Args:
         model: dynamics model (MatrixVariateGP, OracleModel, ...).
         barrier: control barrier function.
         low, high: (m,) action box.
-        p: probability threshold of (3.6), in (0, 1).
-        zeta: CBC threshold ζ.
-        bound: "cantelli" or "gaussian".
+        constraint: the chance constraint (3.7).
         base: explorer proposing u_ref (default RandomExplorer(low, high, seed)).
         seed: seed of the default base explorer (the filter itself is deterministic).
         margin: slack of the constraint, c <= −margin.
@@ -216,7 +214,6 @@ class QPFilter(Explorer):
         eps: osqp eps_abs = eps_rel.
     """
 
-    filters = True
     stat_keys = STAT_KEYS
 
     def __init__(
@@ -225,9 +222,7 @@ class QPFilter(Explorer):
         barrier: Barrier,
         low: BoxLike,
         high: BoxLike,
-        p: float,
-        zeta: float,
-        bound: str = "cantelli",
+        constraint: ChanceConstraint,
         base: Explorer | None = None,
         seed: int | torch.Generator = 0,
         margin: float = 1e-6,
@@ -242,47 +237,42 @@ class QPFilter(Explorer):
             )
         if not (margin >= 0 and math.isfinite(margin)):
             raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
-        if not (math.isfinite(zeta) and zeta >= 0):
-            raise ValueError(f"zeta must be finite and >= 0; got {zeta!r}")
-        self.model, self.barrier = model, barrier
-        self.p, self.zeta, self.bound = p, float(zeta), bound
-        self.kappa = safety.confidence_factor(p, bound)  # > 0, or ValueError (gaussian with p <= 0.5)
+        if not isinstance(constraint, ChanceConstraint):
+            raise ValueError(f"constraint must be a ChanceConstraint; got {constraint!r}")
+        self.model, self.barrier, self.constraint = model, barrier, constraint
         self.base = base if base is not None else RandomExplorer(self.low, self.high, seed)
         if self.base.m != self.m:
             raise ValueError(f"base explorer has m={self.base.m}; the filter's box has m={self.m}")
         self.margin, self.method, self.max_iter = float(margin), method, max_iter
         self.workspace = CutWorkspace(self.m, max_cuts=max_iter, eps=eps)
-        self.last: QPResult | None = None
 
     def filter(self, x: Tensor, u_ref: Tensor) -> QPResult:
-        """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult (also stored in `last`)."""
+        """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult."""
         x = as_state(x)
-        form = safety.cbc_form(self.model, self.barrier, x[None])
+        form = self.constraint.form(self.model, self.barrier, x[None])
         if not bool(form.ok[0]):
             increment(self.stats, "qp/calls")
-            self.last = failed_result(self.low.tolist(), self.high.tolist(), self.stats)
-        else:
-            self.last = solve_qp_filter(
-                form.c[0],
-                form.L[0],
-                self.kappa,
-                self.zeta,
-                self.low,
-                self.high,
-                u_ref,
-                self.margin,
-                self.method,
-                max_iter=self.max_iter,
-                workspace=self.workspace,
-                stats=self.stats,
-            )
-        return self.last
+            return failed_result(self.low.tolist(), self.high.tolist(), self.stats)
+        return solve_qp_filter(
+            form.c[0],
+            form.L[0],
+            self.constraint.kappa,
+            self.constraint.zeta,
+            self.low,
+            self.high,
+            u_ref,
+            self.margin,
+            self.method,
+            max_iter=self.max_iter,
+            workspace=self.workspace,
+            stats=self.stats,
+        )
 
-    def propose(self, x: Tensor) -> Tensor:
-        """The filtered proposal of the base explorer (Algorithm 4): x (n,) -> u (m,)."""
-        return self.filter(x, self.base.propose(x)).u
+    def propose(self, x: Tensor) -> Proposal:
+        """The filtered proposal of the base explorer (Algorithm 4), with the QP's status: x (n,) -> u (m,)."""
+        result = self.filter(x, self.base.propose(x).u)
+        return Proposal(result.u, result.status)
 
     def reset(self) -> None:
         """Reset the base explorer's per-episode state."""
         self.base.reset()
-        self.last = None

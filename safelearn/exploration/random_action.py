@@ -3,7 +3,7 @@
 import torch
 from torch import Tensor
 
-from safelearn.exploration.base import BoxLike, Explorer, as_state, make_generator, uniform
+from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator, uniform
 
 
 class RandomExplorer(Explorer):
@@ -31,7 +31,7 @@ class RandomExplorer(Explorer):
         self._held: Tensor | None = None
         self._left = 0
 
-    def propose(self, x: Tensor) -> Tensor:
+    def propose(self, x: Tensor) -> Proposal:
         """A uniform random action (the held one while the hold lasts): x (n,) -> u (m,)."""
         as_state(x)
         if self._held is None or self._left == 0:
@@ -40,7 +40,7 @@ class RandomExplorer(Explorer):
             self.stats["random/draws"] += 1
         self._left -= 1
         self.stats["random/proposals"] += 1
-        return self._held.clone()
+        return Proposal(self._held.clone())
 
     def reset(self) -> None:
         """Drop the held action; the next call draws a new one."""

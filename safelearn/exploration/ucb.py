@@ -6,9 +6,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from safelearn import safety
 from safelearn.barriers import Barrier
-from safelearn.exploration.base import BoxLike, Explorer, as_state, make_generator, uniform
+from safelearn.chance import ChanceConstraint
+from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator, uniform
 from safelearn.models.base import DynamicsModel
 
 
@@ -35,11 +35,9 @@ class UCBExplorer(Explorer):
         seed: int seed or torch.Generator.
         scale: (n,) positive per-state-dimension scale s (default ones).
         n_grid: grid points for m = 1 (endpoints included; 0 disables the grid).
-        restrict_to_admitted: score only admitted candidates (needs barrier, p, zeta).
+        restrict_to_admitted: score only admitted candidates (needs barrier and constraint).
         barrier: control barrier function for the chance constraint.
-        p: probability threshold of (3.6), in (0, 1).
-        zeta: CBC threshold ζ of (3.6).
-        bound: "cantelli" or "gaussian" (see safety.confidence_factor).
+        constraint: the chance constraint (3.7).
     """
 
     stat_keys = ("ucb/proposals", "ucb/none_admitted")
@@ -56,9 +54,7 @@ class UCBExplorer(Explorer):
         n_grid: int = 21,
         restrict_to_admitted: bool = False,
         barrier: Barrier | None = None,
-        p: float | None = None,
-        zeta: float | None = None,
-        bound: str = "cantelli",
+        constraint: ChanceConstraint | None = None,
     ) -> None:
         super().__init__(low, high)
         if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0 <= beta < math.inf:
@@ -78,15 +74,12 @@ class UCBExplorer(Explorer):
         if self.scale is not None and not (torch.isfinite(self.scale).all() and (self.scale > 0).all()):
             raise ValueError(f"scale must be finite and positive; got {scale!r}")
         self.restrict_to_admitted = bool(restrict_to_admitted)
-        if self.restrict_to_admitted and (barrier is None or p is None or zeta is None):
+        if self.restrict_to_admitted and (barrier is None or constraint is None):
             raise ValueError(
-                "restrict_to_admitted=True needs barrier, p and zeta; "
-                f"got barrier={barrier!r}, p={p!r}, zeta={zeta!r}"
+                f"restrict_to_admitted=True needs barrier and constraint; got {barrier!r}, {constraint!r}"
             )
         self.barrier = barrier
-        self.p = p
-        self.zeta = zeta
-        self.bound = bound
+        self.constraint = constraint
         self._fixed = self._fixed_candidates()
 
     def _fixed_candidates(self) -> Tensor:
@@ -113,20 +106,19 @@ class UCBExplorer(Explorer):
             mean, sigma = mean / self.scale, sigma / self.scale
         return torch.linalg.vector_norm(mean, dim=-1) + self.beta * torch.linalg.vector_norm(sigma, dim=-1)
 
-    def propose(self, x: Tensor) -> Tensor:
+    def propose(self, x: Tensor) -> Proposal:
         """arg max of the acquisition over the candidates, (3.16): x (n,) -> u (m,)."""
         x = as_state(x)
         u = self.candidates()
         score = self.acquisition(x, u)
         score = torch.where(torch.isfinite(score), score, torch.full_like(score, -torch.inf))
+        self.stats["ucb/proposals"] += 1
         if self.restrict_to_admitted:
-            form = safety.cbc_form(self.model, self.barrier, x[None])  # one state, broadcast over candidates
-            c = safety.chance_constraint(form, u, self.p, self.zeta, self.bound)  # (N,), +inf if not ok
+            # one state, broadcast over the candidates; c (N,) of (3.7), +inf where not computable
+            c = self.constraint.values(self.model, self.barrier, x.expand(u.shape[0], -1), u)
             admitted = c < 0
             if not admitted.any():
                 self.stats["ucb/none_admitted"] += 1
-                self.stats["ucb/proposals"] += 1
-                return u[int(torch.argmin(c))].clone()
+                return Proposal(u[int(torch.argmin(c))].clone())
             score = torch.where(admitted, score, torch.full_like(score, -torch.inf))
-        self.stats["ucb/proposals"] += 1
-        return u[int(torch.argmax(score))].clone()
+        return Proposal(u[int(torch.argmax(score))].clone())

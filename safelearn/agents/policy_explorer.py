@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from safelearn.agents.networks import GaussianActor
-from safelearn.exploration.base import BoxLike, Explorer, as_state, make_generator
+from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator
 
 
 class PolicyExplorer(Explorer):
@@ -34,9 +34,9 @@ class PolicyExplorer(Explorer):
         self.actor = actor
         self.generator = make_generator(seed)
 
-    def propose(self, x: Tensor) -> Tensor:
+    def propose(self, x: Tensor) -> Proposal:
         """A sample of the policy at x: (n,) -> (m,)."""
         x = as_state(x)
         u = self.actor.sample(x[None], self.generator)[0]
         self.stats["policy/proposals"] += 1
-        return torch.clamp(u, self.low, self.high)
+        return Proposal(torch.clamp(u, self.low, self.high))
