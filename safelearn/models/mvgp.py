@@ -6,10 +6,9 @@ squared-exponential kernel exp(−½(x−x')ᵀΛ⁻¹(x−x')) (gpytorch RBFKer
 ẋ_i = F(x_i)ū_i + ε_i, ε_i ~ N(0, σ²A). With y_i = ẋ_i − M0(x_i)ū_i the rows of Y (k×n) and Ū (k×(1+m)):
 
     K = [κ(x_i, x_j)·ū_iᵀB̄ū_j] + σ²I                     (k×k, never kn×kn)
-    C(x) = diag(κ(x, x_1..k))·Ū·B̄                         (k×(1+m))
-    M_k(x) = M0(x) + YᵀK⁻¹C(x)                            (2.37)
-    B_k(x, x') = κ(x, x')B̄ − C(x)ᵀK⁻¹C(x')                (2.37)-(2.38)
     log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π    (rows of Y ~ N(0, K ⊗ A))
+
+and the posterior M_k, B_k (2.37)-(2.38) and its jet are those of `posterior.ConditionedGP`.
 
 Identifiability: only the product of the scales of σ_f², A and (B̄, σ²) enters the model, so the kernel's
 outputscale σ_f² is fixed to 1 and, while training, tr A is held at its starting value (A = tr₀·Ã / tr Ã);
@@ -30,31 +29,25 @@ with warm_start=True, from the current ones), then conditions. `condition` only 
 non-finite objective or a non-factorisable K stops training with the best iterate kept
 (`FitInfo.stopped_early`); if K cannot be factorised even at the starting point, `fit` raises a LinAlgError,
 records `FitInfo.failed` and leaves the model as it was.
-Without data the posterior is the prior (M = M0, B = B̄, g = 0, beta12 = B̄₀₀Λ⁻¹, G = 0).
 
-Data budget: at most `max_points` transitions are kept (`kept_indices`, `num_dropped`), chosen by `selection`:
-- "newest": the last `max_points` rows.
-- "variance" (default): greedily, the point whose observation ẋ has the largest posterior variance given
-  the points kept so far, d_p = K_pp − K_pS K_SS⁻¹ K_Sp, under the data-based starting values computed from
-  all the data given (`fit`; training then starts from those of the kept data) or the current
-  hyperparameters (`condition`, warm starts). Each pick adds log d_p to log det K_S, so this is the
-  greedy maximiser of the information the kept data carry about F: regions the newer data do not cover (the
-  seed data) are kept. It is a pivoted Cholesky of K built one column K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p at
-  a time: O(max_points²·k) time, O(max_points·k) memory, K never formed; ties go to the lowest index.
+Data budget: at most `max_points` transitions are kept (`kept_indices`, `num_dropped`), chosen by `selection`
+("variance", the default: greedy by posterior variance, or "newest"; `selection`), under the data-based
+starting values of all the data given (`fit`; training then starts from those of the kept data) or the
+current hyperparameters (`condition`, warm starts).
 
 Numerics: float64; the model owns its k×k Cholesky (torch.linalg.cholesky_ex, bounded jitter, then a clear
 LinAlgError) and never enters gpytorch's linear-operator / iterative-solver path, so
-gpytorch.settings.max_cholesky_size does not apply. Every cache (L⁻¹ in GEMM-ready blocks, K⁻¹Y) is
-rebuilt in `_refresh` whenever data or hyperparameters change. Batched calls cost one (b×k)·(k×(1+m+n)k)
-GEMM, chunked to bound memory.
+gpytorch.settings.max_cholesky_size does not apply. The conditioned posterior is rebuilt in `_refresh`
+whenever data or hyperparameters change.
 
-The pieces live apart: `hyperparameters` (θ, its constraints and priors), `kernel` (κ, K and its
-Cholesky factor) and `likelihood` (log p(Y) with its analytic gradient).
+The pieces live apart: `hyperparameters` (θ, its constraints and priors), `selection` (the data budget),
+`posterior` (the conditioned posterior and its jet), `kernel` (κ, K and its Cholesky factor) and `likelihood`
+(log p(Y) with its analytic gradient).
 """
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import NamedTuple, Self
 
 import torch
@@ -62,14 +55,11 @@ from gpytorch.constraints import Interval
 from gpytorch.priors import Prior
 from torch import Tensor
 
-from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, drift_jacobian
+from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, check_states, check_transitions
 from safelearn.models.hyperparameters import Hyperparameters, _as_matrix, _as_spd
-from safelearn.models.kernel import cholesky, gram, rbf
 from safelearn.models.likelihood import KroneckerLogLikelihood
+from safelearn.models.posterior import ConditionedGP, PriorMean, prior_mean_at
 from safelearn.models.selection import SELECTIONS, greedy_variance_indices
-
-_BLOCK = 64  # column block of the triangular GEMM in posterior/jet
-PriorMean = Callable[[Tensor], Tensor] | Tensor | None
 
 
 class FitInfo(NamedTuple):
@@ -84,11 +74,6 @@ class FitInfo(NamedTuple):
     seconds: float
     stopped_early: bool
     failed: bool
-
-
-def _symmetric(M: Tensor) -> Tensor:
-    """½(M + Mᵀ) over the last two dimensions."""
-    return 0.5 * (M + M.mT)
 
 
 class MatrixVariateGP(DynamicsModel):
@@ -222,7 +207,7 @@ class MatrixVariateGP(DynamicsModel):
                 is then True and the model keeps its previous hyperparameters and data.
         """
         start = time.perf_counter()
-        X, U, Xdot = self._check_data(X, U, Xdot)
+        X, U, Xdot = check_transitions(X, U, Xdot, self.n, self.m)
         previous = (self._state(), self.has_hyperparameters)
         cold = not (self.warm_start and self.has_hyperparameters)
         if cold:
@@ -288,7 +273,7 @@ class MatrixVariateGP(DynamicsModel):
     def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
         """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training), keeping
         at most `max_points` transitions chosen by `selection`."""
-        X, U, Xdot = self._check_data(X, U, Xdot)
+        X, U, Xdot = check_transitions(X, U, Xdot, self.n, self.m)
         self._condition(X, U, Xdot, self._select(X, U))
         return self
 
@@ -319,22 +304,22 @@ class MatrixVariateGP(DynamicsModel):
     @property
     def lengthscale(self) -> Tensor:
         """(n,) ARD lengthscales ℓ."""
-        return self._ell.clone()
+        return self._conditioned.ell.clone()
 
     @property
     def A(self) -> Tensor:
         """(n, n) row covariance A."""
-        return self._A.clone()
+        return self._conditioned.A.clone()
 
     @property
     def Bbar(self) -> Tensor:
         """(1+m, 1+m) prior column covariance B̄."""
-        return self._Bbar.clone()
+        return self._conditioned.Bbar.clone()
 
     @property
     def noise(self) -> float:
         """Observation noise σ² (noise covariance σ²A)."""
-        return self._noise
+        return self._conditioned.noise
 
     outputscale: float = 1.0  # σ_f², fixed (identifiability)
 
@@ -354,149 +339,35 @@ class MatrixVariateGP(DynamicsModel):
     # ------------------------------------------------------------------------------------------ posterior
     def posterior(self, x: Tensor) -> Posterior:
         """M_k(x) (b, n, 1+m) and B_k(x, x) (b, 1+m, 1+m), (2.37)-(2.38), for states x (b, n)."""
-        x = self._check_states(x, "x")
-        n, c = self.n, 1 + self.m
-        Ms, Bs = [], []
-        for xb in torch.split(x, self._chunk(c)):
-            kx = self._kx(xb)  # (b, k)
-            gram = xb.new_zeros(len(xb), c, c)
-            for e, _, H_post in self._blocks:
-                V = (kx[:, :e] @ H_post).view(len(xb), c, -1)  # a column block of L⁻¹C(x)
-                gram.baddbmm_(V, V.mT)
-            Bs.append(_symmetric(self._Bbar - gram))
-            Ms.append(self._prior_mean(xb) + (kx @ self._P[:, : n * c]).view(len(xb), n, c))
-        return Posterior(torch.cat(Ms), torch.cat(Bs), self._A.clone())
+        return self._conditioned.posterior(check_states(x, self.n, "x"))
 
     def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
         """B_k(x1_i, x2_j) = κ(x1_i, x2_j)B̄ − C(x1_i)ᵀK⁻¹C(x2_j), shape (q1, q2, 1+m, 1+m)."""
-        x1, x2 = self._check_states(x1, "x1"), self._check_states(x2, "x2")
-        c, k = 1 + self.m, self.num_points
-        V1, V2 = ((self._kx(z) @ self._H_post).view(len(z), c, k) for z in (x1, x2))
-        kappa = rbf((x1 - self._center) / self._ell, (x2 - self._center) / self._ell)  # (q1, q2)
-        return kappa[:, :, None, None] * self._Bbar - torch.einsum("pjk,qlk->pqjl", V1, V2)
+        return self._conditioned.cross_covariance(
+            check_states(x1, self.n, "x1"), check_states(x2, self.n, "x2")
+        )
 
     def jet(self, x: Tensor) -> Jet:
-        """Posterior moments and their derivatives at x (b, n), DESIGN §2.3, vectorised over the batch.
-
-        With s = κ(x, x_1..k)∘w, w = ŪB̄e0, D_d = ∂(C(x)e0)/∂x_d = −s∘(x_d − X_d)/ℓ_d² and L the Cholesky
-        factor of K, the rows of V = [L⁻¹C(x), L⁻¹D] (c + n, k) give every term through their Gram matrix:
-        B = B̄ − (L⁻¹C)ᵀ(L⁻¹C), G = −(L⁻¹D)ᵀ(L⁻¹C), g = Ge0, beta12 = B̄₀₀Λ⁻¹ − (L⁻¹D)ᵀ(L⁻¹D), and
-        J = ∂(M0 e0)/∂x + YᵀK⁻¹D. V is built in column blocks (L⁻ᵀ is triangular) and its Gram accumulated.
-        """
-        x = self._check_states(x, "x")
-        n, c = self.n, 1 + self.m
-        prior_beta12 = torch.diag(self._Bbar[0, 0] / self._ell.square())
-        parts: list[list[Tensor]] = [[] for _ in Jet._fields]
-        for xb in torch.split(x, self._chunk(c + n)):
-            xs = (xb - self._center) / self._ell.square()  # (b, n) centred: fewer digits lost in x_d − X_d
-            kx = self._kx(xb)  # (b, k)
-            gram = xb.new_zeros(len(xb), c + n, c + n)
-            for e, H, _ in self._blocks:  # a column block of V
-                V = (kx[:, :e] @ H).view(len(xb), c + n, -1)  # rows: L⁻¹C(x)e_j, then L⁻¹(s∘X_d)/ℓ_d²
-                V[:, c:].addcmul_(xs[:, :, None], V[:, :1], value=-1.0)  # rows c.. become L⁻¹D_d
-                gram.baddbmm_(V, V.mT)  # (b, c+n, c+n)
-            G = -gram[:, c:, :c]  # (b, n, c)
-            rest = kx @ self._P  # (b, n·c + n + n²)
-            sa = rest[:, n * c : n * c + n]  # Σ_i s_i α_ia
-            saX = rest[:, n * c + n :].reshape(len(xb), n, n)  # Σ_i s_i α_ia X_id / ℓ_d²
-            chunk = Jet(
-                M=self._prior_mean(xb) + rest[:, : n * c].reshape(len(xb), n, c),
-                B=_symmetric(self._Bbar - gram[:, :c, :c]),
-                A=self._A,
-                J=self._prior_jacobian(xb) + saX - sa[:, :, None] * xs[:, None, :],
-                g=G[:, :, 0],
-                beta12=_symmetric(prior_beta12 - gram[:, c:, c:]),
-                G=G,
-            )
-            for store, value in zip(parts, chunk, strict=True):
-                store.append(value)
-        return Jet(
-            *(
-                torch.cat(p) if name != "A" else self._A.clone()
-                for name, p in zip(Jet._fields, parts, strict=True)
-            )
-        )
+        """Posterior moments and their derivatives at x (b, n), DESIGN §2.3 (`ConditionedGP.jet`)."""
+        return self._conditioned.jet(check_states(x, self.n, "x"))
 
     # ------------------------------------------------------------------------------------------ internals
-    @torch.no_grad()
     def _refresh(self) -> None:
-        """Recompute every cache from the data and hyperparameters (the one place where they are refreshed).
-
-        L⁻¹ diag(w) κ(x, X) is linear in κ(x, X), so each batched quantity is one GEMM κ(x, X) @ H with
-        H = [diag(w_j) L⁻ᵀ]_j (k, (c+n)·k) for w_j ∈ {ŪB̄e_j}_j ∪ {w∘X_d/ℓ_d²}_d, plus κ(x, X) @ P with
-        P = [α ⊗ ŪB̄, w∘α, (w∘α) ⊗ X/ℓ²] for the mean and its Jacobian (α = K⁻¹Y, X centred).
-        """
+        """Rebuild the conditioned posterior from the data and hyperparameters (the one place where it is)."""
         h = self.hyper
-        self._ell, self._A, self._Bbar = h.lengthscale.clone(), h.A.clone(), h.Bbar.clone()
-        self._noise = float(h.noise)
-        n, c, k = self.n, 1 + self.m, self.num_points
-        if k == 0:  # the prior: every feature block is empty
-            self._center = torch.zeros(n, dtype=DTYPE)
-            self._Xs = torch.zeros(0, n, dtype=DTYPE)
-            self._H_post = torch.zeros(0, 0, dtype=DTYPE)
-            self._blocks = []
-            self._P = torch.zeros(0, n * c + n + n * n, dtype=DTYPE)
-            return
+        with torch.no_grad():
+            ell, A, Bbar, noise = h.lengthscale, h.A, h.Bbar, float(h.noise)
         X, U, Xdot = self._data()
-        Ubar, Y = self._targets(X, U, Xdot)
-        self._center = X.mean(0)
-        Xc = X - self._center
-        self._Xs = Xc / self._ell
-        L = cholesky(gram(X, Ubar, self._ell, self._Bbar, self._noise)[0], "the k×k Gram matrix K")
-        Linv = torch.linalg.solve_triangular(L, torch.eye(k, dtype=DTYPE), upper=False)
-        alpha = torch.cholesky_solve(Y, L)  # (k, n) K⁻¹Y
-        W = Ubar @ self._Bbar  # (k, c)
-        w = W[:, 0]
-        scales = torch.cat([W, w[:, None] * Xc / self._ell.square()], dim=1)  # (k, c + n)
-        H = scales[:, :, None] * Linv.T[:, None, :]  # (k, c+n, k): H[i', j, i] = w_j[i'] (L⁻¹)[i, i']
-        self._H_post = H[:, :c].reshape(k, c * k)
-        # L⁻ᵀ is upper triangular: output column block [s, e) only needs κ(x, X)[:, :e] (~40% fewer flops)
-        self._blocks = [
-            (e, H[:e, :, s:e].reshape(e, (c + n) * (e - s)), H[:e, :c, s:e].reshape(e, c * (e - s)))
-            for s, e in ((s, min(s + _BLOCK, k)) for s in range(0, k, _BLOCK))
-        ]
-        wa = w[:, None] * alpha  # (k, n)
-        self._P = torch.cat(
-            [
-                (alpha[:, :, None] * W[:, None, :]).reshape(k, n * c),  # M_k − M0 = κ(x, X) @ this
-                wa,
-                (wa[:, :, None] * (Xc / self._ell.square())[:, None, :]).reshape(k, n * n),
-            ],
-            dim=1,
+        self._conditioned = ConditionedGP(
+            X, *self._targets(X, U, Xdot), ell, A, Bbar, noise, self.prior_mean, self.chunk_elements
         )
-
-    def _chunk(self, blocks: int) -> int:
-        """States per chunk so that a (b, blocks, k) buffer holds about `chunk_elements` floats."""
-        return max(1, self.chunk_elements // max(1, blocks * self.num_points))
-
-    def _kx(self, x: Tensor) -> Tensor:
-        """κ(x, X_train), (b, k)."""
-        return rbf((x - self._center) / self._ell, self._Xs)
-
-    def _prior_mean(self, x: Tensor) -> Tensor:
-        """M0(x), (b, n, 1+m)."""
-        shape = (x.shape[0], self.n, 1 + self.m)
-        if self.prior_mean is None:
-            return x.new_zeros(shape)
-        if isinstance(self.prior_mean, Tensor):
-            return self.prior_mean.expand(shape).clone()
-        out = self.prior_mean(x)
-        if tuple(out.shape) != shape:
-            raise ValueError(f"prior_mean(x) must have shape {shape}; got {tuple(out.shape)}")
-        return out.to(DTYPE)
-
-    def _prior_jacobian(self, x: Tensor) -> Tensor:
-        """∂(M0(x)e0)/∂x, (b, n, n)."""
-        if self.prior_mean is None or isinstance(self.prior_mean, Tensor):
-            return x.new_zeros(x.shape[0], self.n, self.n)
-        with torch.enable_grad():
-            return drift_jacobian(lambda z: self.prior_mean(z)[:, :, 0], x).detach()
 
     def _targets(self, X: Tensor, U: Tensor, Xdot: Tensor) -> tuple[Tensor, Tensor]:
         """Ū (k, 1+m) and Y = Ẋ − M0(X)ū row-wise (k, n)."""
         Ubar = torch.cat([torch.ones_like(U[:, :1]), U], dim=1)
         with torch.no_grad():
-            Y = Xdot - (self._prior_mean(X) @ Ubar[:, :, None]).squeeze(-1)
+            M0 = prior_mean_at(self.prior_mean, X, self.n, 1 + self.m)
+            Y = Xdot - (M0 @ Ubar[:, :, None]).squeeze(-1)
         return Ubar, Y
 
     def _data(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -518,32 +389,3 @@ class MatrixVariateGP(DynamicsModel):
         lower = float(self.hyper.raw_noise_constraint.lower_bound)
         self.hyper.set(ell, A, Bbar, max(1e-2, 10.0 * lower))
         self.has_hyperparameters = True
-
-    def _check_data(self, X: Tensor, U: Tensor, Xdot: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """float64 (k, n), (k, m), (k, n) finite data with k >= 1."""
-        arrays = []
-        for name, value, width in (("X", X, self.n), ("U", U, self.m), ("Xdot", Xdot, self.n)):
-            if value is None:
-                raise ValueError(f"{name} is required")
-            t = torch.as_tensor(value, dtype=DTYPE)
-            if t.ndim != 2 or t.shape[1] != width:
-                raise ValueError(f"{name} must have shape (k, {width}); got {tuple(t.shape)}")
-            if t.shape[0] == 0:
-                raise ValueError(f"{name} is empty: at least one transition is needed")
-            if not torch.isfinite(t).all():
-                raise ValueError(
-                    f"{name} must be finite; it has {int((~torch.isfinite(t)).sum())} non-finite entries"
-                )
-            arrays.append(t)
-        if len({t.shape[0] for t in arrays}) != 1:
-            raise ValueError(
-                f"X, U, Xdot must have the same number of rows; got {[t.shape[0] for t in arrays]}"
-            )
-        return arrays[0], arrays[1], arrays[2]
-
-    def _check_states(self, x: Tensor, name: str) -> Tensor:
-        """float64 (b, n) states (non-finite entries propagate to NaN moments, which callers reject)."""
-        t = torch.as_tensor(x, dtype=DTYPE)
-        if t.ndim != 2 or t.shape[1] != self.n:
-            raise ValueError(f"{name} must have shape (batch, {self.n}); got {tuple(t.shape)}")
-        return t

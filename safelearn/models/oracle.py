@@ -9,7 +9,7 @@ from typing import Protocol, Self
 import torch
 from torch import Tensor
 
-from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, drift_jacobian
+from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, check_states, drift_jacobian
 
 
 class _HasDynamics(Protocol):
@@ -41,19 +41,19 @@ class OracleModel(DynamicsModel):
 
     def posterior(self, x: Tensor) -> Posterior:
         """M = [f(x) g(x)] (b, n, 1+m), B = 0 (b, 1+m, 1+m), A = I (n, n)."""
-        x = self._check_states(x, "x")
+        x = check_states(x, self.n, "x")
         return Posterior(
             self._dynamics(x), self._zeros(x.shape[0], 1 + self.m), torch.eye(self.n, dtype=DTYPE)
         )
 
     def cross_covariance(self, x1: Tensor, x2: Tensor) -> Tensor:
         """Zero, (q1, q2, 1+m, 1+m)."""
-        x1, x2 = self._check_states(x1, "x1"), self._check_states(x2, "x2")
+        x1, x2 = check_states(x1, self.n, "x1"), check_states(x2, self.n, "x2")
         return torch.zeros(x1.shape[0], x2.shape[0], 1 + self.m, 1 + self.m, dtype=DTYPE)
 
     def jet(self, x: Tensor) -> Jet:
         """True M, J = ∂f/∂x (torch.func.jacrev), and zero for every covariance term."""
-        x = self._check_states(x, "x")
+        x = check_states(x, self.n, "x")
         b, n, c = x.shape[0], self.n, 1 + self.m
         with torch.enable_grad():
             J = drift_jacobian(lambda z: self.env.drift(z).to(DTYPE), x).detach()
@@ -79,9 +79,3 @@ class OracleModel(DynamicsModel):
     @staticmethod
     def _zeros(b: int, size: int) -> Tensor:
         return torch.zeros(b, size, size, dtype=DTYPE)
-
-    def _check_states(self, x: Tensor, name: str) -> Tensor:
-        t = torch.as_tensor(x, dtype=DTYPE)
-        if t.ndim != 2 or t.shape[1] != self.n:
-            raise ValueError(f"{name} must have shape (batch, {self.n}); got {tuple(t.shape)}")
-        return t

@@ -5,6 +5,12 @@
   maximises log det K_S, the information the kept data carry about F. Seed data in a region the newer data do
   not cover are kept, so the posterior there does not collapse when the cap is reached.
 - ``"newest"``: the last N rows (the most recent transitions).
+
+Greedy by variance: the point whose observation ẋ has the largest posterior variance given the points kept
+so far, d_p = K_pp − K_pS K_SS⁻¹ K_Sp. Each pick adds log d_p to log det K_S, so this is the greedy maximiser
+of the information the kept data carry about F. It is a pivoted Cholesky of K built one column
+K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p at a time: O(N²·k) time, O(N·k) memory, K never formed; ties go to the
+lowest index.
 """
 
 import math
