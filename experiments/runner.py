@@ -307,10 +307,14 @@ def assemble(cfg: DictConfig, parent: tracking.Tracker) -> list[Any]:
 
 def fit_metrics(model: DynamicsModel) -> dict[str, float]:
     """What the model is conditioned on (``model/num_points``, ``model/num_dropped`` by its data budget) and
-    ``model/fit_failed``, ``model/stopped_early`` of its last fit (``fit_info``; none for the oracle)."""
+    ``model/fit_failed``, ``model/stopped_early``, ``model/converged``, ``model/fit_iterations`` and
+    ``model/fit_seconds`` of its last fit (``fit_info``; none for the oracle)."""
     out = {"model/num_points": float(model.num_points), "model/num_dropped": float(model.num_dropped)}
     info = getattr(model, "fit_info", None)
     if info is not None:
         out["model/fit_failed"] = float(info.failed)
         out["model/stopped_early"] = float(info.stopped_early)
+        out["model/converged"] = float(info.converged)
+        out["model/fit_iterations"] = float(info.iterations)
+        out["model/fit_seconds"] = float(info.seconds)
     return out

@@ -3,77 +3,83 @@
 Prior (2.35): vec F(x) ~ GP(vec M0(x), κ(x, x')·B̄ ⊗ A), F(x) = [f(x) g(x)] ∈ R^{n×(1+m)}, with κ the ARD
 squared-exponential kernel exp(−½(x−x')ᵀΛ⁻¹(x−x')) (gpytorch RBFKernel, Λ = diag(ℓ²)), A (n×n) and B̄
 ((1+m)×(1+m)) learned positive definite matrices and M0 a zero, constant or nominal prior mean. Observations
-ẋ_i = F(x_i)ū_i + ε_i, ε_i ~ N(0, σ²A). With y_i = ẋ_i − M0(x_i)ū_i the rows of Y (k×n) and Ū (k×(1+m)):
-
-    K = [κ(x_i, x_j)·ū_iᵀB̄ū_j] + σ²I                     (k×k, never kn×kn)
-    log p(Y) = −½[n·log det K + k·log det A + tr(A⁻¹YᵀK⁻¹Y)] − (kn/2)·log 2π    (rows of Y ~ N(0, K ⊗ A))
-
-and the posterior M_k, B_k (2.37)-(2.38) and its jet are those of `posterior.ConditionedGP`.
-
-Identifiability: only the product of the scales of σ_f², A and (B̄, σ²) enters the model, so the kernel's
-outputscale σ_f² is fixed to 1 and, while training, tr A is held at its starting value (A = tr₀·Ã / tr Ã);
-B̄ and σ² carry the scale.
+ẋ_i = F(x_i)ū_i + ε_i, ε_i ~ N(0, σ²A); with y_i = ẋ_i − M0(x_i)ū_i the rows of Y (k×n) are jointly
+N(0, K ⊗ A), K = [κ(x_i, x_j)·ū_iᵀB̄ū_j] + σ²I (k×k, never kn×kn), and the posterior M_k, B_k (2.37)-(2.38)
+is that of `posterior.ConditionedGP`. Identifiability: only the product of the scales of σ_f², A and (B̄, σ²)
+enters, so σ_f² = 1 and B̄'s scale is tied to the data: the mean signal variance ū_iᵀB̄ū_i over the training
+data is about 1 and σ² is the noise-to-signal ratio (`hyperparameters`).
 
 Usage::
 
-    gp = MatrixVariateGP(n=2, m=1, iterations=100, max_points=500).fit(X, U, Xdot)   # train + condition
+    gp = MatrixVariateGP(n=2, m=1, max_points=500).fit(X, U, Xdot)   # train (MAP, L-BFGS) + condition
+    gp.fit(X2, U2, Xdot2)                   # a refit on grown data starts from the last fit's values
     gp.fit_info, gp.num_points, gp.num_dropped, gp.kept_indices     # what training did and what was kept
     post = gp.posterior(x)                  # M (b, n, 1+m), B (b, 1+m, 1+m), A (n, n)
     jet = gp.jet(x)                         # + J, g, beta12, G for the CBC of relative degree 2
     gp2 = MatrixVariateGP.from_hyperparameters(lengthscale=[1.0, 2.0], A=torch.eye(2), Bbar=torch.eye(2),
                                                noise=1e-2, X=X, U=U, Xdot=Xdot)  # condition, no training
 
-`fit` trains the hyperparameters by maximising log p(Y) plus the log densities of any gpytorch priors
-(Adam or L-BFGS, a fixed iteration budget, the best iterate kept), from data-based starting values (or,
-with warm_start=True, from the current ones), then conditions. `condition` only conditions. A step to a
+`fit` trains the hyperparameters by maximising log p(Y) plus the log densities of the gpytorch priors, a MAP
+problem made well-posed by a floor on the noise-to-signal ratio σ² and a lengthscale prior and solved to
+convergence by L-BFGS (`training`), then conditions. The first fit starts from data-based values
+(`Hyperparameters.initialise`: ℓ = the spread of X, σ² on its floor); with warm_start (the default) every
+later fit starts from the current hyperparameters, re-expressed in the units of the new data (an unchanged
+model), so a refit on grown data takes a few iterations. `condition` only conditions. A step to a
 non-finite objective or a non-factorisable K stops training with the best iterate kept
 (`FitInfo.stopped_early`); if K cannot be factorised even at the starting point, `fit` raises a LinAlgError,
 records `FitInfo.failed` and leaves the model as it was.
 
 Data budget: at most `max_points` transitions are kept (`kept_indices`, `num_dropped`), chosen by `selection`
 ("variance", the default: greedy by posterior variance, or "newest"; `selection`), under the data-based
-starting values of all the data given (`fit`; training then starts from those of the kept data) or the
-current hyperparameters (`condition`, warm starts).
+starting values of all the data given (a first `fit`) or the current hyperparameters (`condition`, warm fits).
 
 Numerics: float64; the model owns its k×k Cholesky (torch.linalg.cholesky_ex, bounded jitter, then a clear
 LinAlgError) and never enters gpytorch's linear-operator / iterative-solver path, so
 gpytorch.settings.max_cholesky_size does not apply. The conditioned posterior is rebuilt in `_refresh`
 whenever data or hyperparameters change.
 
-The pieces live apart: `hyperparameters` (θ, its constraints and priors), `selection` (the data budget),
-`posterior` (the conditioned posterior and its jet), `kernel` (κ, K and its Cholesky factor) and `likelihood`
-(log p(Y) with its analytic gradient).
+The pieces live apart: `hyperparameters` (θ in units of the data, its constraints and priors), `training`
+(the MAP problem and its solver), `selection` (the data budget), `posterior` (the conditioned posterior and
+its jet), `kernel` (κ, K and its Cholesky factor) and `likelihood` (log p(Y) with its analytic gradient).
 """
 
 import math
 import time
 from collections.abc import Sequence
-from typing import NamedTuple, Self
+from typing import Self
 
 import torch
-from gpytorch.constraints import Interval
+from gpytorch.constraints import GreaterThan, Interval
 from gpytorch.priors import Prior
 from torch import Tensor
 
 from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, check_states, check_transitions
-from safelearn.models.hyperparameters import Hyperparameters, _as_matrix, _as_spd
+from safelearn.models.hyperparameters import (
+    NOISE_FLOOR,
+    Hyperparameters,
+    _as_matrix,
+    _as_spd,
+    default_lengthscale_prior,
+)
 from safelearn.models.likelihood import KroneckerLogLikelihood
 from safelearn.models.posterior import ConditionedGP, PriorMean, prior_mean_at
 from safelearn.models.selection import SELECTIONS, greedy_variance_indices
+from safelearn.models.training import OPTIMIZERS, FitInfo, Settings, maximise
 
 
-class FitInfo(NamedTuple):
-    """Outcome of `MatrixVariateGP.fit`: log p(Y) per datum (divided by kn) before and after training,
-    optimiser iterations run, wall time, whether a non-finite or non-factorisable step stopped training early
-    (the best iterate is kept), and whether the fit failed (K not factorisable at the starting point: `fit`
-    raised, the log-likelihoods are NaN and the model kept its previous state)."""
-
-    mll_initial: float
-    mll_final: float
-    iterations: int
-    seconds: float
-    stopped_early: bool
-    failed: bool
+def _priors(prior_mean: PriorMean, lengthscale_prior: Prior | str | None, n: int, m: int) -> tuple:
+    """The checked prior mean M0 and the lengthscale prior ("default": `default_lengthscale_prior`)."""
+    if isinstance(prior_mean, Tensor):
+        prior_mean = _as_matrix(prior_mean, "prior_mean", (n, 1 + m))
+    elif prior_mean is not None and not callable(prior_mean):
+        raise ValueError(f"prior_mean must be None, an (n, 1+m) tensor or a callable; got {prior_mean!r}")
+    if isinstance(lengthscale_prior, str):
+        if lengthscale_prior != "default":
+            raise ValueError(
+                f"lengthscale_prior must be a gpytorch Prior, None or 'default'; got {lengthscale_prior!r}"
+            )
+        lengthscale_prior = default_lengthscale_prior()
+    return prior_mean, lengthscale_prior
 
 
 class MatrixVariateGP(DynamicsModel):
@@ -84,17 +90,26 @@ class MatrixVariateGP(DynamicsModel):
         m: action dimension.
         prior_mean: M0 — None (zero), a constant (n, 1+m) tensor, or a torch-differentiable callable
             (b, n) -> (b, n, 1+m) (its drift Jacobian enters `Jet.J`).
-        iterations: optimiser iterations per `fit` (0: condition only).
-        optimizer: "adam" or "lbfgs" (torch.optim; L-BFGS uses a strong Wolfe line search).
-        lr: learning rate (Adam) or initial step (L-BFGS).
+        iterations: the L-BFGS safety cap on iterations per `fit` (it stops on its tolerances long before), or
+            the Adam steps per `fit`; 0: condition only.
+        optimizer: "lbfgs" (default: to convergence, `training`) or "adam" (a fixed budget of steps).
+        lr: L-BFGS's initial step (default 1) or Adam's learning rate (default 0.1).
+        tolerance_grad, tolerance_change: L-BFGS stops when the largest gradient entry of the per-datum
+            objective is below tolerance_grad, or the objective or the step change by less than
+            tolerance_change.
         max_points: keep at most this many transitions; None keeps all.
         selection: which ones, "variance" (greedy by posterior variance) or "newest" (module docstring).
-        warm_start: False (default): every `fit` starts from data-based values, so it depends on the data
-            only and the fixed iteration budget regularises (with noiseless finite-difference targets the
-            likelihood optimum is degenerate: σ² at its floor, lengthscales running off). True: start from
-            the current hyperparameters once there are any (fitted or given).
-        lengthscale_prior, noise_prior: optional gpytorch priors on ℓ and σ².
-        lengthscale_constraint, noise_constraint: gpytorch constraints (defaults Positive, GreaterThan(1e-6)).
+        warm_start: True (default): a `fit` starts from the current hyperparameters once there are any
+            (fitted or given), so refits on grown data converge in a few iterations; the first fit starts
+            from data-based values. False: every fit starts from data-based values.
+        lengthscale_prior: gpytorch prior on ℓ/s_x, the lengthscales in units of the spread s_x of the
+            training states (default `default_lengthscale_prior`; None: no prior).
+        noise_floor: the lower bound of σ², the noise-to-signal variance ratio (default 1e-6: the noise
+            standard deviation is at least 0.1% of the signal's; why this value: `NOISE_FLOOR`).
+        noise_prior: optional gpytorch prior on σ².
+        lengthscale_constraint: gpytorch constraint on ℓ/s_x (default Positive).
+        noise_constraint: gpytorch constraint on σ² (default GreaterThan(noise_floor); if given, its lower
+            bound is the floor).
         chunk_elements: batches are processed in chunks of about this many floats per (b, ·, k) buffer.
 
     Attributes:
@@ -109,13 +124,16 @@ class MatrixVariateGP(DynamicsModel):
         m: int,
         prior_mean: PriorMean = None,
         *,
-        iterations: int = 100,
-        optimizer: str = "adam",
-        lr: float = 0.1,
+        iterations: int = 1000,
+        optimizer: str = "lbfgs",
+        lr: float | None = None,
+        tolerance_grad: float = 1e-5,
+        tolerance_change: float = 1e-9,
         max_points: int | None = None,
         selection: str = "variance",
-        warm_start: bool = False,
-        lengthscale_prior: Prior | None = None,
+        warm_start: bool = True,
+        lengthscale_prior: Prior | str | None = "default",
+        noise_floor: float = NOISE_FLOOR,
         noise_prior: Prior | None = None,
         lengthscale_constraint: Interval | None = None,
         noise_constraint: Interval | None = None,
@@ -124,23 +142,27 @@ class MatrixVariateGP(DynamicsModel):
         for name, value, low in (("n", n, 1), ("m", m, 1), ("iterations", iterations, 0)):
             if not isinstance(value, int) or value < low:
                 raise ValueError(f"{name} must be an int >= {low}; got {value!r}")
-        if optimizer not in ("adam", "lbfgs"):
-            raise ValueError(f"optimizer must be 'adam' or 'lbfgs'; got {optimizer!r}")
-        if not (lr > 0 and math.isfinite(lr)):
-            raise ValueError(f"lr must be positive and finite; got {lr!r}")
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}; got {optimizer!r}")
+        lr = (1.0 if optimizer == "lbfgs" else 0.1) if lr is None else lr
+        for name, value in (
+            ("lr", lr),
+            ("tolerance_grad", tolerance_grad),
+            ("tolerance_change", tolerance_change),
+            ("noise_floor", noise_floor),
+        ):
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be positive and finite; got {value!r}")
         if max_points is not None and (not isinstance(max_points, int) or max_points < 1):
             raise ValueError(f"max_points must be None or an int >= 1; got {max_points!r}")
         if selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {SELECTIONS}; got {selection!r}")
-        if isinstance(prior_mean, Tensor):
-            prior_mean = _as_matrix(prior_mean, "prior_mean", (n, 1 + m))
-        elif prior_mean is not None and not callable(prior_mean):
-            raise ValueError(f"prior_mean must be None, an (n, 1+m) tensor or a callable; got {prior_mean!r}")
         self.n, self.m = n, m
-        self.prior_mean = prior_mean
-        self.iterations, self.optimizer, self.lr = iterations, optimizer, lr
+        self.prior_mean, lengthscale_prior = _priors(prior_mean, lengthscale_prior, n, m)
+        self.settings = Settings(optimizer, iterations, lr, tolerance_grad, tolerance_change)
         self.max_points, self.selection = max_points, selection
         self.warm_start, self.chunk_elements = warm_start, chunk_elements
+        noise_constraint = noise_constraint or GreaterThan(noise_floor)
         self.hyper = Hyperparameters(
             n, m, lengthscale_prior, lengthscale_constraint, noise_prior, noise_constraint
         )
@@ -200,7 +222,7 @@ class MatrixVariateGP(DynamicsModel):
 
     def fit(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
         """Choose the kept transitions of (X (k, n), U (k, m), Xdot (k, n)), train the hyperparameters on them
-        by log p(Y) + log priors, then condition. Records `fit_info` (seconds include the selection).
+        by log p(Y) + log priors (`training`), then condition. Records `fit_info`.
 
         Raises:
             torch.linalg.LinAlgError: K is not factorisable at the starting hyperparameters; `fit_info.failed`
@@ -211,18 +233,21 @@ class MatrixVariateGP(DynamicsModel):
         previous = (self._state(), self.has_hyperparameters)
         cold = not (self.warm_start and self.has_hyperparameters)
         if cold:
-            self._initialise_from_data(X, U, Xdot)  # the selection runs under these
+            self.hyper.initialise(X, *self._targets(X, U, Xdot))  # the selection runs under these
         keep = self._select(X, U)
-        Xk, Uk, Xdotk = X[keep], U[keep], Xdot[keep]
-        if cold and keep.numel() < X.shape[0]:
-            self._initialise_from_data(Xk, Uk, Xdotk)  # training starts from the kept data's values
-        Ubar, Y = self._targets(Xk, Uk, Xdotk)
+        Xk, (Ubar, Y) = X[keep], self._targets(X[keep], U[keep], Xdot[keep])
+        if cold:
+            self.hyper.initialise(Xk, Ubar, Y)  # training starts from the kept data's values
+        else:
+            self.hyper.standardise(Xk, Ubar, Y)  # the same model, in the units of the kept data
         scale = 1.0 / (Xk.shape[0] * self.n)
+
+        def objective() -> Tensor:  # J = (log p(Y) + Σ log p(θ)) / (kn)
+            return (self._log_marginal_likelihood(Xk, Ubar, Y) + self.hyper.log_prior()) * scale
+
+        prior_initial = float(self.hyper.log_prior().detach()) * scale
         try:
-            with torch.no_grad():
-                mll_initial = float(self._log_marginal_likelihood(Xk, Ubar, Y)) * scale
-            if not math.isfinite(mll_initial):
-                raise torch.linalg.LinAlgError(f"log p(Y) is {mll_initial}")
+            result = maximise(self.hyper, objective, self.settings)
         except torch.linalg.LinAlgError as err:
             self.hyper.load_state_dict(previous[0])
             self.has_hyperparameters = previous[1]
@@ -231,43 +256,20 @@ class MatrixVariateGP(DynamicsModel):
                 f"MatrixVariateGP.fit failed at the starting hyperparameters on {Xk.shape[0]} transitions "
                 f"({err}); the model keeps its previous state"
             ) from err
-        best = (mll_initial + float(self.hyper.log_prior().detach()) * scale, self._state())
-        params = [p for p in self.hyper.parameters() if p.requires_grad]
-        if self.optimizer == "adam":
-            opt = torch.optim.Adam(params, lr=self.lr)
-        else:
-            opt = torch.optim.LBFGS(
-                params, lr=self.lr, max_iter=self.iterations, line_search_fn="strong_wolfe"
-            )
-
-        def closure() -> Tensor:
-            nonlocal best
-            opt.zero_grad()
-            objective = (self._log_marginal_likelihood(Xk, Ubar, Y) + self.hyper.log_prior()) * scale
-            if not torch.isfinite(objective):
-                raise torch.linalg.LinAlgError(f"the training objective is {float(objective)}")
-            if float(objective.detach()) > best[0]:
-                best = (float(objective.detach()), self._state())
-            (-objective).backward()
-            return -objective
-
-        steps, stopped = 0, False
-        try:  # a non-finite or non-factorisable step ends training; the best hyperparameters seen are kept
-            if self.optimizer == "adam":
-                for _ in range(self.iterations):
-                    opt.step(closure)
-                    steps += 1
-            elif self.iterations > 0:
-                opt.step(closure)
-        except torch.linalg.LinAlgError:
-            stopped = True
-        if self.optimizer == "lbfgs":
-            steps = int(opt.state[params[0]].get("n_iter", 0))
-        self.hyper.load_state_dict(best[1])
         self.has_hyperparameters = True
         self._condition(X, U, Xdot, keep)
-        mll_final = float(self.log_marginal_likelihood()) * scale
-        self.fit_info = FitInfo(mll_initial, mll_final, steps, time.perf_counter() - start, stopped, False)
+        mll_final = result.final - float(self.hyper.log_prior().detach()) * scale
+        self.fit_info = FitInfo(
+            result.initial - prior_initial,
+            mll_final,
+            result.iterations,
+            time.perf_counter() - start,
+            result.stopped_early,
+            False,
+            result.converged,
+            result.evaluations,
+            result.grad_norm,
+        )
         return self
 
     def condition(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Self:
@@ -375,17 +377,3 @@ class MatrixVariateGP(DynamicsModel):
 
     def _state(self) -> dict[str, Tensor]:
         return {key: value.detach().clone() for key, value in self.hyper.state_dict().items()}
-
-    @torch.no_grad()
-    def _initialise_from_data(self, X: Tensor, U: Tensor, Xdot: Tensor) -> None:
-        """ℓ = per-dimension spread of X; B̄ = I / mean ‖ū‖² (so ūᵀB̄ū ≈ 1); A = YᵀY/k; σ² = 1e-2."""
-        k = X.shape[0]
-        spread = X.std(0) if k > 1 else torch.ones(self.n, dtype=DTYPE)
-        ell = torch.where(spread > 1e-8, spread, torch.ones_like(spread))
-        Ubar, Y = self._targets(X, U, Xdot)
-        Bbar = torch.eye(1 + self.m, dtype=DTYPE) / Ubar.square().sum(1).mean()
-        A = Y.T @ Y / k
-        A = A + (1e-3 * A.diagonal().mean() + 1e-8) * torch.eye(self.n, dtype=DTYPE)
-        lower = float(self.hyper.raw_noise_constraint.lower_bound)
-        self.hyper.set(ell, A, Bbar, max(1e-2, 10.0 * lower))
-        self.has_hyperparameters = True

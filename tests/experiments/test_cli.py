@@ -67,7 +67,7 @@ def test_multirun_with_joblib_is_one_parent_with_finished_children(run_py, store
 
 @pytest.mark.slow
 def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, run_py, store, monkeypatch):
-    command = "+experiment=exp1 zeta=0.1,1 seed=0,1 task.n_pairs=60 task.n_init=30 model.iterations=5"
+    command = "+experiment=exp1 zeta=0.1,1 seed=0,1 task.n_pairs=60 task.n_init=30"
     out = run_py("-m", *command.split(), "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
     assert out.returncode == 0, out.stderr
     (parent,) = store.parents()
@@ -97,7 +97,7 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, ru
     assert "(no finished sweep of `python run.py -m +experiment=exp1` found in the store)" in text
 
 
-TINY_RL = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
+TINY_RL = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20"]
 
 
 @pytest.mark.slow

@@ -18,7 +18,6 @@ TINY = [
     "task.n_pairs=60",
     "task.n_init=30",
     "task.segment=20",
-    "model.iterations=5",
 ]
 
 

@@ -13,7 +13,7 @@ from experiments.config import ConfigError, check_command_line
 from safelearn.agents import load_policy
 from safelearn.tracking import MemoryTracker
 
-TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
+TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20"]
 
 
 def context(*overrides: str) -> runner.Context:

@@ -13,7 +13,6 @@ TINY = [
     "horizon=40",
     "task.n_init=30",
     "task.explore_horizon=20",
-    "model.iterations=5",
     "task.rollouts=4",
 ]
 

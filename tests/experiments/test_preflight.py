@@ -50,7 +50,7 @@ def cli(tmp_path, monkeypatch, capsys):
             ["+env.colour=red"],
             "error: env: MountainCarEnv: got an unexpected keyword argument 'colour'",
         ),
-        (["model.lr=-1"], "error: model: lr must be positive and finite; got -1"),
+        (["+model.lr=-1"], "error: model: lr must be positive and finite; got -1"),
         (["bound=gaussian", "p=0.3"], "error: p=0.3: with bound=gaussian must be > 0.5"),
         (["tracking.experiment=''"], "error: tracking.experiment='': must be a non-empty name"),
         (["hydra.run.dir=/proc/forbidden"], "error: hydra.run.dir=/proc/forbidden: cannot write in /proc ("),

@@ -57,7 +57,7 @@ def test_a_bug_in_a_constructor_is_a_traceback_not_a_config_error(target, error)
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        (["model.lr=-1"], "model: lr must be positive"),  # the constructor's own check
+        (["+model.lr=-1"], "model: lr must be positive"),  # the constructor's own check
         (
             ["+model.colour=red"],
             "model: MatrixVariateGP.__init__() got an unexpected keyword argument 'colour'",
@@ -73,18 +73,21 @@ def test_a_bad_constructor_argument_is_one_config_line(overrides, message):
 
 
 def test_fit_metrics_read_the_models_last_fit():
-    (cfg,) = check_command_line(["model.iterations=3"])
+    (cfg,) = check_command_line([])
     ctx = runner.build(cfg)
     empty = {"model/num_points": 0.0, "model/num_dropped": 0.0}
     assert runner.fit_metrics(ctx.model) == empty  # not fitted yet
     X = torch.tensor([[-0.5, 0.0], [-0.6, 0.01], [-0.7, -0.01]], dtype=torch.float64)
     U = torch.tensor([[0.5], [-0.5], [1.0]], dtype=torch.float64)
     ctx.model.fit(X, U, ctx.env.xdot(X, U))
-    assert runner.fit_metrics(ctx.model) == {
+    metrics = runner.fit_metrics(ctx.model)
+    assert metrics.pop("model/fit_seconds") > 0 and metrics.pop("model/fit_iterations") >= 1
+    assert metrics == {
         "model/num_points": 3.0,
         "model/num_dropped": 0.0,
         "model/fit_failed": 0.0,
         "model/stopped_early": 0.0,
+        "model/converged": 1.0,
     }
     (cfg,) = check_command_line(["model=oracle"])
     assert runner.fit_metrics(runner.build(cfg).model) == empty

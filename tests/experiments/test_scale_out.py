@@ -82,7 +82,7 @@ def parent_of(store: Store, experiment: str):
 @pytest.mark.slow
 def test_a_joblib_sweep_reports_to_a_tracking_server(tmp_path, server):
     store, artifacts = server
-    tiny = ["task.n_pairs=60", "task.n_init=30", "model.iterations=5"]
+    tiny = ["task.n_pairs=60", "task.n_init=30"]
     sweep(
         tmp_path,
         store.uri,
