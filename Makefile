@@ -31,6 +31,7 @@ reproduce: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.verify
 	$(PY) -m benchmarks.qp_filter
+	$(PY) -m benchmarks.gp_fit
 
 lint: $(STAMP)
 	.venv/bin/ruff check .
