@@ -1,7 +1,7 @@
 """Throughput of the batched chance-constraint verification against a per-pair loop and against Monte Carlo.
 
 For k = 50, 200, 500 pendulum transitions (PendulumEnv, uniform states and torques, ẋ with 1% noise), a
-MatrixVariateGP is fitted (default settings: 100 Adam steps) and timed. Then, in the same process:
+MatrixVariateGP is fitted (the constructor defaults: L-BFGS to convergence) and timed. Then, in the same process:
 
 - batched: one `safety.verify` call on B state-action pairs (distinct states, relative degree 2, the
   pendulum's angular-sector barrier), pairs per second (best of 3);
@@ -229,7 +229,9 @@ def main(argv: list[str] | None = None) -> None:
     for k in ks:
         data = pendulum_data(env, k, gen)
         fit_s, models[k] = timed_fit(*data)
-        fit_rows.append([k, f"{fit_s:.2f}", models[k].iterations, f"{models[k].fit_info.mll_final:.3f}"])
+        fit_rows.append(
+            [k, f"{fit_s:.2f}", models[k].fit_info.iterations, f"{models[k].fit_info.mll_final:.3f}"]
+        )
 
     k_mc = 200 if 200 in models else ks[0]
     x_mc = pendulum_data(env, 16, gen)[0]

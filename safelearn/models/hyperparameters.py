@@ -166,9 +166,11 @@ class Hyperparameters(gpytorch.Module):
 
     @torch.no_grad()
     def initialise(self, X: Tensor, Ubar: Tensor, Y: Tensor) -> None:
-        """Data-based starting values in the units of the data X (k, n), Ū (k, 1+m), Y (k, n): ℓ' = 1 (ℓ = the
-        spread of X), A' = Y'ᵀY'/k (+ 1e-3 of its mean diagonal), B̄' = I/(1+m), σ² on the floor (the data
-        here are noise-free finite differences; `training` restarts from σ² = NOISE_START when they are not)."""
+        """Data-based starting values in the units of the data X (k, n), Ū (k, 1+m), Y (k, n): ℓ' = 2 (twice
+        the spread of X, the median of the default lengthscale prior; from ℓ' = 1 L-BFGS ended in a worse local
+        optimum on 500 pendulum transitions), A' = Y'ᵀY'/k (+ 1e-3 of its mean diagonal), B̄' = I/(1+m), σ² on
+        the floor (the data here are noise-free finite differences; `training` restarts from σ² = NOISE_START
+        when they are not)."""
         k, n = Y.shape
         self._take_units(X, Ubar, Y)
         Y_std = Y / self.y_scale
@@ -177,7 +179,7 @@ class Hyperparameters(gpytorch.Module):
         c = Ubar.shape[1]
         Bbar = torch.eye(c, dtype=DTYPE) / (c * self._u_outer())
         A = A_std * self.y_scale[:, None] * self.y_scale[None, :]
-        self.set(self.x_scale.clone(), A, Bbar, self.floor_value())
+        self.set(LENGTHSCALE_PRIOR[0] * self.x_scale, A, Bbar, self.floor_value())
 
     def _take_units(self, X: Tensor, Ubar: Tensor, Y: Tensor) -> None:
         """s_x = std of X, s_y = RMS of Y, s_u = RMS of Ū per coordinate (1 where that is 0 or undefined)."""

@@ -22,7 +22,7 @@ Usage::
 `fit` trains the hyperparameters by maximising log p(Y) plus the log densities of the gpytorch priors, a MAP
 problem made well-posed by a floor on the noise-to-signal ratio σ² and a lengthscale prior and solved to
 convergence by L-BFGS (`training`), then conditions. The first fit starts from data-based values
-(`Hyperparameters.initialise`: ℓ = the spread of X, σ² on its floor); with warm_start (the default) every
+(`Hyperparameters.initialise`: ℓ = twice the spread of X, σ² on its floor); with warm_start (the default) every
 later fit starts from the current hyperparameters, re-expressed in the units of the new data (an unchanged
 model), so a refit on grown data takes a few iterations. `condition` only conditions. A step to a
 non-finite objective or a non-factorisable K stops training with the best iterate kept

@@ -16,8 +16,8 @@ noise-free data, which the constraint's transform reaches only as its raw parame
 would crawl). So a σ² that starts on the floor (the data-based start, or a warm start from a fit that ended
 there) is held there, an active constraint; if ∂J/∂σ² > 0 at the result (the KKT condition fails: the data
 ask for more noise), training runs once more from the start with σ² = NOISE_START, free, and the better of
-the two is kept. `optimizer="adam"` runs `iterations` Adam steps on all parameters
-instead (the old fixed budget, kept for comparison).
+the two is kept. `optimizer="adam"` runs `iterations` Adam steps on all parameters instead (the old fixed
+budget, kept for comparison: `benchmarks.gp_fit`).
 
 Fail safe: a step to a non-finite J or a non-factorisable K ends training with the best iterate seen kept
 (`TrainResult.stopped_early`); if J cannot be evaluated at the start, `maximise` raises LinAlgError and the

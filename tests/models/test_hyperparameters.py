@@ -69,7 +69,7 @@ def test_initialise_starts_in_the_units_of_the_data_on_the_noise_floor():
     gp = MatrixVariateGP(2, 1, noise_floor=1e-5)
     gp.hyper.initialise(X, *gp._targets(X, U, Xdot))
     h = gp.hyper
-    torch.testing.assert_close(h.kernel.lengthscale.detach().reshape(-1), torch.ones(2, dtype=DT))
-    torch.testing.assert_close(h.lengthscale.detach(), X.std(0))
+    torch.testing.assert_close(h.kernel.lengthscale.detach().reshape(-1), torch.full((2,), 2.0, dtype=DT))
+    torch.testing.assert_close(h.lengthscale.detach(), 2 * X.std(0))
     assert h.noise_at_floor() and float(h.noise.detach()) == pytest.approx(1e-5)
     assert float(h.b_trace) == pytest.approx(1.0)

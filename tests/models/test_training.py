@@ -93,7 +93,7 @@ def test_a_warm_refit_on_the_same_data_converges_at_once_to_the_same_optimum(car
     before = (gp.lengthscale, gp.A, gp.Bbar, gp.noise, gp.fit_info.mll_final)
     again = gp.fit(X, U, Xdot).fit_info
     assert again.converged and again.iterations <= 2 and again.evaluations <= 4, again
-    assert again.mll_initial == pytest.approx(before[4], rel=1e-12)
+    assert again.mll_initial == pytest.approx(before[4], rel=1e-9)  # the same model in new units
     assert again.mll_final == pytest.approx(before[4], rel=1e-9)
     torch.testing.assert_close(gp.lengthscale, before[0], rtol=1e-4, atol=0)
     torch.testing.assert_close(gp.A, before[1], rtol=1e-3, atol=1e-3 * float(before[1].abs().max()))
