@@ -19,7 +19,7 @@ from safelearn.agents.sources import DataSource, LearnedModel
 from safelearn.chance import ChanceConstraint
 from safelearn.tracking import MemoryTracker
 
-TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20", "model.iterations=5"]
+TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20"]
 
 
 def build(*overrides: str, experiment: str = "exp2") -> tuple[runner.Context, dict]:
