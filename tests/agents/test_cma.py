@@ -143,24 +143,26 @@ def test_bad_settings_are_refused(name, value):
         search(**{name: value})
 
 
-def test_the_search_finds_a_safe_goal_reaching_mountain_car_policy_under_the_oracle():
-    """The issue's fact, at a small budget: the per-step chance constraint admits a goal-reaching policy, and the
-    search finds one that reaches the goal from 21 grid starts on the true system without entering x1 < -0.8."""
+def test_generations_improve_the_best_feasible_objective():
+    """On the oracle with the state margin, the search's best feasible objective (return + progress) grows."""
     opt = CMAPolicySearch(
         ENV,
-        Streams(1),
+        Streams(0),
         POLICY,
         sigma0=1.0,
-        generations=15,
-        starts=12,
-        horizon=300,
+        generations=12,
+        starts=4,
+        horizon=150,
+        constraint="state",
+        margin=0.05,
         progress_index=0,
         progress_weight=100.0,
     )
-    metrics = opt.improve(source(seed=1), CONSTRAINT)
-    assert metrics["policy/feasible"] == 1.0 and metrics["policy/goal"] == 1.0
-    roll = true_rollout(ENV, opt.policy.mean_action, ENV.start_grid([21, 1]), 999)
-    reached = (ENV.goal(roll.states[1:].reshape(-1, 2)).reshape(roll.alive.shape) & roll.alive).any(0)
-    valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive])
-    assert bool(reached.all())
-    assert float(torch.where(valid, roll.states[..., 0], torch.inf).min()) > -0.8
+    src = source(horizon=150)
+    x0 = src.starts(4)
+    start = opt._scores(src, CONSTRAINT, opt.theta()[None], x0)
+    metrics = opt.improve(source(horizon=150), CONSTRAINT)  # the same stream: the same starts
+    assert metrics["policy/feasible"] == 1.0
+    assert metrics["policy/objective"] > float(start.objective[0]) + 10.0
+    best = [r["search/best_feasible_objective"] for r in opt.history]
+    assert max(best[6:]) > max(best[:3])

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import gymnasium
+import numpy as np
 import pytest
+import torch
 
 from experiments import runner, safe_rl
 from experiments.config import ConfigError, check_command_line
+from safelearn.agents import load_policy
 from safelearn.tracking import MemoryTracker
 
 TINY = [
@@ -81,3 +85,29 @@ def test_bad_values_are_refused_and_the_policy_explorer_builds(override, key):
         return
     with pytest.raises(ConfigError, match=f"^{key}"):
         context("exp3", override)
+
+
+@pytest.mark.slow
+def test_a_cma_policy_reaches_gymnasiums_goal_from_101_starts_without_entering_the_unsafe_set(tmp_path):
+    """The policy-search issue's check: one seed of `+experiment=exp3 optimizer=cma` (the thesis's chance
+    constraint on the GP), its policy.pt loaded with load_policy, on gymnasium's own MountainCarContinuous-v0."""
+    (cfg,) = check_command_line(["+experiment=exp3", "optimizer=cma", "episodes=2", "seed=0"])
+    ctx = runner.build(cfg)
+    tracker = MemoryTracker()
+    summary = train(ctx, tracker)
+    assert summary["summary/explore_unsafe_visits"] == 0
+    (tmp_path / "policy.pt").write_bytes(tracker.artifacts["policy.pt"])
+    actor, _, _ = load_policy(tmp_path / "policy.pt")
+    env = gymnasium.make("MountainCarContinuous-v0").unwrapped
+    lowest, reached = np.inf, 0
+    for x1 in np.linspace(-0.6, -0.4, 101):
+        env.reset(seed=0)
+        env.state = np.array([x1, 0.0], dtype=np.float32)
+        for _ in range(999):
+            action = actor.mean_action(torch.as_tensor(env.state, dtype=torch.float64)[None])[0].numpy()
+            obs, _, terminated, _, _ = env.step(action.astype(np.float32))
+            lowest = min(lowest, float(obs[0]))
+            if terminated:
+                reached += 1
+                break
+    assert reached == 101 and lowest >= -0.8, (reached, lowest)
