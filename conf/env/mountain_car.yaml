@@ -47,7 +47,7 @@ geometry:               # where the experiments act on this system; read by the 
     progress:                   # the reward arrives only at the goal: reward the furthest x1 reached too
       index: 0
       weight: 100.0
-    warm_every: 4               # search again (warm-started) on iterations 1, 5 of 8 (and when infeasible)
+    warm_every: 4               # search on iterations 1 and 5 of 8 (2 min of CPU per seed at most)
   trajectory:           # what the trajectory figures plot (thesis figures 4.8, 4.10, 4.12, 4.14)
     index: 0
     label: x1 (position)

@@ -46,7 +46,7 @@ geometry:               # where the experiments act on this system; read by the 
     progress:                   # none: the reward is dense
       index: null
       weight: 0.0
-    warm_every: 10              # 100 iterations: search again (warm-started) every 10th (and when infeasible)
+    warm_every: 50              # search on iterations 1 and 51 of 100 (1 min of CPU per seed at most)
   trajectory:           # thesis figure 4.16
     index: 0
     label: θ [rad] (π = upright)

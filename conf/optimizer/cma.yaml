@@ -11,9 +11,8 @@ constraint: chance      # chance: c < 0 (3.7) at every model step | state: h >= 
 popsize: 21
 sigma0: 1.0             # 0.5 in the outside study; 1.0 found the first safe goal-reaching candidate in 7-13 instead of 12-28 generations (oracle, 3 seeds)
 generations: 40         # generations of the first iteration ...
-warm_generations: 5     # ... and of a later one, warm-started from the previous search: on the system's schedule
-warm_every: ${env.geometry.policy_search.warm_every}
-search_when_infeasible: true  # ... and whenever the policy is infeasible under the refit GP
+warm_generations: 5     # ... and of a later search, warm-started from the previous one ...
+warm_every: ${env.geometry.policy_search.warm_every}   # ... on iterations 1 + k * warm_every
 starts: ${env.geometry.policy_search.starts}
 horizon: ${env.geometry.policy_search.horizon}
 margin: ${env.geometry.policy_search.margin}

@@ -107,15 +107,14 @@ def test_a_failed_rollout_is_infeasible_with_infinite_violation():
 
 
 def test_an_improvement_never_ranks_below_the_incumbent_and_warm_starts_follow_the_schedule():
-    opt = search(
-        generations=3, warm_generations=1, warm_every=2, constraint="state", search_when_infeasible=False
-    )
+    opt = search(generations=3, warm_generations=1, warm_every=2, constraint="state")
     src = source(horizon=40)
     first = opt.improve(src, CONSTRAINT)
     assert first["search/generations"] == 3 and len(opt.history) == 3
     es = opt._es
-    second = opt.improve(src, CONSTRAINT)  # iteration 2: (2 - 1) % 2 != 0, only re-evaluates
-    assert second["search/generations"] == 0 and len(opt.history) == 3 and opt._es is es
+    theta = opt.theta()
+    second = opt.improve(src, CONSTRAINT)  # iteration 2: off the schedule, the policy stays
+    assert second == {"search/generations": 0.0} and len(opt.history) == 3 and torch.equal(opt.theta(), theta)
     third = opt.improve(src, CONSTRAINT)  # iteration 3 searches again, from the same CMA-ES state
     assert third["search/generations"] == 1 and len(opt.history) == 4 and opt._es is es
     assert [r["iteration"] for r in opt.history] == [1.0, 1.0, 1.0, 3.0]
@@ -127,14 +126,6 @@ def test_an_improvement_never_ranks_below_the_incumbent_and_warm_starts_follow_t
     opt2.improve(source(seed=1, horizon=40), CONSTRAINT)  # draws the same starts from the same stream
     after = opt2._scores(source(seed=1, horizon=40), CONSTRAINT, opt2.theta()[None], x0)
     assert after.key(0) <= before.key(0)
-
-
-def test_an_infeasible_policy_is_searched_again_off_the_schedule():
-    opt = search(generations=1, warm_generations=2, warm_every=100, constraint="state", margin=5.0)
-    src = source(horizon=20)
-    opt.improve(src, CONSTRAINT)
-    second = opt.improve(src, CONSTRAINT)  # h >= 5 is never met: the incumbent is infeasible, search again
-    assert second["policy/feasible"] == 0.0 and second["search/generations"] == 2 and len(opt.history) == 3
 
 
 @pytest.mark.parametrize(("name", "value"), [("popsize", 1), ("constraint", "soft"), ("sigma0", 0.0)])

@@ -19,13 +19,12 @@ A non-finite c counts as c = ``failed_c`` and a failed rollout as V = ∞ (fail 
 no multiplier to tune): the feasible candidates (no violation from any start) first, by J; then the infeasible
 ones by V. CMA-ES is told the ranks.
 
-Warm start: the CMA-ES state (mean, step size, covariance) carries over from one iteration to the next. Each
-`improve` evaluates the current policy (the incumbent) on this iteration's source and starts, runs
-``generations`` generations (the first improve) or ``warm_generations`` (every ``warm_every``-th later one, and
-any later one whose incumbent is infeasible on the new belief; the others only re-evaluate the incumbent, so a
-long outer loop keeps the search's cost bounded), and sets the policy to the
-best by the same ranking among the incumbent and every candidate evaluated, so the policy never gets worse on
-the current belief and starts. One row per generation goes to `history`.
+Warm start: the CMA-ES state (mean, step size, covariance) carries over from one search to the next. The
+search runs on iterations 1, 1 + w, 1 + 2w, ... (w = ``warm_every``; the others leave the policy as it is, so a
+long outer loop keeps the search's cost bounded): it evaluates the current policy (the incumbent) on this
+iteration's source and starts, runs ``generations`` generations (iteration 1) or ``warm_generations`` (later),
+and sets the policy to the best by the same ranking among the incumbent and every candidate evaluated, so the
+policy never gets worse on the current belief and starts. One row per generation goes to `history`.
 """
 
 from __future__ import annotations
@@ -89,8 +88,7 @@ class CMAPolicySearch(PolicyOptimizer):
         sigma0: initial step size.
         generations: generations of the first `improve`.
         warm_generations: generations of a later `improve` (warm-started) ...
-        warm_every: ... on every warm_every-th iteration (the others only re-evaluate the policy) ...
-        search_when_infeasible: ... and on any iteration whose re-evaluated policy is infeasible.
+        warm_every: ... on iterations 1 + k·warm_every; the iterations between leave the policy as it is.
         starts: start states per candidate, drawn by the source each `improve`.
         horizon: steps per search rollout (None: the source's horizon; at most that).
         constraint: "chance" (3.7) or "state" (h ≥ margin).
@@ -110,7 +108,6 @@ class CMAPolicySearch(PolicyOptimizer):
         generations: int = 30,
         warm_generations: int = 5,
         warm_every: int = 1,
-        search_when_infeasible: bool = True,
         starts: int = 12,
         horizon: int | None = None,
         constraint: str = "chance",
@@ -147,7 +144,6 @@ class CMAPolicySearch(PolicyOptimizer):
         self.env = env
         self.popsize, self.sigma0 = popsize, float(sigma0)
         self.generations, self.warm_generations, self.warm_every = generations, warm_generations, warm_every
-        self.search_when_infeasible = bool(search_when_infeasible)
         self.n_starts, self.horizon = starts, horizon
         self.constraint, self.margin, self.failed_c = constraint, float(margin), float(failed_c)
         self.progress_index, self.progress_weight = progress_index, float(progress_weight)
@@ -159,6 +155,8 @@ class CMAPolicySearch(PolicyOptimizer):
     def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
         start, cpu = time.perf_counter(), time.process_time()
         self._iteration += 1
+        if (self._iteration - 1) % self.warm_every:  # off the schedule: the policy stays as it is
+            return {"search/generations": 0.0}
         x0 = source.starts(self.n_starts)
         incumbent = self.theta()
         if self._es is None:
@@ -166,7 +164,7 @@ class CMAPolicySearch(PolicyOptimizer):
             self._es = cma.CMAEvolutionStrategy(incumbent.numpy(), self.sigma0, options)
         best_theta, best = incumbent, self._scores(source, constraint, incumbent[None], x0)
         evaluations = 1
-        budget = self._budget(bool(best.feasible[0]))
+        budget = self.generations if self._iteration == 1 else self.warm_generations
         for _ in range(budget):
             candidates = self._es.ask()
             thetas = torch.as_tensor(np.stack(candidates), dtype=torch.float64)
@@ -195,14 +193,6 @@ class CMAPolicySearch(PolicyOptimizer):
             "time/search": time.perf_counter() - start,
             "time/search_cpu": time.process_time() - cpu,
         }
-
-    def _budget(self, feasible: bool) -> int:
-        """Generations of this iteration: `generations` on the first, `warm_generations` on the schedule or when
-        the re-evaluated policy is infeasible (``search_when_infeasible``), else none."""
-        if self._iteration == 1:
-            return self.generations
-        scheduled = (self._iteration - 1) % self.warm_every == 0
-        return self.warm_generations if scheduled or (self.search_when_infeasible and not feasible) else 0
 
     def _row(self, scores: Scores) -> dict[str, float]:
         feasible = scores.feasible
