@@ -40,18 +40,18 @@ sweep() {   # one multirun in the lane's log; its start and wall time on the ter
     echo "make reproduce [$LANE]: $* took $(( $(date +%s) - t0 )) s"
 }
 
-lane_a() {   # ~45 % of the work: model-based Mountain Car, the shielded and the plain model-free Mountain Car
+lane_a() {   # about half of the work: the pendulum's policy search and the model-free Mountain Car sweeps
     LANE=a
-    sweep +experiment=exp3 seed="$SEEDS"                     # figures 4.11-4.14: model-based, lam = 0 and 0.05
-    sweep +experiment=exp3_cma seed="$SEEDS"                 # the same with CMA-ES policy search (beyond the thesis)
+    sweep +experiment=exp3_pendulum_cma seed="$SEEDS"        # model-based pendulum with CMA-ES policy search (beyond the thesis)
     sweep +experiment=exp2 task.shield=qp_filter seed=0,1,2  # the policy shielded by the QP filter (beyond the thesis)
     sweep +experiment=exp2 seed="$SEEDS"                     # figures 4.7-4.10: model-free, lam = 0 and 0.05
 }
 
-lane_b() {   # the rest: the pendulum sweeps and Experiment 1
+lane_b() {   # the rest: model-based Mountain Car, the actor-critic on the pendulum, and Experiment 1
     LANE=b
+    sweep +experiment=exp3 seed="$SEEDS"                     # figures 4.11-4.14: model-based, lam = 0 and 0.05
+    sweep +experiment=exp3_cma seed="$SEEDS"                 # the same with CMA-ES policy search (beyond the thesis)
     sweep +experiment=exp3_pendulum seed="$SEEDS"            # figures 4.15-4.16: model-based pendulum, lam = 0.1
-    sweep +experiment=exp3_pendulum_cma seed="$SEEDS"        # the same with CMA-ES policy search (beyond the thesis)
     sweep +experiment=exp2_pendulum seed="$SEEDS"            # model-free reference on the pendulum (beyond the thesis)
     sweep +experiment=exp1_episodic                          # figure 4.6 and the explorer comparison
     sweep +experiment=explore_pendulum                       # the same protocol where the QP filter has authority

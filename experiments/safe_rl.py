@@ -107,6 +107,7 @@ class Session:
     explore_steps: int = 0
     eval_steps: int = 0
     explore_unsafe: int = 0
+    search_cpu: float = 0.0
     first: dict[str, float] = field(default_factory=lambda: {"success": math.nan, "safe_success": math.nan})
     last_eval: Evaluation | None = None
 
@@ -207,6 +208,7 @@ class Session:
         """Log one iteration's metrics (MLflow step = iteration) with the cumulative true-system steps; the first
         (safe) success is the first evaluation whose ``eval/success`` (``eval/safe_success``) holds."""
         metrics = dict(metrics)
+        self.search_cpu += metrics.get("time/search_cpu", 0.0)
         metrics["true_steps/policy"] = float(self.source.steps)
         metrics["true_steps/explore"] = float(self.explore_steps)
         metrics["true_steps/eval"] = float(self.eval_steps)
@@ -265,6 +267,7 @@ class Session:
             "summary/true_steps_to_success": self.first["success"],
             "summary/true_steps_to_safe_success": self.first["safe_success"],
             "summary/eval_steps": float(self.eval_steps),
+            "summary/search_cpu": self.search_cpu,
             "summary/lam": math.nan if lam is None else lam,
         }
         summary |= self._oracle_check() | shielded
@@ -401,6 +404,8 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
         "true steps to first safe success": "summary/true_steps_to_safe_success",
         "final λ": "summary/lam",
     }
+    if frame.get("summary/search_cpu", pd.Series([0.0])).fillna(0).gt(0).any():  # a policy search ran
+        metrics["search CPU s"] = "summary/search_cpu"
     if "summary/shielded_eval_return" in frame.columns:  # task.shield: the final policy behind the filter
         frame["shielded_safe"] = (frame["summary/shielded_eval_unsafe_visits"] == 0).astype(float)
         metrics |= {

@@ -68,8 +68,9 @@ def test_bad_seeds_are_refused_before_any_sweep(tmp_path):
 
 
 def test_a_failed_sweep_stops_the_other_lane_and_writes_no_report(tmp_path):
-    # lane b's first sweep fails at once while lane a's first one is still running
-    body = 'case "$*" in *exp3_pendulum*) exit 1;; *) sleep 5;; esac'
+    # lane b's first sweep fails once lane a's first one is running (both have logged their call)
+    wait = f'while [ "$(wc -l < {tmp_path}/calls.log)" -lt 2 ]; do sleep 0.05; done'
+    body = f'case "$*" in *exp3_pendulum_cma*) sleep 5;; *exp3*) {wait}; exit 1;; *) sleep 5;; esac'
     proc = run(tmp_path, fake_python(tmp_path, body))
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 1
