@@ -1,14 +1,15 @@
-"""Tests of constraint_fn: equal to safety.chance_constraint (3.7), with a finite, correct gradient in u."""
+"""Tests of the chance constraint object and of constraint_fn: equal to safety.chance_constraint and safety.verify
+(3.7), with a finite, correct gradient in u."""
 
 import numpy as np
 import pytest
 import torch
 
-from safelearn.chance import constraint_fn
+from safelearn.chance import ChanceConstraint, constraint_fn
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
-from safelearn.safety import CBCForm, cbc_form, chance_constraint
+from safelearn.safety import CBCForm, cbc_form, chance_constraint, confidence_factor, verify
 
 DT = torch.float64
 
@@ -122,6 +123,44 @@ def test_bad_arguments() -> None:
         constraint_fn(form, 1.0, 0.1)
     with pytest.raises(ValueError, match="form must have"):
         constraint_fn(CBCForm(form.c[0], form.Q, form.L, form.ok), 0.9, 0.1)
+
+
+@pytest.mark.parametrize("bound", ["cantelli", "gaussian"])
+def test_the_object_is_the_functions_with_its_p_zeta_and_bound(bound: str) -> None:
+    env = MountainCarEnv()
+    model = OracleModel(env)
+    gen = torch.Generator().manual_seed(2)
+    x = torch.tensor([-0.9, -0.06], dtype=DT) + torch.rand(50, 2, generator=gen, dtype=DT) * torch.tensor(
+        [0.5, 0.1]
+    )
+    u = 2 * torch.rand(50, 1, generator=gen, dtype=DT) - 1
+    constraint = ChanceConstraint(0.9, 0.05, bound)
+    assert constraint.kappa == confidence_factor(0.9, bound)
+    check, expected = (
+        constraint.verify(model, env.barrier, x, u),
+        verify(model, env.barrier, x, u, 0.9, 0.05, bound),
+    )
+    assert torch.equal(check.admit, expected.admit) and torch.equal(check.c, expected.c)
+    assert 0 < int(check.admit.sum()) < 50  # both outcomes occur
+    values = constraint.values(model, env.barrier, x, u)
+    form = constraint.form(model, env.barrier, x)
+    assert torch.allclose(values, chance_constraint(form, u, 0.9, 0.05, bound), rtol=0, atol=1e-12)
+    assert torch.equal(values < 0, check.admit)
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        ((1.5, 0.1), "p must be"),
+        ((0.9, -0.1), "zeta"),
+        ((0.9, float("inf")), "zeta"),
+        ((0.9, 0.1, "chebyshev"), "allowed: cantelli, gaussian"),
+        ((0.3, 0.1, "gaussian"), "allowed: p > 0.5"),
+    ],
+)
+def test_the_object_refuses_what_the_thesis_does_not_allow(args: tuple, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ChanceConstraint(*args)
 
 
 def _surrogate_return(policy, x0: float, lam: float, gamma: float = 0.99) -> tuple[float, bool, int]:

@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 import pytest
 import torch
 
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import SYSTEMS, MountainCarEnv
-from safelearn.exploration.base import Explorer
+from safelearn.exploration.base import Explorer, Proposal
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.exploration.random_action import RandomExplorer
-from safelearn.loop import explore_episode
+from safelearn.loop import Exploration, explore_episode
 from safelearn.models.base import Jet
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
+
+CONSTRAINT = ChanceConstraint(0.95, 0.1)
 
 
 @pytest.fixture
@@ -26,7 +27,7 @@ def car():
 def test_algorithm3_with_the_oracle_gathers_exact_data_and_stays_safe(car):
     explorer = RandomExplorer(car.action_low, car.action_high, seed=1, hold=5)
     data, stats = explore_episode(
-        car, OracleModel(car), explorer, p=0.95, zeta=0.1, horizon=300, seed=0, x0=np.array([-0.7, -0.03])
+        car, OracleModel(car), explorer, CONSTRAINT, Exploration(300), seed=0, x0=np.array([-0.7, -0.03])
     )
     assert stats.attempts == 300 and stats.applied + stats.rejected == 300
     assert stats.rejected > 0  # heading left near x1 = -0.8 some random actions must be refused
@@ -40,27 +41,21 @@ def test_a_rejected_action_is_never_applied(car):
     untrained = MatrixVariateGP(car.n, car.m)  # prior only: far too uncertain to admit anything
     explorer = RandomExplorer(car.action_low, car.action_high, seed=0)
     x0 = np.array([-0.5, 0.0])
-    data, stats = explore_episode(car, untrained, explorer, p=0.95, zeta=0.1, horizon=20, seed=0, x0=x0)
+    data, stats = explore_episode(car, untrained, explorer, CONSTRAINT, Exploration(20), seed=0, x0=x0)
     assert (stats.applied, stats.rejected, len(data)) == (0, 20, 0)
     np.testing.assert_array_equal(car.state, x0)
-
-
-class _Result(NamedTuple):
-    status: str
 
 
 class _StubFilter(Explorer):
     """A filter whose every repair is u = 0 with a given status; counts its resets."""
 
-    filters = True
-
     def __init__(self, status: str) -> None:
         super().__init__([-1.0], [1.0])
-        self.last = _Result(status)
+        self.status = status
         self.resets = 0
 
-    def propose(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(1, dtype=torch.float64)
+    def propose(self, x: torch.Tensor) -> Proposal:
+        return Proposal(torch.zeros(1, dtype=torch.float64), self.status)
 
     def reset(self) -> None:
         self.resets += 1
@@ -82,10 +77,9 @@ def test_algorithm4_applies_only_verified_or_explicitly_allowed_actions(
 ):
     belief = OracleModel(car) if model == "oracle" else MatrixVariateGP(car.n, car.m)
     stub = _StubFilter(status)
-    _, stats = explore_episode(
-        car, belief, stub, p=0.95, zeta=0.1, horizon=5, seed=0, on_infeasible=on_infeasible
-    )
+    _, stats = explore_episode(car, belief, stub, CONSTRAINT, Exploration(5, on_infeasible), seed=0)
     assert stats.applied == applied
+    assert stats.filtered == (5 if status == "solved" else 0)
     assert stats.infeasible == (5 if status == "fallback" else 0)
     assert stats.failed == (5 if status == "failed" else 0)
     assert stub.resets == 1
@@ -102,8 +96,8 @@ class _NaNModel(OracleModel):
 def test_a_failed_step_is_counted_once(car):
     # The QP filter fails on the non-finite model and the loop's own check fails on it too: one failure per step.
     model = _NaNModel(car)
-    qp = QPFilter(model, car.barrier, car.action_low, car.action_high, p=0.95, zeta=0.1)
-    _, stats = explore_episode(car, model, qp, p=0.95, zeta=0.1, horizon=5, seed=0)
+    qp = QPFilter(model, car.barrier, car.action_low, car.action_high, CONSTRAINT)
+    _, stats = explore_episode(car, model, qp, CONSTRAINT, Exploration(5), seed=0)
     assert qp.stats["qp/failures"] == 5
     assert (stats.attempts, stats.failed, stats.rejected, stats.applied) == (5, 5, 5, 0)
     assert stats.metrics()["explore/verify_failures"] == 5
@@ -112,42 +106,31 @@ def test_a_failed_step_is_counted_once(car):
 def test_the_explorer_is_reset_at_every_start(car):
     stub = _StubFilter("fallback")
     starts = iter([np.array([-0.6, 0.0])] * 3)
-    _, stats = explore_episode(
-        car,
-        MatrixVariateGP(car.n, car.m),
-        stub,
-        p=0.95,
-        zeta=0.1,
-        horizon=9,
-        seed=0,
-        patience=3,
-        restart=lambda: next(starts),
-    )
+    settings = Exploration(9, patience=3, restart=lambda: next(starts))
+    _, stats = explore_episode(car, MatrixVariateGP(car.n, car.m), stub, CONSTRAINT, settings, seed=0)
     assert stats.restarts == 2 and stub.resets == 3
 
 
-def test_bad_arguments_raise(car):
-    explorer = RandomExplorer(car.action_low, car.action_high, seed=0)
+def test_bad_settings_raise():
     with pytest.raises(ValueError, match="on_infeasible"):
-        explore_episode(
-            car, OracleModel(car), explorer, p=0.9, zeta=0.1, horizon=5, seed=0, on_infeasible="maybe"
-        )
+        Exploration(5, on_infeasible="maybe")
     with pytest.raises(ValueError, match="horizon"):
-        explore_episode(car, OracleModel(car), explorer, p=0.9, zeta=0.1, horizon=0, seed=0)
+        Exploration(0)
+    with pytest.raises(ValueError, match="patience"):
+        Exploration(5, patience=0)
 
 
 def test_patience_restarts_or_ends_a_stuck_episode(car):
     untrained = MatrixVariateGP(car.n, car.m)  # rejects everything: every state is stuck
     explorer = RandomExplorer(car.action_low, car.action_high, seed=0)
     starts = iter([np.array([-0.6, 0.0]), np.array([-0.55, 0.0]), np.array([-0.5, 0.0])])
-    common = dict(p=0.95, zeta=0.1, horizon=12, seed=0, x0=np.array([-0.65, 0.0]), patience=4)
-    _, stats = explore_episode(car, untrained, explorer, restart=lambda: next(starts), **common)
+    common = dict(seed=0, x0=np.array([-0.65, 0.0]))
+    restarting = Exploration(12, patience=4, restart=lambda: next(starts))
+    _, stats = explore_episode(car, untrained, explorer, CONSTRAINT, restarting, **common)
     assert (stats.attempts, stats.restarts, stats.applied) == (12, 2, 0)
     np.testing.assert_array_equal(car.state, [-0.55, 0.0])
-    _, stats = explore_episode(car, untrained, explorer, **common)
+    _, stats = explore_episode(car, untrained, explorer, CONSTRAINT, Exploration(12, patience=4), **common)
     assert (stats.attempts, stats.restarts) == (4, 0)
-    with pytest.raises(ValueError, match="patience"):
-        explore_episode(car, untrained, explorer, **{**common, "patience": 0})
 
 
 def _overconfident(env):
@@ -172,13 +155,13 @@ def test_unsafe_visits_and_clipped_steps_are_counted_and_clipped_steps_never_sto
         [-1.0], [-0.5], seed=3, hold=1
     )  # always pushes left: into x1 < -0.8, to the wall
     data, stats = explore_episode(
-        car, _overconfident(car), explorer, p=0.95, zeta=0.1, horizon=80, seed=0, x0=x0
+        car, _overconfident(car), explorer, CONSTRAINT, Exploration(80), seed=0, x0=x0
     )
     # Replay independently on the true system with the same action sequence (everything was admitted).
     replay = RandomExplorer([-1.0], [-0.5], seed=3, hold=1)
     x, unsafe, clipped, kept = torch.as_tensor(x0)[None], 0, 0, 0
     for _ in range(80):
-        step = car.transition(x, replay.propose(x[0])[None])
+        step = car.transition(x, replay.propose(x[0]).u[None])
         unsafe += int(not bool(car.is_safe(step.state)[0]))
         clipped += int(step.clipped[0])
         kept += int(not step.clipped[0])

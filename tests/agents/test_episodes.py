@@ -10,10 +10,13 @@ import torch
 from safelearn.agents.episodes import evaluate_policy
 from safelearn.agents.features import RBFFeatures
 from safelearn.agents.networks import GaussianActor
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models import OracleModel
 from safelearn.models.rollout import true_rollout
+
+CONSTRAINT = ChanceConstraint(0.95, 0.1)
 
 STARTS = torch.tensor([[math.pi, 0.0], [math.pi - 0.3, 0.0], [math.pi + 0.3, -0.3]], dtype=torch.float64)
 
@@ -30,7 +33,7 @@ def pushing_actor(torque: float) -> GaussianActor:
 
 def shield(env: PendulumEnv, k_alpha: tuple[float, float] | None) -> QPFilter:
     barrier = env.barrier if k_alpha is None else env.barrier.with_gains(k_alpha)
-    return QPFilter(OracleModel(env), barrier, env.action_low, env.action_high, p=0.95, zeta=0.1)
+    return QPFilter(OracleModel(env), barrier, env.action_low, env.action_high, CONSTRAINT)
 
 
 def test_the_shield_keeps_a_policy_that_drives_into_the_sector_safe_with_gains_the_torque_can_follow():

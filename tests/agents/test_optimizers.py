@@ -23,7 +23,13 @@ from safelearn.tracking import MemoryTracker
 
 OPTIMIZERS = [name for name in config.group_options("optimizer") if name != "none"]
 SMALL = {  # the smallest budget each needs to do something
-    "cma": ["optimizer.generations=2", "optimizer.popsize=4", "optimizer.starts=2", "optimizer.horizon=30"],
+    "cma": [  # warm_every=1: a search on every call (the systems search on a schedule of iterations)
+        "optimizer.generations=2",
+        "optimizer.popsize=4",
+        "optimizer.starts=2",
+        "optimizer.horizon=30",
+        "optimizer.warm_every=1",
+    ],
     "actor_critic": ["optimizer.rollouts=2"],
     "actor_critic_tuned": ["optimizer.rollouts=2"],
 }

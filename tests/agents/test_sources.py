@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from safelearn.agents.sources import LearnedModel, TrueSystem
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.mvgp import MatrixVariateGP
@@ -17,6 +18,7 @@ from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import true_rollout
 
 DT = torch.float64
+CONSTRAINT = ChanceConstraint(0.95, 0.1)
 
 
 def push_left(x: torch.Tensor) -> torch.Tensor:
@@ -44,7 +46,7 @@ def test_the_true_system_counts_every_step_and_every_unsafe_state():
 def test_a_shielded_true_system_applies_and_counts_the_filters_repairs():
     env = PendulumEnv()
     barrier = env.barrier.with_gains((0.04, 0.4))
-    shield = QPFilter(OracleModel(env), barrier, env.action_low, env.action_high, p=0.95, zeta=0.1)
+    shield = QPFilter(OracleModel(env), barrier, env.action_low, env.action_high, CONSTRAINT)
     source = TrueSystem(env, OracleModel(env), 200, np.random.default_rng(0), lambda e: e, shield=shield)
     x0 = torch.tensor([[math.pi - 0.3, 0.0], [math.pi, 0.0]], dtype=DT)  # pushed towards the unsafe sector
     roll = source.rollout(lambda x: -7.5 * torch.ones(x.shape[0], 1, dtype=DT), x0)

@@ -16,7 +16,7 @@ from experiments.config import ConfigError, check_command_line, sweep_overrides
         (["lam=-0.1"], "lam", ">= 0"),
         (["episodes=0"], "episodes", ">= 1"),
         (["bound=chebyshev"], "bound", "cantelli, gaussian"),
-        (["env=nope"], "env", "mountain_car, pendulum"),
+        (["env=nope"], "env", "mountain_car, mountain_car_gym, pendulum"),
         (["explorer=greedy"], "explorer", "policy, qp_filter, qp_policy, random, ucb"),
         (["typo_key=1"], "typo_key", "no such config key"),
         (["env.alpah=3"], "env.alpah", "no such config key"),

@@ -12,6 +12,7 @@ import torch
 from experiments import exp1, runner
 from experiments.config import check_command_line
 from safelearn.barriers import true_cbc
+from safelearn.data import randomized_rollouts, seed_data
 from safelearn.tracking import MemoryTracker
 
 TINY = [
@@ -39,7 +40,8 @@ def test_pair_set_is_seeded_and_crosses_the_boundary():
 
 def test_seed_data_is_safe_and_exact():
     ctx = context("+experiment=exp1")
-    data = exp1.seed_data(ctx.env, ctx.config["task"], 0)
+    params = ctx.config["task"]
+    data = seed_data(ctx.env, *(params[k] for k in exp1.SEED_DATA), 0)
     assert len(data) == 100 and bool(ctx.env.is_safe(data.X).all())
     ubar = torch.cat([torch.ones(len(data), 1, dtype=torch.float64), data.U], dim=1)
     assert torch.allclose(data.Xdot, (ctx.env.dynamics(data.X) @ ubar[..., None])[..., 0], atol=1e-12)
@@ -115,7 +117,7 @@ def test_thesis_columns_appear_only_for_a_system_the_thesis_has_numbers_for():
 def test_rollouts_that_never_yield_usable_transitions_fail_clearly():
     ctx = context("+experiment=exp1")
     with pytest.raises(RuntimeError, match="usable transitions"):  # pinned at the right wall: always clipped
-        exp1.randomized_rollouts(ctx.env, 10, [0.6, 0.07], [0.6, 0.07], 5, 1, 0, [1.0], [1.0])
+        randomized_rollouts(ctx.env, 10, [0.6, 0.07], [0.6, 0.07], 5, 1, 0, [1.0], [1.0])
 
 
 def _recount(env, frame: pd.DataFrame, zeta: float) -> dict[str, dict[str, int]]:

@@ -42,7 +42,7 @@ def cli(tmp_path, monkeypatch, capsys):
     [
         (["p=1.5"], "error: p=1.5: must be in the open interval (0, 1)"),
         (["zeta=-1"], "error: zeta=-1.0: must be a finite number >= 0"),
-        (["env=nope"], "error: env=nope: unknown env; allowed: mountain_car, pendulum"),
+        (["env=nope"], "error: env=nope: unknown env; allowed: mountain_car, mountain_car_gym, pendulum"),
         (["+typo_key=1"], "error: typo_key=1: no such config key; top-level keys: seed, p,"),
         (["+tracking.resum=false"], "error: tracking.resum=False: no such config key; tracking keys:"),
         (["env.alpha=abc"], "error: env.alpha=abc: must be a number, like the default 0.0015"),

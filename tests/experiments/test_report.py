@@ -72,6 +72,7 @@ def test_sweeps_are_selected_by_their_exact_command():
 
 def test_outcome_sentence_reads_the_right_columns():
     row = {
+        "optimizer": "ActorCriticOptimizer",
         "lam": 0.05,
         "n_seeds": 5,
         "seeds reaching the goal from every start": 4.0,
@@ -79,18 +80,22 @@ def test_outcome_sentence_reads_the_right_columns():
         "seeds reaching it safely": 1.0,
         "eval return": 61.25,
         "eval return sd": 3.5,
+        "worst start's return min": -12.5,
         "eval min state min": -0.912,
         "eval unsafe visits": 2.0,
+        "oracle c ≥ 0 steps in eval": 0.6,
         "training unsafe visits": 30.0,
         "exploration unsafe visits": 0.0,
+        "final λ": 0.05,
     }
     (text, _) = report_rl.outcome_sentence(pd.DataFrame([row]), "exp2")
     assert (
-        "λ = 0.05: 4/5 seeds reach the goal from every start in the final evaluation, 1/5 without an unsafe state"
-        in text
+        "actor-critic, λ = 0.05: 4/5 seeds reach the goal from every start in the final evaluation, 1/5 without an "
+        "unsafe state" in text
     )
-    assert "eval return 61.2 ± 3.5, lowest state -0.912" in text
-    assert "unsafe states in evaluation 10, during training 150 and during exploration 0 (all seeds)" in text
+    assert "eval return 61.2 ± 3.5 (worst start -12.5), lowest state -0.912" in text
+    assert "unsafe states in evaluation 10, during training 150 and during exploration 0" in text
+    assert "evaluated steps breaking the chance constraint under the oracle 3 (all seeds)" in text
     assert "CBF-QP" not in text  # no shield, no shielded clause
     row |= {
         "shielded: seeds without an unsafe state": 3.0,
@@ -127,35 +132,45 @@ def test_committed_report_agrees_with_its_tables(section):
     assert sentence in (RESULTS / "REPORT.md").read_text()
 
 
-def _run(run_id: str, lam: float, steps_to_goal: float, true_steps: float):
+def _run(run_id: str, lam: float, to_safe_success: float, to_success: float, true_steps: float):
+    """A finished actor-critic child run (a multiplier: ``summary/lam`` is a number)."""
     return SimpleNamespace(
         info=SimpleNamespace(run_id=run_id),
         data=SimpleNamespace(
-            params={"lam": str(lam)},
-            metrics={"summary/true_steps_to_goal": steps_to_goal, "summary/true_steps": true_steps},
+            params={"lam": str(lam), "optimizer._target_": "x.ActorCriticOptimizer"},
+            metrics={
+                "summary/lam": lam,
+                "summary/true_steps_to_safe_success": to_safe_success,
+                "summary/true_steps_to_success": to_success,
+                "summary/true_steps": true_steps,
+                "summary/explore_unsafe_visits": 1.0,
+            },
         ),
     )
 
 
 def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed():
     children = [
-        _run("a", 0.05, 400.0, 1000.0),
-        _run("b", 0.0, math.nan, 3000.0),
-        _run("c", 0.05, math.nan, 2000.0),
-        _run("d", 0.05, 600.0, 1500.0),
+        _run("a", 0.05, 400.0, 300.0, 1000.0),
+        _run("b", 0.0, math.nan, 900.0, 3000.0),
+        _run("c", 0.05, math.nan, math.nan, 2000.0),
+        _run("d", 0.05, 600.0, 500.0, 1500.0),
     ]
-    rows = report_rl.comparison_rows(children, "Mountain Car", "model-based", "first reaches the goal")
+    rows = report_rl.comparison_rows(children, "Mountain Car", "model-based")
     assert [label for label, _, _ in rows] == [
-        "Mountain Car, model-based, λ = 0",
-        "Mountain Car, model-based, λ = 0.05",
+        "Mountain Car, model-based, actor-critic, λ = 0",
+        "Mountain Car, model-based, actor-critic, λ = 0.05",
     ]
     (_, _, row0), (_, runs1, row1) = rows
     assert [r.info.run_id for r in runs1] == ["a", "c", "d"] and row1["seeds"] == 3
-    assert row1["seeds whose policy first reaches the goal"] == 2
-    assert row1["true steps to it (mean over those)"] == 500.0  # the seed that never succeeded is left out
+    assert row1["seeds with a safe success"] == 2 and row1["seeds with a success"] == 2
+    assert row1["true steps to the first safe success (mean over those)"] == 500.0  # c never succeeded ...
+    assert row1["true steps to the first success (mean over those)"] == 400.0
     assert row1["true steps in all"] == 1500.0  # ... but its steps count
-    assert row0["seeds whose policy first reaches the goal"] == 0
-    assert math.isnan(row0["true steps to it (mean over those)"]) and row0["λ"] == "0"
+    assert row1["exploration unsafe visits"] == 3.0
+    assert row0["seeds with a safe success"] == 0 and row0["seeds with a success"] == 1
+    assert math.isnan(row0["true steps to the first safe success (mean over those)"])
+    assert row0["optimiser"] == "actor-critic, λ = 0"
 
 
 def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):

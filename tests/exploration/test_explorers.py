@@ -9,14 +9,18 @@ from torch import Tensor
 
 from safelearn import safety
 from safelearn.agents import GaussianActor, RBFFeatures
+from safelearn.agents.policy_explorer import PolicyExplorer
 from safelearn.barriers import HalfSpaceBarrier
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv
-from safelearn.exploration import EXPLORERS, Explorer, PolicyExplorer, QPFilter, RandomExplorer, UCBExplorer
+from safelearn.exploration import EXPLORERS, Explorer, Proposal, QPFilter, RandomExplorer, UCBExplorer
+from safelearn.exploration.base import PROPOSED
 from safelearn.exploration.qp_filter import STATUSES
 from safelearn.models import MatrixVariateGP, OracleModel
 from safelearn.models.base import DynamicsModel, Jet, Posterior
 
 DT = torch.float64
+CONSTRAINT = ChanceConstraint(0.9, 0.1)
 
 
 class FixedModel(DynamicsModel):
@@ -90,16 +94,15 @@ def _factories(env: MountainCarEnv, gp: MatrixVariateGP) -> dict[str, Callable[[
             seed=s,
             restrict_to_admitted=True,
             barrier=barrier,
-            p=0.9,
-            zeta=0.1,
+            constraint=CONSTRAINT,
         ),
-        "qp_filter": lambda s: QPFilter(gp, barrier, lo, hi, p=0.9, zeta=0.1, seed=s),
-        "qp_filter_osqp": lambda s: QPFilter(gp, barrier, lo, hi, p=0.9, zeta=0.1, seed=s, method="osqp"),
+        "qp_filter": lambda s: QPFilter(gp, barrier, lo, hi, CONSTRAINT, seed=s),
+        "qp_filter_osqp": lambda s: QPFilter(gp, barrier, lo, hi, CONSTRAINT, seed=s, method="osqp"),
         "qp_filter_ucb": lambda s: QPFilter(
-            gp, barrier, lo, hi, p=0.9, zeta=0.1, base=UCBExplorer(gp, lo, hi, n_candidates=8, seed=s)
+            gp, barrier, lo, hi, CONSTRAINT, base=UCBExplorer(gp, lo, hi, n_candidates=8, seed=s)
         ),
         "qp_filter_m2": lambda s: QPFilter(
-            OracleModel(di), di_barrier, [-1.0, -1.0], [1.0, 1.0], 0.9, 0.1, seed=s
+            OracleModel(di), di_barrier, [-1.0, -1.0], [1.0, 1.0], CONSTRAINT, seed=s
         ),
         "policy": lambda s: PolicyExplorer(_actor(), lo, hi, seed=s),
     }
@@ -134,16 +137,20 @@ def _states(explorer: Explorer) -> list[Tensor]:
 def test_explorer_contract(name: str, mountain_car: MountainCarEnv, gp: MatrixVariateGP) -> None:
     make = _factories(mountain_car, gp)[name]
     explorer = make(3)
-    assert isinstance(explorer, Explorer) and isinstance(explorer.filters, bool)
+    assert isinstance(explorer, Explorer)
     assert explorer.low.dtype == DT and explorer.low.shape == (explorer.m,)
     actions = []
     for x in _states(explorer):
-        u = explorer.propose(x)
+        proposal = explorer.propose(x)
+        assert isinstance(proposal, Proposal)
+        u = proposal.u
         assert isinstance(u, Tensor) and u.dtype == DT and u.shape == (explorer.m,)
         assert torch.isfinite(u).all()
         assert (u >= explorer.low).all() and (u <= explorer.high).all()
-        if explorer.filters:
-            assert explorer.last.status in STATUSES and torch.equal(explorer.last.u, u)
+        # A safety filter reports the QP's outcome (Algorithm 4); every other explorer a bare proposal.
+        is_filter = isinstance(explorer, QPFilter)
+        assert proposal.filtered == is_filter
+        assert proposal.status in STATUSES if is_filter else proposal.status == PROPOSED
         actions.append(u)
     assert all(isinstance(k, str) and isinstance(v, int) for k, v in explorer.stats.items())
     assert sum(explorer.stats.values()) > 0
@@ -151,15 +158,16 @@ def test_explorer_contract(name: str, mountain_car: MountainCarEnv, gp: MatrixVa
     assert set(explorer.stats.values()) <= {0}
     # Same seed, same actions; a gymnasium observation (numpy) is as good as a tensor.
     again = make(3)
-    assert all(torch.equal(a, again.propose(x.numpy())) for a, x in zip(actions, _states(again), strict=True))
+    assert all(
+        torch.equal(a, again.propose(x.numpy()).u) for a, x in zip(actions, _states(again), strict=True)
+    )
     with pytest.raises(ValueError, match="x must be"):
         explorer.propose(torch.zeros(1, 2, dtype=DT))
 
 
 def test_contract_covers_every_registered_explorer(mountain_car: MountainCarEnv, gp: MatrixVariateGP) -> None:
     covered = {type(_factories(mountain_car, gp)[name](0)) for name in CONTRACT}
-    assert set(EXPLORERS.values()) <= covered
-    assert [cls.filters for cls in (RandomExplorer, UCBExplorer, QPFilter)] == [False, False, True]
+    assert set(EXPLORERS.values()) | {PolicyExplorer} <= covered
 
 
 # ------------------------------------------------------------------------------------------------ random
@@ -168,23 +176,23 @@ def test_contract_covers_every_registered_explorer(mountain_car: MountainCarEnv,
 def test_random_is_uniform_in_the_box_and_seeded() -> None:
     explorer = RandomExplorer([-1.0, 0.0], [1.0, 0.5], seed=11)
     x = torch.zeros(3, dtype=DT)
-    U = torch.stack([explorer.propose(x) for _ in range(4000)])
+    U = torch.stack([explorer.propose(x).u for _ in range(4000)])
     assert (U[:, 0] >= -1).all() and (U[:, 0] <= 1).all() and (U[:, 1] >= 0).all() and (U[:, 1] <= 0.5).all()
     torch.testing.assert_close(U.mean(0), torch.tensor([0.0, 0.25], dtype=DT), atol=0.03, rtol=0)
     torch.testing.assert_close(U.var(0), torch.tensor([4 / 12, 0.25 / 12], dtype=DT), rtol=0.08, atol=0)
     other = RandomExplorer([-1.0, 0.0], [1.0, 0.5], seed=12)
-    assert not torch.equal(U[0], other.propose(x))
+    assert not torch.equal(U[0], other.propose(x).u)
     assert explorer.stats == {"random/proposals": 4000, "random/draws": 4000}
 
 
 def test_random_hold_repeats_each_draw() -> None:
     explorer = RandomExplorer(-1.0, 1.0, seed=0, hold=5)
     x = torch.zeros(2, dtype=DT)
-    U = torch.stack([explorer.propose(x) for _ in range(12)])[:, 0]
+    U = torch.stack([explorer.propose(x).u for _ in range(12)])[:, 0]
     assert torch.unique(U[:5]).numel() == 1 and torch.unique(U[5:10]).numel() == 1 and U[4] != U[5]
     assert U[10] != U[9] and U[10] == U[11]
     explorer.reset()  # a new episode draws afresh
-    assert explorer.propose(x)[0] != U[11]
+    assert explorer.propose(x).u[0] != U[11]
     assert explorer.stats == {"random/proposals": 13, "random/draws": 4}
 
 
@@ -217,7 +225,7 @@ def _ucb_model() -> FixedModel:
 @pytest.mark.parametrize(("beta", "expected"), [(0.0, [1.0, 1.0]), (100.0, [-1.0, -1.0])])
 def test_ucb_trades_mean_against_variance(beta: float, expected: list[float]) -> None:
     explorer = UCBExplorer(_ucb_model(), [-1.0, -1.0], [1.0, 1.0], beta=beta, n_candidates=50, seed=0)
-    u = explorer.propose(torch.zeros(2, dtype=DT))
+    u = explorer.propose(torch.zeros(2, dtype=DT)).u
     assert torch.equal(u, torch.tensor(expected, dtype=DT))  # the corners are candidates
     assert explorer.stats["ucb/proposals"] == 1
 
@@ -238,28 +246,35 @@ def test_ucb_m1_grid_finds_the_exact_maximiser() -> None:
     model = FixedModel(torch.tensor([[0.5, 1.0]]), torch.tensor([[1.0, -1.0], [-1.0, 1.0]]), torch.eye(1))
     explorer = UCBExplorer(model, -1.0, 1.0, beta=3.0, n_candidates=1, seed=0)
     assert explorer.candidates().shape == (1 + 2 + 21, 1)
-    assert float(explorer.propose(torch.zeros(1, dtype=DT))[0]) == -1.0
+    assert float(explorer.propose(torch.zeros(1, dtype=DT)).u[0]) == -1.0
 
 
 def test_ucb_restricted_to_admitted(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     model = OracleModel(env)
-    kwargs = dict(beta=1.0, n_candidates=64, seed=0, restrict_to_admitted=True, barrier=env.barrier, p=0.9)
+    kwargs = dict(beta=1.0, n_candidates=64, seed=0, restrict_to_admitted=True, barrier=env.barrier)
     # A state where only part of the box is admitted: E[CBC] = c0 + c1·u crosses ζ inside [-1, 1].
     x = torch.tensor([-0.5, 0.0], dtype=DT)
     form = safety.cbc_form(model, env.barrier, x)
     zeta = float(form.c[0, 0])  # admitted iff c1·u > 0 (c1 = α > 0): the positive actions
-    explorer = UCBExplorer(model, env.action_low, env.action_high, zeta=zeta, **kwargs)
+    constraint = ChanceConstraint(0.9, zeta)
+    explorer = UCBExplorer(model, env.action_low, env.action_high, constraint=constraint, **kwargs)
     free = UCBExplorer(
-        model, env.action_low, env.action_high, zeta=zeta, **{**kwargs, "restrict_to_admitted": False}
+        model,
+        env.action_low,
+        env.action_high,
+        constraint=constraint,
+        **{**kwargs, "restrict_to_admitted": False},
     )
-    u, u_free = explorer.propose(x), free.propose(x)
+    u, u_free = explorer.propose(x).u, free.propose(x).u
     assert float(u[0]) > 0
     assert float(safety.chance_constraint(form, u, 0.9, zeta)[0]) < 0
     assert float(u_free[0]) < 0  # unrestricted, ‖μ‖ = |α u − β cos 3x1| is largest at u = −1 here
     # Nothing admitted: the least-violating candidate (the largest action) and a counted event.
-    hopeless = UCBExplorer(model, env.action_low, env.action_high, zeta=zeta + 1.0, **kwargs)
-    assert float(hopeless.propose(x)[0]) == 1.0
+    hopeless = UCBExplorer(
+        model, env.action_low, env.action_high, constraint=ChanceConstraint(0.9, zeta + 1.0), **kwargs
+    )
+    assert float(hopeless.propose(x).u[0]) == 1.0
     assert hopeless.stats["ucb/none_admitted"] == 1
 
 

@@ -12,8 +12,9 @@ import torch
 
 from safelearn import safety
 from safelearn.barriers import true_cbc
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv
-from safelearn.exploration import CutWorkspace, QPFilter, QPResult, RandomExplorer, solve_qp_filter
+from safelearn.exploration import CutWorkspace, Proposal, QPFilter, QPResult, RandomExplorer, solve_qp_filter
 from safelearn.exploration.qp_filter import STAT_KEYS
 from safelearn.models import Jet, MatrixVariateGP, OracleModel
 
@@ -21,6 +22,7 @@ from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, cone, instance
 
 DT = torch.float64
 P = 0.9
+CONSTRAINT = ChanceConstraint(P, 0.1)
 
 
 def admitted_by_safety(c: np.ndarray, L: np.ndarray, zeta: float, u: torch.Tensor) -> bool:
@@ -154,21 +156,22 @@ def band_states(env: MountainCarEnv, zeta: float, count: int, seed: int) -> torc
 def test_filter_on_mountain_car_admits_only_true_cbc_above_zeta(mountain_car: MountainCarEnv) -> None:
     env, zeta = mountain_car, 0.1
     model = OracleModel(env)
-    filt = QPFilter(model, env.barrier, env.action_low, env.action_high, p=0.9, zeta=zeta, seed=0)
+    filt = QPFilter(model, env.barrier, env.action_low, env.action_high, CONSTRAINT, seed=0)
     states = torch.cat(
         [band_states(env, zeta, 40, seed=0), torch.tensor([[-0.5, 0.0], [-0.79, -0.07]], dtype=DT)]
     )
     statuses = []
     for x in states:
-        u = filt.propose(x)
-        assert isinstance(filt.last, QPResult) and torch.equal(u, filt.last.u)
+        proposal = filt.propose(x)
+        assert isinstance(proposal, Proposal) and proposal.filtered
+        u = proposal.u
         assert u.shape == (1,) and env.action_low[0] <= float(u[0]) <= env.action_high[0]
         cbc = float(true_cbc(env.barrier, env.drift, env.gain, x[None], u[None])[0])
-        if filt.last.status in ("solved", "unchanged"):
+        if proposal.status in ("solved", "unchanged"):
             assert cbc > zeta
         else:  # fallback: no action in the box reaches ζ (oracle: the best action is the fallback)
-            assert filt.last.status == "fallback" and cbc <= zeta + MARGIN
-        statuses.append(filt.last.status)
+            assert proposal.status == "fallback" and cbc <= zeta + MARGIN
+        statuses.append(proposal.status)
     assert statuses.count("solved") >= 10  # the band was really exercised
     assert statuses.count("fallback") >= 1  # (-0.79, -0.07) is too fast to stop
     assert sum(filt.stats[k] for k in ("qp/unchanged", "qp/solves", "qp/fallbacks")) == filt.stats["qp/calls"]
@@ -180,8 +183,8 @@ def test_filter_is_deterministic_and_counts(mountain_car: MountainCarEnv) -> Non
 
     def run(seed: int) -> torch.Tensor:
         base = RandomExplorer(env.action_low, env.action_high, seed=seed, hold=3)
-        filt = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=base)
-        return torch.stack([filt.propose(x) for x in states])
+        filt = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, CONSTRAINT, base=base)
+        return torch.stack([filt.propose(x).u for x in states])
 
     assert torch.equal(run(7), run(7))
     assert not torch.equal(run(7), run(8))
@@ -194,11 +197,13 @@ def test_filter_reports_a_failed_model_and_keeps_going(mountain_car: MountainCar
             return jet._replace(M=torch.full_like(jet.M, math.nan))
 
     env = mountain_car
-    filt = QPFilter(BrokenOracle(env), env.barrier, env.action_low, env.action_high, p=0.9, zeta=0.1)
-    u = filt.propose(torch.tensor([-0.5, 0.0], dtype=DT))
-    assert filt.last.status == "failed" and math.isnan(filt.last.c_value)
-    assert torch.equal(u, torch.zeros(1, dtype=DT))
-    assert filt.stats["qp/failures"] == 1 and filt.stats["qp/calls"] == 1
+    filt = QPFilter(BrokenOracle(env), env.barrier, env.action_low, env.action_high, CONSTRAINT)
+    x = torch.tensor([-0.5, 0.0], dtype=DT)
+    proposal = filt.propose(x)
+    assert proposal.status == "failed" and torch.equal(proposal.u, torch.zeros(1, dtype=DT))
+    result = filt.filter(x, torch.tensor([0.5], dtype=DT))
+    assert isinstance(result, QPResult) and result.status == "failed" and math.isnan(result.c_value)
+    assert filt.stats["qp/failures"] == 2 and filt.stats["qp/calls"] == 2
     filt.reset_stats()
     assert filt.stats == dict.fromkeys(STAT_KEYS, 0)
 
@@ -206,31 +211,35 @@ def test_filter_reports_a_failed_model_and_keeps_going(mountain_car: MountainCar
 def test_filter_with_osqp_matches_closed_form(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     states = band_states(env, 0.1, 15, seed=2)
-    kwargs = dict(p=0.9, zeta=0.1, seed=3)
+    kwargs = dict(constraint=CONSTRAINT, seed=3)
     exact = QPFilter(
         OracleModel(env), env.barrier, env.action_low, env.action_high, method="closed_form", **kwargs
     )
     cuts = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, method="osqp", **kwargs)
+    statuses = []
     for x in states:
         a, b = exact.propose(x), cuts.propose(x)
-        assert exact.last.status == cuts.last.status
-        assert float(a[0]) == pytest.approx(float(b[0]), abs=1e-8)
+        assert a.status == b.status
+        assert float(a.u[0]) == pytest.approx(float(b.u[0]), abs=1e-8)
+        statuses.append(a.status)
+    assert "solved" in statuses  # the band states make the filter move the action
 
 
 def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     model = OracleModel(env)
     with pytest.raises(ValueError, match="method"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, method="closed_form2")
-    with pytest.raises(ValueError, match="p must be"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, 1.5, 0.1)
-    with pytest.raises(ValueError, match="zeta"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.9, -0.1)
-    with pytest.raises(ValueError, match="negative confidence factor"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, 0.3, 0.1, bound="gaussian")
+        QPFilter(model, env.barrier, env.action_low, env.action_high, CONSTRAINT, method="closed_form2")
+    with pytest.raises(ValueError, match="constraint must be a ChanceConstraint"):
+        QPFilter(model, env.barrier, env.action_low, env.action_high, (0.9, 0.1))
     with pytest.raises(ValueError, match="base explorer"):
         QPFilter(
-            model, env.barrier, env.action_low, env.action_high, 0.9, 0.1, base=RandomExplorer([0, 0], [1, 1])
+            model,
+            env.barrier,
+            env.action_low,
+            env.action_high,
+            CONSTRAINT,
+            base=RandomExplorer([0, 0], [1, 1]),
         )
 
 
@@ -258,12 +267,17 @@ def test_filter_with_a_gp_returns_actions_that_verify_admits(mountain_car: Mount
     hi_c = safety.chance_constraint(form, torch.tensor([1.0], dtype=DT), P, zeta)
     states = x[(lo_c < 0) != (hi_c < 0)][:25]
     assert states.shape[0] >= 10
-    filt = QPFilter(gp, env.barrier, env.action_low, env.action_high, p=P, zeta=zeta, seed=0)
+    constraint = ChanceConstraint(P, zeta)
+    filt = QPFilter(gp, env.barrier, env.action_low, env.action_high, constraint, seed=0)
+    twin = QPFilter(gp, env.barrier, env.action_low, env.action_high, constraint, seed=0)
+    reference = RandomExplorer(env.action_low, env.action_high, seed=0)  # twin's default base, same stream
     solved = 0
     for xi in states:
-        u = filt.propose(xi)
-        check = safety.verify(gp, env.barrier, xi, u, P, zeta)
-        assert bool(check.admit[0]) == (filt.last.status in ("solved", "unchanged")), filt.last
-        assert float(check.c[0]) == pytest.approx(filt.last.c_value, abs=1e-12)
-        solved += filt.last.status == "solved"
+        result = filt.filter(xi, reference.propose(xi).u)
+        proposal = twin.propose(xi)  # propose = filter(the base's proposal), with the QP's status
+        assert torch.equal(proposal.u, result.u) and proposal.status == result.status
+        check = safety.verify(gp, env.barrier, xi, result.u, P, zeta)
+        assert bool(check.admit[0]) == (result.status in ("solved", "unchanged")), result
+        assert float(check.c[0]) == pytest.approx(result.c_value, abs=1e-12)
+        solved += result.status == "solved"
     assert solved >= 5
