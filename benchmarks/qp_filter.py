@@ -19,12 +19,14 @@ import torch
 from tabulate import tabulate
 
 from safelearn import safety
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv
 from safelearn.exploration import CutWorkspace, solve_qp_filter
 from safelearn.models import MatrixVariateGP
 
 DT = torch.float64
-P, ZETA = 0.9, 0.1
+CONSTRAINT = ChanceConstraint(0.9, 0.1)  # p, ζ
+ZETA = CONSTRAINT.zeta
 TARGET = 1e4  # closed-form solves per second
 
 
@@ -52,9 +54,13 @@ def instances(count: int, seed: int = 0) -> list[tuple[torch.Tensor, torch.Tenso
         x = torch.rand(20000, 2, generator=gen, dtype=DT) * box[0] + box[1]
         form = safety.cbc_form(gp, env.barrier, x)
         u_ref = 2 * torch.rand(20000, 1, generator=gen, dtype=DT) - 1
-        c_ref = safety.chance_constraint(form, u_ref, P, ZETA)
+        c_ref = safety.chance_constraint(form, u_ref, CONSTRAINT.p, ZETA)
         grid = torch.linspace(-1.0, 1.0, 41, dtype=DT)
-        c_min = torch.stack([safety.chance_constraint(form, u[None], P, ZETA) for u in grid]).min(0).values
+        c_min = (
+            torch.stack([safety.chance_constraint(form, u[None], CONSTRAINT.p, ZETA) for u in grid])
+            .min(0)
+            .values
+        )
         feasible = c_min < 0  # some (grid) action is admitted
         for target, mask in ((band, form.ok & (c_ref >= 0) & feasible), (hopeless, form.ok & ~feasible)):
             target += [
@@ -84,7 +90,7 @@ def main() -> None:
     args = parser.parse_args()
     count, repeats = (100, 2) if args.quick else (500, 5)
     data = instances(count)
-    kappa = safety.confidence_factor(P)
+    kappa = CONSTRAINT.kappa
     low, high = torch.tensor([-1.0], dtype=DT), torch.tensor([1.0], dtype=DT)
     reused, fresh = CutWorkspace(1), CutWorkspace(1, reuse=False)
     stats: dict[str, dict[str, int]] = {"closed form": {}, "osqp (reused)": {}, "osqp (fresh)": {}}

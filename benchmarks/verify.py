@@ -29,11 +29,12 @@ from tabulate import tabulate
 
 from safelearn import safety
 from safelearn.barriers import Barrier
+from safelearn.chance import ChanceConstraint
 from safelearn.envs import PendulumEnv
 from safelearn.models.mvgp import MatrixVariateGP
 
 DT = torch.float64
-P_CONF, ZETA = 0.95, 0.1
+CONSTRAINT = ChanceConstraint(0.95, 0.1)  # p, ζ
 
 
 def pendulum_data(env: PendulumEnv, k: int, gen: torch.Generator) -> tuple[torch.Tensor, ...]:
@@ -163,8 +164,10 @@ def breakdown(
             lambda: safety.cbc_form(cached, barrier, x), 5
         ),
         "(eigh, PSD projection: included above)": best_time(lambda: torch.linalg.eigh(form.Q), 5),
-        "evaluate (3.7) (safety.py)": best_time(lambda: safety.chance_constraint(form, u, P_CONF, ZETA), 5),
-        "verify total": best_time(lambda: safety.verify(model, barrier, x, u, P_CONF, ZETA), 5),
+        "evaluate (3.7) (safety.py)": best_time(
+            lambda: safety.chance_constraint(form, u, CONSTRAINT.p, CONSTRAINT.zeta), 5
+        ),
+        "verify total": best_time(lambda: CONSTRAINT.verify(model, barrier, x, u), 5),
     }
     names = ["model.jet (mvgp.py)", "barrier + form algebra + eigh (safety.py)", "evaluate (3.7) (safety.py)"]
     total = sum(parts[name] for name in names)  # the parts are timed separately; shares are of their sum
@@ -186,14 +189,14 @@ def measure(
     barrier = env.barrier
     x = pendulum_data(env, sizes.batch, gen)[0]
     u = (2 * torch.rand(sizes.batch, 1, generator=gen, dtype=DT) - 1) * env.u_max
-    safety.verify(model, barrier, x[:100], u[:100], P_CONF, ZETA)  # warm-up
-    t_batch = best_time(lambda: safety.verify(model, barrier, x, u, P_CONF, ZETA))
-    t_one_state = best_time(lambda: safety.verify(model, barrier, x[0], u, P_CONF, ZETA))
-    res = safety.verify(model, barrier, x, u, P_CONF, ZETA)
+    CONSTRAINT.verify(model, barrier, x[:100], u[:100])  # warm-up
+    t_batch = best_time(lambda: CONSTRAINT.verify(model, barrier, x, u))
+    t_one_state = best_time(lambda: CONSTRAINT.verify(model, barrier, x[0], u))
+    res = CONSTRAINT.verify(model, barrier, x, u)
 
     def loop() -> None:
         for i in range(sizes.loop):
-            safety.verify(model, barrier, x[i : i + 1], u[i : i + 1], P_CONF, ZETA)
+            CONSTRAINT.verify(model, barrier, x[i : i + 1], u[i : i + 1])
 
     t_loop = best_time(loop)
     t_mc = best_time(lambda: mc_moments(model, barrier, x[: sizes.mc], u[: sizes.mc], n_mc_samples, gen))
