@@ -2,16 +2,21 @@
 
 Each group file of conf/model and conf/explorer names one of these as a partial ``_target_``;
 the runner calls it with the objects built before it (the environment, the model, the thesis knobs and the seed).
+A factory that hands its keyword arguments on to a class declares so (`forwarding`): its signature is then what
+it accepts, so that the runner checks a config key against it before the call.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import inspect
+from collections.abc import Callable, Collection
+from typing import Any, TypeVar
 
 from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.agents.policy_explorer import PolicyExplorer
 from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import Explorer
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.exploration.random_action import RandomExplorer
@@ -20,7 +25,29 @@ from safelearn.models.base import DynamicsModel
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
 
+F = TypeVar("F", bound=Callable[..., Any])
 
+
+def forwarding(target: Callable[..., Any], filled: Collection[str]) -> Callable[[F], F]:
+    """Give a factory that passes ``**kwargs`` on to ``target`` the signature of what it accepts: its own
+    parameters, then ``target``'s keyword parameters but those it fills in itself (``filled``)."""
+
+    def decorate(factory: F) -> F:
+        own = inspect.signature(factory)
+        mine = [p for p in own.parameters.values() if p.kind is not p.VAR_KEYWORD]
+        skip = {p.name for p in mine} | set(filled)
+        passed = [
+            p.replace(kind=p.KEYWORD_ONLY)
+            for p in inspect.signature(target).parameters.values()
+            if p.name not in skip and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        ]
+        factory.__signature__ = own.replace(parameters=[*mine, *passed])  # type: ignore[attr-defined]
+        return factory
+
+    return decorate
+
+
+@forwarding(MatrixVariateGP, filled=("n", "m"))
 def mvgp(env: ControlAffineEnv, **kwargs: Any) -> MatrixVariateGP:
     """An untrained matrix variate GP with a zero prior mean, sized for ``env``."""
     return MatrixVariateGP(env.n, env.m, **kwargs)
@@ -43,6 +70,7 @@ def random_explorer(
     return RandomExplorer(env.action_low, env.action_high, seed=seed, hold=hold)
 
 
+@forwarding(UCBExplorer, filled=("model", "low", "high", "barrier"))
 def ucb(
     env: ControlAffineEnv,
     model: DynamicsModel,
@@ -63,6 +91,7 @@ def ucb(
     )
 
 
+@forwarding(QPFilter, filled=("model", "barrier", "low", "high"))
 def qp_filter(
     env: ControlAffineEnv,
     model: DynamicsModel,
@@ -86,5 +115,5 @@ def policy_explorer(
 ) -> PolicyExplorer:
     """Samples of the current policy as proposals (needs a policy optimiser)."""
     if optimizer is None:
-        raise ValueError("explorer=policy proposes the policy's actions and needs an optimizer (not none)")
+        raise ArgumentError("explorer=policy proposes the policy's actions and needs an optimizer (not none)")
     return PolicyExplorer(optimizer.policy, env.action_low, env.action_high, seed=seed)

@@ -19,11 +19,10 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
-import linecache
 import os
-import re
 import sys
 import time
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,18 +39,15 @@ from safelearn import tracking
 from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import Explorer
 from safelearn.models.base import DynamicsModel
 from safelearn.seeding import Streams
 
 ROOT = Path(__file__).resolve().parent.parent
 SWEPT_ENV = "SAFELEARN_SWEPT"  # the swept keys of a multirun, set by the launching process (names the jobs)
-_OURS = (str(ROOT / "safelearn"), str(ROOT / "experiments"))
 _NOT_ARGS = ("name", "assemble", "objective", "check", "geometry")
 _NOISE = ("tracking", "paths")  # where a run is stored, not what it computes
-_BINDING = re.compile(
-    r"unexpected keyword argument|missing \d+ required|takes \d+ positional|multiple values for"
-)
 
 
 @dataclass
@@ -79,74 +75,78 @@ def _args(node: Any) -> dict[str, Any]:
     return {k: v for k, v in data.items() if k not in _NOT_ARGS}
 
 
-def _argument_error(error: BaseException) -> bool:
-    """A bad constructor argument: a ValueError/TypeError from an explicit ``raise`` in safelearn/experiments
-    (the house rule: bad input raises a ValueError naming the argument), or a call with arguments the callee
-    does not take."""
-    if not isinstance(error, ValueError | TypeError) or error.__traceback__ is None:
-        return False
-    tb = error.__traceback__
-    while tb.tb_next is not None:
-        tb = tb.tb_next
-    filename = tb.tb_frame.f_code.co_filename
-    if not filename.startswith(_OURS):
-        return False
-    raised = linecache.getline(filename, tb.tb_lineno).lstrip().startswith("raise ")
-    return raised or (isinstance(error, TypeError) and bool(_BINDING.search(str(error))))
+def _resolve(key: str, path: str) -> Any:
+    """The callable a ``_target_`` names, located by Hydra's own rules (its partial, never called)."""
+    try:
+        return instantiate({"_target_": path, "_partial_": True}).func
+    except InstantiationException as error:
+        cause = error.__cause__ or error
+        reason = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+        raise ConfigError(f"{key}._target_", path, f"cannot be imported ({reason})") from None
 
 
-def _translated(group: str, error: BaseException) -> BaseException:
-    """A `ConfigError` naming the group for an unknown target or a bad argument; else the error itself."""
-    if str(error).startswith("Error locating target"):
-        return ConfigError(group, ..., str(error).split(",")[0])
+def check_arguments(
+    key: str, node: dict[str, Any], given: Collection[str] = (), complete: bool = True
+) -> None:
+    """Every key of a ``_target_`` node, and of every node nested in it, is a parameter of its target, and a node
+    that is called in full (``complete``: not a partial) leaves no required parameter out; ``given`` are the
+    parameters the caller passes itself (the objects built before it).
+
+    Raises:
+        ConfigError: ``<key>.<name>=value: no such argument of <target>; allowed: ...``, or the parameters missing.
+    """
+    target = _resolve(key, node["_target_"])
+    name = getattr(target, "__qualname__", str(target))
+    args = {k: v for k, v in node.items() if not k.startswith("_")}
+    for arg, value in args.items():
+        if isinstance(value, dict) and "_target_" in value:
+            check_arguments(f"{key}.{arg}", value, complete=not value.get("_partial_", False))
+    parameters = inspect.signature(target).parameters
+    free = [p for p in parameters.values() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    if not any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
+        allowed = [p.name for p in free if p.name not in given]
+        for arg, value in args.items():
+            if arg not in parameters:
+                raise ConfigError(
+                    f"{key}.{arg}", value, f"no such argument of {name}; allowed: {', '.join(allowed)}"
+                )
+    missing = [p.name for p in free if p.default is p.empty and p.name not in args and p.name not in given]
+    if complete and missing:
+        raise ConfigError(key, ..., f"{name} needs {', '.join(missing)} (add them to the config)")
+
+
+def _argument_error(group: str, error: BaseException) -> ConfigError | None:
+    """A `ConfigError` naming the group for a constructor's refusal of an argument (`ArgumentError`, also when
+    Hydra wraps it while building a nested object); None for anything else, which is a bug."""
     cause = error.__cause__ if isinstance(error, InstantiationException) else error
-    if cause is not None and _argument_error(cause):
+    if isinstance(cause, ArgumentError):
         return ConfigError(group, ..., str(cause).splitlines()[0])
-    return error
+    return None
 
 
 def construct(group: str, node: Any, **kwargs: Any) -> Any:
     """Call the node's ``_target_`` with its arguments and ``kwargs`` (the objects built before it).
 
     Raises:
-        ConfigError: naming the group, for an unknown target or a bad argument (`_argument_error`). Any other
-            error is a bug and propagates with its traceback.
+        ConfigError: naming the key, for an unknown target or argument (`check_arguments`) or an argument the
+            constructor refuses (an `ArgumentError`). Any other error is a bug and propagates with its traceback.
     """
+    args = _args(node)
+    check_arguments(group, args, given=kwargs)
     try:
-        factory = instantiate(_args(node), _partial_=True, _convert_="all")
-        _bind(group, factory, **kwargs)
-        return factory(**kwargs)
-    except ConfigError:
-        raise
-    except (InstantiationException, ValueError, TypeError) as error:
-        translated = _translated(group, error)
-        if translated is error:
+        return instantiate(args, _partial_=True, _convert_="all")(**kwargs)
+    except (InstantiationException, ArgumentError) as error:
+        translated = _argument_error(group, error)
+        if translated is None:
             raise
         raise translated from None
 
 
 def build_task(node: Any) -> Any:
     """The task as a function of (ctx, tracker) with its config arguments bound, checked before any run exists."""
-    try:
-        task = instantiate(_args(node), _partial_=True, _convert_="all")
-    except InstantiationException as error:
-        translated = _translated("task", error)
-        if translated is error:
-            raise
-        raise translated from None
-    _bind("task", task, None, None)
-    return task
-
-
-def _bind(group: str, factory: Any, *args: Any, **kwargs: Any) -> None:
-    """Refuse a call the target cannot take (an unknown or a missing config key), before making it."""
-    target = getattr(factory, "func", factory)  # hydra's partial: the config's arguments are its keywords
-    args = (*getattr(factory, "args", ()), *args)
-    kwargs = {**getattr(factory, "keywords", {}), **kwargs}
-    try:
-        inspect.signature(target).bind(*args, **kwargs)
-    except TypeError as error:
-        raise ConfigError(group, ..., f"{getattr(target, '__qualname__', 'target')}: {error}") from None
+    args = _args(node)
+    check_arguments("task", args, given=("ctx", "tracker"))
+    return instantiate(args, _partial_=True, _convert_="all")
 
 
 def build(cfg: DictConfig) -> Context:

@@ -27,6 +27,8 @@ import torch
 from torch import Tensor
 from torch.func import grad, vmap
 
+from safelearn.errors import ArgumentError
+
 __all__ = [
     "AngularSectorBarrier",
     "Barrier",
@@ -74,22 +76,22 @@ def check_k_alpha(k_alpha: Sequence[float] | Tensor | np.ndarray, relative_degre
         relative_degree: if given, the required length r.
 
     Raises:
-        ValueError: wrong shape or length, non-finite entries, or a non-Hurwitz polynomial.
+        ArgumentError: wrong shape or length, non-finite entries, or a non-Hurwitz polynomial.
     """
     k = np.asarray(k_alpha.detach().cpu() if isinstance(k_alpha, Tensor) else k_alpha, dtype=np.float64)
     if k.ndim != 1 or k.size == 0:
-        raise ValueError(f"k_alpha must be a non-empty 1-D sequence, got shape {k.shape} ({k_alpha!r})")
+        raise ArgumentError(f"k_alpha must be a non-empty 1-D sequence, got shape {k.shape} ({k_alpha!r})")
     if relative_degree is not None and k.size != relative_degree:
-        raise ValueError(
+        raise ArgumentError(
             f"k_alpha={k.tolist()} has length {k.size}, but relative_degree={relative_degree} needs exactly "
             f"{relative_degree} gains"
         )
     if not np.all(np.isfinite(k)):
-        raise ValueError(f"k_alpha={k.tolist()} must be finite")
+        raise ArgumentError(f"k_alpha={k.tolist()} must be finite")
     coefficients = np.concatenate(([1.0], k[::-1]))  # s^r + k_r s^{r-1} + ... + k_1
     if not np.all(_routh_first_column(coefficients) > 0.0):
         roots = np.roots(coefficients)
-        raise ValueError(
+        raise ArgumentError(
             f"k_alpha={k.tolist()} is not Hurwitz: s^{k.size} + k_r s^(r-1) + ... + k_1 has roots "
             f"{np.round(roots, 6).tolist()}; all real parts must be < 0 (e.g. k_alpha=(1, 2) for r=2)"
         )
@@ -111,7 +113,7 @@ class Barrier:
 
     def __init__(self, k_alpha: Sequence[float] | Tensor, relative_degree: int) -> None:
         if isinstance(relative_degree, bool) or not isinstance(relative_degree, int) or relative_degree < 1:
-            raise ValueError(f"relative_degree must be an integer >= 1, got {relative_degree!r}")
+            raise ArgumentError(f"relative_degree must be an integer >= 1, got {relative_degree!r}")
         check_k_alpha(k_alpha, relative_degree)
         self.relative_degree = relative_degree
         self.k_alpha = torch.as_tensor(
@@ -145,7 +147,7 @@ class Barrier:
     def _check_states(x: Tensor, min_dim: int) -> None:
         if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[-1] < min_dim:
             shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-            raise ValueError(f"x must be a (batch, n) tensor with n >= {min_dim}, got {shape}")
+            raise ArgumentError(f"x must be a (batch, n) tensor with n >= {min_dim}, got {shape}")
 
 
 class HalfSpaceBarrier(Barrier):
@@ -171,11 +173,11 @@ class HalfSpaceBarrier(Barrier):
         super().__init__(k_alpha, relative_degree)
         normal_array = np.asarray(normal, dtype=np.float64)
         if normal_array.ndim != 1 or normal_array.size == 0 or not np.all(np.isfinite(normal_array)):
-            raise ValueError(f"normal must be a finite, non-empty 1-D sequence, got {normal!r}")
+            raise ArgumentError(f"normal must be a finite, non-empty 1-D sequence, got {normal!r}")
         if not np.any(normal_array != 0.0):
-            raise ValueError(f"normal must not be the zero vector, got {normal!r}")
+            raise ArgumentError(f"normal must not be the zero vector, got {normal!r}")
         if not math.isfinite(offset):
-            raise ValueError(f"offset must be finite, got {offset!r}")
+            raise ArgumentError(f"offset must be finite, got {offset!r}")
         self.normal = torch.as_tensor(normal_array)
         self.offset = float(offset)
 
@@ -195,7 +197,7 @@ class HalfSpaceBarrier(Barrier):
         n = self.normal.shape[0]
         self._check_states(x, n)
         if x.shape[-1] != n:
-            raise ValueError(f"x must have n={n} columns to match normal, got shape {tuple(x.shape)}")
+            raise ArgumentError(f"x must have n={n} columns to match normal, got shape {tuple(x.shape)}")
 
 
 class AngularSectorBarrier(Barrier):
@@ -223,11 +225,11 @@ class AngularSectorBarrier(Barrier):
     ) -> None:
         super().__init__(k_alpha, relative_degree)
         if isinstance(index, bool) or not isinstance(index, int) or index < 0:
-            raise ValueError(f"index must be a non-negative integer, got {index!r}")
+            raise ArgumentError(f"index must be a non-negative integer, got {index!r}")
         if not math.isfinite(center):
-            raise ValueError(f"center must be finite, got {center!r}")
+            raise ArgumentError(f"center must be finite, got {center!r}")
         if not 0.0 < half_width < math.pi:
-            raise ValueError(f"half_width must lie in (0, pi), got {half_width!r}")
+            raise ArgumentError(f"half_width must lie in (0, pi), got {half_width!r}")
         self.index = index
         self.center = float(center)
         self.half_width = float(half_width)
@@ -277,13 +279,13 @@ def true_cbc(
 
     Raises:
         NotImplementedError: relative degree other than 1 or 2.
-        ValueError: bad shapes, or r = 2 while L_g h(x) != 0 (h is then of relative degree 1 at x).
+        ArgumentError: bad shapes, or r = 2 while L_g h(x) != 0 (h is then of relative degree 1 at x).
     """
     r = barrier.relative_degree
     if r not in (1, 2):
         raise NotImplementedError(f"true_cbc supports relative degree r = 1 or 2, got r = {r}")
     if x.ndim != 2 or u.ndim != 2 or x.shape[0] != u.shape[0]:
-        raise ValueError(
+        raise ArgumentError(
             f"x must be (batch, n) and u (batch, m) with the same batch, "
             f"got {tuple(x.shape)} and {tuple(u.shape)}"
         )
@@ -298,7 +300,7 @@ def true_cbc(
     f = drift(x)  # (b, n)
     g = gain(x)  # (b, n, m)
     if g.ndim != 3 or g.shape[:2] != x.shape or g.shape[2] != u.shape[1]:
-        raise ValueError(f"gain(x) must be (batch, n, m) = {(*x.shape, u.shape[1])}, got {tuple(g.shape)}")
+        raise ArgumentError(f"gain(x) must be (batch, n, m) = {(*x.shape, u.shape[1])}, got {tuple(g.shape)}")
     xdot = f + (g @ u.unsqueeze(-1)).squeeze(-1)  # (b, n)
     h = barrier.h(x)
     a = vmap(grad(h_single))(x)  # (b, n)
@@ -307,7 +309,7 @@ def true_cbc(
     lg_h = (a.unsqueeze(-1) * g).sum(-2)  # (b, m)
     scale = 1.0 + a.norm(dim=-1, keepdim=True) * g.norm(dim=-2)
     if torch.any(lg_h.abs() > 1e-9 * scale):
-        raise ValueError(
+        raise ArgumentError(
             f"barrier declares relative_degree=2 but L_g h = {lg_h.detach().flatten()[:4].tolist()} != 0; "
             "use relative_degree=1 for this barrier and system"
         )
@@ -378,14 +380,14 @@ def ecbf_invariant(barrier: Barrier, drift: Callable[[Tensor], Tensor], x: Tenso
 
     Raises:
         NotImplementedError: relative degree other than 1 or 2.
-        ValueError: x not a (batch, n) tensor, or drift(x) of another shape.
+        ArgumentError: x not a (batch, n) tensor, or drift(x) of another shape.
     """
     r = barrier.relative_degree
     if r not in (1, 2):
         raise NotImplementedError(f"ecbf_invariant supports relative degree r = 1 or 2, got r = {r}")
     if not isinstance(x, Tensor) or x.ndim != 2:
         shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-        raise ValueError(f"x must be a (batch, n) tensor, got {shape}")
+        raise ArgumentError(f"x must be a (batch, n) tensor, got {shape}")
     poles, real = ecbf_poles(barrier.k_alpha)
     h = barrier.h(x)  # (b,)
     if r == 1:
@@ -393,7 +395,7 @@ def ecbf_invariant(barrier: Barrier, drift: Callable[[Tensor], Tensor], x: Tenso
     else:
         f = drift(x)
         if f.shape != x.shape:
-            raise ValueError(f"drift(x) must have the shape of x {tuple(x.shape)}, got {tuple(f.shape)}")
+            raise ArgumentError(f"drift(x) must have the shape of x {tuple(x.shape)}, got {tuple(f.shape)}")
         lf_h = (barrier.grad(x) * f).sum(-1)  # ḣ = L_f h, (b,)
         margins = torch.stack((h, lf_h + float(poles[0]) * h), dim=-1)  # (b, 2)
     inside = (margins >= 0.0).all(dim=-1)

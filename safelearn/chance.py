@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from safelearn.barriers import Barrier
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DynamicsModel
 from safelearn.safety import BOUNDS, CBCForm, Verification, cbc_form, confidence_factor, verify
 
@@ -36,7 +37,7 @@ class ChanceConstraint:
     """The chance constraint (3.7) with confidence p ∈ (0, 1), margin ζ >= 0 and a concentration bound.
 
     Raises:
-        ValueError: p outside (0, 1), ζ negative or not finite, an unknown bound, or ``bound="gaussian"``
+        ArgumentError: p outside (0, 1), ζ negative or not finite, an unknown bound, or ``bound="gaussian"``
             with p <= 0.5 — one line naming the value and what is allowed.
     """
 
@@ -46,10 +47,10 @@ class ChanceConstraint:
 
     def __post_init__(self) -> None:
         if self.bound not in BOUNDS:
-            raise ValueError(f"bound={self.bound!r}: allowed: {', '.join(BOUNDS)}")
+            raise ArgumentError(f"bound={self.bound!r}: allowed: {', '.join(BOUNDS)}")
         confidence_factor(self.p, self.bound)  # raises for p outside (0, 1), or <= 0.5 with gaussian
         if not (isinstance(self.zeta, int | float) and 0.0 <= self.zeta < float("inf")):
-            raise ValueError(f"zeta={self.zeta!r}: must be a finite number >= 0")
+            raise ArgumentError(f"zeta={self.zeta!r}: must be a finite number >= 0")
 
     @property
     def kappa(self) -> float:
@@ -95,13 +96,13 @@ def constraint_fn(
     kappa = confidence_factor(p, bound)
     zeta = float(zeta)
     if not 0.0 <= zeta < float("inf"):
-        raise ValueError(f"zeta must be a finite number >= 0; got {zeta!r}")
+        raise ArgumentError(f"zeta must be a finite number >= 0; got {zeta!r}")
     if (
         form.c.ndim != 2
         or form.L.shape != (*form.c.shape, form.c.shape[-1])
         or form.ok.shape != form.c.shape[:1]
     ):
-        raise ValueError(
+        raise ArgumentError(
             f"form must have c (b, 1+m), L (b, 1+m, 1+m), ok (b,); got c {tuple(form.c.shape)}, "
             f"L {tuple(form.L.shape)}, ok {tuple(form.ok.shape)}"
         )
@@ -112,7 +113,7 @@ def constraint_fn(
 
     def constraint(u: Tensor) -> Tensor:
         if u.ndim != 2 or u.shape[1] != m or (u.shape[0] != c_form.shape[0] and c_form.shape[0] != 1):
-            raise ValueError(
+            raise ArgumentError(
                 f"u must have shape (b={c_form.shape[0]}, m={m}) (any b for a form of batch 1); "
                 f"got {tuple(u.shape)}"
             )

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 
 
 class Transitions(NamedTuple):
@@ -78,11 +79,11 @@ def randomized_rollouts(
     rng = np.random.default_rng(seed)
     low, high = np.asarray(start_low, dtype=np.float64), np.asarray(start_high, dtype=np.float64)
     if low.shape != (env.n,) or high.shape != (env.n,) or np.any(low > high):
-        raise ValueError(f"start box must be two length-{env.n} lists with low <= high, got {low}, {high}")
+        raise ArgumentError(f"start box must be two length-{env.n} lists with low <= high, got {low}, {high}")
     u_low = env.action_low if policy_low is None else np.asarray(policy_low, dtype=np.float64)
     u_high = env.action_high if policy_high is None else np.asarray(policy_high, dtype=np.float64)
     if u_low.shape != (env.m,) or u_high.shape != (env.m,) or np.any(u_low > u_high):
-        raise ValueError(
+        raise ArgumentError(
             f"policy box must be two length-{env.m} lists with low <= high, got {u_low}, {u_high}"
         )
     X, U, Xn = [], [], []

@@ -33,6 +33,7 @@ from torch import Tensor
 from safelearn.chance import ChanceConstraint
 from safelearn.data import Transitions
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import Explorer, Proposal
 from safelearn.models.base import DynamicsModel
 
@@ -92,11 +93,11 @@ class Exploration:
 
     def __post_init__(self) -> None:
         if self.on_infeasible not in ON_INFEASIBLE:
-            raise ValueError(f"on_infeasible={self.on_infeasible!r}: allowed: {', '.join(ON_INFEASIBLE)}")
+            raise ArgumentError(f"on_infeasible={self.on_infeasible!r}: allowed: {', '.join(ON_INFEASIBLE)}")
         if self.horizon < 1:
-            raise ValueError(f"horizon={self.horizon}: must be >= 1")
+            raise ArgumentError(f"horizon={self.horizon}: must be >= 1")
         if self.patience is not None and self.patience < 1:
-            raise ValueError(f"patience={self.patience}: must be None or >= 1")
+            raise ArgumentError(f"patience={self.patience}: must be None or >= 1")
 
 
 @dataclass

@@ -12,6 +12,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
+
 CLASSES = ("reject_safe", "reject_unsafe", "admit_unsafe", "admit_safe")
 
 
@@ -27,7 +29,7 @@ class Confusion(NamedTuple):
     def of(cls, admit: Tensor, safe: Tensor) -> Confusion:
         """Count outcomes from boolean tensors ``admit`` (b,) and ``safe`` (b,)."""
         if admit.shape != safe.shape:
-            raise ValueError(
+            raise ArgumentError(
                 f"admit {tuple(admit.shape)} and safe {tuple(safe.shape)} must have the same shape"
             )
         admit, safe = admit.bool(), safe.bool()

@@ -64,6 +64,7 @@ import torch
 from torch import Tensor
 
 from safelearn.barriers import Barrier
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DynamicsModel
 
 BOUNDS = ("cantelli", "gaussian")
@@ -129,7 +130,7 @@ def cbc_form(model: DynamicsModel, barrier: Barrier, x: Tensor) -> CBCForm:
         CBCForm with c (b, 1+m), Q (b, 1+m, 1+m), L (b, 1+m, 1+m), ok (b,).
 
     Raises:
-        ValueError: x of the wrong shape, or k_alpha not of length r.
+        ArgumentError: x of the wrong shape, or k_alpha not of length r.
         NotImplementedError: relative degree other than 1 or 2.
     """
     r, k_alpha = _check_barrier(barrier)
@@ -173,7 +174,7 @@ def confidence_factor(p: float, bound: str = "cantelli") -> float:
         κ > 0 as a float.
 
     Raises:
-        ValueError: p outside (0, 1), ``bound="gaussian"`` with p <= 0.5 (Φ⁻¹(p) <= 0: more uncertainty would
+        ArgumentError: p outside (0, 1), ``bound="gaussian"`` with p <= 0.5 (Φ⁻¹(p) <= 0: more uncertainty would
             admit more), or an unknown bound.
     """
     p = _check_p(p)
@@ -182,12 +183,12 @@ def confidence_factor(p: float, bound: str = "cantelli") -> float:
     if bound == "gaussian":
         kappa = NormalDist().inv_cdf(p)
         if not kappa > 0.0:
-            raise ValueError(
+            raise ArgumentError(
                 f"p={p!r} with bound='gaussian' gives a zero or negative confidence factor Φ⁻¹(p) = {kappa:.3g} "
                 "(more uncertainty would admit more); allowed: p > 0.5"
             )
         return kappa
-    raise ValueError(f"bound must be one of {BOUNDS}; got {bound!r}")
+    raise ArgumentError(f"bound must be one of {BOUNDS}; got {bound!r}")
 
 
 def chance_constraint(form: CBCForm, u: Tensor, p: float, zeta: float, bound: str = "cantelli") -> Tensor:
@@ -388,19 +389,19 @@ def _check_barrier(barrier: Barrier) -> tuple[int, Tensor]:
         )
     k_alpha = torch.as_tensor(barrier.k_alpha, dtype=torch.float64).reshape(-1)
     if k_alpha.numel() != r:
-        raise ValueError(f"barrier.k_alpha must have length relative_degree={r}; got {k_alpha.tolist()}")
+        raise ArgumentError(f"barrier.k_alpha must have length relative_degree={r}; got {k_alpha.tolist()}")
     return r, k_alpha
 
 
 def _check_p(p: float) -> float:
     if isinstance(p, bool) or not isinstance(p, Real) or not 0.0 < float(p) < 1.0:
-        raise ValueError(f"p must be a probability in the open interval (0, 1); got {p!r}")
+        raise ArgumentError(f"p must be a probability in the open interval (0, 1); got {p!r}")
     return float(p)
 
 
 def _check_zeta(zeta: float) -> float:
     if isinstance(zeta, bool) or not isinstance(zeta, Real) or not 0.0 <= float(zeta) < float("inf"):
-        raise ValueError(f"zeta must be a finite number >= 0; got {zeta!r}")
+        raise ArgumentError(f"zeta must be a finite number >= 0; got {zeta!r}")
     return float(zeta)
 
 
@@ -410,7 +411,7 @@ def _as_states(x: Tensor, n: int) -> Tensor:
     if x.ndim == 1:
         x = x[None]
     if x.ndim != 2 or x.shape[1] != n or x.shape[0] == 0:
-        raise ValueError(f"x must have shape (batch, n={n}) or (n,) with batch >= 1; got {tuple(x.shape)}")
+        raise ArgumentError(f"x must have shape (batch, n={n}) or (n,) with batch >= 1; got {tuple(x.shape)}")
     return x
 
 
@@ -420,7 +421,7 @@ def _as_actions(u: Tensor, m: int) -> Tensor:
     if u.ndim == 1 and u.shape[0] == m:
         u = u[None]
     if u.ndim != 2 or u.shape[1] != m or u.shape[0] == 0:
-        raise ValueError(f"u must have shape (batch, m={m}) or (m,) with batch >= 1; got {tuple(u.shape)}")
+        raise ArgumentError(f"u must have shape (batch, m={m}) or (m,) with batch >= 1; got {tuple(u.shape)}")
     return u
 
 
@@ -428,7 +429,7 @@ def _as_pair(model: DynamicsModel, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor
     x, u = _as_states(x, model.n), _as_actions(u, model.m)
     bx, bu = x.shape[0], u.shape[0]
     if bx != bu and 1 not in (bx, bu):
-        raise ValueError(
+        raise ArgumentError(
             f"x and u must have the same batch size or one of them batch 1; got x {tuple(x.shape)}, "
             f"u {tuple(u.shape)}"
         )
@@ -444,7 +445,7 @@ def _broadcast(form: CBCForm, u: Tensor) -> tuple[CBCForm, Tensor]:
         return CBCForm(*(t.expand(bu, *t.shape[1:]) for t in form)), u
     if bu == 1:
         return form, u.expand(bf, -1)
-    raise ValueError(f"form batch {bf} and u batch {bu} differ and neither is 1")
+    raise ArgumentError(f"form batch {bf} and u batch {bu} differ and neither is 1")
 
 
 def _sym(S: Tensor) -> Tensor:

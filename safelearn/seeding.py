@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from safelearn.errors import ArgumentError
+
 STREAMS = (
     "seed_data",  # the safely gathered prior data set the GP starts from
     "pairs",  # Experiment 1's fixed verification set
@@ -40,13 +42,13 @@ class Streams:
 
     def __init__(self, seed: int) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-            raise ValueError(f"seed must be an int >= 0; got {seed!r}")
+            raise ArgumentError(f"seed must be an int >= 0; got {seed!r}")
         self.seed = int(seed)
 
     def sequence(self, name: str, episode: int | None = None) -> np.random.SeedSequence:
         """The SeedSequence of stream ``name`` (of one ``episode`` of it, if given)."""
         if name not in STREAMS:
-            raise ValueError(f"unknown random stream {name!r}; the streams are: {', '.join(STREAMS)}")
+            raise ArgumentError(f"unknown random stream {name!r}; the streams are: {', '.join(STREAMS)}")
         key = (STREAMS.index(name),) if episode is None else (STREAMS.index(name), int(episode))
         return np.random.SeedSequence(self.seed, spawn_key=key)
 

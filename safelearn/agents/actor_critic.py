@@ -50,6 +50,7 @@ from torch import Tensor
 
 from safelearn.agents.features import DTYPE
 from safelearn.agents.networks import GaussianActor, LinearCritic
+from safelearn.errors import ArgumentError
 
 PENALTIES = ("literal", "hinge")
 
@@ -102,19 +103,19 @@ class ActorCritic:
         reparameterize: bool = False,
     ) -> None:
         if not isinstance(actor, GaussianActor) or not isinstance(critic, LinearCritic):
-            raise ValueError(
+            raise ArgumentError(
                 f"actor must be a GaussianActor and critic a LinearCritic; got {type(actor).__name__}, "
                 f"{type(critic).__name__}"
             )
         for name, lr in (("actor_lr", actor_lr), ("critic_lr", critic_lr)):
             if not (isinstance(lr, Real) and math.isfinite(lr) and lr > 0):
-                raise ValueError(f"{name} must be a finite number > 0; got {lr!r}")
+                raise ArgumentError(f"{name} must be a finite number > 0; got {lr!r}")
         if not (isinstance(gamma, Real) and 0.0 <= gamma <= 1.0):
-            raise ValueError(f"gamma must be a number in [0, 1]; got {gamma!r}")
+            raise ArgumentError(f"gamma must be a number in [0, 1]; got {gamma!r}")
         if penalty not in PENALTIES:
-            raise ValueError(f"penalty must be one of {PENALTIES}; got {penalty!r}")
+            raise ArgumentError(f"penalty must be one of {PENALTIES}; got {penalty!r}")
         if not (isinstance(failed_c, Real) and math.isfinite(failed_c) and failed_c > 0):
-            raise ValueError(f"failed_c must be a finite number > 0; got {failed_c!r}")
+            raise ArgumentError(f"failed_c must be a finite number > 0; got {failed_c!r}")
         self.actor = actor
         self.critic = critic
         self.gamma = float(gamma)
@@ -154,7 +155,7 @@ class ActorCritic:
         x, u, reward, x_next, terminal, c = self._check_batch(x, u, reward, x_next, terminal, c)
         lam = _check_lam(lam)
         if self.reparameterize and constraint is None:
-            raise ValueError("constraint must be given (a callable u -> c) when reparameterize=True")
+            raise ArgumentError("constraint must be given (a callable u -> c) when reparameterize=True")
 
         # Surrogate reward (3.13): r̃ = r − λ·penalty(c⁽ʳ⁾(x, u)); a failed c counts as a violation.
         failed = ~torch.isfinite(c)  # (b,)
@@ -214,7 +215,7 @@ class ActorCritic:
         """Restore what :meth:`state_dict` returned."""
         missing = {"actor", "critic", "actor_optimizer", "critic_optimizer"} - set(state)
         if missing:
-            raise ValueError(f"state is missing the keys {sorted(missing)}")
+            raise ArgumentError(f"state is missing the keys {sorted(missing)}")
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
@@ -234,20 +235,20 @@ class ActorCritic:
         expected = ((b, n), (b, m), (b,), (b, n), (b,), (b,))
         for name, t, shape in zip(names, (x, u, reward, x_next, terminal, c), expected, strict=True):
             if b < 1 or tuple(t.shape) != shape:
-                raise ValueError(
+                raise ArgumentError(
                     f"{name} must have shape {shape if b >= 1 else '(b >= 1, n)'} (b transitions, n={n}, "
                     f"m={m}); got {tuple(t.shape)}"
                 )
         if terminal.dtype != torch.bool:
             if not bool(((terminal == 0) | (terminal == 1)).all()):
-                raise ValueError(
+                raise ArgumentError(
                     f"terminal must be bool (or 0/1); got dtype {terminal.dtype} with other values"
                 )
             terminal = terminal.to(torch.bool)
         x, u, reward, x_next = (t.to(DTYPE) for t in (x, u, reward, x_next))
         for name, t in (("x", x), ("u", u), ("reward", reward), ("x_next", x_next)):
             if not bool(torch.isfinite(t).all()):
-                raise ValueError(
+                raise ArgumentError(
                     f"{name} must be finite; got {int((~torch.isfinite(t)).sum())} NaN/inf entries"
                 )
         return x, u, reward, x_next, terminal, c.to(DTYPE)
@@ -255,5 +256,5 @@ class ActorCritic:
 
 def _check_lam(lam: float) -> float:
     if isinstance(lam, bool) or not isinstance(lam, Real) or not (math.isfinite(lam) and lam >= 0):
-        raise ValueError(f"lam must be a finite number >= 0; got {lam!r}")
+        raise ArgumentError(f"lam must be a finite number >= 0; got {lam!r}")
     return float(lam)

@@ -22,6 +22,8 @@ from sklearn.pipeline import FeatureUnion, Pipeline
 from sklearn.preprocessing import StandardScaler
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
+
 DTYPE = torch.float64
 
 
@@ -44,13 +46,13 @@ class RBFFeatures:
     ) -> None:
         gammas = tuple(float(g) for g in gammas)
         if not gammas or not all(np.isfinite(g) and g > 0 for g in gammas):
-            raise ValueError(f"gammas must be a non-empty sequence of finite numbers > 0; got {gammas!r}")
+            raise ArgumentError(f"gammas must be a non-empty sequence of finite numbers > 0; got {gammas!r}")
         if isinstance(n_components, bool) or not isinstance(n_components, int) or n_components < len(gammas):
-            raise ValueError(
+            raise ArgumentError(
                 f"n_components must be an int >= len(gammas)={len(gammas)}; got {n_components!r}"
             )
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seed must be an int >= 0; got {seed!r}")
+            raise ArgumentError(f"seed must be an int >= 0; got {seed!r}")
         self.n_components = n_components
         self.gammas = gammas
         self.seed = seed
@@ -82,9 +84,9 @@ class RBFFeatures:
             raise RuntimeError("RBFFeatures is already fitted and frozen; build a new one to refit")
         X = np.asarray(torch.as_tensor(states, dtype=DTYPE).detach().cpu().numpy())
         if X.ndim != 2 or X.shape[0] < 2 or X.shape[1] < 1:
-            raise ValueError(f"states must have shape (N >= 2, n >= 1); got {X.shape}")
+            raise ArgumentError(f"states must have shape (N >= 2, n >= 1); got {X.shape}")
         if not np.isfinite(X).all():
-            raise ValueError("states must be finite; got NaN or inf")
+            raise ArgumentError("states must be finite; got NaN or inf")
         seeds = np.random.SeedSequence(self.seed).generate_state(len(self.gammas))
         union = FeatureUnion(
             [
@@ -117,9 +119,9 @@ class RBFFeatures:
         mean = self._fitted_mean()
         x = torch.as_tensor(x, dtype=DTYPE)
         if x.ndim != 2 or x.shape[1] != mean.shape[0] or x.shape[0] == 0:
-            raise ValueError(f"x must have shape (batch >= 1, n={mean.shape[0]}); got {tuple(x.shape)}")
+            raise ArgumentError(f"x must have shape (batch >= 1, n={mean.shape[0]}); got {tuple(x.shape)}")
         if not bool(torch.isfinite(x).all()):
-            raise ValueError("x must be finite; got NaN or inf")
+            raise ArgumentError("x must be finite; got NaN or inf")
         z = (x - mean) / self._scale  # (b, n)
         return self._amplitude * torch.cos(z @ self._W + self._b)  # all samplers in one product
 
@@ -141,7 +143,7 @@ class RBFFeatures:
         """Rebuild a fitted, frozen map from :meth:`state_dict` (no scikit-learn objects involved)."""
         missing = {"n_components", "gammas", "seed", "mean", "scale", "weights", "offsets"} - set(state)
         if missing:
-            raise ValueError(f"state is missing the keys {sorted(missing)}")
+            raise ArgumentError(f"state is missing the keys {sorted(missing)}")
         features = cls(int(state["n_components"]), state["gammas"], int(state["seed"]))
         mean = torch.as_tensor(state["mean"], dtype=DTYPE).clone()
         scale = torch.as_tensor(state["scale"], dtype=DTYPE).clone()
@@ -155,7 +157,7 @@ class RBFFeatures:
             and [tuple(b.shape) for b in offsets] == [(d,) for d in features.sizes]
         )
         if not shapes_ok:
-            raise ValueError(
+            raise ArgumentError(
                 f"state tensors do not match n_components={features.n_components}, "
                 f"gammas={features.gammas}: mean {tuple(mean.shape)}, scale {tuple(scale.shape)}, "
                 f"weights {[tuple(W.shape) for W in weights]}, offsets {[tuple(b.shape) for b in offsets]}"

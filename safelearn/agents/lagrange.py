@@ -15,13 +15,15 @@ from __future__ import annotations
 import math
 from numbers import Real
 
+from safelearn.errors import ArgumentError
+
 
 def _check(name: str, value: float, low: float, high: float = math.inf, low_open: bool = False) -> float:
     ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
     ok = ok and (value > low if low_open else value >= low) and value <= high
     if not ok:
         interval = f"{'(' if low_open else '['}{low}, {high}{']' if math.isfinite(high) else ')'}"
-        raise ValueError(f"{name} must be a finite number in {interval}; got {value!r}")
+        raise ArgumentError(f"{name} must be a finite number in {interval}; got {value!r}")
     return float(value)
 
 

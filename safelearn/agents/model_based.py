@@ -23,6 +23,7 @@ from torch import Tensor
 from safelearn.agents.actor_critic import ActorCritic
 from safelearn.agents.sources import LearnedModel
 from safelearn.chance import ChanceConstraint
+from safelearn.errors import ArgumentError
 from safelearn.models.rollout import Rollout
 from safelearn.safety import CBCForm
 
@@ -88,7 +89,7 @@ def model_policy_update(
     """Algorithm 3, lines 2–5, from the b states ``starts`` (module docstring); ``generator`` is the policy's
     sampling noise."""
     if not isinstance(epochs, int) or epochs < 1:
-        raise ValueError(f"epochs must be an int >= 1; got {epochs!r}")
+        raise ArgumentError(f"epochs must be an int >= 1; got {epochs!r}")
     env, model = source.env, source.belief
     clock = {"rollout": time.perf_counter()}
     roll, raw = sampled_rollout(agent, source, starts, generator)

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal
 
 from safelearn.agents.features import DTYPE, RBFFeatures
+from safelearn.errors import ArgumentError
 
 
 def _linear(n_in: int, n_out: int, generator: torch.Generator) -> nn.Linear:
@@ -40,7 +41,7 @@ def _linear(n_in: int, n_out: int, generator: torch.Generator) -> nn.Linear:
 
 def _check_features(features: RBFFeatures) -> RBFFeatures:
     if not isinstance(features, RBFFeatures) or not features.fitted:
-        raise ValueError(f"features must be a fitted RBFFeatures; got {features!r}")
+        raise ArgumentError(f"features must be a fitted RBFFeatures; got {features!r}")
     return features
 
 
@@ -58,9 +59,9 @@ class GaussianActor(nn.Module):
         super().__init__()
         self.features = _check_features(features)
         if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-            raise ValueError(f"m must be an int >= 1; got {m!r}")
+            raise ArgumentError(f"m must be an int >= 1; got {m!r}")
         if not (math.isfinite(min_std) and min_std > 0):
-            raise ValueError(f"min_std must be a finite number > 0; got {min_std!r}")
+            raise ArgumentError(f"min_std must be a finite number > 0; got {min_std!r}")
         self.m = m
         self.min_std = float(min_std)
         generator = torch.Generator().manual_seed(seed)

@@ -14,6 +14,7 @@ import numpy as np
 from safelearn.agents.features import RBFFeatures
 from safelearn.agents.networks import GaussianActor
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.seeding import Streams
 
 
@@ -32,9 +33,9 @@ def rbf_policy(
     Gaussian actor (Table 4.1) on them, seeded from the run's ``features`` and ``actor`` streams."""
     lo, hi = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
     if lo.shape != (env.n,) or hi.shape != (env.n,) or not np.all(lo < hi):
-        raise ValueError(f"low/high must be two lists of {env.n} numbers with low < high; got {lo}, {hi}")
+        raise ArgumentError(f"low/high must be two lists of {env.n} numbers with low < high; got {lo}, {hi}")
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
-        raise ValueError(f"samples must be an int >= 2; got {samples!r}")
+        raise ArgumentError(f"samples must be an int >= 2; got {samples!r}")
     states = streams.numpy("features").uniform(lo, hi, size=(samples, env.n))
     features = RBFFeatures(n_features, tuple(gammas), seed=streams.integer("features")).fit(states)
     return GaussianActor(features, env.m, min_std=min_std, seed=streams.integer("actor"))

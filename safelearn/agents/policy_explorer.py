@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from safelearn.agents.networks import GaussianActor
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator
 
 
@@ -30,7 +31,7 @@ class PolicyExplorer(Explorer):
     ) -> None:
         super().__init__(low, high)
         if not isinstance(actor, GaussianActor):
-            raise ValueError(f"actor must be a GaussianActor; got {actor!r}")
+            raise ArgumentError(f"actor must be a GaussianActor; got {actor!r}")
         self.actor = actor
         self.generator = make_generator(seed)
 

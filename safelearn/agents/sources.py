@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.base import DynamicsModel
 from safelearn.models.rollout import MODES, Policy, Rollout, model_rollout, true_rollout
@@ -53,7 +54,7 @@ class DataSource(ABC):
         self, env: ControlAffineEnv, belief: DynamicsModel, horizon: int, rng: np.random.Generator
     ) -> None:
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an int >= 1; got {horizon!r}")
+            raise ArgumentError(f"horizon must be an int >= 1; got {horizon!r}")
         self.env, self.belief, self.horizon, self.rng = env, belief, horizon, rng
         self.steps = 0
         self.unsafe_visits = 0
@@ -156,13 +157,13 @@ class LearnedModel(DataSource):
     ) -> None:
         super().__init__(env, belief, horizon, rng)
         if mode not in MODES:
-            raise ValueError(f"mode={mode!r}: allowed: {', '.join(MODES)}")
+            raise ArgumentError(f"mode={mode!r}: allowed: {', '.join(MODES)}")
         if starts not in STARTS:
-            raise ValueError(f"starts={starts!r}: allowed: {', '.join(STARTS)}")
+            raise ArgumentError(f"starts={starts!r}: allowed: {', '.join(STARTS)}")
         if mode == "sample" and generator is None:
-            raise ValueError("mode='sample' needs a torch.Generator for the draws of F")
+            raise ArgumentError("mode='sample' needs a torch.Generator for the draws of F")
         if starts == "branch" and visited is None:
-            raise ValueError("starts='branch' needs visited(), the visited true states")
+            raise ArgumentError("starts='branch' needs visited(), the visited true states")
         self.mode, self.start_kind, self.generator, self.visited = mode, starts, generator, visited
 
     def starts(self, b: int) -> Tensor:

@@ -32,6 +32,7 @@ from gymnasium import spaces
 from torch import Tensor
 
 from safelearn.barriers import Barrier
+from safelearn.errors import ArgumentError
 
 INTEGRATORS = ("euler", "semi_implicit")
 
@@ -51,27 +52,27 @@ class Transition(NamedTuple):
 
 
 def check_finite(name: str, value: float) -> float:
-    """Return float(value) if it is finite, else raise a ValueError naming it."""
+    """Return float(value) if it is finite, else raise an ArgumentError naming it."""
     value = float(value)
     if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise ArgumentError(f"{name} must be finite, got {value!r}")
     return value
 
 
 def check_positive(name: str, value: float, allow_inf: bool = False) -> float:
-    """Return float(value) if it is > 0 (and finite unless allow_inf), else raise a ValueError naming it."""
+    """Return float(value) if it is > 0 (and finite unless allow_inf), else raise an ArgumentError naming it."""
     value = float(value)
     if not value > 0.0 or (math.isinf(value) and not allow_inf):
         allowed = "a positive number (inf allowed)" if allow_inf else "a finite positive number"
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+        raise ArgumentError(f"{name} must be {allowed}, got {value!r}")
     return value
 
 
 def check_nonnegative(name: str, value: float) -> float:
-    """Return float(value) if it is finite and >= 0, else raise a ValueError naming it."""
+    """Return float(value) if it is finite and >= 0, else raise an ArgumentError naming it."""
     value = float(value)
     if not (math.isfinite(value) and value >= 0.0):
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        raise ArgumentError(f"{name} must be finite and >= 0, got {value!r}")
     return value
 
 
@@ -80,10 +81,10 @@ def check_range(name: str, value: Any, strict: bool = False) -> tuple[float, flo
     try:
         low, high = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (low, high), got {value!r}") from None
+        raise ArgumentError(f"{name} must be a pair (low, high), got {value!r}") from None
     if not (math.isfinite(low) and math.isfinite(high) and (low < high if strict else low <= high)):
         order = "low < high" if strict else "low <= high"
-        raise ValueError(f"{name} must be a finite pair with {order}, got {value!r}")
+        raise ArgumentError(f"{name} must be a finite pair with {order}, got {value!r}")
     return low, high
 
 
@@ -137,18 +138,18 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     ) -> None:
         super().__init__()
         if render_mode is not None:
-            raise ValueError(
+            raise ArgumentError(
                 f"render_mode must be None ({type(self).__name__} does not render), got {render_mode!r}"
             )
         self.dt = check_positive("dt", dt)
         if integrator not in INTEGRATORS:
-            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+            raise ArgumentError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
         if integrator == "semi_implicit" and n % 2 != 0:
-            raise ValueError(f"integrator 'semi_implicit' needs x = (q, v) with even n, got n={n}")
+            raise ArgumentError(f"integrator 'semi_implicit' needs x = (q, v) with even n, got n={n}")
         low = np.asarray(action_low, dtype=np.float64).reshape(m)
         high = np.asarray(action_high, dtype=np.float64).reshape(m)
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
-            raise ValueError(f"action bounds must be finite with low < high, got low={low}, high={high}")
+            raise ArgumentError(f"action bounds must be finite with low < high, got low={low}, high={high}")
         obs_low = np.full(n, -np.inf) if observation_low is None else observation_low
         obs_high = np.full(n, np.inf) if observation_high is None else observation_high
         self.n = n
@@ -173,7 +174,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     def _start_box(self, start: Mapping[str, Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:
         """Validate the per-coordinate start ranges: ((n,) low, (n,) high) inside the observation box."""
         if len(start) != self.n:
-            raise ValueError(
+            raise ArgumentError(
                 f"start needs one (low, high) range per state coordinate ({self.n}), got {start!r}"
             )
         low, high = np.empty(self.n), np.empty(self.n)
@@ -181,7 +182,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         for i, (name, value) in enumerate(start.items()):
             low[i], high[i] = check_range(name, value)
             if not (box_low[i] <= low[i] and high[i] <= box_high[i]):
-                raise ValueError(
+                raise ArgumentError(
                     f"{name} must lie in the observation bounds [{box_low[i]}, {box_high[i]}] of state "
                     f"coordinate {i}, got {value!r}"
                 )
@@ -216,7 +217,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
     def transition(self, x: Tensor, u: Tensor) -> Transition:
         """One integrator step from x under the (clipped) action u, see the module docstring."""
         if x.ndim != 2 or x.shape[-1] != self.n or u.ndim != 2 or u.shape != (x.shape[0], self.m):
-            raise ValueError(
+            raise ArgumentError(
                 f"x must be (batch, {self.n}) and u (batch, {self.m}), "
                 f"got {tuple(x.shape)} and {tuple(u.shape)}"
             )
@@ -274,7 +275,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         the last coordinate varying fastest."""
         counts = [int(c) for c in counts]
         if len(counts) != self.n or any(c < 1 for c in counts):
-            raise ValueError(
+            raise ArgumentError(
                 f"counts must be {self.n} integers >= 1 (one per state coordinate); got {counts!r}"
             )
         axes = [
@@ -295,7 +296,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         if options is not None and options.get("state") is not None:
             state = np.array(options["state"], dtype=np.float64)
             if state.shape != (self.n,) or not np.all(np.isfinite(state)):
-                raise ValueError(
+                raise ArgumentError(
                     f"options['state'] must be a finite array of shape ({self.n},), got {state!r}"
                 )
         else:
@@ -309,7 +310,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64)
         if a.size != self.m or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be a finite array of {self.m} values, got {action!r}")
+            raise ArgumentError(f"action must be a finite array of {self.m} values, got {action!r}")
         x = torch.as_tensor(self.state).unsqueeze(0)
         tr = self.transition(x, torch.as_tensor(a.reshape(1, self.m)))
         xdot = (tr.state - x) / self.dt  # forward finite difference, the GP target (thesis 3.5)

@@ -30,6 +30,7 @@ from torch import Tensor
 from safelearn.barriers import HalfSpaceBarrier
 from safelearn.envs.base import ControlAffineEnv, check_finite, check_nonnegative, check_positive, check_range
 from safelearn.envs.registry import register_system
+from safelearn.errors import ArgumentError
 
 GOAL_REWARD = 100.0
 
@@ -89,7 +90,7 @@ class MountainCarEnv(ControlAffineEnv):
         self.goal_position = check_finite("goal_position", goal_position)
         self.goal_velocity = check_finite("goal_velocity", goal_velocity)
         if not self.min_position < self.goal_position <= self.max_position:
-            raise ValueError(
+            raise ArgumentError(
                 f"goal_position must lie in (min_position, max_position] = ({min_position}, {max_position}], "
                 f"got {goal_position!r}"
             )

@@ -30,6 +30,7 @@ from torch import Tensor
 from safelearn.barriers import AngularSectorBarrier
 from safelearn.envs.base import ControlAffineEnv, check_finite, check_positive
 from safelearn.envs.registry import register_system
+from safelearn.errors import ArgumentError
 
 
 @register_system("pendulum", gym_id="safelearn/Pendulum-v0", max_episode_steps=200)  # as Gym's Pendulum-v1
@@ -87,7 +88,7 @@ class PendulumEnv(ControlAffineEnv):
         self.eps2 = check_positive("eps2", eps2)
         self.theta_ref = check_finite("theta_ref", theta_ref)
         if not 0.0 < cone <= math.pi:
-            raise ValueError(f"cone must lie in (0, pi], got {cone!r}")
+            raise ArgumentError(f"cone must lie in (0, pi], got {cone!r}")
         self.cone = float(cone)
         super().__init__(
             n=2,
@@ -104,7 +105,7 @@ class PendulumEnv(ControlAffineEnv):
             render_mode=render_mode,
         )
         if max(abs(self.start_low[0] - self.theta_ref), abs(self.start_high[0] - self.theta_ref)) > self.cone:
-            raise ValueError(
+            raise ArgumentError(
                 f"start_theta must lie inside the cone [theta_ref - cone, theta_ref + cone] = "
                 f"[{self.theta_ref - self.cone:.4f}, {self.theta_ref + self.cone:.4f}], got {start_theta!r}"
             )

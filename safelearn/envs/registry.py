@@ -18,6 +18,7 @@ import gymnasium
 from gymnasium.envs.registration import parse_env_id
 
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 
 __all__ = ["SYSTEMS", "import_submodules", "register_system", "unregister_system"]
 
@@ -42,34 +43,34 @@ def register_system(name: str, *, gym_id: str, max_episode_steps: int) -> Callab
         max_episode_steps: the episode limit gymnasium's TimeLimit applies (> 0).
 
     Raises:
-        ValueError: bad arguments, an abstract or non-module-level class, or a name or id already taken by
+        ArgumentError: bad arguments, an abstract or non-module-level class, or a name or id already taken by
             another class.
     """
     if not (isinstance(name, str) and name.isidentifier()):
-        raise ValueError(f"name must be a Python identifier such as 'mountain_car', got {name!r}")
+        raise ArgumentError(f"name must be a Python identifier such as 'mountain_car', got {name!r}")
     try:
         parse_env_id(gym_id)
     except (gymnasium.error.Error, TypeError) as err:
-        raise ValueError(
+        raise ArgumentError(
             f"gym_id must be a gymnasium id '[namespace/]Name-vN', got {gym_id!r}: {err}"
         ) from None
     if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
-        raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
+        raise ArgumentError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
 
     def decorate(cls: SystemT) -> SystemT:
         if not (inspect.isclass(cls) and issubclass(cls, ControlAffineEnv)) or inspect.isabstract(cls):
-            raise ValueError(f"register_system needs a concrete ControlAffineEnv subclass, got {cls!r}")
+            raise ArgumentError(f"register_system needs a concrete ControlAffineEnv subclass, got {cls!r}")
         entry = _entry_point(cls)
         if "<locals>" in cls.__qualname__:
-            raise ValueError(f"{entry} must be defined at module level (gymnasium imports it by name)")
+            raise ArgumentError(f"{entry} must be defined at module level (gymnasium imports it by name)")
         for other_name, other in SYSTEMS.items():
             if (other_name == name) != (_entry_point(other) == entry):
-                raise ValueError(
+                raise ArgumentError(
                     f"cannot register {entry} as {name!r}: {_entry_point(other)} is registered as {other_name!r}"
                 )
         spec = gymnasium.registry.get(gym_id)
         if spec is not None and spec.entry_point != entry:
-            raise ValueError(
+            raise ArgumentError(
                 f"gym_id {gym_id!r} is already registered to {spec.entry_point!r}, not {entry!r}"
             )
         # a re-registration (same class) replaces the spec without gymnasium's "Overriding" warning
@@ -87,7 +88,7 @@ def register_system(name: str, *, gym_id: str, max_episode_steps: int) -> Callab
 def unregister_system(name: str) -> type[ControlAffineEnv]:
     """Remove a system from `SYSTEMS` and its id from gymnasium's registry; returns its class."""
     if name not in SYSTEMS:
-        raise ValueError(f"no system named {name!r}; registered: {sorted(SYSTEMS)}")
+        raise ArgumentError(f"no system named {name!r}; registered: {sorted(SYSTEMS)}")
     cls = SYSTEMS.pop(name)
     gymnasium.registry.pop(cls.gym_id, None)
     return cls

@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
+
 BoxLike = float | Sequence[float] | np.ndarray | Tensor
 PROPOSED = "proposed"
 
@@ -80,13 +82,13 @@ def as_box(low: BoxLike, high: BoxLike) -> tuple[Tensor, Tensor]:
     lo = lo.detach().to(torch.float64).reshape(-1).clone()
     hi = hi.detach().to(torch.float64).reshape(-1).clone()
     if lo.numel() == 0 or lo.shape != hi.shape:
-        raise ValueError(
+        raise ArgumentError(
             f"low and high must be non-empty with the same length; got low={low!r}, high={high!r}"
         )
     if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
-        raise ValueError(f"low and high must be finite; got low={low!r}, high={high!r}")
+        raise ArgumentError(f"low and high must be finite; got low={low!r}, high={high!r}")
     if not (lo < hi).all():
-        raise ValueError(
+        raise ArgumentError(
             f"low must be strictly below high in every dimension; got low={low!r}, high={high!r}"
         )
     return lo, hi
@@ -105,7 +107,7 @@ def as_state(x: Tensor | np.ndarray) -> Tensor:
         x = torch.as_tensor(x)
     if not isinstance(x, Tensor) or x.ndim != 1:
         shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-        raise ValueError(f"x must be a 1-D tensor or array of shape (n,); got {shape}")
+        raise ArgumentError(f"x must be a 1-D tensor or array of shape (n,); got {shape}")
     return x.to(torch.float64)
 
 
@@ -119,7 +121,7 @@ def make_generator(seed: int | torch.Generator) -> torch.Generator:
     if isinstance(seed, torch.Generator):
         return seed
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
-        raise ValueError(f"seed must be an int or a torch.Generator; got {seed!r}")
+        raise ArgumentError(f"seed must be an int or a torch.Generator; got {seed!r}")
     return torch.Generator().manual_seed(int(seed))
 
 

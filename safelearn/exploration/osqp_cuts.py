@@ -23,6 +23,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import increment
 from safelearn.exploration.cone import Cone, box_argmin, polish
 
@@ -46,7 +47,7 @@ class CutWorkspace:
 
     def __init__(self, m: int, max_cuts: int = 50, eps: float = 1e-6, reuse: bool = True) -> None:
         if m < 1 or max_cuts < 1:
-            raise ValueError(f"m and max_cuts must be >= 1; got m={m}, max_cuts={max_cuts}")
+            raise ArgumentError(f"m and max_cuts must be >= 1; got m={m}, max_cuts={max_cuts}")
         self.m, self.max_cuts, self.reuse, self.eps = m, max_cuts, reuse, eps
         self.settings = dict(
             verbose=False, polishing=False, eps_abs=eps, eps_rel=eps, max_iter=4000, warm_starting=True
@@ -120,7 +121,7 @@ def cutting_planes(
     """osqp cutting planes for (3.17); the rescue (c-minimiser, boundary search) when they do not certify."""
     m = lo.shape[0]
     if ws.m != m or ws.max_cuts < max_iter:
-        raise ValueError(f"workspace is for m={ws.m}, {ws.max_cuts} cuts; need m={m}, max_iter={max_iter}")
+        raise ArgumentError(f"workspace is for m={ws.m}, {ws.max_cuts} cuts; need m={m}, max_iter={max_iter}")
     u = np.clip(r, lo, hi)
     if cone.value(u) <= 0.0:  # r was outside the box and its clip is admitted
         return u, "solved"

@@ -42,6 +42,7 @@ from torch import Tensor
 
 from safelearn.barriers import Barrier
 from safelearn.chance import ChanceConstraint
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_box, as_state, increment
 from safelearn.exploration.cone import Cone, Cone1D, box_argmin
 from safelearn.exploration.osqp_cuts import CutWorkspace, cutting_planes
@@ -107,16 +108,16 @@ def solve_qp_filter(
     lo, hi = _box_floats(low, high)
     m = len(lo)
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+        raise ArgumentError(f"method must be one of {METHODS}; got {method!r}")
     if method == "closed_form" and m != 1:
-        raise ValueError(f"method='closed_form' needs m = 1; got m = {m}")
+        raise ArgumentError(f"method='closed_form' needs m = 1; got m = {m}")
     if not (margin >= 0 and math.isfinite(margin)):
-        raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
+        raise ArgumentError(f"margin must be finite and >= 0; got {margin!r}")
     if max_iter < 1:
-        raise ValueError(f"max_iter must be >= 1; got {max_iter!r}")
+        raise ArgumentError(f"max_iter must be >= 1; got {max_iter!r}")
     shapes = (_shape(c), _shape(L), _shape(u_ref))
     if shapes != ((1 + m,), (1 + m, 1 + m), (m,)):
-        raise ValueError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
+        raise ArgumentError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
     stats = {} if stats is None else stats
     increment(stats, "qp/calls")
     c_l, L_l, r_l = _floats(c), _floats(L), _floats(u_ref)
@@ -124,7 +125,7 @@ def solve_qp_filter(
     if not (all(map(math.isfinite, c_l)) and all(map(math.isfinite, L_l)) and math.isfinite(kappa + zeta)):
         return failed_result(lo, hi, stats)
     if kappa < 0:
-        raise ValueError(f"kappa must be >= 0; got {kappa}")
+        raise ArgumentError(f"kappa must be >= 0; got {kappa}")
     finite_ref = all(map(math.isfinite, r_l))
     if m == 1 and method != "osqp":
         cone1 = Cone1D(*c_l, *L_l, kappa, zeta, margin)
@@ -184,7 +185,7 @@ def _box_floats(low: BoxLike, high: BoxLike) -> tuple[list[float], list[float]]:
         and all(a < b for a, b in zip(lo, hi, strict=True))
     )
     if not ok:
-        as_box(low, high)  # raises the descriptive ValueError
+        as_box(low, high)  # raises the descriptive ArgumentError
     return lo, hi
 
 
@@ -232,17 +233,17 @@ class QPFilter(Explorer):
     ) -> None:
         super().__init__(low, high)
         if method not in METHODS or (method == "closed_form" and self.m != 1):
-            raise ValueError(
+            raise ArgumentError(
                 f"method must be one of {METHODS} ('closed_form' only for m = 1); got {method!r}"
             )
         if not (margin >= 0 and math.isfinite(margin)):
-            raise ValueError(f"margin must be finite and >= 0; got {margin!r}")
+            raise ArgumentError(f"margin must be finite and >= 0; got {margin!r}")
         if not isinstance(constraint, ChanceConstraint):
-            raise ValueError(f"constraint must be a ChanceConstraint; got {constraint!r}")
+            raise ArgumentError(f"constraint must be a ChanceConstraint; got {constraint!r}")
         self.model, self.barrier, self.constraint = model, barrier, constraint
         self.base = base if base is not None else RandomExplorer(self.low, self.high, seed)
         if self.base.m != self.m:
-            raise ValueError(f"base explorer has m={self.base.m}; the filter's box has m={self.m}")
+            raise ArgumentError(f"base explorer has m={self.base.m}; the filter's box has m={self.m}")
         self.margin, self.method, self.max_iter = float(margin), method, max_iter
         self.workspace = CutWorkspace(self.m, max_cuts=max_iter, eps=eps)
 

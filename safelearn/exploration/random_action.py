@@ -3,6 +3,7 @@
 import torch
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator, uniform
 
 
@@ -25,7 +26,7 @@ class RandomExplorer(Explorer):
     def __init__(self, low: BoxLike, high: BoxLike, seed: int | torch.Generator = 0, hold: int = 1) -> None:
         super().__init__(low, high)
         if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
-            raise ValueError(f"hold must be an int >= 1; got {hold!r}")
+            raise ArgumentError(f"hold must be an int >= 1; got {hold!r}")
         self.hold = hold
         self.generator = make_generator(seed)
         self._held: Tensor | None = None

@@ -8,6 +8,7 @@ from torch import Tensor
 
 from safelearn.barriers import Barrier
 from safelearn.chance import ChanceConstraint
+from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator, uniform
 from safelearn.models.base import DynamicsModel
 
@@ -58,13 +59,13 @@ class UCBExplorer(Explorer):
     ) -> None:
         super().__init__(low, high)
         if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0 <= beta < math.inf:
-            raise ValueError(f"beta must be a finite number >= 0; got {beta!r}")
+            raise ArgumentError(f"beta must be a finite number >= 0; got {beta!r}")
         if isinstance(n_candidates, bool) or not isinstance(n_candidates, int) or n_candidates < 1:
-            raise ValueError(f"n_candidates must be an int >= 1; got {n_candidates!r}")
+            raise ArgumentError(f"n_candidates must be an int >= 1; got {n_candidates!r}")
         if isinstance(n_grid, bool) or not isinstance(n_grid, int) or n_grid < 0 or n_grid == 1:
-            raise ValueError(f"n_grid must be 0 or an int >= 2; got {n_grid!r}")
+            raise ArgumentError(f"n_grid must be 0 or an int >= 2; got {n_grid!r}")
         if getattr(model, "m", self.m) != self.m:
-            raise ValueError(f"model.m={model.m} does not match the action box of dimension {self.m}")
+            raise ArgumentError(f"model.m={model.m} does not match the action box of dimension {self.m}")
         self.model = model
         self.beta = float(beta)
         self.n_candidates = n_candidates
@@ -72,10 +73,10 @@ class UCBExplorer(Explorer):
         self.generator = make_generator(seed)
         self.scale = None if scale is None else torch.as_tensor(scale, dtype=torch.float64).reshape(-1)
         if self.scale is not None and not (torch.isfinite(self.scale).all() and (self.scale > 0).all()):
-            raise ValueError(f"scale must be finite and positive; got {scale!r}")
+            raise ArgumentError(f"scale must be finite and positive; got {scale!r}")
         self.restrict_to_admitted = bool(restrict_to_admitted)
         if self.restrict_to_admitted and (barrier is None or constraint is None):
-            raise ValueError(
+            raise ArgumentError(
                 f"restrict_to_admitted=True needs barrier and constraint; got {barrier!r}, {constraint!r}"
             )
         self.barrier = barrier

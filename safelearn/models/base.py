@@ -12,6 +12,8 @@ from typing import NamedTuple, Self
 import torch
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
+
 DTYPE = torch.float64
 
 
@@ -126,28 +128,30 @@ def _ubar(u: Tensor, m: int) -> Tensor:
     """ū = [1; u] row-wise: (b, m) -> (b, 1+m), float64."""
     u = torch.as_tensor(u, dtype=DTYPE)
     if u.ndim != 2 or u.shape[1] != m:
-        raise ValueError(f"u must have shape (batch, {m}); got {tuple(u.shape)}")
+        raise ArgumentError(f"u must have shape (batch, {m}); got {tuple(u.shape)}")
     return torch.cat([torch.ones_like(u[:, :1]), u], dim=1)
 
 
 def check_transitions(X: Tensor, U: Tensor, Xdot: Tensor, n: int, m: int) -> tuple[Tensor, Tensor, Tensor]:
-    """float64 (k, n), (k, m), (k, n) finite transitions with k >= 1, else ValueError naming the argument."""
+    """float64 (k, n), (k, m), (k, n) finite transitions with k >= 1, else ArgumentError naming the argument."""
     arrays = []
     for name, value, width in (("X", X, n), ("U", U, m), ("Xdot", Xdot, n)):
         if value is None:
-            raise ValueError(f"{name} is required")
+            raise ArgumentError(f"{name} is required")
         t = torch.as_tensor(value, dtype=DTYPE)
         if t.ndim != 2 or t.shape[1] != width:
-            raise ValueError(f"{name} must have shape (k, {width}); got {tuple(t.shape)}")
+            raise ArgumentError(f"{name} must have shape (k, {width}); got {tuple(t.shape)}")
         if t.shape[0] == 0:
-            raise ValueError(f"{name} is empty: at least one transition is needed")
+            raise ArgumentError(f"{name} is empty: at least one transition is needed")
         if not torch.isfinite(t).all():
-            raise ValueError(
+            raise ArgumentError(
                 f"{name} must be finite; it has {int((~torch.isfinite(t)).sum())} non-finite entries"
             )
         arrays.append(t)
     if len({t.shape[0] for t in arrays}) != 1:
-        raise ValueError(f"X, U, Xdot must have the same number of rows; got {[t.shape[0] for t in arrays]}")
+        raise ArgumentError(
+            f"X, U, Xdot must have the same number of rows; got {[t.shape[0] for t in arrays]}"
+        )
     return arrays[0], arrays[1], arrays[2]
 
 
@@ -155,7 +159,7 @@ def check_states(x: Tensor, n: int, name: str) -> Tensor:
     """float64 (b, n) states (non-finite entries propagate to NaN moments, which callers reject)."""
     t = torch.as_tensor(x, dtype=DTYPE)
     if t.ndim != 2 or t.shape[1] != n:
-        raise ValueError(f"{name} must have shape (batch, {n}); got {tuple(t.shape)}")
+        raise ArgumentError(f"{name} must have shape (batch, {n}); got {tuple(t.shape)}")
     return t
 
 

@@ -38,6 +38,7 @@ from gpytorch.kernels import IndexKernel, RBFKernel
 from gpytorch.priors import LogNormalPrior, Prior
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DTYPE
 
 NOISE_FLOOR = 1e-6  # default lower bound of σ², the noise-to-signal variance ratio (`MatrixVariateGP`)
@@ -202,18 +203,18 @@ def _scale(s: Tensor) -> Tensor:
 
 
 def _as_matrix(value: Tensor | Sequence, name: str, shape: tuple[int, ...]) -> Tensor:
-    """float64 tensor of the given shape with finite entries, else ValueError naming `name`."""
+    """float64 tensor of the given shape with finite entries, else ArgumentError naming `name`."""
     t = torch.as_tensor(value, dtype=DTYPE)
     if tuple(t.shape) != shape:
-        raise ValueError(f"{name} must have shape {shape}; got {tuple(t.shape)}")
+        raise ArgumentError(f"{name} must have shape {shape}; got {tuple(t.shape)}")
     if not torch.isfinite(t).all():
-        raise ValueError(f"{name} must be finite; got {t}")
+        raise ArgumentError(f"{name} must be finite; got {t}")
     return t
 
 
 def _as_spd(value: Tensor | Sequence, name: str, size: int) -> Tensor:
-    """Symmetric positive definite (size, size) float64 matrix, else ValueError."""
+    """Symmetric positive definite (size, size) float64 matrix, else ArgumentError."""
     t = _as_matrix(value, name, (size, size))
     if not torch.allclose(t, t.T, rtol=1e-10, atol=1e-12) or torch.linalg.eigvalsh(t)[0] <= 0:
-        raise ValueError(f"{name} must be symmetric positive definite; got {t.tolist()}")
+        raise ArgumentError(f"{name} must be symmetric positive definite; got {t.tolist()}")
     return 0.5 * (t + t.T)

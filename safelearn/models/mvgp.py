@@ -53,6 +53,7 @@ from gpytorch.constraints import GreaterThan, Interval
 from gpytorch.priors import Prior
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, check_states, check_transitions
 from safelearn.models.hyperparameters import (
     NOISE_FLOOR,
@@ -72,10 +73,10 @@ def _priors(prior_mean: PriorMean, lengthscale_prior: Prior | str | None, n: int
     if isinstance(prior_mean, Tensor):
         prior_mean = _as_matrix(prior_mean, "prior_mean", (n, 1 + m))
     elif prior_mean is not None and not callable(prior_mean):
-        raise ValueError(f"prior_mean must be None, an (n, 1+m) tensor or a callable; got {prior_mean!r}")
+        raise ArgumentError(f"prior_mean must be None, an (n, 1+m) tensor or a callable; got {prior_mean!r}")
     if isinstance(lengthscale_prior, str):
         if lengthscale_prior != "default":
-            raise ValueError(
+            raise ArgumentError(
                 f"lengthscale_prior must be a gpytorch Prior, None or 'default'; got {lengthscale_prior!r}"
             )
         lengthscale_prior = default_lengthscale_prior()
@@ -141,9 +142,9 @@ class MatrixVariateGP(DynamicsModel):
     ) -> None:
         for name, value, low in (("n", n, 1), ("m", m, 1), ("iterations", iterations, 0)):
             if not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an int >= {low}; got {value!r}")
+                raise ArgumentError(f"{name} must be an int >= {low}; got {value!r}")
         if optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}; got {optimizer!r}")
+            raise ArgumentError(f"optimizer must be one of {OPTIMIZERS}; got {optimizer!r}")
         lr = (1.0 if optimizer == "lbfgs" else 0.1) if lr is None else lr
         for name, value in (
             ("lr", lr),
@@ -152,11 +153,11 @@ class MatrixVariateGP(DynamicsModel):
             ("noise_floor", noise_floor),
         ):
             if not (value > 0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be positive and finite; got {value!r}")
+                raise ArgumentError(f"{name} must be positive and finite; got {value!r}")
         if max_points is not None and (not isinstance(max_points, int) or max_points < 1):
-            raise ValueError(f"max_points must be None or an int >= 1; got {max_points!r}")
+            raise ArgumentError(f"max_points must be None or an int >= 1; got {max_points!r}")
         if selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {SELECTIONS}; got {selection!r}")
+            raise ArgumentError(f"selection must be one of {SELECTIONS}; got {selection!r}")
         self.n, self.m = n, m
         self.prior_mean, lengthscale_prior = _priors(prior_mean, lengthscale_prior, n, m)
         self.settings = Settings(optimizer, iterations, lr, tolerance_grad, tolerance_change)
@@ -209,12 +210,12 @@ class MatrixVariateGP(DynamicsModel):
         """Set ℓ (n,) > 0, A (n, n) and B̄ (1+m, 1+m) symmetric positive definite, σ² > 0; re-condition."""
         ell = _as_matrix(lengthscale, "lengthscale", (self.n,))
         if (ell <= 0).any():
-            raise ValueError(f"lengthscale must be positive; got {ell.tolist()}")
+            raise ArgumentError(f"lengthscale must be positive; got {ell.tolist()}")
         A = _as_spd(A, "A", self.n)
         Bbar = _as_spd(Bbar, "Bbar", 1 + self.m)
         lower = float(self.hyper.raw_noise_constraint.lower_bound)
         if not (math.isfinite(noise) and noise > lower):
-            raise ValueError(f"noise must be finite and > {lower:g} (the noise constraint); got {noise!r}")
+            raise ArgumentError(f"noise must be finite and > {lower:g} (the noise constraint); got {noise!r}")
         self.hyper.set(ell, A, Bbar, noise)
         self.has_hyperparameters = True
         self._refresh()
@@ -329,7 +330,7 @@ class MatrixVariateGP(DynamicsModel):
     def log_marginal_likelihood(self) -> Tensor:
         """log p(Y) of the conditioned data at the current hyperparameters (a 0-d tensor)."""
         if self.num_points == 0:
-            raise ValueError("log_marginal_likelihood needs data: call fit or condition first")
+            raise ArgumentError("log_marginal_likelihood needs data: call fit or condition first")
         with torch.no_grad():
             return self._log_marginal_likelihood(self.X_train, *self._targets(*self._data()))
 

@@ -9,6 +9,7 @@ from typing import Protocol, Self
 import torch
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DTYPE, DynamicsModel, Jet, Posterior, check_states, drift_jacobian
 
 
@@ -31,7 +32,7 @@ class OracleModel(DynamicsModel):
     def __init__(self, env: _HasDynamics) -> None:
         for name in ("drift", "gain"):
             if not callable(getattr(env, name, None)):
-                raise ValueError(f"env must have a callable {name}(x); got {env!r}")
+                raise ArgumentError(f"env must have a callable {name}(x); got {env!r}")
         self.env = env
         self.n, self.m = int(env.n), int(env.m)
 
@@ -73,7 +74,7 @@ class OracleModel(DynamicsModel):
             F = torch.cat([self.env.drift(x).unsqueeze(-1), self.env.gain(x)], dim=-1).to(DTYPE)
         expected = (x.shape[0], self.n, 1 + self.m)
         if tuple(F.shape) != expected:
-            raise ValueError(f"env drift/gain give F of shape {tuple(F.shape)}; expected {expected}")
+            raise ArgumentError(f"env drift/gain give F of shape {tuple(F.shape)}; expected {expected}")
         return F
 
     @staticmethod

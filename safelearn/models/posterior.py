@@ -17,6 +17,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DTYPE, Jet, Posterior, drift_jacobian
 from safelearn.models.kernel import cholesky, gram, rbf
 
@@ -38,7 +39,7 @@ def prior_mean_at(prior_mean: PriorMean, x: Tensor, n: int, c: int) -> Tensor:
         return prior_mean.expand(shape).clone()
     out = prior_mean(x)
     if tuple(out.shape) != shape:
-        raise ValueError(f"prior_mean(x) must have shape {shape}; got {tuple(out.shape)}")
+        raise ArgumentError(f"prior_mean(x) must have shape {shape}; got {tuple(out.shape)}")
     return out.to(DTYPE)
 
 

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.models.base import DTYPE, DynamicsModel, Posterior, _ubar
 
 Policy = Callable[..., Tensor]  # (b, n) states [, (b,) batch rows if indexed] -> (b, m) actions
@@ -68,7 +69,7 @@ def sample_dynamics(post: Posterior, generator: torch.Generator) -> Tensor:
         (b, n, 1+m) draws of F.
     """
     if not isinstance(generator, torch.Generator):
-        raise ValueError(f"generator must be a torch.Generator; got {generator!r}")
+        raise ArgumentError(f"generator must be a torch.Generator; got {generator!r}")
     M, B, A = post
     finite = torch.isfinite(M).flatten(1).all(1) & torch.isfinite(B).flatten(1).all(1)
     finite &= bool(torch.isfinite(A).all())
@@ -108,11 +109,11 @@ def model_rollout(
         indexed: call the policy as policy(x, rows), rows (a,) the batch rows of x.
     """
     if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
+        raise ArgumentError(f"mode must be one of {MODES}; got {mode!r}")
     if mode == "sample" and not isinstance(generator, torch.Generator):
-        raise ValueError(f"mode='sample' needs a torch.Generator as generator; got {generator!r}")
+        raise ArgumentError(f"mode='sample' needs a torch.Generator as generator; got {generator!r}")
     if (model.n, model.m) != (env.n, env.m):
-        raise ValueError(f"model has (n, m) = {(model.n, model.m)} but env has {(env.n, env.m)}")
+        raise ArgumentError(f"model has (n, m) = {(model.n, model.m)} but env has {(env.n, env.m)}")
 
     def xdot(x: Tensor, u: Tensor) -> Tensor:
         F = model.mean(x) if mode == "mean" else sample_dynamics(model.posterior(x), generator)
@@ -138,7 +139,7 @@ def rollout_error(
     the env's state units, unweighted. Fail safe: inf if any model rollout failed or nothing is comparable.
     """
     if not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be an int >= 1; got {steps!r}")
+        raise ArgumentError(f"steps must be an int >= 1; got {steps!r}")
     pred = model_rollout(model, env, policy, x0, steps, mode="mean")
     true = true_rollout(env, policy, x0, steps)
     both = pred.alive & true.alive  # (T, b): states[t + 1] valid in both
@@ -160,9 +161,9 @@ def _rollout(
     """The batched loop shared by model and true rollouts; xdot(x, u) -> (b, n) gives the state derivative."""
     x = torch.as_tensor(x0, dtype=DTYPE)
     if x.ndim != 2 or x.shape[1] != env.n or not torch.isfinite(x).all():
-        raise ValueError(f"x0 must be a finite (batch, {env.n}) tensor; got shape {tuple(x.shape)}")
+        raise ArgumentError(f"x0 must be a finite (batch, {env.n}) tensor; got shape {tuple(x.shape)}")
     if not isinstance(horizon, int) or horizon < 0:
-        raise ValueError(f"horizon must be an int >= 0; got {horizon!r}")
+        raise ArgumentError(f"horizon must be an int >= 0; got {horizon!r}")
     b, m = x.shape[0], env.m
     states = x.new_empty(horizon + 1, b, env.n)
     states[0] = x
@@ -179,7 +180,9 @@ def _rollout(
         xa = states[t, idx]  # (a, n)
         u = torch.as_tensor(policy(xa, idx) if indexed else policy(xa), dtype=DTYPE)
         if tuple(u.shape) != (idx.numel(), m):
-            raise ValueError(f"policy must map (b, {env.n}) states to (b, {m}) actions; got {tuple(u.shape)}")
+            raise ArgumentError(
+                f"policy must map (b, {env.n}) states to (b, {m}) actions; got {tuple(u.shape)}"
+            )
         u = env.clip_action(u)
         x_next, clip = env.integrate(xa, xdot(xa, u))  # (a, n), (a,)
         r = env.reward(xa, u, x_next)  # (a,)

@@ -48,7 +48,7 @@ def cli(tmp_path, monkeypatch, capsys):
         (["env.alpha=abc"], "error: env.alpha=abc: must be a number, like the default 0.0015"),
         (
             ["+env.colour=red"],
-            "error: env: MountainCarEnv: got an unexpected keyword argument 'colour'",
+            "error: env.colour=red: no such argument of MountainCarEnv; allowed: alpha, beta,",
         ),
         (["+model.lr=-1"], "error: model: lr must be positive and finite; got -1"),
         (["bound=gaussian", "p=0.3"], "error: p=0.3: with bound=gaussian must be > 0.5"),

@@ -60,13 +60,20 @@ def test_a_bug_in_a_constructor_is_a_traceback_not_a_config_error(target, error)
         (["+model.lr=-1"], "model: lr must be positive"),  # the constructor's own check
         (
             ["+model.colour=red"],
-            "model: MatrixVariateGP.__init__() got an unexpected keyword argument 'colour'",
+            "model.colour=red: no such argument of mvgp; allowed: prior_mean, iterations,",
         ),
-        (["model._target_=experiments.factories.nope"], "model: Error locating target"),
+        (
+            ["+optimizer.policy.colour=red"],
+            "optimizer.policy.colour=red: no such argument of rbf_policy; allowed:",
+        ),
+        (
+            ["model._target_=experiments.factories.nope"],
+            "model._target_=experiments.factories.nope: cannot be",
+        ),
     ],
 )
 def test_a_bad_constructor_argument_is_one_config_line(overrides, message):
-    (cfg,) = check_command_line(overrides)
+    (cfg,) = check_command_line(["+experiment=exp3", *overrides])
     with pytest.raises(ConfigError) as info:
         runner.build(cfg)
     assert str(info.value).startswith(message) and "\n" not in str(info.value)

@@ -24,6 +24,7 @@ from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.agents.sources import DataSource, LearnedModel, TrueSystem
 from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.seeding import Streams
 
 MULTIPLIERS = ("fixed", "auto")
@@ -65,10 +66,10 @@ class ActorCriticOptimizer(PolicyOptimizer):
     ) -> None:
         super().__init__(policy(env=env, streams=streams))
         if multiplier not in MULTIPLIERS:
-            raise ValueError(f"multiplier={multiplier!r}: allowed: {', '.join(MULTIPLIERS)}")
+            raise ArgumentError(f"multiplier={multiplier!r}: allowed: {', '.join(MULTIPLIERS)}")
         for name, value in (("rollouts", rollouts), ("epochs", epochs)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}={value!r}: must be an int >= 1")
+                raise ArgumentError(f"{name}={value!r}: must be an int >= 1")
         critic = LinearCritic(self.policy.features, seed=streams.integer("critic"))
         self.agent = ActorCritic(
             self.policy,
@@ -117,7 +118,7 @@ class ActorCriticOptimizer(PolicyOptimizer):
             )
             metrics, rate = update.metrics("policy"), update.violation_rate
         else:
-            raise ValueError(f"source must be a TrueSystem or a LearnedModel; got {type(source).__name__}")
+            raise ArgumentError(f"source must be a TrueSystem or a LearnedModel; got {type(source).__name__}")
         self.multiplier.update(rate)
         return metrics | {"policy/lam": self.lam}
 

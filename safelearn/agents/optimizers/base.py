@@ -21,6 +21,7 @@ from typing import Any
 from safelearn.agents.networks import GaussianActor
 from safelearn.agents.sources import DataSource
 from safelearn.chance import ChanceConstraint
+from safelearn.errors import ArgumentError
 
 
 class PolicyOptimizer(ABC):
@@ -35,7 +36,7 @@ class PolicyOptimizer(ABC):
 
     def __init__(self, policy: GaussianActor) -> None:
         if not isinstance(policy, GaussianActor):
-            raise ValueError(f"policy must be a GaussianActor; got {type(policy).__name__}")
+            raise ArgumentError(f"policy must be a GaussianActor; got {type(policy).__name__}")
         self.policy = policy
         self.history: list[dict[str, float]] = []
 

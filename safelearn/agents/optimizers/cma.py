@@ -44,6 +44,7 @@ from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.agents.sources import DataSource
 from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.models.rollout import Rollout
 from safelearn.seeding import Streams
 
@@ -126,9 +127,9 @@ class CMAPolicySearch(PolicyOptimizer):
             ("horizon", 1 if horizon is None else horizon, 1),
         ):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name}={value!r}: must be an int >= {low}")
+                raise ArgumentError(f"{name}={value!r}: must be an int >= {low}")
         if constraint not in CONSTRAINTS:
-            raise ValueError(f"constraint={constraint!r}: allowed: {', '.join(CONSTRAINTS)}")
+            raise ArgumentError(f"constraint={constraint!r}: allowed: {', '.join(CONSTRAINTS)}")
         for name, value, positive in (
             ("sigma0", sigma0, True),
             ("margin", margin, False),
@@ -136,11 +137,13 @@ class CMAPolicySearch(PolicyOptimizer):
             ("failed_c", failed_c, True),
         ):
             if not (isinstance(value, int | float) and math.isfinite(value) and (value > 0 or not positive)):
-                raise ValueError(f"{name}={value!r}: must be a finite number {'> 0' if positive else ''}")
+                raise ArgumentError(f"{name}={value!r}: must be a finite number {'> 0' if positive else ''}")
         if progress_weight < 0 or margin < 0:
-            raise ValueError(f"margin and progress_weight must be >= 0; got {margin!r}, {progress_weight!r}")
+            raise ArgumentError(
+                f"margin and progress_weight must be >= 0; got {margin!r}, {progress_weight!r}"
+            )
         if progress_index is not None and not 0 <= progress_index < env.n:
-            raise ValueError(f"progress_index={progress_index!r}: must be None or in [0, {env.n})")
+            raise ArgumentError(f"progress_index={progress_index!r}: must be None or in [0, {env.n})")
         self.env = env
         self.popsize, self.sigma0 = popsize, float(sigma0)
         self.generations, self.warm_generations, self.warm_every = generations, warm_generations, warm_every
