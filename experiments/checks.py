@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from experiments.config import ConfigError
-from safelearn.barriers import ecbf_invariant
+from safelearn.ecbf import ecbf_invariant
 from safelearn.envs.base import ControlAffineEnv
 
 START_CHECKS = ("refuse", "warn")

@@ -31,8 +31,8 @@ from tqdm import tqdm
 from experiments import aggregate, checks
 from experiments.runner import Context, fit_metrics
 from safelearn import plots
-from safelearn.barriers import true_cbc
 from safelearn.data import PairSet, randomized_rollouts, seed_data
+from safelearn.ecbf import true_cbc
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.loop import ON_INFEASIBLE, Exploration, explore_episode
 from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced

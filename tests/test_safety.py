@@ -13,12 +13,13 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from safelearn import safety
-from safelearn.barriers import AngularSectorBarrier, Barrier, HalfSpaceBarrier, true_cbc
+from safelearn.barriers import AngularSectorBarrier, Barrier, HalfSpaceBarrier
+from safelearn.ecbf import true_cbc
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.models.base import Jet, Posterior
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
+from safelearn.moments import form_r2
 from safelearn.safety import (
     CBCForm,
     Verification,
@@ -300,7 +301,7 @@ def test_mean_affine_variance_quadratic_q_psd(system: str, model_for: ModelFacto
     form = cbc_form(model, barrier, x)
     assert form.ok.all()
     # Q is PSD before the projection (which would hide a wrong sign): Cov(w) computed by Isserlis.
-    _, raw_Q, _ = safety._form_r2(model, x, barrier.h(x), barrier.grad(x), barrier.hess(x), barrier.k_alpha)
+    _, raw_Q, _ = form_r2(model, x, barrier.h(x), barrier.grad(x), barrier.hess(x), barrier.k_alpha)
     eig = torch.linalg.eigvalsh(raw_Q)
     assert (eig >= -1e-12 * eig.abs().max(-1, keepdim=True).values).all()
     torch.testing.assert_close(form.Q, raw_Q)  # so the projection changed nothing

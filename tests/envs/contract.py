@@ -20,7 +20,8 @@ from gymnasium.utils.env_checker import check_env
 from torch import Tensor
 from torch.func import jacrev, vmap
 
-from safelearn.barriers import Barrier, HalfSpaceBarrier, ecbf_invariant, true_cbc
+from safelearn.barriers import Barrier, HalfSpaceBarrier
+from safelearn.ecbf import ecbf_invariant, true_cbc
 from safelearn.envs import ControlAffineEnv
 
 System = type[ControlAffineEnv]

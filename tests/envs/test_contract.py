@@ -15,7 +15,8 @@ import pytest
 import torch
 from torch import Tensor
 
-from safelearn.barriers import HalfSpaceBarrier, ecbf_invariant, true_cbc
+from safelearn.barriers import HalfSpaceBarrier
+from safelearn.ecbf import ecbf_invariant, true_cbc
 from safelearn.envs import SYSTEMS, ControlAffineEnv, register_system, unregister_system
 from safelearn.envs.base import check_finite, check_nonnegative, check_positive
 

@@ -11,8 +11,8 @@ import torch
 
 from experiments import exp1, runner
 from experiments.config import check_command_line
-from safelearn.barriers import true_cbc
 from safelearn.data import randomized_rollouts, seed_data
+from safelearn.ecbf import true_cbc
 from safelearn.tracking import MemoryTracker
 
 TINY = [

@@ -1,7 +1,7 @@
 """Tests of the CBF-QP safety filter (3.17): the projection, the fallback rule, QPFilter with real models.
 
 References: the dense grid of qp_instances and, for the integration tests, the true CBC of
-Mountain Car (barriers.true_cbc) under the oracle model.
+Mountain Car (ecbf.true_cbc) under the oracle model.
 """
 
 import math
@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from safelearn import safety
-from safelearn.barriers import true_cbc
 from safelearn.chance import ChanceConstraint
+from safelearn.ecbf import true_cbc
 from safelearn.envs import MountainCarEnv
 from safelearn.exploration import CutWorkspace, Proposal, QPFilter, QPResult, RandomExplorer, solve_qp_filter
 from safelearn.exploration.qp_filter import STAT_KEYS
