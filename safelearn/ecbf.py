@@ -63,20 +63,13 @@ def true_cbc(
             f"got {tuple(x.shape)} and {tuple(u.shape)}"
         )
     k = barrier.k_alpha.to(x)
-
-    def h_single(x1: Tensor) -> Tensor:
-        return barrier.h(x1.unsqueeze(0)).squeeze(0)
-
-    def lf_h_single(x1: Tensor) -> Tensor:
-        return torch.dot(grad(h_single)(x1), drift(x1.unsqueeze(0)).squeeze(0))
-
     f = drift(x)  # (b, n)
     g = gain(x)  # (b, n, m)
     if g.ndim != 3 or g.shape[:2] != x.shape or g.shape[2] != u.shape[1]:
         raise ArgumentError(f"gain(x) must be (batch, n, m) = {(*x.shape, u.shape[1])}, got {tuple(g.shape)}")
     xdot = f + (g @ u.unsqueeze(-1)).squeeze(-1)  # (b, n)
     h = barrier.h(x)
-    a = vmap(grad(h_single))(x)  # (b, n)
+    a = vmap(grad(_h_single(barrier)))(x)  # (b, n)
     if r == 1:
         return (a * xdot).sum(-1) + k[0] * h
     lg_h = (a.unsqueeze(-1) * g).sum(-2)  # (b, m)
@@ -86,9 +79,20 @@ def true_cbc(
             f"barrier declares relative_degree=2 but L_g h = {lg_h.detach().flatten()[:4].tolist()} != 0; "
             "use relative_degree=1 for this barrier and system"
         )
-    p = vmap(grad(lf_h_single))(x)  # ∇(L_f h), (b, n)
+    p = vmap(grad(_lf_h_single(barrier, drift)))(x)  # ∇(L_f h), (b, n)
     lf_h = (a * f).sum(-1)
     return (p * xdot).sum(-1) + k[0] * h + k[1] * lf_h
+
+
+def _h_single(barrier: Barrier) -> Callable[[Tensor], Tensor]:
+    """h of one state (n,) -> (), for torch.func."""
+    return lambda x1: barrier.h(x1.unsqueeze(0)).squeeze(0)
+
+
+def _lf_h_single(barrier: Barrier, drift: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """L_f h = ∇hᵀf of one state (n,) -> (), for torch.func."""
+    h_single = _h_single(barrier)
+    return lambda x1: torch.dot(grad(h_single)(x1), drift(x1.unsqueeze(0)).squeeze(0))
 
 
 class InvariantCheck(NamedTuple):

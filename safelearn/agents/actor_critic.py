@@ -165,8 +165,24 @@ class ActorCritic:
         # φ(x) once for the critic and the actor when they share the frozen map.
         phi = self.critic.features(x)  # (b, n_components)
         phi_actor = phi if self.actor.features is self.critic.features else None
+        td_error, critic_loss = self._critic_step(phi, x_next, terminal, surrogate)
+        log_prob, actor_loss = self._actor_step(x, u, phi_actor, td_error, penalty, lam, constraint)
 
-        # TD error (2.46) with the terminal mask: no bootstrap from a terminal x'.
+        return UpdateInfo(
+            td_error=td_error.detach(),
+            reward=surrogate,
+            penalty=penalty,
+            log_prob=log_prob.detach(),
+            critic_loss=critic_loss.item(),
+            actor_loss=actor_loss.item(),
+            n_failed=int(failed.sum()),
+        )
+
+    def _critic_step(
+        self, phi: Tensor, x_next: Tensor, terminal: Tensor, surrogate: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The TD error (2.46) of the surrogate reward and the critic step (2.47); returns (δ (b,), the loss)."""
+        # TD error with the terminal mask: no bootstrap from a terminal x'.
         with torch.no_grad():
             v_next = self.critic(x_next)  # (b,)
         value = self.critic.value(phi)  # (b,)
@@ -177,9 +193,21 @@ class ActorCritic:
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
         self.critic_optimizer.step()
+        return td_error, critic_loss
 
-        # Actor step (2.49): θ ← θ + η_θ δ ∇_θ log π(u|x), as a gradient step on −δ·log π(u|x).
-        policy = self.actor.distribution(x, phi_actor)
+    def _actor_step(
+        self,
+        x: Tensor,
+        u: Tensor,
+        phi: Tensor | None,
+        td_error: Tensor,
+        penalty: Tensor,
+        lam: float,
+        constraint: Callable[[Tensor], Tensor] | None,
+    ) -> tuple[Tensor, Tensor]:
+        """The actor step (2.49) with the critic's δ; returns (log π(u|x) (b,), the loss)."""
+        # θ ← θ + η_θ δ ∇_θ log π(u|x), as a gradient step on −δ·log π(u|x).
+        policy = self.actor.distribution(x, phi)
         log_prob = policy.log_prob(u).sum(-1)  # (b,)  independent over m
         if not self.reparameterize:
             actor_loss = -(td_error.detach() * log_prob).mean()
@@ -191,16 +219,7 @@ class ActorCritic:
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step()
-
-        return UpdateInfo(
-            td_error=td_error.detach(),
-            reward=surrogate,
-            penalty=penalty,
-            log_prob=log_prob.detach(),
-            critic_loss=critic_loss.item(),
-            actor_loss=actor_loss.item(),
-            n_failed=int(failed.sum()),
-        )
+        return log_prob, actor_loss
 
     def state_dict(self) -> dict[str, Any]:
         """Actor and critic weights and both optimiser states (the frozen features are saved apart)."""

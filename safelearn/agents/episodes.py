@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -105,31 +106,15 @@ def policy_episode(
     out.min_h = float(env.barrier.h(x[None])[0])
     for _ in range(horizon):
         u = agent.actor.sample(x[None], generator)  # (1, m), line 4
-        applied = u
-        if shield is not None:
-            result = shield.filter(x, env.clip_action(u)[0])
-            out.shield_repairs += result.status == "solved"
-            out.shield_fallbacks += result.status in ("fallback", "failed")
-            applied = result.u[None].to(u)
+        applied = u if shield is None else _shielded(shield, env, x, u, out)
         c_of = constraint.function(constraint.form(model, env.barrier, x[None]))
         c = c_of(env.clip_action(applied)).detach()  # (1,), +inf if not computable
         out.violations += int(not bool(c[0] < 0))
         obs, reward, terminated, _, info = env.step(applied[0].numpy())  # line 5
         x_next = torch.as_tensor(obs, dtype=torch.float64)
         if learn:  # lines 6-8 with the surrogate reward (3.13)
-            step = agent.update(
-                x[None],
-                applied,
-                torch.tensor([reward], dtype=torch.float64),
-                x_next[None],
-                torch.tensor([terminated]),
-                c,
-                lam,
-                constraint=(lambda v, fn=c_of: fn(env.clip_action(v))) if agent.reparameterize else None,
-            )
-            out.penalty += float(step.penalty.sum())
-            out.c_failed += step.n_failed
-            out.td_error += float(step.td_error.abs().sum())
+            transition = (x, applied, float(reward), x_next, bool(terminated))
+            _learn(agent, env, transition, c, c_of, lam, out)
         else:
             out.c_failed += int(not bool(torch.isfinite(c[0])))
         out.ret += float(reward)
@@ -143,6 +128,40 @@ def policy_episode(
             out.goal = bool(info["goal"])
             break
     return out
+
+
+def _shielded(shield: QPFilter, env: ControlAffineEnv, x: Tensor, u: Tensor, out: PolicyEpisode) -> Tensor:
+    """The CBF-QP repair (3.17) of the sampled action u (1, m) at x, counted in ``out``: (1, m)."""
+    result = shield.filter(x, env.clip_action(u)[0])
+    out.shield_repairs += result.status == "solved"
+    out.shield_fallbacks += result.status in ("fallback", "failed")
+    return result.u[None].to(u)
+
+
+def _learn(
+    agent: ActorCritic,
+    env: ControlAffineEnv,
+    transition: tuple[Tensor, Tensor, float, Tensor, bool],
+    c: Tensor,
+    c_of: Callable[[Tensor], Tensor],
+    lam: float,
+    out: PolicyEpisode,
+) -> None:
+    """Algorithm 1, lines 6-8, on one transition (x, u (1, m), r, x', terminal) with c = c⁽ʳ⁾(x, u) (1,)."""
+    x, applied, reward, x_next, terminated = transition
+    step = agent.update(
+        x[None],
+        applied,
+        torch.tensor([reward], dtype=torch.float64),
+        x_next[None],
+        torch.tensor([terminated]),
+        c,
+        lam,
+        constraint=(lambda v, fn=c_of: fn(env.clip_action(v))) if agent.reparameterize else None,
+    )
+    out.penalty += float(step.penalty.sum())
+    out.c_failed += step.n_failed
+    out.td_error += float(step.td_error.abs().sum())
 
 
 @dataclass

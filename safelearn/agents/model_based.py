@@ -23,6 +23,7 @@ from torch import Tensor
 from safelearn.agents.actor_critic import ActorCritic
 from safelearn.agents.sources import LearnedModel
 from safelearn.chance import ChanceConstraint
+from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 from safelearn.models.rollout import Rollout
 from safelearn.safety import CBCForm
@@ -90,60 +91,87 @@ def model_policy_update(
     sampling noise."""
     if not isinstance(epochs, int) or epochs < 1:
         raise ArgumentError(f"epochs must be an int >= 1; got {epochs!r}")
-    env, model = source.env, source.belief
+    env = source.env
     clock = {"rollout": time.perf_counter()}
-    roll, raw = sampled_rollout(agent, source, starts, generator)
+    roll, raw = sampled_rollout(agent, source, starts, generator)  # lines 2-3
     clock["verification"] = time.perf_counter()
+    pairs = _model_pairs(constraint, source, roll)  # line 4
+    clock["update"] = time.perf_counter()
+    penalty = torch.zeros(roll.alive.shape[1], dtype=torch.float64)
+    c_failed = sum(_update_pass(agent, env, roll, raw, pairs, lam, penalty) for _ in range(epochs))  # line 5
+    clock["end"] = time.perf_counter()
     alive = roll.alive  # (T, b)
     T, b = alive.shape
-    flat = roll.states[:-1][alive]  # (N, n) the visited states of D_model
-    form = constraint.form(model, env.barrier, flat)  # line 4, batched
-    applied = roll.actions[alive]  # (N, m) clipped, as the system would see them
-    c_flat = constraint.function(form)(applied).detach()
-    c = torch.full((T, b), torch.inf, dtype=torch.float64)
-    c[alive] = c_flat
-    index = torch.full((T, b), -1, dtype=torch.long)
-    index[alive] = torch.arange(flat.shape[0])
-    clock["update"] = time.perf_counter()
-    penalty = torch.zeros(b, dtype=torch.float64)
-    c_failed = 0
-    for _ in range(epochs):  # line 5
-        for t in range(T):
-            mask = alive[t]
-            if not bool(mask.any()):
-                break
-            rows = index[t, mask]
-            step_form = CBCForm(*(f[rows] for f in form))
-            constraint = None
-            if agent.reparameterize:
-                fn = constraint.function(step_form)
-                constraint = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
-            info = agent.update(
-                roll.states[t][mask],
-                raw[t][mask],
-                roll.rewards[t][mask],
-                roll.states[t + 1][mask],
-                roll.terminated[t][mask],
-                c[t][mask],
-                lam,
-                constraint=constraint,
-            )
-            penalty[mask] += info.penalty
-            c_failed += info.n_failed
-    clock["end"] = time.perf_counter()
     h = env.barrier.h(roll.states[1:][alive])
     goal = env.goal(roll.states[1:].reshape(-1, env.n)).reshape(T, b) & alive
-    steps = alive.sum(0).double()
     names = list(clock)
-    seconds = {names[i]: clock[names[i + 1]] - clock[names[i]] for i in range(len(names) - 1)}
+    c_flat = pairs.c[alive]
     return ModelUpdate(
         ret=float((roll.rewards * alive).sum(0).mean()),
         penalty=float(penalty.mean()) / epochs,
-        steps=float(steps.mean()),
+        steps=float(alive.sum(0).double().mean()),
         goal=float(goal.any(0).double().mean()),
         unsafe_visits=float((h < 0).sum()) / b,
         violation_rate=float((c_flat >= 0).double().mean()) if c_flat.numel() else 0.0,
         c_failed=c_failed,
         n_failed=roll.n_failed,
-        seconds=seconds,
+        seconds={names[i]: clock[names[i + 1]] - clock[names[i]] for i in range(len(names) - 1)},
     )
+
+
+class _ModelPairs(NamedTuple):
+    """The pairs of D_model: the cone form of their states (N rows), c⁽ʳ⁾ (T, b) (+inf where not alive), the
+    row of each (t, rollout) in the form (T, b) (−1 where not alive) and the chance constraint."""
+
+    form: CBCForm
+    c: Tensor
+    index: Tensor
+    constraint: ChanceConstraint
+
+
+def _model_pairs(constraint: ChanceConstraint, source: LearnedModel, roll: Rollout) -> _ModelPairs:
+    """Line 4: c⁽ʳ⁾(x, u) (3.7) of every visited pair, one batched form over all visited states."""
+    alive = roll.alive  # (T, b)
+    flat = roll.states[:-1][alive]  # (N, n) the visited states of D_model
+    form = constraint.form(source.belief, source.env.barrier, flat)
+    applied = roll.actions[alive]  # (N, m) clipped, as the system would see them
+    c = torch.full(alive.shape, torch.inf, dtype=torch.float64)
+    c[alive] = constraint.function(form)(applied).detach()
+    index = torch.full(alive.shape, -1, dtype=torch.long)
+    index[alive] = torch.arange(flat.shape[0])
+    return _ModelPairs(form, c, index, constraint)
+
+
+def _update_pass(
+    agent: ActorCritic,
+    env: ControlAffineEnv,
+    roll: Rollout,
+    raw: Tensor,
+    pairs: _ModelPairs,
+    lam: float,
+    penalty: Tensor,
+) -> int:
+    """Line 5, one pass: for t = 0..T−1 a batched actor-critic step on the rollouts alive at t; adds each
+    rollout's penalty to ``penalty`` (b,) and returns the failed c count."""
+    c_failed = 0
+    for t in range(roll.alive.shape[0]):
+        mask = roll.alive[t]
+        if not bool(mask.any()):
+            break
+        pathwise = None  # u -> c at the step's states, for the reparameterised penalty
+        if agent.reparameterize:
+            fn = pairs.constraint.function(CBCForm(*(f[pairs.index[t, mask]] for f in pairs.form)))
+            pathwise = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
+        info = agent.update(
+            roll.states[t][mask],
+            raw[t][mask],
+            roll.rewards[t][mask],
+            roll.states[t + 1][mask],
+            roll.terminated[t][mask],
+            pairs.c[t][mask],
+            lam,
+            constraint=pathwise,
+        )
+        penalty[mask] += info.penalty
+        c_failed += info.n_failed
+    return c_failed

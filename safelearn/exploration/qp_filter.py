@@ -107,17 +107,7 @@ def solve_qp_filter(
     """
     lo, hi = _box_floats(low, high)
     m = len(lo)
-    if method not in METHODS:
-        raise ArgumentError(f"method must be one of {METHODS}; got {method!r}")
-    if method == "closed_form" and m != 1:
-        raise ArgumentError(f"method='closed_form' needs m = 1; got m = {m}")
-    if not (margin >= 0 and math.isfinite(margin)):
-        raise ArgumentError(f"margin must be finite and >= 0; got {margin!r}")
-    if max_iter < 1:
-        raise ArgumentError(f"max_iter must be >= 1; got {max_iter!r}")
-    shapes = (_shape(c), _shape(L), _shape(u_ref))
-    if shapes != ((1 + m,), (1 + m, 1 + m), (m,)):
-        raise ArgumentError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
+    _check_arguments(m, method, margin, max_iter, (_shape(c), _shape(L), _shape(u_ref)))
     stats = {} if stats is None else stats
     increment(stats, "qp/calls")
     c_l, L_l, r_l = _floats(c), _floats(L), _floats(u_ref)
@@ -126,33 +116,77 @@ def solve_qp_filter(
         return failed_result(lo, hi, stats)
     if kappa < 0:
         raise ArgumentError(f"kappa must be >= 0; got {kappa}")
-    finite_ref = all(map(math.isfinite, r_l))
     if m == 1 and method != "osqp":
         cone1 = Cone1D(*c_l, *L_l, kappa, zeta, margin)
-        r = r_l[0]
-        if not finite_ref:
-            increment(stats, "qp/failures")
-            u = cone1.argmin(lo[0], hi[0], min(max(0.0, lo[0]), hi[0]))
-            return QPResult(torch.tensor([u], dtype=torch.float64), cone1(u) - margin, "failed")
-        if lo[0] <= r <= hi[0] and cone1(r) <= 0.0:
-            increment(stats, "qp/unchanged")
-            return QPResult(_ref_tensor(u_ref), cone1(r) - margin, "unchanged")
-        u, status = cone1.solve(lo[0], hi[0], r)
-        increment(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
-        return QPResult(torch.tensor([u], dtype=torch.float64), cone1(u) - margin, status)
+        return _closed_form(cone1, margin, lo[0], hi[0], u_ref, r_l[0], stats)
     cone = Cone(np.array(c_l), np.array(L_l).reshape(1 + m, 1 + m), kappa, zeta, margin)
-    lo_np, hi_np, r = np.array(lo), np.array(hi), np.array(r_l)
-    if not finite_ref:
+    ws = workspace if workspace is not None else CutWorkspace(m, max_cuts=max_iter)
+    return _cut(
+        cone, margin, np.array(lo), np.array(hi), u_ref, np.array(r_l), (max_iter, cut_shift, ws), stats
+    )
+
+
+def _cut(
+    cone: Cone,
+    margin: float,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    u_ref: Tensor | np.ndarray,
+    r: np.ndarray,
+    solver: tuple[int, float, CutWorkspace],
+    stats: dict[str, int],
+) -> QPResult:
+    """Any m: the projection of u_ref (its values r) by osqp cutting planes (solver: max_iter, cut_shift and the
+    workspace)."""
+    if not np.isfinite(r).all():
         increment(stats, "qp/failures")
-        u = box_argmin(cone, lo_np, hi_np, np.clip(np.zeros(m), lo_np, hi_np))
+        u = box_argmin(cone, lo, hi, np.clip(np.zeros(len(lo)), lo, hi))
         return QPResult(torch.from_numpy(u), cone.value(u) - margin, "failed")
-    if (r >= lo_np).all() and (r <= hi_np).all() and cone.value(r) <= 0.0:
+    if (r >= lo).all() and (r <= hi).all() and cone.value(r) <= 0.0:
         increment(stats, "qp/unchanged")
         return QPResult(_ref_tensor(u_ref), cone.value(r) - margin, "unchanged")
-    ws = workspace if workspace is not None else CutWorkspace(m, max_cuts=max_iter)
-    u, status = cutting_planes(cone, lo_np, hi_np, r, max_iter, cut_shift, ws, stats)
+    u, status = cutting_planes(cone, lo, hi, r, *solver, stats)
     increment(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
     return QPResult(torch.from_numpy(u), cone.value(u) - margin, status)
+
+
+def _check_arguments(
+    m: int, method: str, margin: float, max_iter: int, shapes: tuple[tuple[int, ...], ...]
+) -> None:
+    """Raise an ArgumentError for a method, margin, iteration cap or shapes (c, L, u_ref) `solve_qp_filter`
+    cannot take."""
+    if method not in METHODS:
+        raise ArgumentError(f"method must be one of {METHODS}; got {method!r}")
+    if method == "closed_form" and m != 1:
+        raise ArgumentError(f"method='closed_form' needs m = 1; got m = {m}")
+    if not (margin >= 0 and math.isfinite(margin)):
+        raise ArgumentError(f"margin must be finite and >= 0; got {margin!r}")
+    if max_iter < 1:
+        raise ArgumentError(f"max_iter must be >= 1; got {max_iter!r}")
+    if shapes != ((1 + m,), (1 + m, 1 + m), (m,)):
+        raise ArgumentError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
+
+
+def _closed_form(
+    cone: Cone1D,
+    margin: float,
+    lo: float,
+    hi: float,
+    u_ref: Tensor | np.ndarray,
+    r: float,
+    stats: dict[str, int],
+) -> QPResult:
+    """The m = 1 filter: the exact projection of u_ref (its value r) onto {c(u) <= −margin} ∩ [lo, hi]."""
+    if not math.isfinite(r):
+        increment(stats, "qp/failures")
+        u = cone.argmin(lo, hi, min(max(0.0, lo), hi))
+        return QPResult(torch.tensor([u], dtype=torch.float64), cone(u) - margin, "failed")
+    if lo <= r <= hi and cone(r) <= 0.0:
+        increment(stats, "qp/unchanged")
+        return QPResult(_ref_tensor(u_ref), cone(r) - margin, "unchanged")
+    u, status = cone.solve(lo, hi, r)
+    increment(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
+    return QPResult(torch.tensor([u], dtype=torch.float64), cone(u) - margin, status)
 
 
 def failed_result(low: list[float], high: list[float], stats: dict[str, int]) -> QPResult:
