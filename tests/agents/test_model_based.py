@@ -4,6 +4,7 @@ the TD target, λ in the surrogate, and what the update is given, recorded at th
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import torch
@@ -43,7 +44,10 @@ def recorded(learner: ActorCritic) -> list[dict]:
         with torch.no_grad():
             values = (learner.critic(x).clone(), learner.critic(x_next).clone())
         info = update(x, u, reward, x_next, terminal, c, lam, constraint=constraint)
-        calls.append({"terminal": terminal, "c": c, "lam": lam, "v": values, "reward": reward, "info": info})
+        calls.append(
+            {"terminal": terminal, "c": c, "lam": lam, "v": values, "reward": reward, "info": info}
+            | {"u": u, "constraint": constraint}
+        )
         return info
 
     learner.update = spy
@@ -108,3 +112,17 @@ def test_the_policy_search_and_the_actor_critic_share_the_policy_builder():
     a, b = build(env=ENV, streams=Streams(5)), build(env=ENV, streams=Streams(5))
     x = torch.tensor([[-0.5, 0.01]], dtype=DT)
     assert torch.equal(a.mean_action(x), b.mean_action(x)) and a.features.n_components == 400
+
+
+def test_the_reparameterised_model_based_update_gets_the_chance_constraint_of_its_step():
+    """With reparameterize, every batched step is given u -> c at that step's states (the pathwise penalty)."""
+    learner = agent(seed=2)
+    learner.reparameterize = True
+    calls = recorded(learner)
+    starts = torch.tensor([[-0.75, -0.03], [-0.5, 0.0]], dtype=DT)
+    source = LearnedModel(ENV, OracleModel(ENV), 8, np.random.default_rng(0))
+    update = model_policy_update(learner, source, CONSTRAINT, starts, lam=1.0, generator=torch.Generator())
+    assert len(calls) == 8 and math.isfinite(update.penalty)
+    for call in calls:  # the callable at the step's states gives the c the update was given for its actions
+        u = call["u"]
+        torch.testing.assert_close(call["constraint"](u), call["c"])
