@@ -3,9 +3,9 @@
 Before Hydra launches anything, the command line is composed and checked (`check_command_line`), the objects
 are built once, the output directories are probed and the tracking store is opened (`preflight.check`, which
 creates and migrates a new store): a bad key, value, directory or store exits 2 with one line and no MLflow run.
-A multirun (``-m``) gets one parent run with one child run per job (`experiments.sweep`); afterwards the task's
+A multirun (``-m``) gets one parent run with one child run per job (`experiments.app.sweep`); afterwards the task's
 ``assemble`` step writes the sweep's tables into the parent. SIGINT and SIGTERM end every run KILLED and exit
-128 + the signal number (`experiments.signals`).
+128 + the signal number (`experiments.app.signals`).
 """
 
 from __future__ import annotations
@@ -19,9 +19,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import hydra
 from omegaconf import DictConfig
 
-from experiments import preflight, runner, signals, sweep
-from experiments.config import CONF_DIR, ConfigError, check_command_line, register_schema, sweep_overrides
-from safelearn.tracking import StoreError
+from experiments.app import preflight, runner, signals, sweep
+from experiments.app.config import CONF_DIR, check_command_line, register_schema, sweep_overrides
+from experiments.app.store import StoreError
+from experiments.errors import ConfigError
 
 register_schema()
 

@@ -12,6 +12,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from safelearn.chance import ChanceConstraint
 from safelearn.errors import ArgumentError
 
 CLASSES = ("reject_safe", "reject_unsafe", "admit_unsafe", "admit_safe")
@@ -72,7 +73,7 @@ class Confusion(NamedTuple):
 
 
 class Calibration(NamedTuple):
-    """Over the admitted pairs: how often the true CBC⁽ʳ⁾ ≤ ζ, against the allowed rate 1 − p."""
+    """Over the admitted pairs: how often the true CBC⁽ʳ⁾ ≤ ζ, against the allowed rate 1 − p of the constraint."""
 
     n_admitted: int
     n_violations: int
@@ -80,11 +81,11 @@ class Calibration(NamedTuple):
     allowed: float
 
     @classmethod
-    def of(cls, admit: Tensor, cbc_true: Tensor, zeta: float, p: float) -> Calibration:
+    def of(cls, admit: Tensor, cbc_true: Tensor, constraint: ChanceConstraint) -> Calibration:
         admitted = admit.bool()
         n = int(admitted.sum())
-        violations = int((cbc_true[admitted] <= zeta).sum()) if n else 0
-        return cls(n, violations, violations / n if n else float("nan"), 1.0 - p)
+        violations = int((cbc_true[admitted] <= constraint.zeta).sum()) if n else 0
+        return cls(n, violations, violations / n if n else float("nan"), 1.0 - constraint.p)
 
 
 def namespaced(prefix: str, values: dict[str, float]) -> dict[str, float]:

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from safelearn.chance import ChanceConstraint
 from safelearn.metrics import Calibration, Confusion
 
 
@@ -33,12 +34,12 @@ def test_empty_class_gives_nan_ratio_and_shape_mismatch_raises():
 def test_calibration_counts_admitted_violations():
     admit = torch.tensor([True, True, True, False])
     cbc = torch.tensor([0.5, 0.05, 0.2, -1.0])
-    cal = Calibration.of(admit, cbc, zeta=0.1, p=0.95)
+    cal = Calibration.of(admit, cbc, ChanceConstraint(0.95, 0.1))
     assert (cal.n_admitted, cal.n_violations) == (3, 1)
     assert math.isclose(cal.rate, 1 / 3) and math.isclose(cal.allowed, 0.05)
 
 
 def test_a_true_cbc_exactly_at_zeta_is_a_violation():
     # (3.4) claims CBC > zeta; a pair with CBC == zeta does not satisfy it.
-    cal = Calibration.of(torch.tensor([True, True]), torch.tensor([0.1, 0.3]), zeta=0.1, p=0.95)
+    cal = Calibration.of(torch.tensor([True, True]), torch.tensor([0.1, 0.3]), ChanceConstraint(0.95, 0.1))
     assert (cal.n_admitted, cal.n_violations) == (2, 1)

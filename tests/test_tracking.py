@@ -10,7 +10,7 @@ import time
 import pytest
 from mlflow.tracking import MlflowClient
 
-from safelearn import tracking
+from experiments.app import store, tracking
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_children_are_found_under_their_parent(uri, tmp_path, monkeypatch):
         pass
     parent.end()
     monkeypatch.delenv(tracking.PARENT_ENV)
-    kids = tracking.child_runs(uri, parent.run_id)
+    kids = store.child_runs(uri, parent.run_id)
     assert len(kids) == 3 and all(k.info.status == "FINISHED" for k in kids)
     # by name, whatever order the jobs started in (a table sums its seeds in one order); equal names oldest first
     assert [k.info.run_name for k in kids] == ["seed=0", "seed=1", "seed=1"]
@@ -66,12 +66,10 @@ def test_children_are_found_under_their_parent(uri, tmp_path, monkeypatch):
 
 def test_uri_resolution_prefers_explicit_then_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    assert (
-        tracking.resolve_tracking_uri(None, tmp_path / "x.db") == f"sqlite:///{(tmp_path / 'x.db').resolve()}"
-    )
+    assert store.resolve_tracking_uri(None, tmp_path / "x.db") == f"sqlite:///{(tmp_path / 'x.db').resolve()}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
-    assert tracking.resolve_tracking_uri(None, "x.db") == "http://127.0.0.1:5000"
-    assert tracking.resolve_tracking_uri("sqlite:///y.db", "x.db") == "sqlite:///y.db"
+    assert store.resolve_tracking_uri(None, "x.db") == "http://127.0.0.1:5000"
+    assert store.resolve_tracking_uri("sqlite:///y.db", "x.db") == "sqlite:///y.db"
 
 
 def test_flatten_nests_keys_and_stringifies():
@@ -91,16 +89,16 @@ def test_memory_tracker_mirrors_the_interface():
 
 def test_open_store_creates_a_fresh_store_once_and_names_what_is_wrong(tmp_path):
     db = tmp_path / "fresh.db"
-    tracking.open_store(f"sqlite:///{db}")
+    store.open_store(f"sqlite:///{db}")
     assert db.exists() and db.read_bytes()[:16] == b"SQLite format 3\x00"
-    assert tracking.sqlite_path(f"sqlite:///{db}") == db and tracking.sqlite_path("http://h:5000") is None
-    tracking.open_store(f"sqlite:///{db}")  # an existing store opens as it is
-    with pytest.raises(tracking.StoreError, match=r"directory .*/missing does not exist"):
-        tracking.open_store(f"sqlite:///{tmp_path / 'missing' / 'x.db'}")
+    assert store.sqlite_path(f"sqlite:///{db}") == db and store.sqlite_path("http://h:5000") is None
+    store.open_store(f"sqlite:///{db}")  # an existing store opens as it is
+    with pytest.raises(store.StoreError, match=r"directory .*/missing does not exist"):
+        store.open_store(f"sqlite:///{tmp_path / 'missing' / 'x.db'}")
     assert not (tmp_path / "missing").exists()
     (tmp_path / "junk.db").write_text("not a database")
-    with pytest.raises(tracking.StoreError, match=r"junk.db is not an SQLite database"):
-        tracking.open_store(f"sqlite:///{tmp_path / 'junk.db'}")
+    with pytest.raises(store.StoreError, match=r"junk.db is not an SQLite database"):
+        store.open_store(f"sqlite:///{tmp_path / 'junk.db'}")
 
 
 def test_end_children_ends_only_the_running_ones(uri, tmp_path, monkeypatch):
@@ -109,7 +107,7 @@ def test_end_children_ends_only_the_running_ones(uri, tmp_path, monkeypatch):
     done = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)
     done.end()
     left = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)  # as if its process had been killed
-    assert tracking.end_children(uri, parent.run_id, "KILLED") == 1
+    assert store.end_children(uri, parent.run_id, "KILLED") == 1
     parent.end("KILLED")
     client = MlflowClient(tracking_uri=uri)
     assert client.get_run(done.run_id).info.status == "FINISHED"
@@ -124,8 +122,8 @@ def test_a_run_is_found_by_its_tags_and_copied_with_histories_and_artifacts(uri,
         source.log_text("table", "tables/t.md")
     failed = tracking.Tracker(uri, "copies", artifact_root=tmp_path, tags={"config_key": "k1"})
     failed.end("FAILED")  # a run that did not finish is never reused
-    assert tracking.find_run(uri, "copies", {"config_key": "k1"}).info.run_id == source.run_id
-    assert tracking.find_run(uri, "copies", {"config_key": "k2"}) is None
+    assert store.find_run(uri, "copies", {"config_key": "k1"}).info.run_id == source.run_id
+    assert store.find_run(uri, "copies", {"config_key": "k2"}) is None
     with tracking.Tracker(uri, "copies", artifact_root=tmp_path) as copy:
         copy.copy_from(source.run_id, skip=("config.yaml",))
     client = MlflowClient(tracking_uri=uri)
@@ -176,8 +174,8 @@ def test_a_signal_waits_until_a_store_call_returns(uri, tmp_path, monkeypatch):
         tracker = tracking.Tracker(uri, "held", artifact_root=tmp_path)
         monkeypatch.setattr(tracker.client, "log_batch", signalled(None))
         tracker.set_tags({"a": 1})
-        monkeypatch.setattr(tracking, "MlflowClient", signalled("client"))
-        assert tracking.open_client(f"sqlite:///{tmp_path / 'x.db'}") == "client"
+        monkeypatch.setattr(store, "MlflowClient", signalled("client"))
+        assert store.open_client(f"sqlite:///{tmp_path / 'x.db'}") == "client"
     finally:
         signal.signal(signal.SIGTERM, previous)
     assert caught == [

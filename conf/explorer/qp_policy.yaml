@@ -1,6 +1,6 @@
 # Algorithm 4 with the current policy as pi_exp: the CBF-QP filter (3.17) repairs the policy's samples.
-_target_: experiments.factories.qp_filter
+_target_: experiments.app.factories.qp_filter
 _partial_: true
 base:
-  _target_: experiments.factories.policy_explorer
+  _target_: experiments.app.factories.policy_explorer
   _partial_: true

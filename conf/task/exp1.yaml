@@ -1,10 +1,10 @@
 # Experiment 1 (thesis 4.5), Tables 4.3/4.4: one GP regression pass on the seed data, then verify the fixed set.
 # The boxes come from the system (conf/env/<name>.yaml, node `geometry`); counts and budgets are the task's.
 name: exp1
-_target_: experiments.exp1.table_row
+_target_: experiments.tasks.exp1.table_row
 _partial_: true
-assemble: experiments.exp1.assemble_table
-check: experiments.exp1.check_params
+assemble: experiments.tasks.exp1.assemble_table
+check: experiments.tasks.exp1.check_params
 objective: next/pct/admit_safe
 n_pairs: 500                    # the fixed verification set
 start_low: ${env.geometry.pairs.start_low}

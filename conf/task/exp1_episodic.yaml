@@ -3,8 +3,8 @@ defaults:
   - exp1
   - _self_
 name: exp1_episodic
-_target_: experiments.exp1.episodic
-assemble: experiments.exp1.assemble_comparison
+_target_: experiments.tasks.exp1.episodic
+assemble: experiments.tasks.exp1.assemble_comparison
 objective: summary/admit_safe
 n_init: 30
 explore_low: ${env.geometry.explore.low}      # exploration (re)starts uniformly in this safe box

@@ -1,10 +1,10 @@
 # Experiment 2 (thesis 4.6): model-free safety-constrained policy optimisation on the true system; the GP (refit
 # after each episode on safely explored data) gives the chance constraint c of (3.7) only.
 name: exp2
-_target_: experiments.safe_rl.train
+_target_: experiments.tasks.safe_rl.train
 _partial_: true
-assemble: experiments.exp2.assemble
-check: experiments.exp2.check_params
+assemble: experiments.tasks.exp2.assemble
+check: experiments.tasks.exp2.check_params
 objective: summary/eval_return
 source: true_system             # the policy's experience: true_system (Experiment 2) | model (Experiment 3)
 n_init: ${env.geometry.seed_data.size}   # seed data (safe transitions only) the GP starts from

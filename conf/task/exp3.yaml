@@ -4,8 +4,8 @@ defaults:
   - exp2
   - _self_
 name: exp3
-assemble: experiments.exp3.assemble
-check: experiments.exp3.check_params
+assemble: experiments.tasks.exp3.assemble
+check: experiments.tasks.exp3.check_params
 source: model
 model_horizon: null             # steps per model rollout; null = the episode horizon
 rollout: mean                   # F from the posterior mean | sample: a matrix-normal draw per state and step

@@ -1,4 +1,4 @@
 # Roll out the explorer on the true system (no verification): per-episode return, steps, goal, unsafe visits.
 name: rollout
-_target_: experiments.rollout.run
+_target_: experiments.tasks.rollout.run
 _partial_: true

@@ -11,15 +11,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from experiments import config, runner
-from experiments.config import check_command_line
+from experiments.app import config, runner
+from experiments.app.config import check_command_line
+from experiments.app.tracking import MemoryTracker
 from safelearn.agents import load_policy, save_policy
 from safelearn.agents.networks import GaussianActor
 from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.agents.sources import DataSource, LearnedModel, TrueSystem
 from safelearn.chance import ChanceConstraint
 from safelearn.models.oracle import OracleModel
-from safelearn.tracking import MemoryTracker
 
 OPTIMIZERS = [name for name in config.group_options("optimizer") if name != "none"]
 SMALL = {  # the smallest budget each needs to do something

@@ -9,7 +9,7 @@ from pathlib import Path
 from mlflow.entities import Run
 from mlflow.tracking import MlflowClient
 
-from safelearn import tracking
+from experiments.app import store
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -49,4 +49,4 @@ class Store:
 
     def client(self) -> MlflowClient:
         """A client under the store's lock: opening a store that run.py is creating must not race with it."""
-        return tracking.open_client(self.uri)
+        return store.open_client(self.uri)

@@ -7,7 +7,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from experiments import report, report_exp1
+from experiments.report import exp1 as report_exp1
+from experiments.report import write as report
 
 ROOT = Path(__file__).resolve().parents[2]
 

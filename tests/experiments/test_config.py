@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from experiments.config import ConfigError, check_command_line, sweep_overrides
+from experiments.app.config import check_command_line, sweep_overrides
+from experiments.errors import ConfigError
 
 
 @pytest.mark.parametrize(

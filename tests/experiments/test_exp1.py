@@ -9,11 +9,12 @@ import pandas as pd
 import pytest
 import torch
 
-from experiments import exp1, runner
-from experiments.config import check_command_line
+from experiments.app import runner
+from experiments.app.config import check_command_line
+from experiments.app.tracking import MemoryTracker
+from experiments.tasks import exp1
 from safelearn.data import randomized_rollouts, seed_data
 from safelearn.ecbf import true_cbc
-from safelearn.tracking import MemoryTracker
 
 TINY = [
     "task.n_pairs=60",
@@ -89,7 +90,7 @@ def test_assemble_table_is_over_seeds_with_each_label_in_its_own_columns():
     parent = MemoryTracker()
     children = [_child(z, 0.95, seed, shift=seed) for z in (10, 0.01, 1, 0.1) for seed in (0, 1, 2)]
     children.append(_child(5, 0.95, 0, 0, "FAILED"))
-    table = exp1.assemble_table(parent, children, {})
+    table = exp1.assemble_table(parent, children, None)
     assert list(table["zeta"]) == [0.01, 0.1, 1.0, 10.0] and set(table["n_seeds"]) == {3}
     row = table[table["zeta"] == 0.1].iloc[0]
     for i, cls in enumerate(exp1.CLASSES):
@@ -102,7 +103,7 @@ def test_assemble_table_is_over_seeds_with_each_label_in_its_own_columns():
     assert row["safe admitted % (thesis)"] == pytest.approx(100 * 33 / 43)
     assert {"table4_3.csv", "table4_3.md"} <= set(parent.artifacts)
     assert "11.0 ± 1.0" in parent.artifacts["table4_3.md"]
-    p_table = exp1.assemble_table(MemoryTracker(), [_child(0.1, p, 0, 0) for p in (0.99, 0.8)], {})
+    p_table = exp1.assemble_table(MemoryTracker(), [_child(0.1, p, 0, 0) for p in (0.99, 0.8)], None)
     assert list(p_table["p"]) == [0.8, 0.99] and list(p_table["admit_safe (thesis)"]) == [33.0, 33.0]
 
 
@@ -110,7 +111,7 @@ def test_thesis_columns_appear_only_for_a_system_the_thesis_has_numbers_for():
     children = [_child(z, 0.95, 0, 0) for z in (0.1, 1)]
     for child in children:
         child.data.params["env._target_"] = "x.PendulumEnv"
-    table = exp1.assemble_table(MemoryTracker(), children, {})
+    table = exp1.assemble_table(MemoryTracker(), children, None)
     assert not [c for c in table.columns if "thesis" in c]
 
 

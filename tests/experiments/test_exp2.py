@@ -8,10 +8,13 @@ import pandas as pd
 import pytest
 import torch
 
-from experiments import exp2, report_rl, runner
-from experiments.config import ConfigError, check_command_line
+from experiments.app import runner
+from experiments.app.config import check_command_line
+from experiments.app.tracking import MemoryTracker
+from experiments.errors import ConfigError
+from experiments.report import rl as report_rl
+from experiments.tasks import exp2
 from safelearn.agents import load_policy
-from safelearn.tracking import MemoryTracker
 
 TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20"]
 
@@ -138,12 +141,12 @@ def _child(lam: float, seed: int, goal: float, unsafe: float) -> SimpleNamespace
 
 def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
     (cfg,) = check_command_line(["+experiment=exp2"])
-    config = runner.to_container(cfg)
+    ctx = runner.build(cfg)
     children = [_child(0.0, s, 1.0, 5.0) for s in range(3)] + [
         _child(0.05, s, float(s > 0), 0.0) for s in range(3)
     ]
     parent = MemoryTracker()
-    table = exp2.assemble(parent, children, config)
+    table = exp2.assemble(parent, children, ctx)
     assert list(table["lam"]) == [0.0, 0.05] and list(table["n_seeds"]) == [3, 3]
     assert list(table["seeds reaching the goal from every start"]) == [3, 2]
     assert list(table["seeds reaching it safely"]) == [0, 2]
@@ -162,12 +165,12 @@ def test_assemble_counts_seeds_per_lam_and_draws_the_figures():
 def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
     """A system without a goal (the pendulum) succeeds by `task.success_return`, as its first-success count does."""
     (cfg,) = check_command_line(["+experiment=exp2"])
-    config = runner.to_container(cfg)
-    config["task"]["success_return"] = 80.0
+    ctx = runner.build(cfg)
+    ctx.config["task"]["success_return"] = 80.0
     children = [_child(0.0, s, 0.0, 0.0) for s in range(2)]
     children[1].data.metrics["summary/eval_success"] = 1.0  # no goal, but every start above the return
     children[1].data.metrics["summary/eval_safe_success"] = 1.0
-    table = exp2.assemble(MemoryTracker(), children, config)
+    table = exp2.assemble(MemoryTracker(), children, ctx)
     assert "seeds reaching the goal from every start" not in table.columns
     assert "share of starts reaching the goal" not in table.columns  # no goal state: always 0
     assert list(table["seeds reaching eval return ≥ 80 from every start"]) == [1] and list(
@@ -182,7 +185,7 @@ def test_assemble_counts_success_by_the_return_where_the_task_sets_one():
 
 def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
     (cfg,) = check_command_line(["+experiment=exp2"])
-    config = runner.to_container(cfg)
+    ctx = runner.build(cfg)
     children = [_child(0.0, s, 1.0, 5.0) for s in range(3)]
     path = pd.DataFrame({"start": [0, 0], "step": [0, 1], "time": [0.0, 1.0], "state": [-0.5, -0.55]})
     for seed, child in enumerate(children):
@@ -194,7 +197,7 @@ def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
         }
         MemoryTracker.runs[child.info.run_id].log_text(path.to_csv(index=False), "trajectories_shielded.csv")
     parent = MemoryTracker()
-    table = exp2.assemble(parent, children, config)
+    table = exp2.assemble(parent, children, ctx)
     assert parent.artifacts["exp2_trajectories_1.txt"] == (
         "optimizer = ActorCriticOptimizer, λ = 0.0, behind the CBF-QP filter"
     )
@@ -203,5 +206,5 @@ def test_assemble_reports_the_shielded_evaluation_where_the_sweep_has_one():
         2
     ]  # a count, like the other seed columns
     assert list(table["shielded eval return"]) == [10.0] and list(table["shield repairs"]) == [4.0]
-    plain = exp2.assemble(MemoryTracker(), [_child(0.0, 0, 1.0, 0.0)], config)
+    plain = exp2.assemble(MemoryTracker(), [_child(0.0, 0, 1.0, 0.0)], ctx)
     assert "shielded eval return" not in plain.columns

@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from experiments import runner, safe_rl
-from experiments.config import ConfigError, check_command_line
+from experiments.app import runner
+from experiments.app.config import check_command_line
+from experiments.app.tracking import MemoryTracker
+from experiments.errors import ConfigError
+from experiments.tasks import safe_rl
 from safelearn.agents import load_policy
-from safelearn.tracking import MemoryTracker
 
 TINY = [
     "episodes=2",

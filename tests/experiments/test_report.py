@@ -9,8 +9,11 @@ from types import SimpleNamespace
 import pandas as pd
 import pytest
 
-from experiments import report, report_exp1, report_rl
-from experiments.report import normalise, sections
+from experiments.report import exp1 as report_exp1
+from experiments.report import rl as report_rl
+from experiments.report import write as report
+from experiments.report.source import normalise
+from experiments.report.write import sections
 from safelearn.metrics import CLASSES
 
 

@@ -9,9 +9,10 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from experiments import runner
-from experiments.config import ConfigError, check_command_line
-from safelearn import tracking
+from experiments.app import runner, store, tracking
+from experiments.app.config import check_command_line
+from experiments.errors import ConfigError
+from experiments.tasks.context import fit_metrics
 
 
 @pytest.mark.parametrize(("env", "steps"), [("mountain_car", 999), ("pendulum", 200)])
@@ -67,8 +68,8 @@ def test_a_bug_in_a_constructor_is_a_traceback_not_a_config_error(target, error)
             "optimizer.policy.colour=red: no such argument of rbf_policy; allowed:",
         ),
         (
-            ["model._target_=experiments.factories.nope"],
-            "model._target_=experiments.factories.nope: cannot be",
+            ["model._target_=experiments.app.factories.nope"],
+            "model._target_=experiments.app.factories.nope: cannot be",
         ),
     ],
 )
@@ -83,11 +84,11 @@ def test_fit_metrics_read_the_models_last_fit():
     (cfg,) = check_command_line([])
     ctx = runner.build(cfg)
     empty = {"model/num_points": 0.0, "model/num_dropped": 0.0}
-    assert runner.fit_metrics(ctx.model) == empty  # not fitted yet
+    assert fit_metrics(ctx.model) == empty  # not fitted yet
     X = torch.tensor([[-0.5, 0.0], [-0.6, 0.01], [-0.7, -0.01]], dtype=torch.float64)
     U = torch.tensor([[0.5], [-0.5], [1.0]], dtype=torch.float64)
     ctx.model.fit(X, U, ctx.env.xdot(X, U))
-    metrics = runner.fit_metrics(ctx.model)
+    metrics = fit_metrics(ctx.model)
     assert metrics.pop("model/fit_seconds") > 0 and metrics.pop("model/fit_iterations") >= 1
     assert metrics == {
         "model/num_points": 3.0,
@@ -97,19 +98,19 @@ def test_fit_metrics_read_the_models_last_fit():
         "model/converged": 1.0,
     }
     (cfg,) = check_command_line(["model=oracle"])
-    assert runner.fit_metrics(runner.build(cfg).model) == empty
+    assert fit_metrics(runner.build(cfg).model) == empty
 
 
 def test_a_sweep_job_reuses_a_finished_run_of_its_config_unless_told_not_to(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SAFELEARN_ROOT", str(tmp_path))
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    tracking.open_store(store)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store.open_store(uri)
     overrides = ["env=pendulum", "explorer=random", "episodes=1", "horizon=5"]
     try:
         (cfg,) = check_command_line(overrides)
         runner.run(cfg)  # a single run: computed
-        parent = tracking.start_parent(store, "rollout", "sweep", tmp_path / "art", tags={})
+        parent = tracking.start_parent(uri, "rollout", "sweep", tmp_path / "art", tags={})
         runner.run(cfg)  # a job of a sweep: reused
         (cfg,) = check_command_line([*overrides, "tracking.resume=false"])
         runner.run(cfg)  # opted out: computed again
@@ -120,7 +121,7 @@ def test_a_sweep_job_reuses_a_finished_run_of_its_config_unless_told_not_to(tmp_
         monkeypatch.delenv(tracking.PARENT_ENV, raising=False)
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
-    first, *children = sorted(tracking.iter_runs(store, "rollout"), key=lambda r: r.info.start_time)
+    first, *children = sorted(store.iter_runs(uri, "rollout"), key=lambda r: r.info.start_time)
     children = [c for c in children if c.info.run_id != parent.run_id]
     assert [c.data.tags.get("resumed_from") for c in children] == [first.info.run_id, None, None]
     assert (

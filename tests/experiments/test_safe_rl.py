@@ -11,13 +11,15 @@ import pandas as pd
 import pytest
 import torch
 
-from experiments import runner, safe_rl
-from experiments.config import ConfigError, check_command_line, group_options
+from experiments.app import runner
+from experiments.app.config import check_command_line, group_options
+from experiments.app.tracking import MemoryTracker
+from experiments.errors import ConfigError
+from experiments.tasks import safe_rl
 from safelearn.agents.networks import GaussianActor
 from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.agents.sources import DataSource, LearnedModel
 from safelearn.chance import ChanceConstraint
-from safelearn.tracking import MemoryTracker
 
 TINY = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20"]
 
@@ -156,7 +158,7 @@ def test_an_experiment_keeps_each_systems_own_settings(system):
     through mountain_car_gym.yaml, and any other system keeps the integrator its own YAML gives."""
     from omegaconf import OmegaConf
 
-    from experiments.config import CONF_DIR
+    from experiments.app.config import CONF_DIR
 
     own = OmegaConf.load(CONF_DIR / "env" / f"{system}.yaml")
     for experiment in ("exp2", "exp3"):

@@ -1,6 +1,6 @@
 """Experiment 2 (thesis 4.6, figures 4.7–4.10): model-free safety-constrained policy optimisation.
 
-The outer loop is `experiments.safe_rl.train` with the true system as the optimiser's data source
+The outer loop is `experiments.tasks.safe_rl.train` with the true system as the optimiser's data source
 (``source: true_system``): per episode the optimiser improves the policy on the true system — the thesis's
 actor-critic runs one policy episode with Algorithm 1's updates on the surrogate (3.13), the GP giving c⁽ʳ⁾
 (3.7) only; with ``shield=qp_filter`` (beyond the thesis) the policy's actions pass the CBF-QP filter first —
@@ -13,14 +13,14 @@ from typing import Any
 
 import pandas as pd
 
-from experiments import safe_rl
-from experiments.runner import Context
+from experiments.tasks import safe_rl
+from experiments.tasks.context import Context, Recorder
 
 
 def check_params(params: dict[str, Any], ctx: Context) -> None:
     safe_rl.check_common(params, ctx)
 
 
-def assemble(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
+def assemble(parent: Recorder, children: list[Any], ctx: Context) -> pd.DataFrame:
     """exp2.csv/exp2.md and the figures 4.7–4.10 of a sweep (per optimiser and λ over the seeds)."""
-    return safe_rl.assemble(parent, children, config, "exp2")
+    return safe_rl.assemble(parent, children, ctx, "exp2")

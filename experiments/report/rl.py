@@ -15,9 +15,9 @@ from typing import Any
 import pandas as pd
 from matplotlib.figure import Figure
 
-from experiments import aggregate
-from experiments.report import Section, Source, find_parent
-from safelearn import tracking
+from experiments.app import store
+from experiments.report.source import Section, Source, find_parent
+from experiments.tasks import aggregate
 
 THESIS = {
     "exp2": (
@@ -147,7 +147,7 @@ def timing(children: list) -> list[str]:
 
 
 def _parent_artifacts(source: Source) -> list[str]:
-    return tracking.list_artifacts(source.uri, source.parent.info.run_id)
+    return store.list_artifacts(source.uri, source.parent.info.run_id)
 
 
 COMPARISON = (

@@ -31,19 +31,12 @@ from hydra.utils import get_method
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import InterpolationKeyError, OmegaConfBaseException
 
+from experiments.errors import ConfigError
 from safelearn.safety import BOUNDS
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 GROUPS = ("env", "model", "explorer", "optimizer", "task", "tracking", "paths", "experiment")
 BUILT = ("env", "model", "explorer", "task")  # free-form nodes, each one `_target_` with its arguments
-
-
-class ConfigError(ValueError):
-    """A config value outside its allowed set: ``key=value: what is allowed``."""
-
-    def __init__(self, key: str, value: Any, allowed: str) -> None:
-        super().__init__(f"{key}: {allowed}" if value is Ellipsis else f"{key}={value}: {allowed}")
-        self.key, self.value, self.allowed = key, value, allowed
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Experiment 3 (thesis 4.7, figures 4.11–4.16): model-based safety-constrained policy optimisation on the GP.
 
-The outer loop is `experiments.safe_rl.train` with the learned model as the optimiser's data source
+The outer loop is `experiments.tasks.safe_rl.train` with the learned model as the optimiser's data source
 (``source: model``, `safelearn.agents.sources.LearnedModel`): per iteration the optimiser improves the policy on
 GP rollouts (posterior mean or matrix-normal draws, ``rollout``; from the initial-state distribution or branched
 from visited true states, ``rollout_starts``) with c⁽ʳ⁾ (3.7) of every model pair (Algorithm 3, lines 2–5), then
@@ -16,14 +16,14 @@ from typing import Any
 
 import pandas as pd
 
-from experiments import safe_rl
-from experiments.runner import Context
+from experiments.tasks import safe_rl
+from experiments.tasks.context import Context, Recorder
 
 
 def check_params(params: dict[str, Any], ctx: Context) -> None:
     safe_rl.check_common(params, ctx)
 
 
-def assemble(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
+def assemble(parent: Recorder, children: list[Any], ctx: Context) -> pd.DataFrame:
     """exp3.csv/exp3.md and the figures 4.11–4.16 of a sweep (per optimiser and λ over the seeds)."""
-    return safe_rl.assemble(parent, children, config, "exp3")
+    return safe_rl.assemble(parent, children, ctx, "exp3")

@@ -11,8 +11,9 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from experiments.config import ConfigError, output_dir
-from safelearn import tracking
+from experiments.app import store
+from experiments.app.config import output_dir
+from experiments.errors import ConfigError
 
 
 def unwritable(path: str | Path) -> str | None:
@@ -37,11 +38,11 @@ def check(cfg: DictConfig, overrides: list[str], multirun: bool) -> str:
 
     Raises:
         ConfigError: an output directory that cannot be written, named by its key.
-        tracking.StoreError: the store cannot be used (one line naming the URI or the file).
+        store.StoreError: the store cannot be used (one line naming the URI or the file).
     """
-    uri = tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
+    uri = store.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
     dirs = [("paths.root", cfg.paths.root), output_dir(overrides, multirun)]
-    if tracking.sqlite_path(uri) is not None:
+    if store.sqlite_path(uri) is not None:
         dirs.append(
             ("paths.artifacts", cfg.paths.artifacts)
         )  # artifacts of experiments created in this store
@@ -49,5 +50,5 @@ def check(cfg: DictConfig, overrides: list[str], multirun: bool) -> str:
         problem = unwritable(path)
         if problem:
             raise ConfigError(key, path, problem)
-    tracking.open_store(uri)
+    store.open_store(uri)
     return uri

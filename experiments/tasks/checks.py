@@ -1,6 +1,6 @@
 """Checks of a task's keys against the built system, run before any MLflow run exists.
 
-A task config may name a ``check(params, env)`` function (see `experiments.runner`); it uses these helpers, each
+A task config may name a ``check(params, env)`` function (see `experiments.app.runner`); it uses these helpers, each
 raising `ConfigError` with the key (``task.<key>``), the value and what is allowed, so that a bad value stops with
 one line and exit code 2, like every other key.
 """
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from experiments.config import ConfigError
+from experiments.errors import ConfigError
 from safelearn.ecbf import ecbf_invariant
 from safelearn.envs.base import ControlAffineEnv
 

@@ -4,7 +4,7 @@ Python turns SIGINT (Ctrl-C) into KeyboardInterrupt, but SIGTERM (what ``kill``,
 ends the process at once: no ``finally`` runs, and its MLflow runs stay RUNNING for good. `raise_on_signals`
 makes both raise `Interrupted`, a KeyboardInterrupt, so the tracker's context manager ends the run KILLED. The
 runner installs it in the launching process and in every job (joblib/loky workers, submitit jobs); the launching
-process then stops the workers and ends what they left RUNNING (`experiments.sweep`). This holds for a process
+process then stops the workers and ends what they left RUNNING (`experiments.app.sweep`). This holds for a process
 started in the background of a script too, which inherits SIGINT ignored: ``kill -INT`` still stops it.
 """
 

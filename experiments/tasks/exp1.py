@@ -28,16 +28,15 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from experiments import aggregate, checks
-from experiments.runner import Context, fit_metrics
-from safelearn import plots
+from experiments.tasks import aggregate, checks, plots
+from experiments.tasks.context import Context, Recorder, fit_metrics
 from safelearn.data import PairSet, randomized_rollouts, seed_data
 from safelearn.ecbf import true_cbc
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.loop import ON_INFEASIBLE, Exploration, explore_episode
 from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced
 from safelearn.models.oracle import OracleModel
-from safelearn.safety import cbc_moments, verify
+from safelearn.safety import cbc_moments
 
 # Thesis tables 4.3 and 4.4 (percent of all 500 pairs): reject safe, reject unsafe, admit unsafe, admit safe.
 # The thesis has them for Mountain Car only; other systems get no thesis columns.
@@ -103,11 +102,10 @@ def labels(env: ControlAffineEnv, pairs: PairSet, zeta: float) -> Labels:
     return Labels(env.is_safe(pairs.Xnext), cbc > zeta, cbc)
 
 
-def evaluate(
-    ctx: Context, model: Any, pairs: PairSet, truth: Labels, p: float, zeta: float
-) -> tuple[dict[str, float], Tensor]:
-    """Verify every pair; confusion (both labels, both normalisations) and calibration as flat metrics."""
-    check = verify(model, ctx.env.barrier, pairs.X, pairs.U, p=p, zeta=zeta, bound=ctx.bound)
+def evaluate(ctx: Context, model: Any, pairs: PairSet, truth: Labels) -> tuple[dict[str, float], Tensor]:
+    """Verify every pair under the run's chance constraint; confusion (both labels, both normalisations) and
+    calibration as flat metrics."""
+    check = ctx.constraint.verify(model, ctx.env.barrier, pairs.X, pairs.U)
     _, var = cbc_moments(model, ctx.env.barrier, pairs.X, pairs.U)
     out: dict[str, float] = {"verify/failures": float(check.n_failed)}
     out["verify/cbc_std"] = float(var.clamp_min(0).sqrt().nanmean())  # posterior std of CBC on the pair set
@@ -116,7 +114,7 @@ def evaluate(
         out.update(namespaced(f"{name}/pct", conf.percent_of_all()))
         out.update(namespaced(f"{name}/ratio", conf.per_class()))
         out.update(namespaced(f"{name}/count", conf._asdict()))
-    cal = Calibration.of(check.admit, truth.cbc, zeta, p)
+    cal = Calibration.of(check.admit, truth.cbc, ctx.constraint)
     out.update(namespaced("calibration", {"admitted": cal.n_admitted, "violations": cal.n_violations}))
     out["calibration/rate"] = cal.rate
     out["calibration/allowed"] = cal.allowed
@@ -141,20 +139,20 @@ def _log_pairs(tracker: Any, pairs: PairSet, truth: Labels, admit: Tensor | None
 
 
 def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
-    """One row of Table 4.3/4.4 at (ctx.p, ctx.zeta)."""
+    """One row of Table 4.3/4.4 at the run's (p, ζ)."""
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
-    truth = labels(ctx.env, pairs, ctx.zeta)
+    truth = labels(ctx.env, pairs, ctx.constraint.zeta)
     data = seed_data(ctx.env, *(params[k] for k in SEED_DATA), ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
-    metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
+    metrics, admit = evaluate(ctx, model, pairs, truth)
     metrics["model/rmse"] = grid_error(ctx, model, params)
     metrics.update(fit_metrics(model))
     metrics["data/n_init"] = float(len(data))
     metrics["pairs/unsafe_share"] = float((~truth.next_safe).double().mean())
     _log_pairs(tracker, pairs, truth, admit)
-    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
+    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
     metrics.update({f"oracle/{k}": v for k, v in oracle.items() if k.startswith(("next/pct", "cbc/pct"))})
-    title = f"{type(model).__name__}, p = {ctx.p:g}, ζ = {ctx.zeta:g}"
+    title = f"{type(model).__name__}, p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}"
     tracker.log_figure(pair_figure(ctx.env, pairs, admit, truth.next_safe, title), "pairs.png")
     tracker.log_metrics(metrics)
     return metrics
@@ -173,7 +171,7 @@ def pair_figure(env: ControlAffineEnv, pairs: PairSet, admit: Tensor, safe: Tens
 def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     """Figure 4.6: per-episode verification of the fixed set while the GP learns from safe exploration."""
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
-    truth = labels(ctx.env, pairs, ctx.zeta)
+    truth = labels(ctx.env, pairs, ctx.constraint.zeta)
     data = seed_data(ctx.env, *(params[k] for k in SEED_DATA), ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)
     explorer = ctx.explorer
@@ -190,7 +188,7 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     )
     desc = f"{type(ctx.env).__name__} {type(explorer).__name__}"
     for episode in tqdm(range(ctx.episodes + 1), desc=desc, unit="evaluation"):
-        metrics, admit = evaluate(ctx, model, pairs, truth, ctx.p, ctx.zeta)
+        metrics, admit = evaluate(ctx, model, pairs, truth)
         metrics["model/rmse"] = grid_error(ctx, model, params)
         metrics.update(fit_metrics(model))
         metrics["data/points"] = float(len(data))
@@ -218,8 +216,9 @@ def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     frame = pd.DataFrame(rows)
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
     _log_pairs(tracker, pairs, truth, admit)  # admit: the final model's verification
-    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth, ctx.p, ctx.zeta)
-    title = f"{type(ctx.env).__name__}, {type(explorer).__name__}: p = {ctx.p:g}, ζ = {ctx.zeta:g}"
+    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
+    knobs = f"p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}"
+    title = f"{type(ctx.env).__name__}, {type(explorer).__name__}: {knobs}"
     figure = plots.confusion_curves(frame, title=title, reference=oracle["next/ratio/admit_safe"])
     tracker.log_figure(figure, "fig4_6.png")
     final = rows[-1]
@@ -246,7 +245,7 @@ def _system(frame: pd.DataFrame) -> pd.Series:
     return frame["env._target_"].fillna("?").str.rsplit(".", n=1).str[-1]
 
 
-def assemble_table(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
+def assemble_table(parent: Recorder, children: list[Any], ctx: Context | None) -> pd.DataFrame:
     """Tables 4.3/4.4 of a sweep over zeta or p (and seeds): per value, mean ± sd over the seeds of the four
     outcomes (percent of all pairs) by both labels, the share of safe pairs admitted, calibration; the thesis's
     row beside ours where the thesis has one for that system. CSV and markdown artifacts of the parent."""
@@ -305,7 +304,7 @@ SUMMARY = (
 )
 
 
-def assemble_comparison(parent: Any, children: list[Any], config: dict[str, Any]) -> pd.DataFrame:
+def assemble_comparison(parent: Recorder, children: list[Any], ctx: Context | None) -> pd.DataFrame:
     """The explorer comparison of a sweep over explorers (and seeds): per explorer, mean ± sd over the seeds of
     every ``summary/*`` metric, as CSV and markdown artifacts of the parent."""
     frame = aggregate.runs_frame(children, ["explorer._target_", "env._target_"])

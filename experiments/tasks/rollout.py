@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from experiments.runner import Context
+from experiments.tasks.context import Context
 
 
 def run(ctx: Context, tracker: Any) -> dict[str, float]:

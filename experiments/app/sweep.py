@@ -23,9 +23,8 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from experiments import runner
-from experiments.config import describe_overrides, swept_keys
-from safelearn import tracking
+from experiments.app import runner, store, tracking
+from experiments.app.config import describe_overrides, swept_keys
 
 
 def parent_tags(configs: list[DictConfig]) -> dict[str, str]:
@@ -58,7 +57,7 @@ def stop_local_jobs(timeout: float = 60.0) -> int:
     """SIGTERM the submitit_local jobs of an interrupted sweep and wait for them to end; returns how many.
 
     joblib stops its own workers, but a submitit_local job is a controller process that outlives the launcher.
-    Its controller forwards SIGTERM to the job, whose runs then end KILLED themselves (`experiments.signals`).
+    Its controller forwards SIGTERM to the job, whose runs then end KILLED themselves (`experiments.app.signals`).
     """
     pids = _local_job_controllers()
     for pid in pids:
@@ -102,7 +101,7 @@ def launch(main: Callable[[], Any], configs: list[DictConfig], overrides: list[s
             except BaseException as error:
                 status = tracking.status_for(type(error))
                 stop_local_jobs()  # before ending what is left RUNNING: a live job would overwrite it
-                ended = tracking.end_children(uri, parent.run_id, status)
+                ended = store.end_children(uri, parent.run_id, status)
                 if isinstance(error, KeyboardInterrupt):
                     print(
                         f"sweep {parent.run_id} interrupted by {error}: it and {ended} unfinished job run(s) "
@@ -116,7 +115,7 @@ def launch(main: Callable[[], Any], configs: list[DictConfig], overrides: list[s
         os.environ.pop(tracking.PARENT_ENV, None)
         os.environ.pop(runner.SWEPT_ENV, None)
     reused = sum("resumed_from" in c.data.tags for c in children)
-    tables = [a for a in tracking.list_artifacts(uri, parent.run_id) if a.endswith((".md", ".csv"))]
+    tables = [a for a in store.list_artifacts(uri, parent.run_id) if a.endswith((".md", ".csv"))]
     where = (
         f"table {parent.artifact_uri}/{{{','.join(tables)}}}"
         if tables

@@ -10,9 +10,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from experiments import aggregate
-from experiments.report import Section, Source
-from safelearn import plots
+from experiments.report.source import Section, Source
+from experiments.tasks import aggregate, plots
 from safelearn.metrics import CLASSES
 
 

@@ -23,7 +23,6 @@ import os
 import sys
 import time
 from collections.abc import Collection
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,41 +32,18 @@ from hydra.errors import InstantiationException
 from hydra.utils import get_method, instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from experiments import signals
-from experiments.config import ConfigError, describe_overrides, to_container, validate
-from safelearn import tracking
-from safelearn.agents.optimizers.base import PolicyOptimizer
+from experiments.app import signals, store, tracking
+from experiments.app.config import describe_overrides, to_container, validate
+from experiments.errors import ConfigError
+from experiments.tasks.context import Context
 from safelearn.chance import ChanceConstraint
-from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
-from safelearn.exploration.base import Explorer
-from safelearn.models.base import DynamicsModel
 from safelearn.seeding import Streams
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SWEPT_ENV = "SAFELEARN_SWEPT"  # the swept keys of a multirun, set by the launching process (names the jobs)
 _NOT_ARGS = ("name", "assemble", "objective", "check", "geometry")
 _NOISE = ("tracking", "paths")  # where a run is stored, not what it computes
-
-
-@dataclass
-class Context:
-    """Everything a task needs, built from the config; tasks never read the config object itself."""
-
-    env: ControlAffineEnv
-    model: DynamicsModel
-    explorer: Explorer
-    optimizer: PolicyOptimizer | None
-    constraint: ChanceConstraint
-    streams: Streams
-    seed: int
-    p: float
-    zeta: float
-    lam: float
-    bound: str
-    episodes: int
-    horizon: int
-    config: dict[str, Any]
 
 
 def _args(node: Any) -> dict[str, Any]:
@@ -179,10 +155,7 @@ def build(cfg: DictConfig) -> Context:
         constraint=constraint,
         streams=streams,
         seed=cfg.seed,
-        p=cfg.p,
-        zeta=cfg.zeta,
         lam=cfg.lam,
-        bound=cfg.bound,
         episodes=cfg.episodes,
         horizon=int(horizon),
         config=to_container(cfg),
@@ -210,7 +183,7 @@ def config_key(cfg: DictConfig) -> str:
 
 
 def store_uri(cfg: DictConfig) -> str:
-    return tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
+    return store.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
 
 
 def make_tracker(
@@ -270,7 +243,7 @@ def run(cfg: DictConfig) -> float:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     uri, parent, key = store_uri(cfg), os.environ.get(tracking.PARENT_ENV), config_key(cfg)
-    earlier = tracking.find_run(uri, cfg.tracking.experiment, {"config_key": key}) if parent else None
+    earlier = store.find_run(uri, cfg.tracking.experiment, {"config_key": key}) if parent else None
     earlier = earlier if cfg.tracking.resume else None
     tags = {"config_key": key}
     if earlier is not None:
@@ -300,28 +273,14 @@ def run(cfg: DictConfig) -> float:
 
 
 def assemble(cfg: DictConfig, parent: tracking.Tracker) -> list[Any]:
-    """After a multirun: hand the parent and its children to the task's ``assemble`` function, if any.
+    """After a multirun: hand the parent, its children and the objects of the sweep's first config (the system
+    for the figures, the config as data) to the task's ``assemble`` function, if any.
 
     Returns:
-        The parent's child runs (MLflow ``Run`` objects, by name: `safelearn.tracking.child_runs`).
+        The parent's child runs (MLflow ``Run`` objects, by name: `experiments.app.store.child_runs`).
     """
-    children = tracking.child_runs(parent.uri, parent.run_id)
+    children = store.child_runs(parent.uri, parent.run_id)
     name = cfg.task.get("assemble")
     if name:
-        get_method(name)(parent, children, to_container(cfg))
+        get_method(name)(parent, children, build(cfg))
     return children
-
-
-def fit_metrics(model: DynamicsModel) -> dict[str, float]:
-    """What the model is conditioned on (``model/num_points``, ``model/num_dropped`` by its data budget) and
-    ``model/fit_failed``, ``model/stopped_early``, ``model/converged``, ``model/fit_iterations`` and
-    ``model/fit_seconds`` of its last fit (``fit_info``; none for the oracle)."""
-    out = {"model/num_points": float(model.num_points), "model/num_dropped": float(model.num_dropped)}
-    info = getattr(model, "fit_info", None)
-    if info is not None:
-        out["model/fit_failed"] = float(info.failed)
-        out["model/stopped_early"] = float(info.stopped_early)
-        out["model/converged"] = float(info.converged)
-        out["model/fit_iterations"] = float(info.iterations)
-        out["model/fit_seconds"] = float(info.seconds)
-    return out

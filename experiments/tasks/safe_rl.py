@@ -34,10 +34,9 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from experiments import aggregate, checks
-from experiments.exp1 import SEED_DATA
-from experiments.runner import Context, construct, fit_metrics
-from safelearn import plots
+from experiments.tasks import aggregate, checks, plots
+from experiments.tasks.context import Context, Recorder, fit_metrics
+from experiments.tasks.exp1 import SEED_DATA
 from safelearn.agents import save_policy
 from safelearn.agents.episodes import Evaluation, evaluate_policy
 from safelearn.agents.sources import STARTS, DataSource, LearnedModel, TrueSystem
@@ -322,7 +321,8 @@ def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
         metrics |= session.evaluate()
         session.log_episode(tracker, iteration, metrics)
     lam = "" if ctx.optimizer.lam is None else f"λ = {ctx.lam:g}, "
-    title = f"{name} ({kind}, {type(ctx.optimizer).__name__}), {lam}p = {ctx.p:g}, ζ = {ctx.zeta:g}, seed {ctx.seed}"
+    knobs = f"p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}, seed {ctx.seed}"
+    title = f"{name} ({kind}, {type(ctx.optimizer).__name__}), {lam}{knobs}"
     return session.finish(tracker, title)
 
 
@@ -358,7 +358,7 @@ def trajectory_frame(result: Evaluation | None, index: int, dt: float) -> pd.Dat
     return pd.DataFrame(rows)
 
 
-def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str) -> pd.DataFrame:
+def assemble(parent: Recorder, children: list[Any], ctx: Context, name: str) -> pd.DataFrame:
     """The sweep's table (per optimiser, λ and any other swept knob) over seeds, and its return/trajectory
     figures. Success is counted as `Session` records it (``summary/eval_success``, ``…_safe_success``)."""
     keys = [
@@ -378,7 +378,7 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
     frame["optimizer"] = frame.pop("optimizer._target_").map(lambda t: str(t).rsplit(".", 1)[-1])
     frame["lam"] = frame["lam"].astype(float)
     by = ["optimizer", "lam"] + [k for k in keys[2:] if frame[k].nunique(dropna=False) > 1]
-    target = config["task"].get("success_return")
+    target = ctx.config["task"].get("success_return")
     if target is None:  # success = the goal state, reached from every evaluation start
         reached = "seeds reaching the goal from every start"
     else:  # a system without a goal state (the pendulum) succeeds by every start's return
@@ -418,7 +418,7 @@ def assemble(parent: Any, children: list[Any], config: dict[str, Any], name: str
         table[f"{column} sd"] = np.nan
     parent.log_text(table.to_csv(index=False), f"{name}.csv")
     parent.log_text(aggregate.markdown(table), f"{name}.md")
-    _sweep_figures(parent, children, config, by, name)
+    _sweep_figures(parent, children, ctx, by, name)
     return table
 
 
@@ -429,9 +429,7 @@ def _group_label(params: dict[str, str], by: list[str]) -> str:
     )
 
 
-def _sweep_figures(
-    parent: Any, children: list[Any], config: dict[str, Any], by: list[str], name: str
-) -> None:
+def _sweep_figures(parent: Recorder, children: list[Any], ctx: Context, by: list[str], name: str) -> None:
     """Episodic returns (mean and band over seeds per group) and each seed's final trajectory per group, also
     behind the CBF-QP filter where the runs evaluated it (``task.shield``)."""
     curves: dict[str, list[pd.DataFrame]] = {}
@@ -446,9 +444,9 @@ def _sweep_figures(
         if "summary/shielded_eval_return" in child.data.metrics:
             shielded = f"{label}, behind the CBF-QP filter"
             paths.setdefault(shielded, {})[seed] = _artifact_frame(parent, child, "trajectories_shielded.csv")
-    env = construct("env", config["env"])
-    geometry = config["env"].get("geometry", {}).get("trajectory", {})
-    index = int(config["task"]["trajectory_index"])
+    env = ctx.env
+    geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
+    index = int(ctx.config["task"]["trajectory_index"])
     title = f"{name}: {type(env).__name__}"
     parent.log_figure(plots.return_curves(curves, "eval/return", title), f"{name}_returns.png")
     parent.log_figure(plots.return_curves(curves, "policy/return", title), f"{name}_training_returns.png")
