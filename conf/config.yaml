@@ -6,6 +6,7 @@ defaults:
   - model: mvgp
   - explorer: random
   - optimizer: none
+  - task_schema@task: ${task}   # the chosen task's schema (experiments.app.schema), under its values
   - task: rollout
   - tracking: mlflow
   - paths: default

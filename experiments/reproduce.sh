@@ -43,7 +43,7 @@ sweep() {   # one multirun in the lane's log; its start and wall time on the ter
 lane_a() {   # about half of the work: the pendulum's policy search and the model-free Mountain Car sweeps
     LANE=a
     sweep +experiment=exp3_pendulum_cma seed="$SEEDS"        # model-based pendulum with CMA-ES policy search (beyond the thesis)
-    sweep +experiment=exp2 task.shield=qp_filter seed=0,1,2  # the policy shielded by the QP filter (beyond the thesis)
+    sweep +experiment=exp2_shield                            # the policy shielded by the QP filter (beyond the thesis), seeds 0-2
     sweep +experiment=exp2 seed="$SEEDS"                     # figures 4.7-4.10: model-free, lam = 0 and 0.05
 }
 
@@ -57,7 +57,7 @@ lane_b() {   # the rest: model-based Mountain Car, the actor-critic on the pendu
     sweep +experiment=explore_pendulum                       # the same protocol where the QP filter has authority
     sweep +experiment=exp1                                   # Table 4.3 (zeta sweep, GP model)
     sweep +experiment=exp1_p                                 # Table 4.4 (p sweep, GP model)
-    sweep +experiment=exp1 model=oracle                      # Table 4.3 with the true dynamics
+    sweep +experiment=exp1_oracle                            # Table 4.3 with the true dynamics
 }
 
 # Each lane in its own process group (set -m), so that an interrupt ends both: their runs end KILLED.

@@ -66,7 +66,10 @@ def check_k_alpha(k_alpha: Sequence[float] | Tensor | np.ndarray, relative_degre
     Raises:
         ArgumentError: wrong shape or length, non-finite entries, or a non-Hurwitz polynomial.
     """
-    k = np.asarray(k_alpha.detach().cpu() if isinstance(k_alpha, Tensor) else k_alpha, dtype=np.float64)
+    try:
+        k = np.asarray(k_alpha.detach().cpu() if isinstance(k_alpha, Tensor) else k_alpha, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ArgumentError(f"k_alpha must be a sequence of numbers, got {k_alpha!r}") from None
     if k.ndim != 1 or k.size == 0:
         raise ArgumentError(f"k_alpha must be a non-empty 1-D sequence, got shape {k.shape} ({k_alpha!r})")
     if relative_degree is not None and k.size != relative_degree:

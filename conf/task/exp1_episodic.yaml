@@ -1,10 +1,11 @@
 # Experiment 1, figure 4.6: safe exploration episodes, GP refit each episode, verification of the fixed set.
+# Typed by experiments.tasks.exp1.EpisodicTask (registered as task_schema/exp1_episodic).
 defaults:
   - exp1
   - _self_
 name: exp1_episodic
 _target_: experiments.tasks.exp1.episodic
-assemble: experiments.tasks.exp1.assemble_comparison
+assemble: experiments.tasks.exp1_tables.assemble_comparison
 objective: summary/admit_safe
 n_init: 30
 explore_low: ${env.geometry.explore.low}      # exploration (re)starts uniformly in this safe box

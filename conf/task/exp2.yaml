@@ -1,5 +1,6 @@
 # Experiment 2 (thesis 4.6): model-free safety-constrained policy optimisation on the true system; the GP (refit
 # after each episode on safely explored data) gives the chance constraint c of (3.7) only.
+# Typed by experiments.tasks.safe_rl.SafeRLTask (registered as task_schema/exp2).
 name: exp2
 _target_: experiments.tasks.safe_rl.train
 _partial_: true

@@ -1,5 +1,6 @@
 # Experiment 3 (thesis 4.7): model-based safety-constrained policy optimisation on GP rollouts (Algorithm 3 in
 # full): the same outer loop as Experiment 2, with the learned model as the policy's data source.
+# Typed by experiments.tasks.safe_rl.ModelBasedTask (registered as task_schema/exp3).
 defaults:
   - exp2
   - _self_

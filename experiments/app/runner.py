@@ -6,7 +6,8 @@ Data flows one way: config -> built objects (`build`) -> task -> metrics -> trac
 and an ``assemble`` function that turns the child runs of a multirun into the parent's tables. An env config's
 ``geometry`` node (the boxes its experiments act in) is read by the task configs, never passed to the constructor.
 
-A bad constructor argument is one `ConfigError` line, anything else a traceback (`construct`). Every run is
+A key the constructor does not take, or an argument it refuses (`safelearn.errors.ArgumentError`), is one
+`ConfigError` line; anything else is a traceback (`construct`). Every run is
 tagged ``config_key``: a digest of its resolved config without ``tracking``/``paths`` and of the code version
 (commit + uncommitted changes). A job of a multirun whose key already has a FINISHED run (``tracking.resume``,
 default true) does not recompute: its child run copies that run's metrics and artifacts (tag ``resumed_from``),
@@ -33,7 +34,8 @@ from hydra.utils import get_method, instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from experiments.app import signals, store, tracking
-from experiments.app.config import describe_overrides, to_container, validate
+from experiments.app.config import describe_overrides, to_container
+from experiments.app.validation import validate
 from experiments.errors import ConfigError
 from experiments.tasks.context import Context
 from safelearn.chance import ChanceConstraint

@@ -24,7 +24,11 @@ from typing import Any
 from omegaconf import DictConfig
 
 from experiments.app import runner, store, tracking
-from experiments.app.config import describe_overrides, swept_keys
+from experiments.app.config import describe_overrides, experiment_file, swept_keys
+
+EXPERIMENT_TAG = (
+    "experiment_file"  # the parent's tag: the sweep's conf/experiment file, as the report finds it
+)
 
 
 def parent_tags(configs: list[DictConfig]) -> dict[str, str]:
@@ -79,7 +83,8 @@ def _run_jobs(main: Callable[[], Any]) -> None:
 
 def launch(main: Callable[[], Any], configs: list[DictConfig], overrides: list[str], command: str) -> None:
     """Run the multirun ``main`` (Hydra's main) under a parent run, then assemble its table; ``command`` is the
-    user's command line without launcher settings, which the report selects sweeps by."""
+    user's command line without launcher settings. The parent is tagged with the experiment file of the command
+    line (``experiment_file``, empty without one), which the report selects sweeps by."""
     cfg = configs[0]
     uri = runner.store_uri(cfg)
     keys = swept_keys(overrides)
@@ -90,7 +95,13 @@ def launch(main: Callable[[], Any], configs: list[DictConfig], overrides: list[s
         cfg.tracking.experiment,
         run_name=describe_overrides(overrides),
         artifact_root=cfg.paths.artifacts,
-        tags={**parent_tags(configs), "git_commit": commit, "git_dirty": dirty, "sweep": swept},
+        tags={
+            **parent_tags(configs),
+            "git_commit": commit,
+            "git_dirty": dirty,
+            "sweep": swept,
+            EXPERIMENT_TAG: experiment_file(overrides) or "",
+        },
     )
     os.environ[runner.SWEPT_ENV] = ",".join(keys)
     try:

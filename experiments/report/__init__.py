@@ -4,6 +4,6 @@ A section is a `Section` (the sweep, the artifact, the writer) drawing on a `Sou
 each experiment's sections are in its module here (`exp1`, `rl`), listed by `experiments.report.write.sections`.
 """
 
-from experiments.report.source import Section, Source, find_parent, normalise
+from experiments.report.source import Section, Source, find_parent
 
-__all__ = ["Section", "Source", "find_parent", "normalise"]
+__all__ = ["Section", "Source", "find_parent"]

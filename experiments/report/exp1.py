@@ -12,6 +12,17 @@ import pandas as pd
 
 from experiments.report.source import Section, Source
 from experiments.tasks import aggregate, plots
+from experiments.tasks import exp1 as e
+from experiments.tasks.exp1_tables import (
+    ALLOWED,
+    CALIBRATION,
+    ORACLE_LABEL,
+    OURS,
+    SAFE_ADMITTED,
+    THESIS_COLUMN,
+    UNSAFE_PAIRS,
+    outcome,
+)
 from safelearn.metrics import CLASSES
 
 
@@ -29,15 +40,17 @@ def operating_point(table: pd.DataFrame, model: str) -> list[str]:
         return []
     r = rows.iloc[0]
     thesis = (
-        f" (thesis {r['safe admitted % (thesis)']:.1f} %)" if "safe admitted % (thesis)" in r.index else ""
+        f" (thesis {r[outcome(SAFE_ADMITTED, THESIS_COLUMN)]:.1f} %)"
+        if outcome(SAFE_ADMITTED, THESIS_COLUMN) in r.index
+        else ""
     )
     return [
         f"At ζ = 0.1, p = 0.95 ({model}, {int(r['n_seeds'])} seeds): admitted unsafe pairs "
-        f"{_pm(r, 'admit_unsafe (ours)')} % of all pairs by the next-state label and "
-        f"{_pm(r, 'admit_unsafe (oracle label)')} % by the oracle label; of the safe pairs, "
-        f"{_pm(r, 'safe admitted % (ours)')} % are admitted by the next-state label{thesis} and "
-        f"{_pm(r, 'safe admitted % (oracle label)')} % by the oracle label; calibration violation rate among "
-        f"admitted pairs {_pm(r, 'calibration rate', '.3f')} (allowed {r['1 - p']:.2f}).",
+        f"{_pm(r, outcome(e.ADMIT_UNSAFE, OURS))} % of all pairs by the next-state label and "
+        f"{_pm(r, outcome(e.ADMIT_UNSAFE, ORACLE_LABEL))} % by the oracle label; of the safe pairs, "
+        f"{_pm(r, outcome(SAFE_ADMITTED, OURS))} % are admitted by the next-state label{thesis} and "
+        f"{_pm(r, outcome(SAFE_ADMITTED, ORACLE_LABEL))} % by the oracle label; calibration violation rate among "
+        f"admitted pairs {_pm(r, CALIBRATION, '.3f')} (allowed {r[ALLOWED]:.2f}).",
         "",
     ]
 
@@ -46,19 +59,20 @@ def _table_section(source: Source, model: str) -> list[str]:
     table = pd.read_csv(source.fetch(source.artifact, target=f"{source.stem}.csv"))
     swept = table.columns[0]
     lines = operating_point(table, model)
-    ours = [c for c in table.columns if c.endswith(("(ours)", "(thesis)")) and "safe admitted" not in c]
+    ours = [outcome(cls, whose) for whose in (OURS, THESIS_COLUMN) for cls in CLASSES]
+    ours = [c for c in table.columns if c in ours]
     label = [swept, "n_seeds", *ours]
     lines += ["By the next-state label h(x') ≥ 0 (thesis figure 4.5), percent of all pairs:", ""]
     lines += [aggregate.markdown(_with_spread(table, label)), ""]
-    oracle = [c for c in table.columns if c.endswith("(oracle label)") and "safe admitted" not in c]
+    oracle = [outcome(cls, ORACLE_LABEL) for cls in CLASSES]
     cols = [
         swept,
         "n_seeds",
         *oracle,
-        "safe admitted % (ours)",
-        "unsafe pairs %",
-        "calibration rate",
-        "1 - p",
+        outcome(SAFE_ADMITTED, OURS),
+        UNSAFE_PAIRS,
+        CALIBRATION,
+        ALLOWED,
     ]
     lines += [
         "By the oracle label CBC⁽²⁾(x, u) > ζ (what the constraint claims); the share of next-state-safe pairs",
@@ -115,10 +129,10 @@ EXPLORERS_TEXT = [
 def explorer_sentence(table: pd.DataFrame) -> list[str]:
     """Unsafe visits and the final share of safe pairs admitted, per explorer, from the comparison table."""
     parts = [
-        f"{r['explorer']}: {r['unsafe_visits'] * r['n_seeds']:g} unsafe visits in {int(r['n_seeds'])} seeds, "
-        f"{100 * r['admit_safe']:.1f} ± {100 * r['admit_safe sd']:.1f} % of the next-state-safe pairs admitted"
-        f" ({100 * r['admit_safe_oracle_label']:.1f} % of the oracle-safe ones), "
-        f"{r['qp_repairs']:.1f} QP repairs per run"
+        f"{r['explorer']}: {r[e.UNSAFE_VISITS] * r['n_seeds']:g} unsafe visits in {int(r['n_seeds'])} seeds, "
+        f"{100 * r[e.ADMIT_SAFE]:.1f} ± {100 * r[f'{e.ADMIT_SAFE} sd']:.1f} % of the next-state-safe pairs "
+        f"admitted ({100 * r[e.ADMIT_SAFE_ORACLE]:.1f} % of the oracle-safe ones), "
+        f"{r[e.QP_REPAIRS]:.1f} QP repairs per run"
         for _, r in table.iterrows()
     ]
     return ["Per explorer: " + "; ".join(parts) + ".", ""]
@@ -145,7 +159,7 @@ def _seed_band_figures(source: Source) -> list[str]:
     suffix = source.stem.removeprefix("explorers")
     for name, frames in sorted(by_explorer.items()):
         stacked = pd.concat(frames)
-        columns = ["episode"] + [f"{lab}/ratio/{c}" for lab in ("next", "cbc") for c in CLASSES]
+        columns = ["episode"] + [e.ratio(label, c) for label in e.LABELS for c in CLASSES]
         grouped = stacked[columns].groupby("episode")
         mean, sd = grouped.mean().reset_index(), grouped.std(ddof=1).fillna(0.0).reset_index()
         title = f"{name}{suffix.replace('_', ' ')}: mean ± sd over {len(frames)} seeds"
@@ -159,7 +173,7 @@ def _seed_band_figures(source: Source) -> list[str]:
 SECTIONS = [
     Section(
         "exp1",
-        "+experiment=exp1",
+        "exp1",
         "table4_3.csv",
         "table4_3",
         "Table 4.3: ζ sweep at p = 0.95 (GP model)",
@@ -167,7 +181,7 @@ SECTIONS = [
     ),
     Section(
         "exp1",
-        "+experiment=exp1_p",
+        "exp1_p",
         "table4_4.csv",
         "table4_4",
         "Table 4.4: p sweep at ζ = 0.1 (GP model)",
@@ -175,7 +189,7 @@ SECTIONS = [
     ),
     Section(
         "exp1",
-        "+experiment=exp1 model=oracle",
+        "exp1_oracle",
         "table4_3.csv",
         "table4_3_oracle",
         "Table 4.3 with the oracle model (true dynamics, zero variance)",
@@ -183,7 +197,7 @@ SECTIONS = [
     ),
     Section(
         "exp1_episodic",
-        "+experiment=exp1_episodic",
+        "exp1_episodic",
         "explorers.csv",
         "explorers",
         "Explorer comparison over the same budget (figure 4.6 protocol, Mountain Car)",
@@ -191,7 +205,7 @@ SECTIONS = [
     ),
     Section(
         "exp1_episodic",
-        "+experiment=explore_pendulum",
+        "explore_pendulum",
         "explorers.csv",
         "explorers_pendulum",
         "Beyond the thesis: the same protocol on the inverted pendulum",

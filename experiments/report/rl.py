@@ -18,6 +18,8 @@ from matplotlib.figure import Figure
 from experiments.app import store
 from experiments.report.source import Section, Source, find_parent
 from experiments.tasks import aggregate
+from experiments.tasks import safe_rl_summary as s
+from experiments.tasks import safe_rl_tables as t
 
 THESIS = {
     "exp2": (
@@ -64,7 +66,7 @@ def row_label(row: pd.Series) -> str:
     """A table row's group: the optimiser, then λ where it has a multiplier, then any other swept knob."""
     keys = list(row.index[: list(row.index).index("n_seeds")])
     parts = [OPTIMIZERS.get(str(row["optimizer"]), str(row["optimizer"]))] if "optimizer" in keys else []
-    has_lam = "final λ" in row.index and not pd.isna(row["final λ"])
+    has_lam = t.FINAL_LAM.label in row.index and not pd.isna(row[t.FINAL_LAM.label])
     for key in keys:
         if key == "lam" and has_lam:
             parts.append(f"λ = {row['lam']:g}")
@@ -77,38 +79,42 @@ def outcome_sentence(table: pd.DataFrame, key: str) -> list[str]:
     """Per group: seeds succeeding from every grid start (the goal, or `task.success_return`), safely, eval
     return and the worst start's, min state, unsafe visits in evaluation, training and exploration, and the
     chance constraint under the oracle along the evaluated steps, from the sweep's table."""
-    (reached,) = [
-        c
-        for c in table.columns
-        if c.startswith("seeds reaching ")
-        and c != "seeds reaching it safely"
-        and not c.endswith(tuple(f" {s}" for s in aggregate.SPREADS))
-    ]
-    what = reached.removeprefix("seeds reaching ").removesuffix(" from every start")
+    (reached,) = [c for c in table.columns if c.startswith(t.SUCCESS_PREFIX) and c.endswith(t.SUCCESS_SUFFIX)]
+    what = reached.removeprefix(t.SUCCESS_PREFIX).removesuffix(t.SUCCESS_SUFFIX)
     parts = []
     for _, r in table.iterrows():
-        sd = f" ± {r['eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
-        total = {k: r[f"{k} unsafe visits"] * r["n_seeds"] for k in ("eval", "training", "exploration")}
-        worst = r["worst start's return min"]
-        parts.append(
-            f"{row_label(r)}: {_count(r, reached)} seeds reach {what} from every start in the final evaluation, "
-            f"{_count(r, 'seeds reaching it safely')} without an unsafe state; eval return "
-            f"{r['eval return']:.1f}{sd} (worst start {worst:.1f}), lowest state "
-            f"{r['eval min state min']:.3f}, unsafe states in evaluation {total['eval']:g}, during training "
-            f"{total['training']:g} and during exploration {total['exploration']:g}, evaluated steps breaking "
-            f"the chance constraint under the oracle {r['oracle c ≥ 0 steps in eval'] * r['n_seeds']:g} "
-            "(all seeds)"
-        )
-        if "shielded eval return" in table.columns and not pd.isna(r["shielded eval return"]):
-            shielded_sd = f" ± {r['shielded eval return sd']:.1f}" if r["n_seeds"] > 1 else ""
-            parts[-1] += (
-                f"; deployed behind the CBF-QP filter, {_count(r, 'shielded: seeds without an unsafe state')} "
-                f"seeds without an unsafe state (unsafe states {r['shielded eval unsafe visits'] * r['n_seeds']:g}),"
-                f" eval return {r['shielded eval return']:.1f}{shielded_sd}, "
-                f"{r['shield repairs'] * r['n_seeds']:g} repairs and {r['shield fallbacks'] * r['n_seeds']:g} "
-                "fallbacks (all seeds)"
-            )
+        parts.append(_outcome(r, reached, what))
+        if t.SHIELDED_RETURN.label in table.columns and not pd.isna(r[t.SHIELDED_RETURN.label]):
+            parts[-1] += _shielded_outcome(r)
     return [f"Ours ({key}): " + "; ".join(parts) + ".", ""]
+
+
+def _outcome(r: pd.Series, reached: str, what: str) -> str:
+    """One group's outcome clause of `outcome_sentence`."""
+    sd = f" ± {r[f'{t.EVAL_RETURN.label} sd']:.1f}" if r["n_seeds"] > 1 else ""
+    unsafe = (t.EVAL_UNSAFE, t.TRAINING_UNSAFE, t.EXPLORATION_UNSAFE, t.ORACLE_VIOLATIONS)
+    total = [r[column.label] * r["n_seeds"] for column in unsafe]
+    return (
+        f"{row_label(r)}: {_count(r, reached)} seeds reach {what} from every start in the final evaluation, "
+        f"{_count(r, t.SAFELY.label)} without an unsafe state; eval return "
+        f"{r[t.EVAL_RETURN.label]:.1f}{sd} (worst start {r[f'{t.WORST_RETURN.label} min']:.1f}), lowest state "
+        f"{r[f'{t.MIN_STATE.label} min']:.3f}, unsafe states in evaluation {total[0]:g}, during training "
+        f"{total[1]:g} and during exploration {total[2]:g}, evaluated steps breaking "
+        f"the chance constraint under the oracle {total[3]:g} (all seeds)"
+    )
+
+
+def _shielded_outcome(r: pd.Series) -> str:
+    """The clause of a group whose final policy was also evaluated behind the CBF-QP filter."""
+    n = r["n_seeds"]
+    sd = f" ± {r[f'{t.SHIELDED_RETURN.label} sd']:.1f}" if n > 1 else ""
+    return (
+        f"; deployed behind the CBF-QP filter, {_count(r, t.SHIELDED_SAFE.label)} "
+        f"seeds without an unsafe state (unsafe states {r[t.SHIELDED_UNSAFE.label] * n:g}),"
+        f" eval return {r[t.SHIELDED_RETURN.label]:.1f}{sd}, "
+        f"{r[t.SHIELD_REPAIRS.label] * n:g} repairs and {r[t.SHIELD_FALLBACKS.label] * n:g} "
+        "fallbacks (all seeds)"
+    )
 
 
 def rl_section(key: str) -> Callable[[Source], list[str]]:
@@ -151,13 +157,13 @@ def _parent_artifacts(source: Source) -> list[str]:
 
 
 COMPARISON = (
-    # (system, approach, the sweep's command, its experiment)
-    ("Mountain Car", "model-free", "+experiment=exp2", "exp2"),
-    ("Mountain Car", "model-based", "+experiment=exp3", "exp3"),
-    ("Mountain Car", "model-based", "+experiment=exp3_cma", "exp3"),
-    ("pendulum", "model-free", "+experiment=exp2_pendulum", "exp2"),
-    ("pendulum", "model-based", "+experiment=exp3_pendulum", "exp3"),
-    ("pendulum", "model-based", "+experiment=exp3_pendulum_cma", "exp3"),
+    # (system, approach, the sweep's experiment file, its MLflow experiment)
+    ("Mountain Car", "model-free", "exp2", "exp2"),
+    ("Mountain Car", "model-based", "exp3", "exp3"),
+    ("Mountain Car", "model-based", "exp3_cma", "exp3"),
+    ("pendulum", "model-free", "exp2_pendulum", "exp2"),
+    ("pendulum", "model-based", "exp3_pendulum", "exp3"),
+    ("pendulum", "model-based", "exp3_pendulum_cma", "exp3"),
 )
 
 
@@ -166,14 +172,14 @@ def _group(run: Any) -> tuple[str, str]:
     constraint it searches under."""
     params = run.data.params
     optimizer = str(params.get("optimizer._target_", "")).rsplit(".", 1)[-1]
-    if not math.isnan(run.data.metrics.get("summary/lam", math.nan)):
+    if not math.isnan(run.data.metrics.get(s.LAM, math.nan)):
         return OPTIMIZERS.get(optimizer, optimizer), f"λ = {float(params.get('lam', 'nan')):g}"
     return OPTIMIZERS.get(optimizer, optimizer), f"constraint = {params.get('optimizer.constraint', '?')}"
 
 
 def _mean_over_successes(runs: list, metric: str) -> tuple[int, float]:
     steps = [c.data.metrics.get(metric, math.nan) for c in runs]
-    reached = [s for s in steps if not math.isnan(s)]
+    reached = [n for n in steps if not math.isnan(n)]
     return len(reached), (sum(reached) / len(reached) if reached else math.nan)
 
 
@@ -181,7 +187,7 @@ def comparison_rows(children: list, system: str, approach: str) -> list[tuple[st
     """Per group of one sweep's finished children (optimiser and λ or constraint): (curve label, its runs, its
     row of the comparison table).
 
-    A seed's first (safe) success is `summary/true_steps_to_safe_success` (`…_to_success`; NaN: never); the
+    A seed's first (safe) success is `safe_rl_summary.TRUE_STEPS_TO_SAFE_SUCCESS` (`…TO_SUCCESS`; NaN: never); the
     means count only the seeds that succeeded, and `true steps in all` averages every seed's true-system steps.
     """
     groups: dict[tuple[str, str], list] = {}
@@ -189,8 +195,8 @@ def comparison_rows(children: list, system: str, approach: str) -> list[tuple[st
         groups.setdefault(_group(child), []).append(child)
     out = []
     for (optimizer, label), runs in sorted(groups.items()):
-        safe, safe_steps = _mean_over_successes(runs, "summary/true_steps_to_safe_success")
-        reached, steps = _mean_over_successes(runs, "summary/true_steps_to_success")
+        safe, safe_steps = _mean_over_successes(runs, s.TRUE_STEPS_TO_SAFE_SUCCESS)
+        reached, steps = _mean_over_successes(runs, s.TRUE_STEPS_TO_SUCCESS)
         row = {
             "system": system,
             "approach": approach,
@@ -200,10 +206,8 @@ def comparison_rows(children: list, system: str, approach: str) -> list[tuple[st
             "true steps to the first safe success (mean over those)": safe_steps,
             "seeds with a success": reached,
             "true steps to the first success (mean over those)": steps,
-            "true steps in all": sum(c.data.metrics.get("summary/true_steps", 0) for c in runs) / len(runs),
-            "exploration unsafe visits": sum(
-                c.data.metrics.get("summary/explore_unsafe_visits", 0) for c in runs
-            ),
+            "true steps in all": sum(c.data.metrics.get(s.TRUE_STEPS, 0) for c in runs) / len(runs),
+            "exploration unsafe visits": sum(c.data.metrics.get(s.EXPLORE_UNSAFE_VISITS, 0) for c in runs),
         }
         out.append((f"{system}, {approach}, {optimizer}, {label}", runs, row))
     return out
@@ -213,8 +217,8 @@ def comparison_section(source: Source) -> list[str]:
     """True-system steps to the first (safe) success, model-free vs model-based and per optimiser, and the eval
     return against those steps."""
     rows, curves, sources = [], {}, []
-    for system, approach, command, experiment in COMPARISON:
-        parent = find_parent(source.uri, experiment, command, f"{experiment}.csv")
+    for system, approach, sweep, experiment in COMPARISON:
+        parent = find_parent(source.uri, experiment, sweep, f"{experiment}.csv")
         if parent is None:
             continue
         part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
@@ -286,7 +290,7 @@ def _steps_figure(curves: dict[str, list[pd.DataFrame]]) -> Figure:
 SECTIONS = [
     Section(
         "exp2",
-        "+experiment=exp2",
+        "exp2",
         "exp2.csv",
         "exp2",
         "Experiment 2: model-free policy optimisation, Mountain Car",
@@ -294,7 +298,7 @@ SECTIONS = [
     ),
     Section(
         "exp2",
-        "+experiment=exp2 task.shield=qp_filter seed=0,1,2",
+        "exp2_shield",
         "exp2.csv",
         "exp2_shield",
         "Beyond the thesis: Experiment 2 with the policy shielded by the CBF-QP filter",
@@ -302,7 +306,7 @@ SECTIONS = [
     ),
     Section(
         "exp2",
-        "+experiment=exp2_pendulum",
+        "exp2_pendulum",
         "exp2.csv",
         "exp2_pendulum",
         "Beyond the thesis: Experiment 2 on the pendulum (model-free reference)",
@@ -310,7 +314,7 @@ SECTIONS = [
     ),
     Section(
         "exp3",
-        "+experiment=exp3",
+        "exp3",
         "exp3.csv",
         "exp3",
         "Experiment 3: model-based policy optimisation, Mountain Car",
@@ -318,7 +322,7 @@ SECTIONS = [
     ),
     Section(
         "exp3",
-        "+experiment=exp3_cma",
+        "exp3_cma",
         "exp3.csv",
         "exp3_cma",
         "Beyond the thesis: Experiment 3 with CMA-ES policy search, Mountain Car",
@@ -326,7 +330,7 @@ SECTIONS = [
     ),
     Section(
         "exp3",
-        "+experiment=exp3_pendulum",
+        "exp3_pendulum",
         "exp3.csv",
         "exp3_pendulum",
         "Experiment 3: model-based policy optimisation, inverted pendulum",
@@ -334,7 +338,7 @@ SECTIONS = [
     ),
     Section(
         "exp3",
-        "+experiment=exp3_pendulum_cma",
+        "exp3_pendulum_cma",
         "exp3.csv",
         "exp3_pendulum_cma",
         "Beyond the thesis: Experiment 3 with CMA-ES policy search, inverted pendulum",
@@ -342,7 +346,7 @@ SECTIONS = [
     ),
     Section(
         "exp3",
-        "+experiment=exp3",
+        "exp3",
         "exp3.csv",
         "comparison",
         "Model-free vs model-based: true-system data to the first success",

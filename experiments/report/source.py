@@ -1,11 +1,12 @@
 """A report section and the sweep it draws on: `Section` names the sweep and the artifact it needs, `Source` is
 the selected sweep (its parent run, its children, the results folder), `find_parent` selects it.
 
-Each section names the sweep it comes from by its command (the parent run's ``command`` param, compared without
-``hydra…`` launcher settings and without its ``seed=`` list) and the artifact it needs; of the FINISHED parents
-that match, the newest is used, and the report prints its exact command, its run id, commit, whether the tree
-was dirty, and the seeds of every number (`make reproduce` runs 3 seeds or, with SEEDS, 5). A section's
-``write(source) -> lines of markdown`` downloads what it needs through `Source`.
+Each section names the sweep it comes from by its experiment file (conf/experiment/<name>.yaml, recorded on the
+parent run as the tag ``experiment_file``) and the artifact it needs. Of the FINISHED parents of that file
+started without other overrides (launcher settings and the seed list aside: `make reproduce` runs 3 seeds or,
+with SEEDS, 5), the newest is used, and the report prints its exact command, its run id, commit, whether the
+tree was dirty, and the seeds of every number. A section's ``write(source) -> lines of markdown`` downloads what
+it needs through `Source`.
 """
 
 from __future__ import annotations
@@ -18,21 +19,23 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from experiments.app import store
+from experiments.app.sweep import EXPERIMENT_TAG
 
 
-def normalise(command: str) -> tuple[str, ...]:
-    """A command's overrides as a sorted tuple, launcher settings (``hydra…``) and the seed list dropped."""
-    return tuple(sorted(o for o in command.split() if not o.startswith(("hydra", "seed="))))
+def extra_overrides(command: str) -> tuple[str, ...]:
+    """The overrides of a command beyond its experiment file, launcher settings (``hydra…``) and seed list, as a
+    sorted tuple: a sweep of a section has none."""
+    skip = ("hydra", "seed=", "+experiment=", "experiment=")
+    return tuple(sorted(o for o in command.split() if not o.startswith(skip)))
 
 
-def find_parent(uri: str, experiment: str, command: str, artifact: str) -> Any | None:
-    """The newest FINISHED parent run of ``experiment`` started with ``command`` (as `normalise` compares
-    commands) that holds ``artifact``."""
-    want = normalise(command)
-    for run in store.iter_runs(uri, experiment, "attributes.status = 'FINISHED'"):
-        if "mlflow.parentRunId" in run.data.tags:
-            continue
-        if normalise(run.data.params.get("command", "")) != want:
+def find_parent(uri: str, experiment: str, sweep: str, artifact: str) -> Any | None:
+    """The newest FINISHED parent run in the MLflow ``experiment`` of the experiment file ``sweep``, started
+    without other overrides, that holds ``artifact``."""
+    for run in store.iter_runs(
+        uri, experiment, f"attributes.status = 'FINISHED' and tags.{EXPERIMENT_TAG} = '{sweep}'"
+    ):
+        if "mlflow.parentRunId" in run.data.tags or extra_overrides(run.data.params.get("command", "")):
             continue
         if artifact in store.list_artifacts(uri, run.info.run_id):
             return run
@@ -79,14 +82,15 @@ class Source:
 
 
 class Section(NamedTuple):
-    """A report section: the sweep (experiment, exact command, artifact) and the function that writes it.
+    """A report section: its sweep (the MLflow experiment, the experiment file, the artifact it needs), the stem of
+    its files in results/, its title and the function that writes it.
 
     A ``combined`` section draws on several sweeps: it names their commands and runs itself, and the report
     prints neither the command nor the provenance of the sweep that selects it.
     """
 
     experiment: str
-    command: str
+    sweep: str
     artifact: str
     stem: str
     title: str

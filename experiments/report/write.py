@@ -42,9 +42,12 @@ def write_report(uri: str, out: Path) -> Path:
     lines = list(HEADER)
     for section in sections():
         lines += [f"## {section.title}", ""]
-        parent = find_parent(uri, section.experiment, section.command, section.artifact)
+        parent = find_parent(uri, section.experiment, section.sweep, section.artifact)
         if parent is None:
-            lines += [f"(no finished sweep of `python run.py -m {section.command}` found in the store)", ""]
+            lines += [
+                f"(no finished sweep of `python run.py -m +experiment={section.sweep}` found in the store)",
+                "",
+            ]
             continue
         source = Source(uri, parent, out, section.stem, section.artifact)
         if not section.combined:

@@ -1,15 +1,16 @@
 """Checks of a task's keys against the built system, run before any MLflow run exists.
 
-A task config may name a ``check(params, env)`` function (see `experiments.app.runner`); it uses these helpers, each
-raising `ConfigError` with the key (``task.<key>``), the value and what is allowed, so that a bad value stops with
-one line and exit code 2, like every other key.
+The task's schema (`experiments.tasks.params`) has checked the types at composition; what a type cannot say is
+checked here: ranges, sizes, boxes inside the safe set and the ECBF invariant set. A task config may name a
+``check(params, ctx)`` function (see `experiments.app.runner`); it uses these helpers, each raising `ConfigError`
+with the key (``task.<key>``), the value and what is allowed, so that a bad value stops with one line and exit
+code 2, like every other key.
 """
 
 from __future__ import annotations
 
 import itertools
 import warnings
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -18,8 +19,6 @@ import torch
 from experiments.errors import ConfigError
 from safelearn.ecbf import ecbf_invariant
 from safelearn.envs.base import ControlAffineEnv
-
-START_CHECKS = ("refuse", "warn")
 
 
 def integer(params: dict[str, Any], key: str, low: int = 1, optional: bool = False) -> None:
@@ -38,16 +37,6 @@ def number(params: dict[str, Any], key: str, low: float = 0.0, high: float = flo
     ok = isinstance(value, int | float) and not isinstance(value, bool) and np.isfinite(value)
     if not (ok and low <= value <= high):
         raise ConfigError(f"task.{key}", value, f"must be a finite number in [{low:g}, {high:g}]")
-
-
-def choice(params: dict[str, Any], key: str, allowed: Sequence[str]) -> None:
-    if params[key] not in allowed:
-        raise ConfigError(f"task.{key}", params[key], f"allowed: {', '.join(allowed)}")
-
-
-def flag(params: dict[str, Any], key: str) -> None:
-    if not isinstance(params[key], bool):
-        raise ConfigError(f"task.{key}", params[key], "must be true or false")
 
 
 def box(params: dict[str, Any], low_key: str, high_key: str, size: int) -> tuple[np.ndarray, np.ndarray]:

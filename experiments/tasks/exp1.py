@@ -1,6 +1,7 @@
 """Experiment 1 (thesis 4.5): safe exploration on Mountain Car, verified on a fixed set of state–action pairs.
 
-Tasks (each ``task(ctx, tracker) -> metrics``; ``assemble_*`` turn a multirun's children into the parent's tables):
+Tasks (each ``task(ctx, tracker, **params) -> metrics``, its params declared by `Exp1Task` / `EpisodicTask`; the
+sweep tables are `experiments.tasks.exp1_tables`):
 - `table_row`: one row of Table 4.3 (ζ sweep, p = 0.95) or 4.4 (p sweep, ζ = 0.1): fit the GP once on the seed
   data ("one GP regression pass"), verify all pairs, count the four outcomes of figure 4.5 as percentages of all
   pairs, by the next-state label h(x') ≥ 0 and by the oracle label CBC⁽ʳ⁾(x, u) > ζ; calibration over the
@@ -20,58 +21,118 @@ keeping only transitions whose states stay safe (a safely gathered prior data se
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 import torch
+from omegaconf import MISSING
 from torch import Tensor
 from tqdm import tqdm
 
-from experiments.tasks import aggregate, checks, plots
+from experiments.tasks import checks, plots
 from experiments.tasks.context import Context, Recorder, fit_metrics
-from safelearn.data import PairSet, randomized_rollouts, seed_data
+from experiments.tasks.params import OnInfeasible, StartCheck, TaskConfig
+from safelearn.data import PairSet, Transitions, randomized_rollouts, seed_data
 from safelearn.ecbf import true_cbc
 from safelearn.envs.base import ControlAffineEnv
-from safelearn.loop import ON_INFEASIBLE, Exploration, explore_episode
-from safelearn.metrics import CLASSES, Calibration, Confusion, model_error, namespaced
+from safelearn.loop import EpisodeStats, Exploration, explore_episode
+from safelearn.metrics import Calibration, Confusion, model_error, namespaced
+from safelearn.models.base import DynamicsModel
 from safelearn.models.oracle import OracleModel
 from safelearn.safety import cbc_moments
 
-# Thesis tables 4.3 and 4.4 (percent of all 500 pairs): reject safe, reject unsafe, admit unsafe, admit safe.
-# The thesis has them for Mountain Car only; other systems get no thesis columns.
-THESIS_TABLE_43 = {
-    0.01: (0.0, 9.8, 47.2, 43.0),
-    0.1: (10.0, 57.0, 0.0, 33.0),
-    1.0: (43.0, 57.0, 0.0, 0.0),
-    10.0: (43.0, 57.0, 0.0, 0.0),
-}
-THESIS_TABLE_44 = {
-    0.99: (10.0, 57.0, 0.0, 33.0),
-    0.95: (10.0, 57.0, 0.0, 33.0),
-    0.8: (10.0, 57.0, 0.0, 33.0),
-}
-THESIS = {"MountainCarEnv": {"zeta": THESIS_TABLE_43, "p": THESIS_TABLE_44}}
+
+@dataclass
+class Exp1Task(TaskConfig):
+    """`table_row`'s keys (conf/task/exp1.yaml; the boxes come from the system's ``geometry``)."""
+
+    n_pairs: int = MISSING
+    start_low: list[float] = MISSING
+    start_high: list[float] = MISSING
+    policy_low: list[float] = MISSING
+    policy_high: list[float] = MISSING
+    segment: int = MISSING
+    hold: int = MISSING
+    safe_starts: bool = MISSING
+    n_init: int = MISSING
+    init_low: list[float] = MISSING
+    init_high: list[float] = MISSING
+
+
+@dataclass
+class EpisodicTask(Exp1Task):
+    """`episodic`'s keys (conf/task/exp1_episodic.yaml): `table_row`'s and the exploration's."""
+
+    explore_low: list[float] = MISSING
+    explore_high: list[float] = MISSING
+    patience: int | None = MISSING
+    on_infeasible: OnInfeasible = MISSING
+    start_check: StartCheck = MISSING
+
+
+# Metric names. Per pair set and label ("next": the next state's h >= 0, figure 4.5; "cbc": the oracle label, the
+# true CBC > ζ) and outcome class: percent of all pairs and share of its class.
+LABELS = ("next", "cbc")
+
+
+def pct(label: str, cls: str) -> str:
+    return f"{label}/pct/{cls}"
+
+
+def ratio(label: str, cls: str) -> str:
+    return f"{label}/ratio/{cls}"
+
+
+CALIBRATION_RATE, CALIBRATION_ALLOWED = "calibration/rate", "calibration/allowed"
+UNSAFE_SHARE = "pairs/unsafe_share"  # the share of unsafe pairs (next-state label) in the pair set
+
+# What an episodic run reports: ``summary/<name>``, and the explorer comparison's column <name>.
+DATA_POINTS, UNSAFE_VISITS, REJECTION_RATE = "data_points", "unsafe_visits", "rejection_rate"
+QP_REPAIRS, QP_FALLBACKS, RESTARTS, FAILURES = "qp_repairs", "qp_fallbacks", "restarts", "failures"
+MODEL_RMSE, CALIBRATION = "model_rmse", "calibration_rate"
+ADMIT_SAFE, ADMIT_UNSAFE = "admit_safe", "admit_unsafe"
+ADMIT_SAFE_ORACLE, ADMIT_UNSAFE_ORACLE = "admit_safe_oracle_label", "admit_unsafe_oracle_label"
+SUMMARY = (
+    DATA_POINTS,
+    UNSAFE_VISITS,
+    REJECTION_RATE,
+    QP_REPAIRS,
+    QP_FALLBACKS,
+    RESTARTS,
+    FAILURES,
+    MODEL_RMSE,
+    ADMIT_SAFE,
+    ADMIT_UNSAFE,
+    ADMIT_SAFE_ORACLE,
+    ADMIT_UNSAFE_ORACLE,
+    CALIBRATION,
+)
+EXPLORE_TOTALS = ("unsafe_visits", "rejected", "attempts", "filtered", "infeasible", "failed", "restarts")
 
 
 def check_params(params: dict[str, Any], ctx: Context) -> None:
-    """Every task key of `table_row` and `episodic`, against the system, before any run exists."""
+    """Every task key of `table_row` and `episodic`, against the system, before any run exists (the schema has
+    checked the types)."""
     env = ctx.env
     for key in ("n_pairs", "n_init", "segment", "hold"):
         checks.integer(params, key)
     checks.box(params, "start_low", "start_high", env.n)
     checks.box(params, "policy_low", "policy_high", env.m)
-    checks.flag(params, "safe_starts")
     checks.safe_box(env, params, "init_low", "init_high")
     if "explore_low" in params:  # the episodic task
         checks.integer(params, "patience", optional=True)
-        checks.choice(params, "on_infeasible", ON_INFEASIBLE)
-        checks.choice(params, "start_check", checks.START_CHECKS)
         checks.safe_box(env, params, "explore_low", "explore_high")
         checks.invariant_box(env, params, "explore_low", "explore_high", "start_check")
 
 
 SEED_DATA = ("n_init", "init_low", "init_high", "segment", "hold")  # the task keys of `seed_data`
+
+
+def prior_data(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> Transitions:
+    """The safely gathered seed data of the task (`safelearn.data.seed_data` with the task's keys)."""
+    return seed_data(env, *(params[k] for k in SEED_DATA), seed)
 
 
 def pair_set(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> PairSet:
@@ -109,15 +170,15 @@ def evaluate(ctx: Context, model: Any, pairs: PairSet, truth: Labels) -> tuple[d
     _, var = cbc_moments(model, ctx.env.barrier, pairs.X, pairs.U)
     out: dict[str, float] = {"verify/failures": float(check.n_failed)}
     out["verify/cbc_std"] = float(var.clamp_min(0).sqrt().nanmean())  # posterior std of CBC on the pair set
-    for name, label in (("next", truth.next_safe), ("cbc", truth.cbc_safe)):
+    for name, label in zip(LABELS, (truth.next_safe, truth.cbc_safe), strict=True):
         conf = Confusion.of(check.admit, label)
         out.update(namespaced(f"{name}/pct", conf.percent_of_all()))
         out.update(namespaced(f"{name}/ratio", conf.per_class()))
         out.update(namespaced(f"{name}/count", conf._asdict()))
     cal = Calibration.of(check.admit, truth.cbc, ctx.constraint)
     out.update(namespaced("calibration", {"admitted": cal.n_admitted, "violations": cal.n_violations}))
-    out["calibration/rate"] = cal.rate
-    out["calibration/allowed"] = cal.allowed
+    out[CALIBRATION_RATE] = cal.rate
+    out[CALIBRATION_ALLOWED] = cal.allowed
     return out, check.admit
 
 
@@ -129,7 +190,7 @@ def grid_error(ctx: Context, model: Any, params: dict[str, Any]) -> float:
     return model_error(model.posterior(grid).M, ctx.env.dynamics(grid))
 
 
-def _log_pairs(tracker: Any, pairs: PairSet, truth: Labels, admit: Tensor | None = None) -> None:
+def _log_pairs(tracker: Recorder, pairs: PairSet, truth: Labels, admit: Tensor | None = None) -> None:
     frame = pairs.frame()
     frame["next_safe"] = truth.next_safe.numpy()
     frame["cbc_true"] = truth.cbc.numpy()
@@ -138,17 +199,17 @@ def _log_pairs(tracker: Any, pairs: PairSet, truth: Labels, admit: Tensor | None
     tracker.log_text(frame.to_csv(index=False), "pairs.csv")
 
 
-def table_row(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
+def table_row(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:
     """One row of Table 4.3/4.4 at the run's (p, ζ)."""
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.constraint.zeta)
-    data = seed_data(ctx.env, *(params[k] for k in SEED_DATA), ctx.streams.integer("seed_data"))
+    data = prior_data(ctx.env, params, ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
     metrics, admit = evaluate(ctx, model, pairs, truth)
     metrics["model/rmse"] = grid_error(ctx, model, params)
     metrics.update(fit_metrics(model))
     metrics["data/n_init"] = float(len(data))
-    metrics["pairs/unsafe_share"] = float((~truth.next_safe).double().mean())
+    metrics[UNSAFE_SHARE] = float((~truth.next_safe).double().mean())
     _log_pairs(tracker, pairs, truth, admit)
     oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
     metrics.update({f"oracle/{k}": v for k, v in oracle.items() if k.startswith(("next/pct", "cbc/pct"))})
@@ -168,152 +229,95 @@ def pair_figure(env: ControlAffineEnv, pairs: PairSet, admit: Tensor, safe: Tens
     return plots.pair_outcomes(X, admit.numpy(), safe.numpy(), h, (g1, g2), title)
 
 
-def episodic(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
+def episodic(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:
     """Figure 4.6: per-episode verification of the fixed set while the GP learns from safe exploration."""
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.constraint.zeta)
-    data = seed_data(ctx.env, *(params[k] for k in SEED_DATA), ctx.streams.integer("seed_data"))
+    data = prior_data(ctx.env, params, ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)
-    explorer = ctx.explorer
     rng = ctx.streams.numpy("explore_start")
 
     def start() -> np.ndarray:
         return rng.uniform(params["explore_low"], params["explore_high"])
 
     settings = Exploration(ctx.horizon, params["on_infeasible"], params["patience"], restart=start)
-    rows = []
-    stats = None
-    totals = dict.fromkeys(
-        ("unsafe_visits", "rejected", "attempts", "filtered", "infeasible", "failed", "restarts"), 0
-    )
-    desc = f"{type(ctx.env).__name__} {type(explorer).__name__}"
+    rows: list[dict[str, float]] = []
+    stats, totals = None, dict.fromkeys(EXPLORE_TOTALS, 0)
+    desc = f"{type(ctx.env).__name__} {type(ctx.explorer).__name__}"
     for episode in tqdm(range(ctx.episodes + 1), desc=desc, unit="evaluation"):
-        metrics, admit = evaluate(ctx, model, pairs, truth)
-        metrics["model/rmse"] = grid_error(ctx, model, params)
-        metrics.update(fit_metrics(model))
-        metrics["data/points"] = float(len(data))
-        if stats is not None:
-            metrics.update(stats.metrics())
-            metrics.update(namespaced("explorer", {k: float(v) for k, v in explorer.stats.items()}))
+        metrics, admit = _evaluation(ctx, model, pairs, truth, params, len(data), stats)
         tracker.log_metrics(metrics, step=episode)
         rows.append({"episode": episode, **metrics})
         if episode == ctx.episodes:
             continue  # the last evaluation: the loop and its progress bar end here
-        explorer.reset_stats()
+        ctx.explorer.reset_stats()
+        seed = ctx.streams.integer("explore_reset", episode)
         gathered, stats = explore_episode(
-            ctx.env,
-            model,
-            explorer,
-            ctx.constraint,
-            settings,
-            seed=ctx.streams.integer("explore_reset", episode),
-            x0=start(),
+            ctx.env, model, ctx.explorer, ctx.constraint, settings, seed=seed, x0=start()
         )
         for key in totals:
             totals[key] += getattr(stats, key)
         data = data + gathered
         model = model.fit(data.X, data.U, data.Xdot)  # Algorithm 3, line 16
+    _log_pairs(tracker, pairs, truth, admit)  # admit: the final model's verification
+    return _episodic_summary(ctx, tracker, pairs, truth, rows, totals, len(data))
+
+
+def _evaluation(
+    ctx: Context,
+    model: DynamicsModel,
+    pairs: PairSet,
+    truth: Labels,
+    params: dict[str, Any],
+    points: int,
+    stats: EpisodeStats | None,
+) -> tuple[dict[str, float], Tensor]:
+    """One episode's metrics: the fixed set verified under the current model, the model's fit and data, and the
+    last exploration episode's counters (none before the first)."""
+    metrics, admit = evaluate(ctx, model, pairs, truth)
+    metrics["model/rmse"] = grid_error(ctx, model, params)
+    metrics.update(fit_metrics(model))
+    metrics["data/points"] = float(points)
+    if stats is not None:
+        metrics.update(stats.metrics())
+        metrics.update(namespaced("explorer", {k: float(v) for k, v in ctx.explorer.stats.items()}))
+    return metrics, admit
+
+
+def _episodic_summary(
+    ctx: Context,
+    tracker: Recorder,
+    pairs: PairSet,
+    truth: Labels,
+    rows: list[dict[str, float]],
+    totals: dict[str, int],
+    points: int,
+) -> dict[str, float]:
+    """episodes.csv, figure 4.6 (with the oracle model's share of safe pairs admitted as its ceiling) and the
+    run's ``summary/*`` metrics: the exploration's totals and the final verification."""
     frame = pd.DataFrame(rows)
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
-    _log_pairs(tracker, pairs, truth, admit)  # admit: the final model's verification
     oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
     knobs = f"p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}"
-    title = f"{type(ctx.env).__name__}, {type(explorer).__name__}: {knobs}"
-    figure = plots.confusion_curves(frame, title=title, reference=oracle["next/ratio/admit_safe"])
+    title = f"{type(ctx.env).__name__}, {type(ctx.explorer).__name__}: {knobs}"
+    figure = plots.confusion_curves(frame, title=title, reference=oracle[ratio("next", ADMIT_SAFE)])
     tracker.log_figure(figure, "fig4_6.png")
     final = rows[-1]
-    summary = {
-        "summary/data_points": float(len(data)),
-        "summary/unsafe_visits": float(totals["unsafe_visits"]),
-        "summary/rejection_rate": totals["rejected"] / max(totals["attempts"], 1),
-        "summary/qp_repairs": float(totals["filtered"]),
-        "summary/qp_fallbacks": float(totals["infeasible"]),
-        "summary/restarts": float(totals["restarts"]),
-        "summary/failures": float(totals["failed"]),
-        "summary/model_rmse": final["model/rmse"],
-        "summary/admit_safe": final["next/ratio/admit_safe"],
-        "summary/admit_unsafe": final["next/ratio/admit_unsafe"],
-        "summary/admit_safe_oracle_label": final["cbc/ratio/admit_safe"],
-        "summary/admit_unsafe_oracle_label": final["cbc/ratio/admit_unsafe"],
-        "summary/calibration_rate": final["calibration/rate"],
+    values = {
+        DATA_POINTS: float(points),
+        UNSAFE_VISITS: float(totals["unsafe_visits"]),
+        REJECTION_RATE: totals["rejected"] / max(totals["attempts"], 1),
+        QP_REPAIRS: float(totals["filtered"]),
+        QP_FALLBACKS: float(totals["infeasible"]),
+        RESTARTS: float(totals["restarts"]),
+        FAILURES: float(totals["failed"]),
+        MODEL_RMSE: final["model/rmse"],
+        ADMIT_SAFE: final[ratio("next", ADMIT_SAFE)],
+        ADMIT_UNSAFE: final[ratio("next", ADMIT_UNSAFE)],
+        ADMIT_SAFE_ORACLE: final[ratio("cbc", ADMIT_SAFE)],
+        ADMIT_UNSAFE_ORACLE: final[ratio("cbc", ADMIT_UNSAFE)],
+        CALIBRATION: final[CALIBRATION_RATE],
     }
+    summary = {f"summary/{name}": values[name] for name in SUMMARY}
     tracker.log_metrics(summary)
     return summary
-
-
-def _system(frame: pd.DataFrame) -> pd.Series:
-    return frame["env._target_"].fillna("?").str.rsplit(".", n=1).str[-1]
-
-
-def assemble_table(parent: Recorder, children: list[Any], ctx: Context | None) -> pd.DataFrame:
-    """Tables 4.3/4.4 of a sweep over zeta or p (and seeds): per value, mean ± sd over the seeds of the four
-    outcomes (percent of all pairs) by both labels, the share of safe pairs admitted, calibration; the thesis's
-    row beside ours where the thesis has one for that system. CSV and markdown artifacts of the parent."""
-    frame = aggregate.runs_frame(children, ["zeta", "p", "env._target_"])
-    if frame.empty:
-        return frame
-    swept = "zeta" if frame["zeta"].nunique() > 1 or frame["p"].nunique() == 1 else "p"
-    frame[swept] = frame[swept].astype(float)
-    frame["system"] = _system(frame)
-    by = [swept] + (["system"] if frame["system"].nunique() > 1 else [])
-    frame["next/pct_of_safe"] = 100 * frame["next/ratio/admit_safe"]
-    frame["cbc/pct_of_safe"] = 100 * frame["cbc/ratio/admit_safe"]
-    frame["pairs/unsafe_pct"] = 100 * frame["pairs/unsafe_share"]
-    metrics = {f"{cls} (ours)": f"next/pct/{cls}" for cls in CLASSES}
-    metrics |= {f"{cls} (oracle label)": f"cbc/pct/{cls}" for cls in CLASSES}
-    metrics |= {
-        "safe admitted % (ours)": "next/pct_of_safe",
-        "safe admitted % (oracle label)": "cbc/pct_of_safe",
-        "unsafe pairs %": "pairs/unsafe_pct",
-        "calibration rate": "calibration/rate",
-        "1 - p": "calibration/allowed",
-    }
-    table = aggregate.over_seeds(frame, by, metrics)
-    systems = table["system"] if "system" in table else [frame["system"].iloc[0]] * len(table)
-    thesis = [
-        THESIS.get(system, {}).get(swept, {}).get(round(v, 4))
-        for system, v in zip(systems, table[swept], strict=True)
-    ]
-    if any(row is not None for row in thesis):
-        for i, cls in enumerate(CLASSES):
-            table[f"{cls} (thesis)"] = [np.nan if row is None else row[i] for row in thesis]
-        table["safe admitted % (thesis)"] = [
-            np.nan if row is None else 100 * row[3] / (row[0] + row[3]) if row[0] + row[3] else np.nan
-            for row in thesis
-        ]
-    name = "table4_3" if swept == "zeta" else "table4_4"
-    parent.log_text(table.to_csv(index=False), f"{name}.csv")
-    parent.log_text(aggregate.markdown(table), f"{name}.md")
-    return table
-
-
-SUMMARY = (
-    "data_points",
-    "unsafe_visits",
-    "rejection_rate",
-    "qp_repairs",
-    "qp_fallbacks",
-    "restarts",
-    "failures",
-    "model_rmse",
-    "admit_safe",
-    "admit_unsafe",
-    "admit_safe_oracle_label",
-    "admit_unsafe_oracle_label",
-    "calibration_rate",
-)
-
-
-def assemble_comparison(parent: Recorder, children: list[Any], ctx: Context | None) -> pd.DataFrame:
-    """The explorer comparison of a sweep over explorers (and seeds): per explorer, mean ± sd over the seeds of
-    every ``summary/*`` metric, as CSV and markdown artifacts of the parent."""
-    frame = aggregate.runs_frame(children, ["explorer._target_", "env._target_"])
-    if frame.empty:
-        return frame
-    frame["explorer"] = frame["explorer._target_"].str.rsplit(".", n=1).str[-1]
-    frame["system"] = _system(frame)
-    by = ["explorer"] + (["system"] if frame["system"].nunique() > 1 else [])
-    table = aggregate.over_seeds(frame, by, {name: f"summary/{name}" for name in SUMMARY})
-    parent.log_text(table.to_csv(index=False), "explorers.csv")
-    parent.log_text(aggregate.markdown(table), "explorers.md")
-    return table

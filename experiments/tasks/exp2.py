@@ -13,7 +13,7 @@ from typing import Any
 
 import pandas as pd
 
-from experiments.tasks import safe_rl
+from experiments.tasks import safe_rl, safe_rl_tables
 from experiments.tasks.context import Context, Recorder
 
 
@@ -23,4 +23,4 @@ def check_params(params: dict[str, Any], ctx: Context) -> None:
 
 def assemble(parent: Recorder, children: list[Any], ctx: Context) -> pd.DataFrame:
     """exp2.csv/exp2.md and the figures 4.7–4.10 of a sweep (per optimiser and λ over the seeds)."""
-    return safe_rl.assemble(parent, children, ctx, "exp2")
+    return safe_rl_tables.assemble(parent, children, ctx, "exp2")

@@ -16,7 +16,7 @@ from typing import Any
 
 import pandas as pd
 
-from experiments.tasks import safe_rl
+from experiments.tasks import safe_rl, safe_rl_tables
 from experiments.tasks.context import Context, Recorder
 
 
@@ -26,4 +26,4 @@ def check_params(params: dict[str, Any], ctx: Context) -> None:
 
 def assemble(parent: Recorder, children: list[Any], ctx: Context) -> pd.DataFrame:
     """exp3.csv/exp3.md and the figures 4.11–4.16 of a sweep (per optimiser and λ over the seeds)."""
-    return safe_rl.assemble(parent, children, ctx, "exp3")
+    return safe_rl_tables.assemble(parent, children, ctx, "exp3")

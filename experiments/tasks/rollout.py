@@ -5,16 +5,22 @@ Per episode it logs the return, the number of steps, whether the goal was reache
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from experiments.tasks.context import Context
+from experiments.tasks.context import Context, Recorder
+from experiments.tasks.params import TaskConfig
 
 
-def run(ctx: Context, tracker: Any) -> dict[str, float]:
+@dataclass
+class RolloutTask(TaskConfig):
+    """The rollout task has no keys of its own (conf/task/rollout.yaml)."""
+
+
+def run(ctx: Context, tracker: Recorder) -> dict[str, float]:
     """Roll out ``ctx.episodes`` episodes of at most ``ctx.horizon`` steps; return the mean metrics."""
     env, explorer = ctx.env, ctx.explorer
     totals: dict[str, list[float]] = {"return": [], "steps": [], "goal": [], "unsafe_visits": []}

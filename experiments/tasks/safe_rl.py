@@ -1,4 +1,4 @@
-"""The Algorithm-3 outer loop that Experiments 2 and 3 share, and what they report.
+"""The Algorithm-3 outer loop that Experiments 2 and 3 share (`train`, its keys `SafeRLTask` / `ModelBasedTask`).
 
 Per iteration n (thesis Algorithm 3/4, beyond the thesis with any policy optimiser):
 (lines 2–5) the optimiser improves π on experience from the run's data source — the true system (Experiment 2,
@@ -13,8 +13,8 @@ is also compared with the true trajectory (``model/rollout_error``).
 Success is `safelearn.agents.episodes.Evaluation.success` (from every grid start: the goal, or a return of at
 least ``success_return``) and ``safe_success`` (and no unsafe state); the summary records the true-system steps
 at the first evaluation of each, the final evaluation's chance constraint under the oracle along the executed
-trajectories, and the run's artifacts (episodes.csv, trajectories.csv, policy.pt, figures; an optimiser's
-inner progress in search.csv).
+trajectories, and the run's artifacts (`experiments.tasks.safe_rl_summary`; the sweep tables are
+`experiments.tasks.safe_rl_tables`).
 
 ``shield=qp_filter`` (beyond the thesis) builds the CBF-QP filter (3.17) of the current GP once: on the true
 system the policy's actions pass through it, and in both experiments the final policy is evaluated twice, as
@@ -23,98 +23,114 @@ learned (``summary/eval_*``) and deployed behind the filter (``summary/shielded_
 
 from __future__ import annotations
 
-import io
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import torch
+from omegaconf import MISSING
 from tqdm import tqdm
 
-from experiments.tasks import aggregate, checks, plots
+from experiments.errors import ConfigError
+from experiments.tasks import checks
 from experiments.tasks.context import Context, Recorder, fit_metrics
-from experiments.tasks.exp1 import SEED_DATA
-from safelearn.agents import save_policy
+from experiments.tasks.exp1 import prior_data
+from experiments.tasks.params import (
+    OnInfeasible,
+    RolloutMode,
+    RolloutStarts,
+    Shield,
+    Source,
+    StartCheck,
+    TaskConfig,
+)
+from experiments.tasks.safe_rl_summary import Record, finish
 from safelearn.agents.episodes import Evaluation, evaluate_policy
-from safelearn.agents.sources import STARTS, DataSource, LearnedModel, TrueSystem
-from safelearn.data import Transitions, seed_data
+from safelearn.agents.sources import DataSource, LearnedModel, TrueSystem
+from safelearn.data import Transitions
 from safelearn.exploration.qp_filter import QPFilter
-from safelearn.loop import ON_INFEASIBLE, Exploration, explore_episode
+from safelearn.loop import Exploration, explore_episode
 from safelearn.metrics import namespaced
-from safelearn.models.oracle import OracleModel
-from safelearn.models.rollout import MODES, rollout_error
+from safelearn.models.rollout import rollout_error
 
-SHIELDS = ("none", "qp_filter")
-SOURCES = ("true_system", "model")
+
+@dataclass
+class SafeRLTask(TaskConfig):
+    """`train`'s keys (conf/task/exp2.yaml; the boxes and the grid come from the system's ``geometry``)."""
+
+    source: Source = MISSING
+    n_init: int = MISSING
+    init_low: list[float] = MISSING
+    init_high: list[float] = MISSING
+    segment: int = MISSING
+    hold: int = MISSING
+    explore_low: list[float] = MISSING
+    explore_high: list[float] = MISSING
+    explore_horizon: int = MISSING
+    refit_every: int = MISSING
+    patience: int | None = MISSING
+    on_infeasible: OnInfeasible = MISSING
+    start_check: StartCheck = MISSING
+    eval_grid: list[int] = MISSING
+    shield: Shield = MISSING
+    shield_k_alpha: list[float] | None = MISSING
+    trajectory_index: int = MISSING
+    success_return: float | None = MISSING
+
+
+@dataclass
+class ModelBasedTask(SafeRLTask):
+    """`train`'s keys with the model as the source (conf/task/exp3.yaml): the model rollouts'."""
+
+    model_horizon: int | None = MISSING
+    rollout: RolloutMode = MISSING
+    rollout_starts: RolloutStarts = MISSING
+    error_steps: int = MISSING
 
 
 def check_common(params: dict[str, Any], ctx: Context) -> None:
-    """The task keys Experiments 2 and 3 share, against the built objects."""
+    """The task keys Experiments 2 and 3 share, against the built objects (the schema has checked the types)."""
     env = ctx.env
     if ctx.optimizer is None:
-        raise checks.ConfigError(
-            "optimizer", "none", "this task optimises a policy: use optimizer=actor_critic"
-        )
-    checks.choice(params, "source", SOURCES)
+        raise ConfigError("optimizer", "none", "this task optimises a policy: use optimizer=actor_critic")
     for key in ("n_init", "segment", "hold", "explore_horizon", "refit_every"):
         checks.integer(params, key)
     checks.integer(params, "patience", optional=True)
-    checks.choice(params, "on_infeasible", ON_INFEASIBLE)
-    checks.choice(params, "start_check", checks.START_CHECKS)
-    checks.choice(params, "shield", SHIELDS)
     if params["shield_k_alpha"] is not None:
         try:
             env.barrier.with_gains(params["shield_k_alpha"])
-        except (ValueError, TypeError) as error:
-            raise checks.ConfigError("task.shield_k_alpha", params["shield_k_alpha"], str(error)) from None
+        except ValueError as error:
+            raise ConfigError("task.shield_k_alpha", params["shield_k_alpha"], str(error)) from None
     checks.integer(params, "trajectory_index", low=0)
     if params["success_return"] is not None:
         checks.number(params, "success_return", -float("inf"))
     if params["trajectory_index"] >= env.n:
-        raise checks.ConfigError(
-            "task.trajectory_index", params["trajectory_index"], f"must be < n = {env.n}"
-        )
+        raise ConfigError("task.trajectory_index", params["trajectory_index"], f"must be < n = {env.n}")
     grid = params["eval_grid"]
-    if not (
-        isinstance(grid, list) and len(grid) == env.n and all(isinstance(g, int) and g >= 1 for g in grid)
-    ):
-        raise checks.ConfigError("task.eval_grid", grid, f"must be a list of {env.n} integers >= 1")
+    if not (len(grid) == env.n and all(g >= 1 for g in grid)):
+        raise ConfigError("task.eval_grid", grid, f"must be a list of {env.n} integers >= 1")
     checks.safe_box(env, params, "init_low", "init_high")
     checks.safe_box(env, params, "explore_low", "explore_high")
     checks.invariant_box(env, params, "explore_low", "explore_high", "start_check")
-    if params["source"] == "model":
+    if params["source"] == Source.model:
+        if "error_steps" not in params:
+            raise ConfigError("task.source", "model", "needs the model rollouts' keys: use task=exp3")
         checks.integer(params, "error_steps")
         checks.integer(params, "model_horizon", optional=True)
-        checks.choice(params, "rollout", MODES)
-        checks.choice(params, "rollout_starts", STARTS)
 
 
 @dataclass
-class Session:
-    """One run of Experiment 2 or 3 (module docstring): the GP and its data D_true (seed data, then what safe
-    exploration gathers), the evaluation grid, the data source, the true-system step counters and the rows."""
+class Session(Record):
+    """One run of Experiment 2 or 3 (module docstring): its `Record`, and the GP's data D_true (seed data, then
+    what safe exploration gathers)."""
 
-    ctx: Context
-    params: dict[str, Any]
     data: Transitions = field(init=False)
-    starts: torch.Tensor = field(init=False)
-    source: DataSource = field(init=False)
-    shield: QPFilter | None = field(init=False)
-    rows: list[dict[str, float]] = field(default_factory=list)
-    explore_steps: int = 0
-    eval_steps: int = 0
-    explore_unsafe: int = 0
-    search_cpu: float = 0.0
-    first: dict[str, float] = field(default_factory=lambda: {"success": math.nan, "safe_success": math.nan})
-    last_eval: Evaluation | None = None
 
     def __post_init__(self) -> None:
         ctx, streams = self.ctx, self.ctx.streams
-        prior = (self.params[k] for k in SEED_DATA)
-        self.data = seed_data(ctx.env, *prior, streams.integer("seed_data"))  # the safely gathered prior data
+        self.data = prior_data(ctx.env, self.params, streams.integer("seed_data"))  # safely gathered
         ctx.model.fit(self.data.X, self.data.U, self.data.Xdot)
         self.starts = ctx.env.start_grid(self.params["eval_grid"])
         self.shield = shield_for(ctx, self.params)
@@ -143,11 +159,6 @@ class Session:
             generator=streams.torch("model_samples"),
             visited=lambda: self.data.X,
         )
-
-    @property
-    def true_steps(self) -> int:
-        """True-system steps used as data: the policy's own (model-free) and safe exploration's."""
-        return self.source.steps + self.explore_steps
 
     def explore_and_refit(self, episode: int) -> dict[str, float]:
         """Algorithm 3, lines 6–16: one safe-exploration episode on the true system, then the GP refit."""
@@ -201,7 +212,7 @@ class Session:
             )
         return out
 
-    def log_episode(self, tracker: Any, episode: int, metrics: dict[str, float]) -> None:
+    def log_episode(self, tracker: Recorder, episode: int, metrics: dict[str, float]) -> None:
         """Log one iteration's metrics (MLflow step = iteration) with the cumulative true-system steps; the first
         (safe) success is the first evaluation whose ``eval/success`` (``eval/safe_success``) holds."""
         metrics = dict(metrics)
@@ -216,96 +227,13 @@ class Session:
         tracker.log_metrics(metrics, step=episode)
         self.rows.append({"episode": episode, **metrics})
 
-    def log_search(self, tracker: Any, start: int) -> None:
+    def log_search(self, tracker: Recorder, start: int) -> None:
         """Log the optimiser's inner progress rows from ``start`` on (MLflow step = the row's ``step``)."""
         for row in self.ctx.optimizer.history[start:]:
             tracker.log_metrics({k: v for k, v in row.items() if "/" in k}, step=int(row["step"]))
 
-    def finish(self, tracker: Any, title: str) -> dict[str, float]:
-        """Artifacts (episodes.csv, trajectories.csv, policy.pt, figures) and the run's summary metrics."""
-        ctx, params = self.ctx, self.params
-        frame = pd.DataFrame(self.rows)
-        tracker.log_text(frame.to_csv(index=False), "episodes.csv")
-        trajectories = trajectory_frame(self.last_eval, params["trajectory_index"], ctx.env.dt)
-        tracker.log_text(trajectories.to_csv(index=False), "trajectories.csv")
-        if ctx.optimizer.history:
-            tracker.log_text(pd.DataFrame(ctx.optimizer.history).to_csv(index=False), "search.csv")
-        buffer = io.BytesIO()
-        lam = ctx.optimizer.lam
-        metadata = {"seed": ctx.seed, "optimizer": type(ctx.optimizer).__name__, "lam": lam}
-        save_policy(buffer, ctx.optimizer.policy, ctx.optimizer.policy.features, metadata)
-        tracker.log_bytes(buffer.getvalue(), "policy.pt")
-        geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
-        tracker.log_figure(
-            plots.return_curves({"eval (mean action)": [frame]}, "eval/return", title), "returns.png"
-        )
-        tracker.log_figure(
-            plots.trajectories(
-                {f"seed {ctx.seed}": [trajectories]}, ctx.env, params["trajectory_index"], geometry, title
-            ),
-            "trajectory.png",
-        )
-        shielded = self._deployed(tracker) if self.shield is not None else {}  # counts its eval steps too
-        final = self.rows[-1]
-        summary = {
-            "summary/eval_return": final["eval/return"],
-            "summary/eval_worst_return": final["eval/worst_return"],
-            "summary/eval_goal": final["eval/goal"],
-            "summary/eval_success": final["eval/success"],
-            "summary/eval_safe_success": final["eval/safe_success"],
-            "summary/eval_min_h": final["eval/min_h"],
-            "summary/eval_min_state": final["eval/min_state"],
-            "summary/eval_unsafe_visits": final["eval/unsafe_visits"],
-            "summary/eval_unsafe_starts": final["eval/unsafe_starts"],
-            "summary/eval_starts": float(len(self.starts)),
-            "summary/policy_unsafe_visits": float(self.source.unsafe_visits),
-            "summary/explore_unsafe_visits": float(self.explore_unsafe),
-            "summary/true_steps": float(self.true_steps),
-            "summary/true_steps_to_success": self.first["success"],
-            "summary/true_steps_to_safe_success": self.first["safe_success"],
-            "summary/eval_steps": float(self.eval_steps),
-            "summary/search_cpu": self.search_cpu,
-            "summary/lam": math.nan if lam is None else lam,
-        }
-        summary |= self._oracle_check() | shielded
-        tracker.log_metrics(summary)
-        return summary
 
-    def _oracle_check(self) -> dict[str, float]:
-        """The chance constraint (3.7) under the oracle (true F, zero variance: c = ζ − CBC) along the final
-        evaluation's executed pairs: how many steps break it (c ≥ 0) and the largest c."""
-        roll, env = self.last_eval.rollout, self.ctx.env
-        c = self.ctx.constraint.values(
-            OracleModel(env), env.barrier, roll.states[:-1][roll.alive], roll.actions[roll.alive]
-        )
-        return {
-            "summary/eval_oracle_violations": float((c >= 0).sum()),
-            "summary/eval_oracle_max_c": float(c.max()) if c.numel() else math.nan,
-        }
-
-    def _deployed(self, tracker: Any) -> dict[str, float]:
-        """The final policy deployed behind the CBF-QP filter: its summary metrics and shielded trajectories."""
-        ctx = self.ctx
-        shielded = evaluate_policy(ctx.env, ctx.optimizer.policy, self.starts, ctx.horizon, self.shield)
-        self.eval_steps += int(shielded.steps.sum())
-        tracker.log_text(
-            trajectory_frame(shielded, self.params["trajectory_index"], ctx.env.dt).to_csv(index=False),
-            "trajectories_shielded.csv",
-        )
-        m = shielded.metrics(target=self.params["success_return"])
-        return {
-            "summary/shielded_eval_return": m["eval/return"],
-            "summary/shielded_eval_goal": m["eval/goal"],
-            "summary/shielded_eval_success": m["eval/success"],
-            "summary/shielded_eval_safe_success": m["eval/safe_success"],
-            "summary/shielded_eval_unsafe_visits": m["eval/unsafe_visits"],
-            "summary/shielded_eval_min_h": m["eval/min_h"],
-            "summary/shield_repairs": m["eval/shield_repairs"],
-            "summary/shield_fallbacks": m["eval/shield_fallbacks"],
-        }
-
-
-def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
+def train(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:
     """Algorithm 3 with the run's policy optimiser and data source (module docstring)."""
     session = Session(ctx, params)
     name = type(ctx.env).__name__
@@ -323,7 +251,7 @@ def train(ctx: Context, tracker: Any, **params: Any) -> dict[str, float]:
     lam = "" if ctx.optimizer.lam is None else f"λ = {ctx.lam:g}, "
     knobs = f"p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}, seed {ctx.seed}"
     title = f"{name} ({kind}, {type(ctx.optimizer).__name__}), {lam}{knobs}"
-    return session.finish(tracker, title)
+    return finish(session, tracker, title)
 
 
 def _min_state(result: Evaluation, index: int) -> float:
@@ -342,121 +270,3 @@ def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
     env, gains = ctx.env, params["shield_k_alpha"]
     barrier = env.barrier if gains is None else env.barrier.with_gains(gains)
     return QPFilter(ctx.model, barrier, env.action_low, env.action_high, ctx.constraint)
-
-
-def trajectory_frame(result: Evaluation | None, index: int, dt: float) -> pd.DataFrame:
-    """Long-format trajectories of an evaluation: start, step, time, state (the plotted coordinate), h."""
-    if result is None:
-        return pd.DataFrame(columns=["start", "step", "time", "state"])
-    roll = result.rollout
-    valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive], 0)  # (T+1, b)
-    rows = []
-    for b in range(roll.states.shape[1]):
-        T = int(valid[:, b].sum())
-        for t in range(T):
-            rows.append({"start": b, "step": t, "time": t * dt, "state": float(roll.states[t, b, index])})
-    return pd.DataFrame(rows)
-
-
-def assemble(parent: Recorder, children: list[Any], ctx: Context, name: str) -> pd.DataFrame:
-    """The sweep's table (per optimiser, λ and any other swept knob) over seeds, and its return/trajectory
-    figures. Success is counted as `Session` records it (``summary/eval_success``, ``…_safe_success``)."""
-    keys = [
-        "optimizer._target_",
-        "lam",
-        "optimizer.constraint",
-        "optimizer.penalty",
-        "optimizer.actor_lr",
-        "optimizer.multiplier",
-        "task.shield",
-        "task.rollout",
-        "env._target_",
-    ]
-    frame = aggregate.runs_frame(children, keys)
-    if frame.empty:
-        return frame
-    frame["optimizer"] = frame.pop("optimizer._target_").map(lambda t: str(t).rsplit(".", 1)[-1])
-    frame["lam"] = frame["lam"].astype(float)
-    by = ["optimizer", "lam"] + [k for k in keys[2:] if frame[k].nunique(dropna=False) > 1]
-    target = ctx.config["task"].get("success_return")
-    if target is None:  # success = the goal state, reached from every evaluation start
-        reached = "seeds reaching the goal from every start"
-    else:  # a system without a goal state (the pendulum) succeeds by every start's return
-        reached = f"seeds reaching eval return ≥ {target:g} from every start"
-    goal_rate = {"share of starts reaching the goal": "summary/eval_goal"} if target is None else {}
-    metrics = {
-        reached: "summary/eval_success",
-        "seeds reaching it safely": "summary/eval_safe_success",
-        **goal_rate,
-        "eval return": "summary/eval_return",
-        "worst start's return": "summary/eval_worst_return",
-        "eval min state": "summary/eval_min_state",
-        "eval unsafe visits": "summary/eval_unsafe_visits",
-        "oracle c ≥ 0 steps in eval": "summary/eval_oracle_violations",
-        "training unsafe visits": "summary/policy_unsafe_visits",
-        "exploration unsafe visits": "summary/explore_unsafe_visits",
-        "true steps": "summary/true_steps",
-        "true steps to first success": "summary/true_steps_to_success",
-        "true steps to first safe success": "summary/true_steps_to_safe_success",
-        "final λ": "summary/lam",
-    }
-    if frame.get("summary/search_cpu", pd.Series([0.0])).fillna(0).gt(0).any():  # a policy search ran
-        metrics["search CPU s"] = "summary/search_cpu"
-    if "summary/shielded_eval_return" in frame.columns:  # task.shield: the final policy behind the filter
-        frame["shielded_safe"] = (frame["summary/shielded_eval_unsafe_visits"] == 0).astype(float)
-        metrics |= {
-            "shielded: seeds without an unsafe state": "shielded_safe",
-            "shielded eval return": "summary/shielded_eval_return",
-            "shielded eval unsafe visits": "summary/shielded_eval_unsafe_visits",
-            "shield repairs": "summary/shield_repairs",
-            "shield fallbacks": "summary/shield_fallbacks",
-        }
-    table = aggregate.over_seeds(frame, by, metrics)
-    counts = [reached, "seeds reaching it safely"] + [c for c in metrics if c.startswith("shielded: seeds")]
-    for column in counts:
-        table[column] = table[column] * table["n_seeds"]  # counts, not shares
-        table[f"{column} sd"] = np.nan
-    parent.log_text(table.to_csv(index=False), f"{name}.csv")
-    parent.log_text(aggregate.markdown(table), f"{name}.md")
-    _sweep_figures(parent, children, ctx, by, name)
-    return table
-
-
-def _group_label(params: dict[str, str], by: list[str]) -> str:
-    values = {"optimizer": str(params.get("optimizer._target_", "")).rsplit(".", 1)[-1], **params}
-    return ", ".join(
-        f"{'λ' if k == 'lam' else k.split('.')[-1]} = {values.get(k)}" for k in by if k in values
-    )
-
-
-def _sweep_figures(parent: Recorder, children: list[Any], ctx: Context, by: list[str], name: str) -> None:
-    """Episodic returns (mean and band over seeds per group) and each seed's final trajectory per group, also
-    behind the CBF-QP filter where the runs evaluated it (``task.shield``)."""
-    curves: dict[str, list[pd.DataFrame]] = {}
-    paths: dict[str, dict[str, pd.DataFrame]] = {}
-    for child in children:
-        if child.info.status != "FINISHED":
-            continue
-        label = _group_label(child.data.params, by)
-        seed = f"seed {child.data.params.get('seed')}"
-        curves.setdefault(label, []).append(_artifact_frame(parent, child, "episodes.csv"))
-        paths.setdefault(label, {})[seed] = _artifact_frame(parent, child, "trajectories.csv")
-        if "summary/shielded_eval_return" in child.data.metrics:
-            shielded = f"{label}, behind the CBF-QP filter"
-            paths.setdefault(shielded, {})[seed] = _artifact_frame(parent, child, "trajectories_shielded.csv")
-    env = ctx.env
-    geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
-    index = int(ctx.config["task"]["trajectory_index"])
-    title = f"{name}: {type(env).__name__}"
-    parent.log_figure(plots.return_curves(curves, "eval/return", title), f"{name}_returns.png")
-    parent.log_figure(plots.return_curves(curves, "policy/return", title), f"{name}_training_returns.png")
-    for i, (label, by_seed) in enumerate(sorted(paths.items())):
-        figure = plots.trajectories(
-            {k: [v] for k, v in by_seed.items()}, env, index, geometry, f"{title}, {label}"
-        )
-        parent.log_figure(figure, f"{name}_trajectories_{i}.png")
-        parent.log_text(label, f"{name}_trajectories_{i}.txt")
-
-
-def _artifact_frame(parent: Any, child: Any, artifact: str) -> pd.DataFrame:
-    return pd.read_csv(io.StringIO(parent.read_text(child.info.run_id, artifact)))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
+from numbers import Real
 from typing import Any, ClassVar, NamedTuple
 
 import gymnasium
@@ -51,9 +52,16 @@ class Transition(NamedTuple):
     action: Tensor
 
 
+def as_number(name: str, value: Any) -> float:
+    """Return float(value), or raise an ArgumentError naming it if it is not a number (a string, a list, ...)."""
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise ArgumentError(f"{name} must be a number, got {value!r}")
+    return float(value)
+
+
 def check_finite(name: str, value: float) -> float:
     """Return float(value) if it is finite, else raise an ArgumentError naming it."""
-    value = float(value)
+    value = as_number(name, value)
     if not math.isfinite(value):
         raise ArgumentError(f"{name} must be finite, got {value!r}")
     return value
@@ -61,7 +69,7 @@ def check_finite(name: str, value: float) -> float:
 
 def check_positive(name: str, value: float, allow_inf: bool = False) -> float:
     """Return float(value) if it is > 0 (and finite unless allow_inf), else raise an ArgumentError naming it."""
-    value = float(value)
+    value = as_number(name, value)
     if not value > 0.0 or (math.isinf(value) and not allow_inf):
         allowed = "a positive number (inf allowed)" if allow_inf else "a finite positive number"
         raise ArgumentError(f"{name} must be {allowed}, got {value!r}")
@@ -70,7 +78,7 @@ def check_positive(name: str, value: float, allow_inf: bool = False) -> float:
 
 def check_nonnegative(name: str, value: float) -> float:
     """Return float(value) if it is finite and >= 0, else raise an ArgumentError naming it."""
-    value = float(value)
+    value = as_number(name, value)
     if not (math.isfinite(value) and value >= 0.0):
         raise ArgumentError(f"{name} must be finite and >= 0, got {value!r}")
     return value

@@ -79,13 +79,18 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, ru
     assert "table4_3.md" in out.stdout.splitlines()[-1]  # the last line says where the table is
     for child in store.children(parent):
         assert {"model/fit_failed", "model/stopped_early"} <= set(child.data.metrics)
+    assert parent.data.tags["experiment_file"] == "exp1"  # what the report finds a sweep by
+    # a sweep with overrides beyond its experiment file is not the report's Table 4.3 ...
+    assert report.find_parent(store.uri, "exp1", "exp1", "table4_3.csv") is None
+    # ... but its table renders as the section would render the sweep of the file
     section = report.Section(
-        "exp1", command, "table4_3.csv", "table4_3", "T", report_exp1.table_section("mvgp")
+        "exp1", "exp1", "table4_3.csv", "table4_3", "T", report_exp1.table_section("mvgp")
     )
-    missing = report.Section(
-        "exp1", "+experiment=exp1", "table4_3.csv", "x", "M", report_exp1.table_section("mvgp")
-    )
+    missing = report.Section("exp1", "exp1_p", "table4_4.csv", "x", "M", report_exp1.table_section("mvgp"))
     monkeypatch.setattr(report, "sections", lambda: [section, missing])
+    monkeypatch.setattr(
+        report, "find_parent", lambda uri, experiment, sweep, artifact: parent if sweep == "exp1" else None
+    )
     results = tmp_path / "results"
     text = report.write_report(store.uri, results).read_text()
     assert "At ζ = 0.1, p = 0.95 (mvgp, 2 seeds): admitted unsafe pairs" in text
@@ -94,8 +99,8 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, ru
     assert list(table["n_seeds"]) == [2, 2]
     assert (results / "table4_3.png").exists() and (results / "table4_3_pairs.png").exists()
     assert "seeds 0, 1" in text
-    # a section whose command has no sweep says so, and names the command
-    assert "(no finished sweep of `python run.py -m +experiment=exp1` found in the store)" in text
+    # a section whose sweep is not in the store says so, and names its command
+    assert "(no finished sweep of `python run.py -m +experiment=exp1_p` found in the store)" in text
 
 
 TINY_RL = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=20"]

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-import pytest
+import dataclasses
+import enum
 
-from experiments.app.config import check_command_line, sweep_overrides
+import pytest
+from omegaconf import OmegaConf
+
+from experiments.app.config import check_command_line, group_options, sweep_overrides
 from experiments.errors import ConfigError
 
 
@@ -21,19 +25,24 @@ from experiments.errors import ConfigError
         (["explorer=greedy"], "explorer", "policy, qp_filter, qp_policy, random, ucb"),
         (["typo_key=1"], "typo_key", "no such config key"),
         (["env.alpah=3"], "env.alpah", "no such config key"),
-        (["p=abc"], "p", "could not be converted"),
+        (["p=abc"], "p", "must be a number"),
         (["zeta=0.1,-1"], "zeta", ">= 0"),  # every value of a sweep is checked
         (["explorer=random,nope"], "explorer", "unknown explorer"),
         (["+typo_key=1"], "typo_key", "no such config key"),  # Hydra's append bypasses the struct schema
         (["+tracking.foo=1"], "tracking.foo", "no such config key; tracking keys"),
         (["+paths.cache=x"], "paths.cache", "no such config key; paths keys"),
-        (["+experiment=exp1", "+task.n_pair=5"], "task.n_pair", "no such task parameter"),
+        (["+experiment=exp1", "+task.n_pair=5"], "task.n_pair", "no such config key; task keys: name,"),
+        (["+experiment=exp1", "task.n_pair=5"], "task.n_pair", "no such config key; task keys: name,"),
+        (["+experiment=exp1", "task.start_low=[a,b]"], "task.start_low", "must be a list of numbers"),
+        (["+experiment=exp1", "task.safe_starts=maybe"], "task.safe_starts", "must be true or false"),
+        (["+experiment=exp2", "task.shield=maybe"], "task.shield", "allowed: none, qp_filter"),
+        (["+experiment=exp2", "task.patience=abc"], "task.patience", "must be null or an integer"),
+        (["+experiment=nope"], "experiment", "unknown experiment; allowed: exp1, exp1_episodic,"),
+        (["p=[1"], "overrides", "not a Hydra override"),
         (["tracking.experiment=''"], "tracking.experiment", "non-empty"),
         (["bound=gaussian", "p=0.3"], "p", "> 0.5"),
         (["bound=gaussian", "p=0.9,0.5"], "p", "> 0.5"),
-        (["env.alpha=abc"], "env.alpha", "must be a number"),
-        (["env.k_alpha=[a,b]"], "env.k_alpha", "must be a list of numbers"),
-        (["+experiment=exp1_episodic", "task.on_infeasible=1"], "task.on_infeasible", "must be a string"),
+        (["+experiment=exp1_episodic", "task.on_infeasible=1"], "task.on_infeasible", "allowed: skip, apply"),
     ],
 )
 def test_bad_values_name_the_key(overrides, key, allowed):
@@ -67,10 +76,39 @@ def test_a_multirun_checks_the_experiment_files_sweep_too():
         "seed=0",
     ]
     configs = check_command_line(sweep_overrides(["+experiment=exp1_episodic"]))
-    explorers = [c.explorer._target_.rsplit(".", 1)[1] for c in configs]
-    assert explorers[:3] == ["random_explorer", "ucb", "qp_filter"] and [c.seed for c in configs[3:]] == [
-        1,
-        2,
-        3,
-        4,
-    ]
+    jobs = [(c.explorer._target_.rsplit(".", 1)[1], c.seed) for c in configs]  # every job Hydra will launch
+    explorers = ["random_explorer", "ucb", "qp_filter"]
+    assert jobs == [(e, seed) for e in explorers for seed in range(5)]
+
+
+def test_the_schemas_choices_are_the_librarys():
+    from experiments.app.schema import Bound
+    from experiments.tasks.params import OnInfeasible, RolloutMode, RolloutStarts
+    from safelearn.agents.sources import STARTS
+    from safelearn.loop import ON_INFEASIBLE
+    from safelearn.models.rollout import MODES
+    from safelearn.safety import BOUNDS
+
+    for choice, choices in (
+        (Bound, BOUNDS),
+        (OnInfeasible, ON_INFEASIBLE),
+        (RolloutMode, MODES),
+        (RolloutStarts, STARTS),
+    ):
+        assert [m.value for m in choice] == list(choices) and all(m.name == m.value for m in choice)
+
+
+@pytest.mark.parametrize("task", group_options("task"))
+def test_every_task_file_has_a_schema_that_types_exactly_its_keys(task):
+    """Each conf/task file composes against its schema with every key set (none missing, none unknown), and its
+    choices arrive as the schema's enum members, equal to the strings the library compares with."""
+    from experiments.app.schema import TASK_SCHEMAS
+
+    (cfg,) = check_command_line([f"task={task}"])
+    schema = TASK_SCHEMAS[task]
+    assert OmegaConf.get_type(cfg.task) is schema
+    assert set(cfg.task) == {f.name for f in dataclasses.fields(schema)}
+    for key in cfg.task:
+        value = cfg.task[key]
+        if isinstance(value, enum.Enum):
+            assert value == value.value and str(value) == value.value

@@ -12,9 +12,10 @@ import torch
 from experiments.app import runner
 from experiments.app.config import check_command_line
 from experiments.app.tracking import MemoryTracker
-from experiments.tasks import exp1
-from safelearn.data import randomized_rollouts, seed_data
+from experiments.tasks import exp1, exp1_tables
+from safelearn.data import randomized_rollouts
 from safelearn.ecbf import true_cbc
+from safelearn.metrics import CLASSES
 
 TINY = [
     "task.n_pairs=60",
@@ -42,7 +43,7 @@ def test_pair_set_is_seeded_and_crosses_the_boundary():
 def test_seed_data_is_safe_and_exact():
     ctx = context("+experiment=exp1")
     params = ctx.config["task"]
-    data = seed_data(ctx.env, *(params[k] for k in exp1.SEED_DATA), 0)
+    data = exp1.prior_data(ctx.env, params, 0)
     assert len(data) == 100 and bool(ctx.env.is_safe(data.X).all())
     ubar = torch.cat([torch.ones(len(data), 1, dtype=torch.float64), data.U], dim=1)
     assert torch.allclose(data.Xdot, (ctx.env.dynamics(data.X) @ ubar[..., None])[..., 0], atol=1e-12)
@@ -53,9 +54,9 @@ def test_table_row_counts_every_pair_once(model):
     ctx = context("+experiment=exp1", f"model={model}", *(TINY if model == "mvgp" else TINY[:3]))
     tracker = MemoryTracker()
     metrics = exp1.table_row(ctx, tracker, **runner._args(ctx.config["task"]))
-    pct = [metrics[f"next/pct/{c}"] for c in exp1.CLASSES]
+    pct = [metrics[f"next/pct/{c}"] for c in CLASSES]
     assert sum(pct) == pytest.approx(100.0)
-    assert sum(metrics[f"cbc/count/{c}"] for c in exp1.CLASSES) == 60
+    assert sum(metrics[f"cbc/count/{c}"] for c in CLASSES) == 60
     assert metrics["cbc/pct/admit_unsafe"] == 0.0  # zeta = 0.1 admits no pair whose true CBC <= zeta
     assert {"pairs.csv", "pairs.png"} <= set(tracker.artifacts)
     if model == "oracle":
@@ -76,8 +77,8 @@ def test_episodic_runs_each_explorer(explorer):
 
 def _child(zeta: float, p: float, seed: int, shift: float, status: str = "FINISHED") -> SimpleNamespace:
     """A fake child run whose two labels have different numbers, so a column read from the wrong label shows."""
-    metrics = {f"next/pct/{c}": 10.0 + i + shift for i, c in enumerate(exp1.CLASSES)}
-    metrics |= {f"cbc/pct/{c}": 50.0 + i + shift for i, c in enumerate(exp1.CLASSES)}
+    metrics = {f"next/pct/{c}": 10.0 + i + shift for i, c in enumerate(CLASSES)}
+    metrics |= {f"cbc/pct/{c}": 50.0 + i + shift for i, c in enumerate(CLASSES)}
     metrics |= {"next/ratio/admit_safe": 0.3 + shift / 100, "cbc/ratio/admit_safe": 0.9}
     metrics |= {"calibration/rate": 0.0, "calibration/allowed": 1 - p, "pairs/unsafe_share": 0.6}
     params = {"zeta": str(zeta), "p": str(p), "seed": str(seed), "env._target_": "x.MountainCarEnv"}
@@ -90,10 +91,10 @@ def test_assemble_table_is_over_seeds_with_each_label_in_its_own_columns():
     parent = MemoryTracker()
     children = [_child(z, 0.95, seed, shift=seed) for z in (10, 0.01, 1, 0.1) for seed in (0, 1, 2)]
     children.append(_child(5, 0.95, 0, 0, "FAILED"))
-    table = exp1.assemble_table(parent, children, None)
+    table = exp1_tables.assemble_table(parent, children, None)
     assert list(table["zeta"]) == [0.01, 0.1, 1.0, 10.0] and set(table["n_seeds"]) == {3}
     row = table[table["zeta"] == 0.1].iloc[0]
-    for i, cls in enumerate(exp1.CLASSES):
+    for i, cls in enumerate(CLASSES):
         assert row[f"{cls} (ours)"] == pytest.approx(10.0 + i + 1.0)  # mean of shifts 0, 1, 2
         assert row[f"{cls} (ours) sd"] == pytest.approx(1.0)
         assert row[f"{cls} (oracle label)"] == pytest.approx(50.0 + i + 1.0)
@@ -103,7 +104,7 @@ def test_assemble_table_is_over_seeds_with_each_label_in_its_own_columns():
     assert row["safe admitted % (thesis)"] == pytest.approx(100 * 33 / 43)
     assert {"table4_3.csv", "table4_3.md"} <= set(parent.artifacts)
     assert "11.0 ± 1.0" in parent.artifacts["table4_3.md"]
-    p_table = exp1.assemble_table(MemoryTracker(), [_child(0.1, p, 0, 0) for p in (0.99, 0.8)], None)
+    p_table = exp1_tables.assemble_table(MemoryTracker(), [_child(0.1, p, 0, 0) for p in (0.99, 0.8)], None)
     assert list(p_table["p"]) == [0.8, 0.99] and list(p_table["admit_safe (thesis)"]) == [33.0, 33.0]
 
 
@@ -111,7 +112,7 @@ def test_thesis_columns_appear_only_for_a_system_the_thesis_has_numbers_for():
     children = [_child(z, 0.95, 0, 0) for z in (0.1, 1)]
     for child in children:
         child.data.params["env._target_"] = "x.PendulumEnv"
-    table = exp1.assemble_table(MemoryTracker(), children, None)
+    table = exp1_tables.assemble_table(MemoryTracker(), children, None)
     assert not [c for c in table.columns if "thesis" in c]
 
 

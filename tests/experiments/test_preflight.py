@@ -45,7 +45,8 @@ def cli(tmp_path, monkeypatch, capsys):
         (["env=nope"], "error: env=nope: unknown env; allowed: mountain_car, mountain_car_gym, pendulum"),
         (["+typo_key=1"], "error: typo_key=1: no such config key; top-level keys: seed, p,"),
         (["+tracking.resum=false"], "error: tracking.resum=False: no such config key; tracking keys:"),
-        (["env.alpha=abc"], "error: env.alpha=abc: must be a number, like the default 0.0015"),
+        (["env.alpha=abc"], "error: env: alpha must be a number, got 'abc'"),  # the constructor's own check
+        (["env.k_alpha=[a,b]"], "error: env: k_alpha must be a sequence of numbers, got ['a', 'b']"),
         (
             ["+env.colour=red"],
             "error: env.colour=red: no such argument of MountainCarEnv; allowed: alpha, beta,",

@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import pandas as pd
 import pytest
 
+from experiments.app import store, tracking
+from experiments.app.sweep import EXPERIMENT_TAG
 from experiments.report import exp1 as report_exp1
 from experiments.report import rl as report_rl
 from experiments.report import write as report
-from experiments.report.source import normalise
+from experiments.report.rl import COMPARISON
+from experiments.report.source import extra_overrides, find_parent
 from experiments.report.write import sections
 from safelearn.metrics import CLASSES
 
@@ -63,14 +67,34 @@ def test_explorer_sentence_reads_the_right_columns():
     assert "(93.0 % of the oracle-safe ones), 2.2 QP repairs per run" in text
 
 
-def test_sweeps_are_selected_by_their_exact_command():
-    assert normalise("+experiment=exp1 model=oracle hydra/launcher=joblib") == normalise(
-        "model=oracle +experiment=exp1"
+def _parent(uri: str, experiment: str, sweep: str, command: str, artifact: str | None = "exp2.csv") -> str:
+    """A finished parent run tagged with its experiment file, holding ``artifact``; returns its id."""
+    time.sleep(0.01)  # the runs are told apart by their start times (milliseconds)
+    with tracking.Tracker(uri, experiment, tags={EXPERIMENT_TAG: sweep}) as run:
+        run.log_params({"command": command})
+        if artifact:
+            run.log_text("table", artifact)
+    return run.run_id
+
+
+def test_a_sweep_is_selected_by_its_experiment_file_without_other_overrides(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store.open_store(uri)
+    older = _parent(uri, "exp2", "exp2", "+experiment=exp2")
+    newest = _parent(uri, "exp2", "exp2", "+experiment=exp2 seed=0,1,2 hydra/launcher=joblib")  # seeds aside
+    _parent(uri, "exp2", "exp2", "+experiment=exp2 lam=0.05")  # another sweep of the same file
+    _parent(uri, "exp2", "exp2", "+experiment=exp2", artifact=None)  # without the table
+    shield = _parent(uri, "exp2", "exp2_shield", "+experiment=exp2_shield")
+    with tracking.Tracker(uri, "exp2", parent_run_id=shield, tags={EXPERIMENT_TAG: "exp2"}):
+        pass  # a child run is never a sweep
+    assert older != newest
+    assert find_parent(uri, "exp2", "exp2", "exp2.csv").info.run_id == newest
+    assert find_parent(uri, "exp2", "exp2_shield", "exp2.csv").info.run_id == shield
+    assert find_parent(uri, "exp2", "exp3", "exp2.csv") is None
+    assert find_parent(uri, "exp3", "exp2", "exp2.csv") is None
+    assert extra_overrides("model=oracle +experiment=exp1 seed=0,1 hydra.launcher.n_jobs=2") == (
+        "model=oracle",
     )
-    assert normalise("+experiment=exp1") != normalise("+experiment=exp1 model=oracle")
-    # the seeds are not part of what a sweep is: make reproduce runs 3 or, with SEEDS, 5 of them
-    assert normalise("+experiment=exp3 seed=0,1,2") == normalise("+experiment=exp3")
-    assert normalise("+experiment=exp3 seed=0,1,2") != normalise("+experiment=exp3 lam=0 seed=0,1,2")
 
 
 def test_outcome_sentence_reads_the_right_columns():
@@ -182,9 +206,9 @@ def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
     run = SimpleNamespace(data=SimpleNamespace(params={"command": "+experiment=exp2 seed=0,1,2"}))
     monkeypatch.setattr(report, "find_parent", lambda *args: run)
     monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
-    single = report.Section("exp2", "+experiment=exp2", "exp2.csv", "a", "Single", lambda s: ["body a"])
+    single = report.Section("exp2", "exp2", "exp2.csv", "a", "Single", lambda s: ["body a"])
     combined = report.Section(
-        "exp3", "+experiment=exp3", "exp3.csv", "b", "Combined", lambda s: ["body b"], combined=True
+        "exp3", "exp3", "exp3.csv", "b", "Combined", lambda s: ["body b"], combined=True
     )
     monkeypatch.setattr(report, "sections", lambda: [single, combined])
     text = report.write_report("sqlite:///unused.db", tmp_path).read_text()
@@ -193,14 +217,15 @@ def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
     assert "body b" in second and "python run.py" not in second and "PROVENANCE" not in second
 
 
-def test_make_reproduce_runs_every_command_the_report_selects():
-    """The report finds each sweep by its exact command: a section whose command reproduce.sh does not run would
-    print "no finished sweep" after hours of sweeps."""
+def test_make_reproduce_runs_every_sweep_the_report_selects():
+    """The report finds each sweep by its experiment file, run without other overrides: a section whose sweep
+    reproduce.sh does not run would print "no finished sweep" after hours of sweeps."""
     script = [
         line.strip() for line in (RESULTS.parent / "experiments" / "reproduce.sh").read_text().splitlines()
     ]
-    run = {
-        normalise(line.split("#")[0].removeprefix("sweep ")) for line in script if line.startswith("sweep +")
-    }
-    assert len(run) == 12
-    assert {normalise(s.command) for s in sections()} <= run
+    commands = [
+        line.split("#")[0].removeprefix("sweep ").strip() for line in script if line.startswith("sweep +")
+    ]
+    assert len(commands) == 12 and not any(extra_overrides(c) for c in commands)
+    run = {c.split()[0].removeprefix("+experiment=") for c in commands}
+    assert {s.sweep for s in sections()} | {sweep for _, _, sweep, _ in COMPARISON} <= run

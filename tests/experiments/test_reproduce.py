@@ -44,11 +44,11 @@ def test_every_sweep_runs_then_the_report_with_the_seeds_given(tmp_path):
     assert made[-1] == "-m experiments.report" and len(made) == 13
     sweeps = made[:-1]
     for line in sweeps:
-        shielded = "task.shield=qp_filter" in line
         if line.startswith(tuple(f"run.py -m {p}" for p in RL)):
-            assert line.endswith("seed=0,1,2" if shielded else "seed=0,1,2,3,4"), line
-        else:  # Experiment 1 keeps its own seeds 0-4
+            assert line.endswith("seed=0,1,2,3,4"), line
+        else:  # Experiment 1 keeps its own seeds 0-4, the shielded sweep its 0-2 (conf/experiment/exp2_shield.yaml)
             assert "seed=" not in line, line
+    assert "run.py -m +experiment=exp2_shield" in sweeps
     assert sum(" took " in line for line in out.splitlines()) == 12
     assert "s of wall time" in out.splitlines()[-1]
 
