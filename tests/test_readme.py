@@ -23,3 +23,14 @@ def test_readme_safety_example_runs():
     exec(compile(block, str(README), "exec"), scope)
     assert scope["check"].admit.shape == (2,) and scope["check"].admit.dtype == torch.bool
     assert torch.all(scope["var"] >= 0)
+
+
+def test_readme_table_names_every_sweep_and_report_section():
+    """The README's table has one row per sweep of the report: its experiment file and its section's title."""
+    from experiments.report.write import sections
+
+    table = _section("The experiments")
+    for section in sections():
+        assert f"| {section.title} |" in table, section.title
+        if not section.combined:
+            assert f"| `{section.sweep}` |" in table, section.sweep
