@@ -20,7 +20,8 @@ import hydra
 from omegaconf import DictConfig
 
 from experiments.app import preflight, runner, signals, sweep
-from experiments.app.config import CONF_DIR, check_command_line, register_schema, sweep_overrides
+from experiments.app.config import check_command_line, sweep_overrides
+from experiments.app.schema import CONF_DIR, register_schema
 from experiments.app.store import StoreError
 from experiments.errors import ConfigError
 

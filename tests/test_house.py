@@ -19,6 +19,7 @@ LAYERS = {
     "experiments.tasks": ("safelearn", "experiments.errors", "experiments.tasks"),
     "experiments.app": ("safelearn", "experiments.errors", "experiments.tasks", "experiments.app"),
     "experiments.report": PACKAGES,
+    "experiments.baselines": PACKAGES,  # the stable-baselines3 baselines (merged from their branch): application level
     "experiments": (),
 }
 

@@ -24,20 +24,8 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from experiments.app.schema import register_schema
-from experiments.app.validation import CONF_DIR, composition_error, group_options, validate
-
-__all__ = [
-    "CONF_DIR",
-    "check_command_line",
-    "describe_overrides",
-    "group_options",
-    "output_dir",
-    "register_schema",
-    "sweep_overrides",
-    "swept_keys",
-    "to_container",
-]
+from experiments.app.schema import CONF_DIR, register_schema
+from experiments.app.validation import composition_error, validate
 
 
 def _parse(overrides: Sequence[str]) -> list[Override]:

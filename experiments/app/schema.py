@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
@@ -23,6 +24,15 @@ from experiments.tasks.exp1 import EpisodicTask, Exp1Task
 from experiments.tasks.params import TaskConfig
 from experiments.tasks.rollout import RolloutTask
 from experiments.tasks.safe_rl import ModelBasedTask, SafeRLTask
+
+CONF_DIR = (
+    Path(__file__).resolve().parents[2] / "conf"
+)  # the composition root: conf/config.yaml and its groups
+
+
+def group_options(group: str) -> list[str]:
+    """The config names available in a group folder of conf/."""
+    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
 
 
 class Bound(StrEnum):

@@ -17,7 +17,6 @@ import re
 import types
 import typing
 from enum import Enum
-from pathlib import Path
 from typing import Any
 
 from hydra.errors import MissingConfigException, OverrideParseException
@@ -31,17 +30,12 @@ from omegaconf.errors import (
     ValidationError,
 )
 
+from experiments.app.schema import group_options
 from experiments.errors import ConfigError
 
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 BUILT = ("env", "model", "explorer", "task")  # nodes that must name a `_target_`
 _GEOMETRY = re.compile(r"\$\{(env\.geometry\.[\w.]+)\}")
 _ABSENT = object()
-
-
-def group_options(group: str) -> list[str]:
-    """The config names available in a group folder of conf/."""
-    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
 
 
 def describe(kind: Any) -> str:

@@ -13,6 +13,7 @@ import torch
 
 from experiments.app import config, runner
 from experiments.app.config import check_command_line
+from experiments.app.schema import group_options
 from experiments.app.tracking import MemoryTracker
 from safelearn.agents import load_policy, save_policy
 from safelearn.agents.networks import GaussianActor
@@ -21,7 +22,7 @@ from safelearn.agents.sources import DataSource, LearnedModel, TrueSystem
 from safelearn.chance import ChanceConstraint
 from safelearn.models.oracle import OracleModel
 
-OPTIMIZERS = [name for name in config.group_options("optimizer") if name != "none"]
+OPTIMIZERS = [name for name in group_options("optimizer") if name != "none"]
 SMALL = {  # the smallest budget each needs to do something
     "cma": [  # warm_every=1: a search on every call (the systems search on a schedule of iterations)
         "optimizer.generations=2",

@@ -8,7 +8,8 @@ import enum
 import pytest
 from omegaconf import OmegaConf
 
-from experiments.app.config import check_command_line, group_options, sweep_overrides
+from experiments.app.config import check_command_line, sweep_overrides
+from experiments.app.schema import group_options
 from experiments.errors import ConfigError
 
 

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from experiments.app import runner
-from experiments.app.config import check_command_line, group_options
+from experiments.app.config import check_command_line
+from experiments.app.schema import group_options
 from experiments.app.tracking import MemoryTracker
 from experiments.errors import ConfigError
 from experiments.tasks import safe_rl
@@ -158,7 +159,7 @@ def test_an_experiment_keeps_each_systems_own_settings(system):
     through mountain_car_gym.yaml, and any other system keeps the integrator its own YAML gives."""
     from omegaconf import OmegaConf
 
-    from experiments.app.config import CONF_DIR
+    from experiments.app.schema import CONF_DIR
 
     own = OmegaConf.load(CONF_DIR / "env" / f"{system}.yaml")
     for experiment in ("exp2", "exp3"):
