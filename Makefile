@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PIP     := .venv/bin/pip
 STAMP   := .venv/.installed
 
-.PHONY: setup test test-fast reproduce bench lint format clean clean-runs
+.PHONY: setup test test-fast reproduce baselines bench lint format clean clean-runs
 
 setup: $(STAMP)
 
@@ -27,6 +27,13 @@ SEEDS ?= 0,1,2
 
 reproduce: $(STAMP)
 	SEEDS=$(SEEDS) bash experiments/reproduce.sh
+
+# The SB3 baselines (issue 16), not part of `reproduce`: SAC and PPO x unconstrained/penalty x seeds 0-2 on both
+# systems in two jobs (one thread each), ~45 minutes on 2 cores; writes results/baselines.csv (+ .png) and its
+# section of results/REPORT.md. Overrides: `make baselines ARGS="seeds=[0] systems=[pendulum]"`.
+baselines: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m experiments.baselines.train $(ARGS)
+	$(PY) -m experiments.baselines.report
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.verify

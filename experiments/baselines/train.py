@@ -1,0 +1,196 @@
+"""``make baselines``: SB3 SAC and PPO on every selected (system, algorithm, variant, seed), tracked in MLflow.
+
+Usage: ``python -m experiments.baselines.train [key=value ...]`` with Hydra overrides of ``conf/baselines.yaml``
+(``seeds=[0]``, ``systems=[pendulum]``, ``system.pendulum.budget.sac=2000``, ``jobs=1``). Bad input is one line
+``error: ...`` on stderr and exit status 2, before any work.
+
+The launching process checks the config, opens the store (created and migrated once, `tracking.open_store`),
+creates one parent run named ``make baselines`` (params: the command and the whole config) and runs the jobs
+in ``jobs`` worker processes (spawned, one torch thread each, longest first); each job is one child run
+(`experiments.baselines.job`) and prints one line. Then the table (one row per run) goes to ``csv``
+(``results/baselines.csv``) and, with a figure of the evaluation return against training steps, to the parent's
+artifacts. SIGINT/SIGTERM end every open run KILLED (exit 128 + signal).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from matplotlib.figure import Figure
+from omegaconf import DictConfig, OmegaConf
+
+from experiments import signals
+from experiments.baselines import config as baseline_config
+from experiments.baselines.job import ROOT, Job, run_job
+from experiments.config import ConfigError
+from safelearn import tracking
+
+COMMAND = "python -m experiments.baselines.train"
+COLUMNS = [
+    "system",
+    "algorithm",
+    "variant",
+    "seed",
+    "budget",
+    "train_steps",
+    "penalty_weight",
+    "steps_to_first_safe_success",
+    "steps_to_first_success",
+    "train_unsafe_visits",
+    "train_penalty",
+    "grid_starts",
+    "final_successes",
+    "final_success",
+    "final_safe_success",
+    "final_return",
+    "final_unsafe_states",
+    "final_min_h",
+    "wall_s",
+    "make_wall_s",
+    "run_id",
+    "parent_run_id",
+    "git_commit",
+    "command",
+]
+
+
+def plan(cfg: DictConfig) -> list[Job]:
+    """Every selected (system, algorithm, variant, seed), the longest first (budget × ``ms_per_step``)."""
+    jobs = [
+        Job(system, algorithm, variant, int(seed))
+        for system in cfg.systems
+        for algorithm in cfg.algorithms
+        for variant in cfg.variants
+        for seed in cfg.seeds
+    ]
+
+    def cost(job: Job) -> float:
+        hint = float(cfg.algorithm[job.algorithm][job.system].get("ms_per_step", 1.0))
+        return -hint * int(cfg.system[job.system].budget[job.algorithm])
+
+    return sorted(jobs, key=cost)
+
+
+def _worker_init() -> None:
+    signals.raise_on_signals()
+
+
+def run_all(cfg: DictConfig, jobs: list[Job], uri: str, parent: str) -> list[dict[str, Any]]:
+    """Run the jobs in ``cfg.jobs`` processes (in this process when 1); results in job order."""
+    if cfg.jobs == 1 or len(jobs) == 1:
+        return [run_job(cfg, job, uri, parent) for job in jobs]
+    os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the spawned workers before torch loads
+    context = multiprocessing.get_context("spawn")
+    workers = min(int(cfg.jobs), len(jobs))
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init) as pool:
+        futures = [pool.submit(run_job, cfg, job, uri, parent, i % workers) for i, job in enumerate(jobs)]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
+def table(results: list[dict[str, Any]], parent: str, overrides: Sequence[str], wall: float) -> pd.DataFrame:
+    """One row per run, sorted by system, algorithm, variant and seed, with its provenance and the wall time of
+    the whole command (``make_wall_s``)."""
+    command = " ".join([COMMAND, *overrides])
+    rows = [r["row"] | {"parent_run_id": parent, "command": command, "make_wall_s": wall} for r in results]
+    frame = pd.DataFrame(rows)
+    frame = frame.sort_values(["system", "algorithm", "variant", "seed"], kind="stable")
+    return frame[COLUMNS].reset_index(drop=True)
+
+
+def figure(results: list[dict[str, Any]]) -> Figure:
+    """Grid evaluation return against training steps, per system; a line per seed, dots at safe successes."""
+    frame = pd.concat([r["history"] for r in results], ignore_index=True)
+    systems = sorted(frame["system"].unique())
+    fig = Figure(figsize=(5.5 * len(systems), 4.0), layout="constrained")
+    axes = fig.subplots(1, len(systems), squeeze=False)[0]
+    for ax, system in zip(axes, systems, strict=True):
+        part = frame[frame["system"] == system]
+        for i, ((algorithm, variant), runs) in enumerate(part.groupby(["algorithm", "variant"], sort=True)):
+            for j, (_, run) in enumerate(runs.groupby("seed", sort=True)):
+                label = f"{algorithm}, {variant}" if j == 0 else None
+                ax.plot(run["steps"], run["eval/return"], color=f"C{i}", lw=1, alpha=0.7, label=label)
+                safe = run[run["eval/safe_success"] > 0]
+                ax.plot(safe["steps"], safe["eval/return"], "o", color=f"C{i}", ms=3)
+        ax.set_title(f"{system} (dots: safe success from every grid start)")
+        ax.set_xlabel("training steps (true system)")
+        ax.set_ylabel("grid evaluation return (mean action)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    return fig
+
+
+def launch(cfg: DictConfig, overrides: Sequence[str]) -> pd.DataFrame:
+    """The parent run, its jobs, the table and the figure; returns the table."""
+    uri = tracking.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
+    tracking.open_store(uri)
+    commit, dirty = tracking.git_commit(ROOT)
+    start, jobs = time.perf_counter(), plan(cfg)
+    parent = tracking.start_parent(
+        uri,
+        cfg.tracking.experiment,
+        "make baselines",
+        cfg.paths.artifacts,
+        {"git_commit": commit, "git_dirty": dirty},
+    )
+    with parent:
+        parent.log_params(
+            {"command": " ".join(overrides), "config": OmegaConf.to_container(cfg, resolve=True)}
+        )
+        parent.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
+        try:
+            results = run_all(cfg, jobs, uri, parent.run_id)
+        except BaseException:
+            tracking.end_children(uri, parent.run_id, "KILLED")
+            raise
+        frame = table(results, parent.run_id, overrides, time.perf_counter() - start)
+        csv = Path(cfg.csv)
+        csv.parent.mkdir(parents=True, exist_ok=True)
+        frame.to_csv(csv, index=False)
+        fig = figure(results)
+        fig.savefig(csv.with_suffix(".png"), dpi=120)
+        parent.log_artifact(csv)
+        parent.log_artifact(csv.with_suffix(".png"))
+        parent.log_metrics({"summary/wall_s": time.perf_counter() - start, "summary/runs": len(jobs)})
+    print(
+        f"parent run {parent.run_id} (make baselines) {parent.status} [{time.perf_counter() - start:.0f} s]: "
+        f"{len(jobs)} runs, table {csv} (+ {csv.with_suffix('.png').name}) | store {uri}, experiment "
+        f"{cfg.tracking.experiment}",
+        flush=True,
+    )
+    return frame
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    overrides = list(sys.argv[1:] if argv is None else argv)
+    signals.raise_on_signals()
+    try:
+        cfg = baseline_config.load(overrides)
+        baseline_config.validate(cfg)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    try:
+        launch(cfg, overrides)
+    except tracking.StoreError as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except KeyboardInterrupt as stop:
+        print(f"make baselines ended KILLED by {stop}", file=sys.stderr, flush=True)
+        raise SystemExit(signals.exit_code(stop)) from None
+
+
+if __name__ == "__main__":
+    main()
