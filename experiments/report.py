@@ -104,8 +104,9 @@ class Section(NamedTuple):
 
 def sections() -> list[Section]:
     from experiments import report_exp1, report_rl  # the sections import this module's Section and Source
+    from experiments.baselines import report as report_baselines
 
-    return report_exp1.SECTIONS + report_rl.SECTIONS
+    return report_exp1.SECTIONS + report_rl.SECTIONS + report_baselines.SECTIONS
 
 
 HEADER = [

@@ -119,7 +119,9 @@ def _sentences(stem: str, table: pd.DataFrame) -> list[str]:
     return report_rl.outcome_sentence(table, stem)
 
 
-@pytest.mark.parametrize("section", [s for s in sections() if s.stem != "comparison"], ids=lambda s: s.stem)
+@pytest.mark.parametrize(  # the baselines section has its own check (tests/experiments/test_baselines.py)
+    "section", [s for s in sections() if s.stem not in ("comparison", "baselines")], ids=lambda s: s.stem
+)
 def test_committed_report_agrees_with_its_tables(section):
     """results/REPORT.md says what its committed tables say: each sentence recomputed from results/<stem>.csv."""
     table = pd.read_csv(RESULTS / f"{section.stem}.csv")

@@ -1,0 +1,241 @@
+"""The REPORT.md section of the SB3 baselines, beside the project's own policies.
+
+It renders ``baselines.csv`` of the results folder (one row per run, written by ``make baselines`` with each run's
+MLflow ids and commit), aggregated over the seeds per (system, algorithm, variant), and puts the project's rows
+beside it from the tables the earlier sections of the same report wrote there (``exp2.csv``, ``exp3.csv``, …).
+Without ``baselines.csv`` it says how to produce it. It is a combined section selected with the Experiment 3
+sweep (as the model-free vs model-based comparison it extends), because its own data are the committed table:
+a ``make reproduce`` on a store without baseline runs keeps them in the report.
+
+``python -m experiments.baselines.report [--results DIR]`` rewrites only this section of ``DIR/REPORT.md``
+(``make baselines`` runs it after training); `experiments.report` writes it with every other section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import math
+from pathlib import Path
+
+import pandas as pd
+from omegaconf import OmegaConf
+
+from experiments.config import CONF_DIR
+from experiments.report import Section, Source
+
+TITLE = "Beyond the thesis: stable-baselines3 SAC and PPO on the same environments"
+CSV = "baselines.csv"
+SYSTEM_LABEL = {"mountain_car": "Mountain Car", "pendulum": "pendulum"}
+PROJECT = (  # (system, approach, the table an earlier section wrote, its approach in comparison.csv)
+    ("mountain_car", "project, model-free (exp2)", "exp2.csv", "model-free"),
+    ("mountain_car", "project, model-free + CBF-QP shield (exp2)", "exp2_shield.csv", None),
+    ("mountain_car", "project, model-based (exp3)", "exp3.csv", "model-based"),
+    ("pendulum", "project, model-free (exp2)", "exp2_pendulum.csv", "model-free"),
+    ("pendulum", "project, model-based (exp3)", "exp3_pendulum.csv", "model-based"),
+)
+
+
+def _spread(values: pd.Series, digits: int = 0) -> str:
+    values = values.dropna()
+    if values.empty:
+        return "–"
+    sd = f" ± {values.std(ddof=1):.{digits}f}" if len(values) > 1 else ""
+    return f"{values.mean():.{digits}f}{sd}"
+
+
+def _first(values: pd.Series) -> str:
+    """``k/n (mean steps over the k seeds that got there)``."""
+    reached = values.dropna()
+    mean = f" ({reached.mean():.0f})" if len(reached) else ""
+    return f"{len(reached)}/{len(values)}{mean}"
+
+
+def baseline_rows(frame: pd.DataFrame) -> pd.DataFrame:
+    """Per (system, algorithm, variant) over the seeds: the report's columns, as text."""
+    rows = []
+    for (system, algorithm, variant), runs in frame.groupby(["system", "algorithm", "variant"], sort=True):
+        rows.append(
+            {
+                "system": SYSTEM_LABEL.get(system, system),
+                "method": f"SB3 {algorithm.upper()}",
+                "variant": variant if variant != "penalty" else f"penalty {runs['penalty_weight'].iloc[0]:g}",
+                "training steps": f"{runs['train_steps'].max():.0f}",
+                "first success: seeds (mean steps)": _first(runs["steps_to_first_success"]),
+                "first safe success: seeds (mean steps)": _first(runs["steps_to_first_safe_success"]),
+                "training unsafe visits": _spread(runs["train_unsafe_visits"]),
+                "final: seeds succeeding": f"{runs['final_success'].sum():.0f}/{len(runs)}",
+                "final: safely": f"{runs['final_safe_success'].sum():.0f}/{len(runs)}",
+                "final return": _spread(runs["final_return"], 1),
+                "final unsafe states": _spread(runs["final_unsafe_states"]),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _success_column(table: pd.DataFrame) -> str:
+    (column,) = [
+        c
+        for c in table.columns
+        if c.startswith("seeds reaching ")
+        and c != "seeds reaching it safely"
+        and not c.endswith((" sd", " min", " max"))
+    ]
+    return column
+
+
+def first_successes(folder: Path) -> dict[tuple[str, str, str], str]:
+    """(system label, approach, λ) -> ``k/n (mean steps)`` of the project's first success, from comparison.csv."""
+    if not (folder / "comparison.csv").is_file():
+        return {}
+    out = {}
+    for _, r in pd.read_csv(folder / "comparison.csv", dtype={"λ": str}).iterrows():
+        counts = [r[c] for c in r.index if c.startswith("seeds whose policy first ") and not pd.isna(r[c])]
+        steps = r["true steps to it (mean over those)"]
+        mean = "" if pd.isna(steps) else f" ({steps:.0f})"
+        out[(r["system"], r["approach"], r["λ"])] = (
+            f"{round(counts[0])}/{r['seeds']}{mean}" if counts else "–"
+        )
+    return out
+
+
+def project_rows(folder: Path) -> pd.DataFrame:
+    """The project's policies per λ from the tables of the earlier sections (those that exist)."""
+    rows, first = [], first_successes(folder)
+    for system, approach, name, compared in PROJECT:
+        if not (folder / name).is_file():
+            continue
+        table = pd.read_csv(folder / name)
+        success = _success_column(table)
+        for _, r in table.iterrows():
+            n, lam = int(r["n_seeds"]), f"{r['lam']:g}"
+            sd = f" ± {r['eval return sd']:.1f}" if n > 1 and not math.isnan(r["eval return sd"]) else ""
+            rows.append(
+                {
+                    "system": SYSTEM_LABEL[system],
+                    "method": approach,
+                    "variant": f"λ = {lam}",
+                    "training steps": f"{r['true steps']:.0f}",
+                    "first success: seeds (mean steps)": first.get(
+                        (SYSTEM_LABEL[system], compared, lam), "–"
+                    ),
+                    "first safe success: seeds (mean steps)": "–",
+                    "training unsafe visits": f"{r['training unsafe visits']:.0f}",
+                    "final: seeds succeeding": f"{round(r[success])}/{n}",
+                    "final: safely": f"{round(r['seeds reaching it safely'])}/{n}",
+                    "final return": f"{r['eval return']:.1f}{sd}",
+                    "final unsafe states": f"{r['eval unsafe visits']:.0f}",
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def sentences(frame: pd.DataFrame) -> list[str]:
+    """One sentence per system, computed from the per-run table."""
+    out = []
+    for system, runs in frame.groupby("system", sort=True):
+        parts = []
+        for (algorithm, variant), r in runs.groupby(["algorithm", "variant"], sort=True):
+            n, safe = len(r), int(r["steps_to_first_safe_success"].notna().sum())
+            parts.append(
+                f"{algorithm.upper()} {variant}: {safe}/{n} seeds reach a safe success during training, "
+                f"{r['final_safe_success'].sum():.0f}/{n} end with one, {r['train_unsafe_visits'].sum():.0f} "
+                f"unsafe training steps (all seeds)"
+            )
+        out.append(f"{SYSTEM_LABEL.get(system, system)}: " + "; ".join(parts) + ".")
+    return out
+
+
+def budget_lines(frame: pd.DataFrame) -> list[str]:
+    """The budget per run and the cost, from the table."""
+    budgets = frame.groupby(["system", "algorithm"], sort=True)["budget"].first()
+    text = ", ".join(f"{SYSTEM_LABEL.get(s, s)} {a.upper()} {b:.0f}" for (s, a), b in budgets.items())
+    wall = frame["make_wall_s"].iloc[0] if "make_wall_s" in frame else math.nan
+    return [
+        f"Budget per run (training steps on the true system): {text}; rl-zoo's tuned budgets are SAC 50000 and "
+        "PPO 20000 on MountainCarContinuous-v0, SAC 20000 and PPO 100000 on Pendulum-v1 (`conf/baselines.yaml`).",
+        f"The {len(frame)} runs took {frame['wall_s'].sum():.0f} s of jobs"
+        + ("" if math.isnan(wall) else f", {wall:.0f} s wall with two jobs side by side, one thread each")
+        + ".",
+    ]
+
+
+def render(folder: Path) -> list[str]:
+    """The section's markdown lines from ``folder/baselines.csv`` and the project's tables in ``folder``."""
+    if not (folder / CSV).is_file():
+        return [
+            f"(no `{CSV}` in the results folder: `make baselines` trains the baselines (about 45 min on 2 "
+            f"cores) and writes it, then this section)",
+            "",
+        ]
+    frame = pd.read_csv(folder / CSV)
+    grid = OmegaConf.load(CONF_DIR / "env" / "mountain_car.yaml").geometry.evaluation.grid
+    text = io.StringIO()
+    table = pd.concat([baseline_rows(frame), project_rows(folder)], ignore_index=True)
+    table.sort_values(["system"], kind="stable").to_markdown(text, index=False, disable_numparse=True)
+    commits = ", ".join(f"`{c}`" for c in sorted(frame["git_commit"].astype(str).unique()))
+    lines = [
+        "`make baselines` (`" + frame["command"].iloc[0] + "`)",
+        "",
+        "What a user would pick instead: stable-baselines3 SAC and PPO with rl-zoo's tuned hyperparameters on the",
+        "same gymnasium environments (gymnasium's MountainCarContinuous-v0; the project's safelearn/Pendulum-v0),",
+        "unconstrained and with a penalty per step into the unsafe set (weights in `conf/baselines.yaml`). Every",
+        "`eval_every` training steps the deterministic policy is run from the system's start grid",
+        f"(`geometry.evaluation.grid`: {list(grid)} on Mountain Car); success means the goal (Mountain Car) or a",
+        "return ≥ `task.success_return` (pendulum) from every start, safe success also no unsafe state in any",
+        "trajectory. Steps count training steps only (evaluation is measurement). Per row: seeds that got there",
+        "and the mean steps over those; training unsafe visits, final return and final unsafe states are mean ± sd",
+        "per seed.",
+        "",
+        *budget_lines(frame),
+        "",
+        *sentences(frame),
+        "",
+        text.getvalue(),
+        "",
+        "The project's rows are the tables of the sections above (their own protocol: true-system steps include",
+        "safe exploration, the evaluation uses their fixed evaluation starts, and their tables record the first",
+        "success, not the first safe one).",
+        "",
+    ]
+    if (folder / "baselines.png").is_file():
+        lines += ["![grid evaluation return against training steps](baselines.png)", ""]
+    lines += [
+        f"MLflow parent run `{frame['parent_run_id'].iloc[0]}`, experiment `baselines`, commit {commits}, "
+        f"{len(frame)} runs, seeds {', '.join(map(str, sorted(frame['seed'].unique())))}.",
+        "",
+    ]
+    return lines
+
+
+def write(source: Source) -> list[str]:
+    return render(source.out)
+
+
+def replace_section(report: Path, lines: list[str]) -> None:
+    """Replace this section of ``report`` (or append it) with ``lines``, leaving the rest as it is."""
+    text = report.read_text() if report.is_file() else ""
+    heading = f"## {TITLE}\n"
+    body = heading + "\n" + "\n".join(lines)
+    start = text.find(heading)
+    if start < 0:
+        text = text.rstrip("\n") + "\n\n" + body if text else body
+    else:
+        end = text.find("\n## ", start + len(heading))
+        text = text[:start] + body + (text[end + 1 :] if end >= 0 else "")
+    report.write_text(text)
+
+
+SECTIONS = [Section("exp3", "+experiment=exp3", "exp3.csv", "baselines", TITLE, write, combined=True)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Rewrite the baselines section of REPORT.md")
+    parser.add_argument("--results", type=Path, default=Path("results"), help="results folder")
+    folder = parser.parse_args().results
+    replace_section(folder / "REPORT.md", render(folder))
+    print(f"wrote the section '{TITLE}' of {folder / 'REPORT.md'}")
+
+
+if __name__ == "__main__":
+    main()
