@@ -42,7 +42,7 @@ system:
     # the sector can never score a successful penalised return.
     penalty: 200.0
     eval_every: 1000
-    budget: {sac: 10000, ppo: 50000} # rl-zoo (Pendulum-v1): SAC 20000, PPO 100000
+    budget: {sac: 8000, ppo: 50000}  # rl-zoo (Pendulum-v1): SAC 20000, PPO 100000
 
 # rl-zoo's tuned hyperparameters (hyperparams/sac.yml, ppo.yml): MountainCarContinuous-v0, and Pendulum-v1 for the
 # pendulum (the closest task rl-zoo tunes). kwargs go to the SB3 constructor; n_envs and normalize (VecNormalize

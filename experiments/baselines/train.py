@@ -19,7 +19,6 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -79,8 +78,19 @@ def plan(cfg: DictConfig) -> list[Job]:
     return sorted(jobs, key=cost)
 
 
-def _worker_init() -> None:
+_SLOT = 0  # a worker's index: the line of its progress bar
+
+
+def _worker_init(counter: Any) -> None:
+    """In each worker: signals end its run KILLED, and it takes the next progress-bar line."""
+    global _SLOT
     signals.raise_on_signals()
+    with counter.get_lock():
+        _SLOT, counter.value = counter.value, counter.value + 1
+
+
+def _run_in_worker(cfg: DictConfig, job: Job, uri: str, parent: str) -> dict[str, Any]:
+    return run_job(cfg, job, uri, parent, _SLOT)
 
 
 def run_all(cfg: DictConfig, jobs: list[Job], uri: str, parent: str) -> list[dict[str, Any]]:
@@ -90,14 +100,17 @@ def run_all(cfg: DictConfig, jobs: list[Job], uri: str, parent: str) -> list[dic
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the spawned workers before torch loads
     context = multiprocessing.get_context("spawn")
     workers = min(int(cfg.jobs), len(jobs))
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init) as pool:
-        futures = [pool.submit(run_job, cfg, job, uri, parent, i % workers) for i, job in enumerate(jobs)]
-        try:
-            return [f.result() for f in futures]
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
+    counter = context.Value("i", 0)
+    pool = context.Pool(workers, initializer=_worker_init, initargs=(counter,))
+    try:
+        pending = [pool.apply_async(_run_in_worker, (cfg, job, uri, parent)) for job in jobs]
+        results = [p.get() for p in pending]
+    except BaseException:
+        pool.terminate()  # SIGTERM: a worker's run ends KILLED (signals.raise_on_signals)
+        raise
+    pool.close()
+    pool.join()
+    return results
 
 
 def table(results: list[dict[str, Any]], parent: str, overrides: Sequence[str], wall: float) -> pd.DataFrame:
