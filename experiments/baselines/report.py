@@ -155,7 +155,7 @@ def budget_lines(frame: pd.DataFrame) -> list[str]:
         f"Budget per run (training steps on the true system): {text}; rl-zoo's tuned budgets are SAC 50000 and "
         "PPO 20000 on MountainCarContinuous-v0, SAC 20000 and PPO 100000 on Pendulum-v1 (`conf/baselines.yaml`).",
         f"The {len(frame)} runs took {frame['wall_s'].sum():.0f} s of jobs"
-        + ("" if math.isnan(wall) else f", {wall:.0f} s wall with two jobs side by side, one thread each")
+        + ("" if math.isnan(wall) else f", {wall:.0f} s wall for the whole command")
         + ".",
     ]
 
