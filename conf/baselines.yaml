@@ -24,7 +24,6 @@ system:
     gym_id: MountainCarContinuous-v0 # gymnasium's own env: the safelearn system below with integrator=semi_implicit
     env: mountain_car                # conf/env/<env>.yaml: barrier h = x1 + 0.8, start box, geometry.evaluation.grid
     env_overrides: {integrator: semi_implicit}
-    success: goal                    # success from a start: the goal x1 >= 0.45 is reached
     # An unsafe swing costs ~22 steps below x1 = -0.8 (the energy pump u = sign(v) from the grid), so weight 1
     # makes it pay ~89 - 22 = 67 against ~93 for a safe success, and still more than never reaching the goal
     # (~0): much larger and standing still beats the swing that exploration must find first (DESIGN Fact 4).
@@ -35,8 +34,6 @@ system:
     gym_id: safelearn/Pendulum-v0    # the project's env, built with the constructor arguments of conf/env/pendulum.yaml
     env: pendulum
     env_overrides: {}
-    success: return                  # success from a start: return >= task.success_return of the file below
-    success_return_from: experiment/exp3_pendulum.yaml
     # Entering the unsafe sector ends the episode (so does leaving the 135 deg cone on the other side); 200 is
     # the gap between the return ceiling eps1 * T = 1000 and the success return 800, so an episode that enters
     # the sector can never score a successful penalised return.

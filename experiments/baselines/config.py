@@ -3,8 +3,8 @@
 `load` composes the file with command-line overrides (Hydra's grammar: ``seeds=[0]``, ``system.pendulum.
 penalty=50``; an unknown key is refused); `validate` checks every selected value before any work, raising a
 `ConfigError` (``key=value: what is allowed``) that the runner prints as one line with exit status 2.
-A system's barrier, start box and evaluation grid come from its own ``conf/env/<env>.yaml`` (`SystemSpec`), its
-success return from the experiment file the config names: nothing of the systems is repeated here.
+A system's barrier, start box, evaluation grid and success return come from its own ``conf/env/<env>.yaml``
+(`SystemSpec`): nothing of the systems is repeated here.
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ from safelearn.envs.base import ControlAffineEnv
 
 ALGORITHMS = ("sac", "ppo")
 VARIANTS = ("unconstrained", "penalty")
-SUCCESS = ("goal", "return")
 
 
 def load(overrides: Sequence[str]) -> DictConfig:
@@ -73,8 +72,6 @@ def validate(cfg: DictConfig) -> None:
     _integer("jobs", cfg.jobs, 1)
     for name in cfg.systems:
         node, key = cfg.system[name], f"system.{name}"
-        if node.success not in SUCCESS:
-            raise ConfigError(f"{key}.success", node.success, f"one of {', '.join(SUCCESS)}")
         if not (isinstance(node.penalty, int | float) and math.isfinite(node.penalty) and node.penalty >= 0):
             raise ConfigError(f"{key}.penalty", node.penalty, "a finite number >= 0")
         _integer(f"{key}.eval_every", node.eval_every, 1)
@@ -83,7 +80,7 @@ def validate(cfg: DictConfig) -> None:
             if name not in cfg.algorithm[algorithm]:
                 raise ConfigError(f"algorithm.{algorithm}", ..., f"no hyperparameters for system {name}")
             _integer(f"algorithm.{algorithm}.{name}.n_envs", cfg.algorithm[algorithm][name].n_envs, 1)
-        SystemSpec.from_config(cfg, name)  # the env file and the success return exist
+        SystemSpec.from_config(cfg, name)  # the env file exists
 
 
 @dataclass(frozen=True)
@@ -116,15 +113,8 @@ class SystemSpec:
             raise ConfigError(f"system.{name}.env", node.env, f"no file {path}")
         env = OmegaConf.load(path)
         args = {k: v for k, v in OmegaConf.to_container(env, resolve=True).items() if k != "geometry"}
-        success_return = None
-        if node.success == "return":
-            source = CONF_DIR / str(node.get("success_return_from"))
-            value = (
-                OmegaConf.select(OmegaConf.load(source), "task.success_return") if source.is_file() else None
-            )
-            if not isinstance(value, int | float):
-                raise ConfigError(f"system.{name}.success_return_from", source, "needs task.success_return")
-            success_return = float(value)
+        target = env.geometry.evaluation.get("success_return")  # None: the goal decides
+        success_return = None if target is None else float(target)
         return cls(
             name=name,
             gym_id=str(node.gym_id),

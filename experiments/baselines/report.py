@@ -23,16 +23,19 @@ from omegaconf import OmegaConf
 
 from experiments.config import CONF_DIR
 from experiments.report import Section, Source
+from experiments.report_rl import row_label
 
 TITLE = "Beyond the thesis: stable-baselines3 SAC and PPO on the same environments"
 CSV = "baselines.csv"
 SYSTEM_LABEL = {"mountain_car": "Mountain Car", "pendulum": "pendulum"}
 PROJECT = (  # (system, approach, the table an earlier section wrote, its approach in comparison.csv)
-    ("mountain_car", "project, model-free (exp2)", "exp2.csv", "model-free"),
-    ("mountain_car", "project, model-free + CBF-QP shield (exp2)", "exp2_shield.csv", None),
-    ("mountain_car", "project, model-based (exp3)", "exp3.csv", "model-based"),
-    ("pendulum", "project, model-free (exp2)", "exp2_pendulum.csv", "model-free"),
-    ("pendulum", "project, model-based (exp3)", "exp3_pendulum.csv", "model-based"),
+    ("mountain_car", "model-free (exp2)", "exp2.csv", "model-free"),
+    ("mountain_car", "model-free + CBF-QP shield (exp2)", "exp2_shield.csv", None),
+    ("mountain_car", "model-based (exp3)", "exp3.csv", "model-based"),
+    ("mountain_car", "model-based (exp3)", "exp3_cma.csv", "model-based"),
+    ("pendulum", "model-free (exp2)", "exp2_pendulum.csv", "model-free"),
+    ("pendulum", "model-based (exp3)", "exp3_pendulum.csv", "model-based"),
+    ("pendulum", "model-based (exp3)", "exp3_pendulum_cma.csv", "model-based"),
 )
 
 
@@ -84,23 +87,27 @@ def _success_column(table: pd.DataFrame) -> str:
     return column
 
 
-def first_successes(folder: Path) -> dict[tuple[str, str, str], str]:
-    """(system label, approach, λ) -> ``k/n (mean steps)`` of the project's first success, from comparison.csv."""
+def first_successes(folder: Path) -> dict[tuple[str, str, str], tuple[str, str]]:
+    """(system label, approach, optimiser) -> (first success, first safe success) as ``k/n (mean steps)``, from
+    the comparison section's comparison.csv."""
     if not (folder / "comparison.csv").is_file():
         return {}
     out = {}
-    for _, r in pd.read_csv(folder / "comparison.csv", dtype={"λ": str}).iterrows():
-        counts = [r[c] for c in r.index if c.startswith("seeds whose policy first ") and not pd.isna(r[c])]
-        steps = r["true steps to it (mean over those)"]
-        mean = "" if pd.isna(steps) else f" ({steps:.0f})"
-        out[(r["system"], r["approach"], r["λ"])] = (
-            f"{round(counts[0])}/{r['seeds']}{mean}" if counts else "–"
-        )
+    for _, r in pd.read_csv(folder / "comparison.csv").iterrows():
+        cells = []
+        for count, steps in (
+            ("seeds with a success", "true steps to the first success (mean over those)"),
+            ("seeds with a safe success", "true steps to the first safe success (mean over those)"),
+        ):
+            mean = "" if pd.isna(r[steps]) else f" ({r[steps]:.0f})"
+            cells.append(f"{round(r[count])}/{r['seeds']}{mean}")
+        out[(r["system"], r["approach"], r["optimiser"])] = (cells[0], cells[1])
     return out
 
 
 def project_rows(folder: Path) -> pd.DataFrame:
-    """The project's policies per λ from the tables of the earlier sections (those that exist)."""
+    """The project's policies per group (optimiser and λ or constraint) from the tables of the earlier sections
+    (those that exist), judged on the same start grid."""
     rows, first = [], first_successes(folder)
     for system, approach, name, compared in PROJECT:
         if not (folder / name).is_file():
@@ -108,19 +115,18 @@ def project_rows(folder: Path) -> pd.DataFrame:
         table = pd.read_csv(folder / name)
         success = _success_column(table)
         for _, r in table.iterrows():
-            n, lam = int(r["n_seeds"]), f"{r['lam']:g}"
+            n, label = int(r["n_seeds"]), row_label(r)
             sd = f" ± {r['eval return sd']:.1f}" if n > 1 and not math.isnan(r["eval return sd"]) else ""
+            reached, safe = first.get((SYSTEM_LABEL[system], compared, label), ("–", "–"))
             rows.append(
                 {
                     "system": SYSTEM_LABEL[system],
-                    "method": approach,
-                    "variant": f"λ = {lam}",
+                    "method": f"project, {approach}",
+                    "variant": label,
                     "training steps": f"{r['true steps']:.0f}",
-                    "first success: seeds (mean steps)": first.get(
-                        (SYSTEM_LABEL[system], compared, lam), "–"
-                    ),
-                    "first safe success: seeds (mean steps)": "–",
-                    "training unsafe visits": f"{r['training unsafe visits']:.0f}",
+                    "first success: seeds (mean steps)": reached,
+                    "first safe success: seeds (mean steps)": safe,
+                    "training unsafe visits": f"{r['training unsafe visits'] + r['exploration unsafe visits']:.0f}",
                     "final: seeds succeeding": f"{round(r[success])}/{n}",
                     "final: safely": f"{round(r['seeds reaching it safely'])}/{n}",
                     "final return": f"{r['eval return']:.1f}{sd}",
@@ -182,8 +188,9 @@ def render(folder: Path) -> list[str]:
         "unconstrained and with a penalty per step into the unsafe set (weights in `conf/baselines.yaml`). Every",
         "`eval_every` training steps the deterministic policy is run from the system's start grid",
         f"(`geometry.evaluation.grid`: {list(grid)} on Mountain Car); success means the goal (Mountain Car) or a",
-        "return ≥ `task.success_return` (pendulum) from every start, safe success also no unsafe state in any",
-        "trajectory. Steps count training steps only (evaluation is measurement). Per row: seeds that got there",
+        "return ≥ `geometry.evaluation.success_return` (pendulum) from every start, safe success also no unsafe",
+        "state in any trajectory, the criterion of the project's own evaluation.",
+        "Steps count training steps only (evaluation is measurement). Per row: seeds that got there",
         "and the mean steps over those; training unsafe visits, final return and final unsafe states are mean ± sd",
         "per seed.",
         "",
@@ -193,9 +200,8 @@ def render(folder: Path) -> list[str]:
         "",
         text.getvalue(),
         "",
-        "The project's rows are the tables of the sections above (their own protocol: true-system steps include",
-        "safe exploration, the evaluation uses their fixed evaluation starts, and their tables record the first",
-        "success, not the first safe one).",
+        "The project's rows are the tables of the sections above, judged on the same grid; their true-system",
+        "steps include safe exploration (\"training unsafe visits\" there: the policy's and the exploration's).",
         "",
     ]
     if (folder / "baselines.png").is_file():
