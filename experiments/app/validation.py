@@ -39,23 +39,22 @@ _ABSENT = object()
 
 
 def describe(kind: Any) -> str:
-    """What a schema type allows, as the end of a one-line message: ``must be an integer``, ``allowed: a, b``."""
+    """What a schema type allows, as the end of a one-line message: ``must be an integer``, ``allowed: a, b``,
+    ``must be null or a list of numbers``."""
     args = typing.get_args(kind)
     if typing.get_origin(kind) in (typing.Union, types.UnionType) and type(None) in args:
         (inner,) = [a for a in args if a is not type(None)]
         text = describe(inner)
-        return (
-            f"allowed: null, {text.removeprefix('allowed: ')}"
-            if text.startswith("allowed")
-            else (f"must be null or {text.removeprefix('must be ')}")
-        )
+        if text.startswith("allowed: "):
+            return text.replace("allowed: ", "allowed: null, ", 1)
+        return text.replace("must be ", "must be null or ", 1)
     if isinstance(kind, type) and issubclass(kind, Enum):
         return f"allowed: {', '.join(str(m.value) for m in kind)}"
     if typing.get_origin(kind) is list:
         (item,) = args or (Any,)
         return f"must be a list of {_plural(item)}"
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
-    return f"must be {names[kind]}" if kind in names else f"must be {getattr(kind, '__name__', kind)}"
+    return f"must be {names.get(kind, getattr(kind, '__name__', kind))}"
 
 
 def _plural(kind: Any) -> str:

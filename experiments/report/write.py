@@ -15,13 +15,14 @@ from pathlib import Path
 
 from experiments.app import store
 from experiments.app.config import check_command_line
+from experiments.baselines import report as baselines
 from experiments.report import exp1, rl
 from experiments.report.source import Section, Source, find_parent
 
 
 def sections() -> list[Section]:
     """Every section of REPORT.md, in order."""
-    return exp1.SECTIONS + rl.SECTIONS
+    return exp1.SECTIONS + rl.SECTIONS + baselines.SECTIONS
 
 
 HEADER = [
