@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from tqdm import tqdm
 
+from experiments.app import tracking
 from experiments.baselines.config import SystemSpec
 from experiments.baselines.evaluate import (
     Evaluation,
@@ -38,7 +39,6 @@ from experiments.baselines.evaluate import (
     first_success,
 )
 from experiments.baselines.wrappers import SafetyCost, SafetyCounts
-from experiments.app import tracking
 
 ROOT = Path(__file__).resolve().parents[2]
 ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
