@@ -46,13 +46,14 @@ from numbers import Real
 from typing import Any, NamedTuple
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from safelearn.agents.features import DTYPE
 from safelearn.agents.networks import GaussianActor, LinearCritic
 from safelearn.errors import ArgumentError
 
 PENALTIES = ("literal", "hinge")
+_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
 class UpdateInfo(NamedTuple):
@@ -122,8 +123,8 @@ class ActorCritic:
         self.penalty = penalty
         self.failed_c = float(failed_c)
         self.reparameterize = bool(reparameterize)
-        self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=actor_lr)
-        self.critic_optimizer = torch.optim.Adam(critic.parameters(), lr=critic_lr)
+        self.actor_optimizer = torch.optim.Adam(actor.parameters(), lr=actor_lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam(critic.parameters(), lr=critic_lr, fused=True)
 
     def update(
         self,
@@ -156,70 +157,108 @@ class ActorCritic:
         lam = _check_lam(lam)
         if self.reparameterize and constraint is None:
             raise ArgumentError("constraint must be given (a callable u -> c) when reparameterize=True")
+        phi = self.critic.features(x)  # (b, n_components)
+        return self.update_on_features(
+            phi, self.critic.features(x_next), x, u, reward, terminal, c, lam, constraint
+        )
 
+    def update_on_features(
+        self,
+        phi: Tensor,
+        phi_next: Tensor,
+        x: Tensor,
+        u: Tensor,
+        reward: Tensor,
+        terminal: Tensor,
+        c: Tensor,
+        lam: float,
+        constraint: Callable[[Tensor], Tensor] | None = None,
+    ) -> UpdateInfo:
+        """:meth:`update` on the critic's features φ(x), φ(x') (b, n_components), computed once for a whole
+        rollout by the caller, with the batch taken as validated (the model-based inner loop)."""
         # Surrogate reward (3.13): r̃ = r − λ·penalty(c⁽ʳ⁾(x, u)); a failed c counts as a violation.
         failed = ~torch.isfinite(c)  # (b,)
         penalty = lam * self._penalty(c)  # (b,)
         surrogate = reward - penalty  # (b,)
-
-        # φ(x) once for the critic and the actor when they share the frozen map.
-        phi = self.critic.features(x)  # (b, n_components)
-        phi_actor = phi if self.actor.features is self.critic.features else None
-        td_error, critic_loss = self._critic_step(phi, x_next, terminal, surrogate)
-        log_prob, actor_loss = self._actor_step(x, u, phi_actor, td_error, penalty, lam, constraint)
-
+        td_error, critic_loss = self._critic_step(phi, phi_next, terminal, surrogate)
+        phi_actor = phi if self.actor.features is self.critic.features else self.actor.features(x)
+        if self.reparameterize:
+            log_prob, actor_loss = self._pathwise_actor_step(
+                x, u, phi_actor, td_error, penalty, lam, constraint
+            )
+        else:
+            log_prob, actor_loss = self._actor_step(u, phi_actor, td_error)
         return UpdateInfo(
-            td_error=td_error.detach(),
+            td_error=td_error,
             reward=surrogate,
             penalty=penalty,
-            log_prob=log_prob.detach(),
-            critic_loss=critic_loss.item(),
-            actor_loss=actor_loss.item(),
+            log_prob=log_prob,
+            critic_loss=float(critic_loss),
+            actor_loss=float(actor_loss),
             n_failed=int(failed.sum()),
         )
 
+    @torch.no_grad()
     def _critic_step(
-        self, phi: Tensor, x_next: Tensor, terminal: Tensor, surrogate: Tensor
+        self, phi: Tensor, phi_next: Tensor, terminal: Tensor, surrogate: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """The TD error (2.46) of the surrogate reward and the critic step (2.47); returns (δ (b,), the loss)."""
-        # TD error with the terminal mask: no bootstrap from a terminal x'.
-        with torch.no_grad():
-            v_next = self.critic(x_next)  # (b,)
-        value = self.critic.value(phi)  # (b,)
-        td_error = surrogate + self.gamma * (~terminal).to(DTYPE) * v_next - value  # (b,)
+        """The TD error (2.46) of the surrogate reward and the critic step (2.47); returns (δ (b,), the loss).
 
-        # Critic step (2.47): w ← w + η_w δ ∇_w v(x), as a gradient step on ½δ².
+        The gradient of ½·mean δ² in closed form (v is linear in φ): ∂/∂w = −mean δ·φ, ∂/∂b = −mean δ."""
+        head = self.critic.value_head
+        v_next = self.critic.value(phi_next)  # (b,) no bootstrap from a terminal x'
+        td_error = surrogate + self.gamma * (~terminal).to(DTYPE) * v_next - self.critic.value(phi)  # (b,)
         critic_loss = 0.5 * td_error.pow(2).mean()
-        self.critic_optimizer.zero_grad()
-        critic_loss.backward()
-        self.critic_optimizer.step()
+        grad_v = -td_error / td_error.shape[0]  # (b,) ∂ loss / ∂ v(x)
+        head.weight.grad = (grad_v @ phi)[None]  # (1, n_components)
+        head.bias.grad = grad_v.sum().reshape(1)
+        self.critic_optimizer.step()  # w ← w + η_w δ ∇_w v(x)
         return td_error, critic_loss
 
-    def _actor_step(
+    @torch.no_grad()
+    def _actor_step(self, u: Tensor, phi: Tensor, td_error: Tensor) -> tuple[Tensor, Tensor]:
+        """The actor step (2.49) with the critic's δ; returns (log π(u|x) (b,), the loss).
+
+        The gradient of −mean δ·log π(u|x) in closed form through the heads of N(μ, σ²), σ = softplus(s) +
+        min_std: ∂ log π/∂μ = (u − μ)/σ², ∂ log π/∂σ = (u − μ)²/σ³ − 1/σ, ∂σ/∂s = sigmoid(s)."""
+        actor = self.actor
+        mean = actor.mean_head(phi)  # (b, m)
+        pre = actor.std_head(phi)  # (b, m)
+        std = nn.functional.softplus(pre) + actor.min_std
+        z = (u - mean) / std
+        log_prob = (-0.5 * z.square() - std.log() - _LOG_SQRT_2PI).sum(-1)  # (b,)  independent over m
+        actor_loss = -(td_error * log_prob).mean()
+        weight = (-td_error / td_error.shape[0])[:, None]  # (b, 1) ∂ loss / ∂ log π
+        grad_mean = weight * z / std  # (b, m)
+        grad_pre = weight * (z.square() - 1.0) / std * torch.where(pre > 20.0, 1.0, torch.sigmoid(pre))
+        for head, grad in ((actor.mean_head, grad_mean), (actor.std_head, grad_pre)):
+            head.weight.grad = grad.T @ phi  # (m, n_components)
+            head.bias.grad = grad.sum(0)
+        self.actor_optimizer.step()  # θ ← θ + η_θ δ ∇_θ log π(u|x)
+        return log_prob, actor_loss
+
+    def _pathwise_actor_step(
         self,
         x: Tensor,
         u: Tensor,
-        phi: Tensor | None,
+        phi: Tensor,
         td_error: Tensor,
         penalty: Tensor,
         lam: float,
-        constraint: Callable[[Tensor], Tensor] | None,
+        constraint: Callable[[Tensor], Tensor],
     ) -> tuple[Tensor, Tensor]:
-        """The actor step (2.49) with the critic's δ; returns (log π(u|x) (b,), the loss)."""
-        # θ ← θ + η_θ δ ∇_θ log π(u|x), as a gradient step on −δ·log π(u|x).
+        """The actor step (2.49) with the immediate penalty's gradient taken pathwise (autograd through
+        ``constraint``), so δ carries r in place of r̃; returns (log π(u|x) (b,), the loss)."""
         policy = self.actor.distribution(x, phi)
         log_prob = policy.log_prob(u).sum(-1)  # (b,)  independent over m
-        if not self.reparameterize:
-            actor_loss = -(td_error.detach() * log_prob).mean()
-        else:  # the immediate penalty's gradient is taken pathwise, so δ carries r in place of r̃
-            eps = ((u - policy.loc) / policy.scale).detach()  # (b, m)  the ε that produced u
-            u_path = policy.loc + policy.scale * eps  # (b, m)  = u, differentiable in θ
-            score = -((td_error + penalty).detach() * log_prob).mean()
-            actor_loss = score + lam * self._penalty(constraint(u_path)).mean()
+        eps = ((u - policy.loc) / policy.scale).detach()  # (b, m)  the ε that produced u
+        u_path = policy.loc + policy.scale * eps  # (b, m)  = u, differentiable in θ
+        score = -((td_error + penalty).detach() * log_prob).mean()
+        actor_loss = score + lam * self._penalty(constraint(u_path)).mean()
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step()
-        return log_prob, actor_loss
+        return log_prob.detach(), actor_loss.detach()
 
     def state_dict(self) -> dict[str, Any]:
         """Actor and critic weights and both optimiser states (the frozen features are saved apart)."""

@@ -154,7 +154,9 @@ def _update_pass(
     """Line 5, one pass: for t = 0..T−1 a batched actor-critic step on the rollouts alive at t; adds each
     rollout's penalty to ``penalty`` (b,) and returns the failed c count."""
     c_failed = 0
-    for t in range(roll.alive.shape[0]):
+    T, b = roll.alive.shape
+    phi = agent.critic.features(roll.states.reshape(-1, env.n)).view(T + 1, b, -1)  # φ of every state, once
+    for t in range(T):
         mask = roll.alive[t]
         if not bool(mask.any()):
             break
@@ -162,11 +164,12 @@ def _update_pass(
         if agent.reparameterize:
             fn = pairs.constraint.function(CBCForm(*(f[pairs.index[t, mask]] for f in pairs.form)))
             pathwise = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
-        info = agent.update(
+        info = agent.update_on_features(  # the rollout's batches are finite by construction (`Rollout.alive`)
+            phi[t][mask],
+            phi[t + 1][mask],
             roll.states[t][mask],
             raw[t][mask],
             roll.rewards[t][mask],
-            roll.states[t + 1][mask],
             roll.terminated[t][mask],
             pairs.c[t][mask],
             lam,

@@ -9,10 +9,11 @@ With κ(x, x') = exp(−½(x−x')ᵀΛ⁻¹(x−x')), y_i = ẋ_i − M0(x_i)ū
 
 and the derivatives of DESIGN §2.3 (`ConditionedGP.jet`). Without data the posterior is the prior (M = M0,
 B = B̄, g = 0, beta12 = B̄₀₀Λ⁻¹, G = 0). Every cache (L⁻¹ in GEMM-ready blocks, K⁻¹Y) is built once, in the
-constructor; a batched call costs one (b×k)·(k×(1+m+n)k) GEMM, chunked to bound memory.
+constructor; a batched call costs one (b×k)·(k×(1+m+n)k) GEMM, chunked to bound memory (for a few states, one
+triangular solve with L, which does not read the cache).
 """
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -22,6 +23,7 @@ from safelearn.models.base import DTYPE, Jet, Posterior, drift_jacobian
 from safelearn.models.kernel import cholesky, gram, rbf
 
 _BLOCK = 64  # column block of the triangular GEMM in posterior/jet
+_SMALL = 16  # up to this many states, one triangular solve with L instead of the GEMM with the cached H
 PriorMean = Callable[[Tensor], Tensor] | Tensor | None
 
 
@@ -73,7 +75,7 @@ class ConditionedGP:
         Xc = X - self.center
         self.Xs = Xc / self.ell
         if k == 0:  # the prior: every feature block is empty
-            self.H_post, self.blocks = torch.zeros(0, 0, dtype=DTYPE), []
+            self.H_post, self.blocks, self.L = torch.zeros(0, 0, dtype=DTYPE), [], None
             self.P = torch.zeros(0, n * c + n + n * n, dtype=DTYPE)
             return
         L = cholesky(gram(X, Ubar, self.ell, self.Bbar, self.noise)[0], "the k×k Gram matrix K")
@@ -82,6 +84,7 @@ class ConditionedGP:
         W = Ubar @ self.Bbar  # (k, c)
         w = W[:, 0]
         scales = torch.cat([W, w[:, None] * Xc / self.ell.square()], dim=1)  # (k, c + n)
+        self.L, self.scales = L, scales  # V = (L⁻¹ diag(κ(x, X)) scales)ᵀ for a few states (`_column_blocks`)
         H = scales[:, :, None] * Linv.T[:, None, :]  # (k, c+n, k): H[i', j, i] = w_j[i'] (L⁻¹)[i, i']
         self.H_post = H[:, :c].reshape(k, c * k)
         # L⁻ᵀ is upper triangular: output column block [s, e) only needs κ(x, X)[:, :e] (~40% fewer flops)
@@ -106,8 +109,7 @@ class ConditionedGP:
         for xb in torch.split(x, self._chunk(c)):
             kx = self._kx(xb)  # (b, k)
             gram = xb.new_zeros(len(xb), c, c)
-            for e, _, H_post in self.blocks:
-                V = (kx[:, :e] @ H_post).view(len(xb), c, -1)  # a column block of L⁻¹C(x)
+            for V in self._column_blocks(kx, c):  # a column block of L⁻¹C(x)
                 gram.baddbmm_(V, V.mT)
             Bs.append(_symmetric(self.Bbar - gram))
             Ms.append(
@@ -146,8 +148,7 @@ class ConditionedGP:
             xs = (xb - self.center) / self.ell.square()  # (b, n) centred: fewer digits lost in x_d − X_d
             kx = self._kx(xb)  # (b, k)
             gram = xb.new_zeros(len(xb), c + n, c + n)
-            for e, H, _ in self.blocks:  # a column block of V
-                V = (kx[:, :e] @ H).view(len(xb), c + n, -1)  # rows: L⁻¹C(x)e_j, then L⁻¹(s∘X_d)/ℓ_d²
+            for V in self._column_blocks(kx, c + n):  # rows: L⁻¹C(x)e_j, then L⁻¹(s∘X_d)/ℓ_d²
                 V[:, c:].addcmul_(xs[:, :, None], V[:, :1], value=-1.0)  # rows c.. become L⁻¹D_d
                 gram.baddbmm_(V, V.mT)  # (b, c+n, c+n)
             G = -gram[:, c:, :c]  # (b, n, c)
@@ -171,6 +172,17 @@ class ConditionedGP:
                 for name, p in zip(Jet._fields, parts, strict=True)
             )
         )
+
+    def _column_blocks(self, kx: Tensor, cols: int) -> Iterator[Tensor]:
+        """The column blocks (b, cols, ·) of V = (L⁻¹ diag(κ(x, X)) scales[:, :cols])ᵀ: GEMMs with the cached H
+        (cols = c: H_post), or for at most _SMALL states one triangular solve with L, which does not read H."""
+        b, k = kx.shape
+        if b > _SMALL:
+            for e, H, H_post in self.blocks:
+                yield (kx[:, :e] @ (H if cols > self.c else H_post)).view(b, cols, -1)
+        elif k:
+            R = (kx.T[:, :, None] * self.scales[:, None, :cols]).reshape(k, b * cols)  # (k, b·cols)
+            yield torch.linalg.solve_triangular(self.L, R, upper=False).view(k, b, cols).permute(1, 2, 0)
 
     def _chunk(self, blocks: int) -> int:
         """States per chunk so that a (b, blocks, k) buffer holds about `chunk_elements` floats."""

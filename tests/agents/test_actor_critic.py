@@ -228,3 +228,32 @@ def test_bad_batches(features: RBFFeatures) -> None:
 def test_bad_constructor_arguments(features: RBFFeatures, kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         _agent(features, **kwargs)
+
+
+def test_closed_form_gradients_match_autograd(features: RBFFeatures) -> None:
+    """The update's closed-form gradients of ½·mean δ² (2.47) and −mean δ·log π(u|x) (2.49) are autograd's:
+    ten updates equal ten autograd steps of the same Adam to rounding (a large σ head exercises softplus)."""
+    agent = _agent(features, actor_lr=1e-2, critic_lr=1e-2)
+    with torch.no_grad():
+        agent.actor.std_head.bias.fill_(21.0)  # softplus above its threshold on some rows
+    ref = copy.deepcopy(agent)
+    actor, critic = ref.actor, ref.critic
+    a_opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    c_opt = torch.optim.Adam(critic.parameters(), lr=1e-2)
+    for step in range(10):
+        batch = _batch(5, seed=step)
+        agent.update(**batch, lam=0.5)
+        with torch.no_grad():
+            v_next = critic(batch["x_next"])
+        surrogate = batch["reward"] - 0.5 * batch["c"]
+        td = surrogate + 0.99 * (~batch["terminal"]).to(DT) * v_next - critic(batch["x"])
+        c_opt.zero_grad()
+        (0.5 * td.pow(2).mean()).backward()
+        c_opt.step()
+        log_prob = actor.distribution(batch["x"]).log_prob(batch["u"]).sum(-1)
+        a_opt.zero_grad()
+        (-(td.detach() * log_prob).mean()).backward()
+        a_opt.step()
+    mine_all = [*agent.actor.parameters(), *agent.critic.parameters()]
+    for mine, theirs in zip(mine_all, [*actor.parameters(), *critic.parameters()], strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=1e-12, atol=1e-12)

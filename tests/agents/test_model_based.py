@@ -37,20 +37,21 @@ def agent(seed: int = 0, push: float | None = None) -> ActorCritic:
 
 
 def recorded(learner: ActorCritic) -> list[dict]:
-    """Record every update's batch and the critic's v(x), v(x') before it."""
-    calls, update = [], learner.update
+    """Record every update's batch and the critic's v(x), v(x') before it (`update` and the model-based
+    inner loop both go through `update_on_features`)."""
+    calls, update = [], learner.update_on_features
 
-    def spy(x, u, reward, x_next, terminal, c, lam, constraint=None):
+    def spy(phi, phi_next, x, u, reward, terminal, c, lam, constraint=None):
         with torch.no_grad():
-            values = (learner.critic(x).clone(), learner.critic(x_next).clone())
-        info = update(x, u, reward, x_next, terminal, c, lam, constraint=constraint)
+            values = (learner.critic.value(phi).clone(), learner.critic.value(phi_next).clone())
+        info = update(phi, phi_next, x, u, reward, terminal, c, lam, constraint=constraint)
         calls.append(
             {"terminal": terminal, "c": c, "lam": lam, "v": values, "reward": reward, "info": info}
             | {"u": u, "constraint": constraint}
         )
         return info
 
-    learner.update = spy
+    learner.update_on_features = spy
     return calls
 
 
