@@ -227,8 +227,7 @@ def evaluate_policy(
         if shield is None:
             return u
         repaired = torch.empty_like(u)
-        for i in range(x.shape[0]):
-            result = shield.filter(x[i], u[i])
+        for i, result in enumerate(shield.filter_batch(x, u)):  # one batched CBC form for the b states
             counts[result.status] += 1
             repaired[i] = result.u.to(u)
         return repaired

@@ -48,6 +48,7 @@ from safelearn.exploration.cone import Cone, Cone1D, box_argmin
 from safelearn.exploration.osqp_cuts import CutWorkspace, cutting_planes
 from safelearn.exploration.random_action import RandomExplorer
 from safelearn.models.base import DynamicsModel
+from safelearn.safety import CBCForm
 
 METHODS = ("auto", "closed_form", "osqp")
 STATUSES = ("unchanged", "solved", "fallback", "failed")
@@ -284,13 +285,21 @@ class QPFilter(Explorer):
     def filter(self, x: Tensor, u_ref: Tensor) -> QPResult:
         """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult."""
         x = as_state(x)
-        form = self.constraint.form(self.model, self.barrier, x[None])
-        if not bool(form.ok[0]):
+        return self._solve(self.constraint.form(self.model, self.barrier, x[None]), 0, u_ref)
+
+    def filter_batch(self, x: Tensor, u_ref: Tensor) -> list[QPResult]:
+        """`filter` at b states with one batched CBC form: x (b, n), u_ref (b, m) -> b QPResults."""
+        form = self.constraint.form(self.model, self.barrier, x)
+        return [self._solve(form, i, u_ref[i]) for i in range(form.c.shape[0])]
+
+    def _solve(self, form: CBCForm, i: int, u_ref: Tensor) -> QPResult:
+        """The QP (3.17) at row i of a CBC form (the failed result where the form is not ok)."""
+        if not bool(form.ok[i]):
             increment(self.stats, "qp/calls")
             return failed_result(self.low.tolist(), self.high.tolist(), self.stats)
         return solve_qp_filter(
-            form.c[0],
-            form.L[0],
+            form.c[i],
+            form.L[i],
             self.constraint.kappa,
             self.constraint.zeta,
             self.low,

@@ -208,6 +208,28 @@ def test_filter_reports_a_failed_model_and_keeps_going(mountain_car: MountainCar
     assert filt.stats == dict.fromkeys(STAT_KEYS, 0)
 
 
+def test_filter_batch_is_the_filter_row_by_row(mountain_car: MountainCarEnv) -> None:
+    """One batched form for b states gives each state's own result; a failed row fails alone."""
+
+    class HalfBroken(OracleModel):  # NaN drift at positions above -0.3
+        def jet(self, x: torch.Tensor) -> Jet:
+            jet = super().jet(x)
+            return jet._replace(M=torch.where((x[:, 0] > -0.3)[:, None, None], math.nan, jet.M))
+
+    env = mountain_car
+    states = torch.cat([band_states(env, 0.1, 30, seed=2), torch.tensor([[-0.2, 0.0]], dtype=DT)])
+    u_ref = torch.linspace(-1.0, 1.0, states.shape[0], dtype=DT)[:, None]
+    one, batch = (
+        QPFilter(HalfBroken(env), env.barrier, env.action_low, env.action_high, CONSTRAINT) for _ in range(2)
+    )
+    results = batch.filter_batch(states, u_ref)
+    for x, u, result in zip(states, u_ref, results, strict=True):
+        alone = one.filter(x, u)
+        assert result.status == alone.status and (result.status == "failed") == bool(x[0] > -0.3)
+        torch.testing.assert_close(result.u, alone.u, rtol=0, atol=1e-9)
+    assert batch.stats == one.stats and results[-1].status == "failed"
+
+
 def test_filter_with_osqp_matches_closed_form(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     states = band_states(env, 0.1, 15, seed=2)

@@ -8,7 +8,7 @@ from gpytorch.constraints import GreaterThan
 from gpytorch.priors import GammaPrior
 
 from safelearn.envs import PendulumEnv
-from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel
+from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel, posterior
 
 DT = torch.float64
 
@@ -210,6 +210,19 @@ def test_chunked_batches_agree():
         torch.testing.assert_close(a, b)
     for a, b in zip(whole.posterior(Z), chunked.posterior(Z), strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_few_states_by_triangular_solve_agree_with_the_cached_gemm(monkeypatch):
+    """Up to posterior._SMALL states the jet and posterior solve with L; the GEMM with H gives the same."""
+    X, U, Xdot, hyper, Z = tiny_problem(3, 2)
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+    assert 1 < Z.shape[0] <= posterior._SMALL
+    solved = (gp.jet(Z), gp.posterior(Z), gp.jet(Z[:1]))
+    monkeypatch.setattr(posterior, "_SMALL", 0)
+    for a, b in zip(
+        [*solved[0], *solved[1], *solved[2]], [*gp.jet(Z), *gp.posterior(Z), *gp.jet(Z[:1])], strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 
 def test_from_hyperparameters_round_trip():
