@@ -29,6 +29,7 @@ from safelearn.envs.base import ControlAffineEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.base import DynamicsModel
 from safelearn.models.rollout import Rollout, true_rollout
+from safelearn.safety import CBCForm
 
 
 @dataclass
@@ -104,10 +105,12 @@ def policy_episode(
     x = torch.as_tensor(obs, dtype=torch.float64)
     out.states.append(x)
     out.min_h = float(env.barrier.h(x[None])[0])
+    shared = shield is not None and shield.model is model and shield.barrier is env.barrier  # one form a step
     for _ in range(horizon):
         u = agent.actor.sample(x[None], generator)  # (1, m), line 4
-        applied = u if shield is None else _shielded(shield, env, x, u, out)
-        c_of = constraint.function(constraint.form(model, env.barrier, x[None]))
+        form = constraint.form(model, env.barrier, x[None])
+        applied = u if shield is None else _shielded(shield, env, x, u, out, form if shared else None)
+        c_of = constraint.function(form)
         c = c_of(env.clip_action(applied)).detach()  # (1,), +inf if not computable
         out.violations += int(not bool(c[0] < 0))
         obs, reward, terminated, _, info = env.step(applied[0].numpy())  # line 5
@@ -130,9 +133,12 @@ def policy_episode(
     return out
 
 
-def _shielded(shield: QPFilter, env: ControlAffineEnv, x: Tensor, u: Tensor, out: PolicyEpisode) -> Tensor:
-    """The CBF-QP repair (3.17) of the sampled action u (1, m) at x, counted in ``out``: (1, m)."""
-    result = shield.filter(x, env.clip_action(u)[0])
+def _shielded(
+    shield: QPFilter, env: ControlAffineEnv, x: Tensor, u: Tensor, out: PolicyEpisode, form: CBCForm | None
+) -> Tensor:
+    """The CBF-QP repair (3.17) of the sampled action u (1, m) at x, counted in ``out``: (1, m); ``form``: the
+    CBC form at x when the filter's model and barrier are the episode's (None: the filter computes its own)."""
+    result = shield.filter(x, env.clip_action(u)[0], form)
     out.shield_repairs += result.status == "solved"
     out.shield_fallbacks += result.status in ("fallback", "failed")
     return result.u[None].to(u)

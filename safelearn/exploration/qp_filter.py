@@ -282,10 +282,12 @@ class QPFilter(Explorer):
         self.margin, self.method, self.max_iter = float(margin), method, max_iter
         self.workspace = CutWorkspace(self.m, max_cuts=max_iter, eps=eps)
 
-    def filter(self, x: Tensor, u_ref: Tensor) -> QPResult:
-        """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult."""
+    def filter(self, x: Tensor, u_ref: Tensor, form: CBCForm | None = None) -> QPResult:
+        """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult; ``form``: the caller's CBC form at x (batch
+        1) under this filter's model and barrier, if it has it (else computed here)."""
         x = as_state(x)
-        return self._solve(self.constraint.form(self.model, self.barrier, x[None]), 0, u_ref)
+        form = self.constraint.form(self.model, self.barrier, x[None]) if form is None else form
+        return self._solve(form, 0, u_ref)
 
     def filter_batch(self, x: Tensor, u_ref: Tensor) -> list[QPResult]:
         """`filter` at b states with one batched CBC form: x (b, n), u_ref (b, m) -> b QPResults."""

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import torch
 
-from safelearn.agents.episodes import evaluate_policy
+from safelearn.agents.actor_critic import ActorCritic
+from safelearn.agents.episodes import evaluate_policy, policy_episode
 from safelearn.agents.features import RBFFeatures
-from safelearn.agents.networks import GaussianActor
+from safelearn.agents.networks import GaussianActor, LinearCritic
 from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.exploration.qp_filter import QPFilter
@@ -127,3 +128,32 @@ def test_success_by_a_return_needs_every_start():
     lowest = float(result.returns.min())
     assert result.success(target=lowest) and not result.success(target=lowest + 1e-9)
     assert not result.success()  # no goal state: without a target nothing succeeds
+
+
+def test_a_shielded_policy_episode_builds_one_form_a_step_when_the_filter_shares_model_and_barrier():
+    """The filter reuses the episode's CBC form at x (same model and barrier): one form per step, and the
+    episode is the one of a filter that computes its own."""
+    calls = []
+
+    class Counting(ChanceConstraint):
+        def form(self, model, barrier, x):
+            calls.append(len(x))
+            return super().form(model, barrier, x)
+
+    env, constraint = PendulumEnv(), Counting(0.95, 0.1)
+    model = OracleModel(env)
+    runs = []
+    for barrier in (env.barrier, env.barrier.with_gains(env.barrier.k_alpha)):  # shared; an equal copy
+        calls.clear()
+        actor = pushing_actor(-2.0)
+        agent = ActorCritic(actor, LinearCritic(actor.features, seed=1))
+        filt = QPFilter(model, barrier, env.action_low, env.action_high, constraint)
+        run = policy_episode(
+            env, agent, model, constraint, lam=0.1, horizon=30, generator=torch.Generator().manual_seed(0),
+            seed=0, shield=filt,
+        )  # fmt: skip
+        runs.append((run, len(calls)))
+    (shared, n_shared), (own, n_own) = runs
+    assert shared.steps == 30 and n_shared == 30 and n_own == 60
+    assert torch.equal(torch.stack(shared.actions), torch.stack(own.actions))
+    assert shared.shield_repairs == own.shield_repairs > 0
