@@ -17,9 +17,9 @@ def form_r1(
     post = model.posterior(x)
     M, B, A = post.M, _sym(post.B), _sym(post.A)
     ok = _finite_rows(h, a, M, B) & bool(torch.isfinite(A).all())
-    c = torch.einsum("bij,bi->bj", M, a)  # (b, 1+m)
+    c = _vm(a, M)  # (b, 1+m)
     c[:, 0] += k_alpha[0] * h
-    aAa = torch.einsum("bi,ij,bj->b", a, A, a)
+    aAa = ((a @ A) * a).sum(-1)
     Q = aAa[:, None, None] * B
     return c, Q, ok
 
@@ -39,8 +39,8 @@ def form_r2(
     Aa = a @ A  # (b, n)
     aAa = (a * Aa).sum(-1)  # (b,)
     HA = H @ A  # (b, n, n)
-    HAa = torch.einsum("bij,bj->bi", H, Aa)  # (b, n)
-    mu_p = torch.einsum("bij,bj->bi", H, f) + torch.einsum("bji,bj->bi", J, a)  # (b, n)  H M e0 + Jᵀa
+    HAa = _mv(H, Aa)  # (b, n)
+    mu_p = _mv(H, f) + _vm(a, J)  # (b, n)  H M e0 + Jᵀa
     Sigma_p = (
         beta[:, None, None] * (HA @ H)
         + HAa[:, :, None] * g[:, None, :]
@@ -48,27 +48,24 @@ def form_r2(
         + aAa[:, None, None] * beta12
     )  # (b, n, n)
     Cpl = beta[:, None] * HAa + aAa[:, None] * g  # (b, n)  Cov(p, L_f h)
-    z = torch.einsum("bdj,bd->bj", G, Aa)  # (b, 1+m)  (Aa)ᵀG_j
+    z = _vm(Aa, G)  # (b, 1+m)  (Aa)ᵀG_j
     trHA = torch.diagonal(HA, dim1=-2, dim2=-1).sum(-1)  # (b,)
 
     # Mean: E[pᵀq_j] = μ_pᵀμ_j + tr P_j,  tr P_j = B_0j tr(HA) + (Aa)ᵀG_j.
-    c = torch.einsum("bij,bi->bj", M, mu_p) + b0 * trHA[:, None] + z  # (b, 1+m)
+    c = _vm(mu_p, M) + b0 * trHA[:, None] + z  # (b, 1+m)
     c[:, 0] += k1 * h + k2 * (a * f).sum(-1)
 
     # Covariance of the products pᵀq_j (Isserlis).
-    pAp = torch.einsum("bi,ij,bj->b", mu_p, A, mu_p)  # μ_pᵀAμ_p
-    trSA = torch.einsum("bij,ji->b", Sigma_p, A)  # tr(Σ_p A)
+    pAp = ((mu_p @ A) * mu_p).sum(-1)  # μ_pᵀAμ_p
+    trSA = (Sigma_p * A.T).sum((-2, -1))  # tr(Σ_p A)
     Q = (pAp + trSA)[:, None, None] * B
     # μ_pᵀP_jᵀμ_k with P_jμ_p = B_0j·HAμ_p + G_j·(aᵀAμ_p): V[:, j] = P_jμ_p, term VᵀM plus its transpose.
-    V = (
-        torch.einsum("bij,bj->bi", HA, mu_p)[:, :, None] * b0[:, None, :]
-        + G * (Aa * mu_p).sum(-1)[:, None, None]
-    )
+    V = _mv(HA, mu_p)[:, :, None] * b0[:, None, :] + G * (Aa * mu_p).sum(-1)[:, None, None]
     VtM = V.mT @ M  # (b, 1+m, 1+m)
     Q = Q + VtM + VtM.mT + M.mT @ Sigma_p @ M
     # tr(P_kP_j) = B_0jB_0k tr(HAHA) + B_0k rⱼ + B_0j r_k + z_j z_k,  r = Gᵀ(HA)ᵀAa.
     trHAHA = (HA * HA.mT).sum((-2, -1))  # (b,)
-    rvec = torch.einsum("bdj,bd->bj", G, torch.einsum("bid,bi->bd", HA, Aa))  # (b, 1+m)
+    rvec = _vm(_vm(Aa, HA), G)  # (b, 1+m)
     Q = Q + trHAHA[:, None, None] * (b0[:, :, None] * b0[:, None, :])
     Q = (
         Q
@@ -77,7 +74,7 @@ def form_r2(
         + z[:, :, None] * z[:, None, :]
     )
     # The k2·L_f h term enters w_0 only: Cov(pᵀq_j, L_f h) = B_j0·μ_pᵀAa + μ_jᵀCov(p, L_f h).
-    y = b0 * (mu_p * Aa).sum(-1)[:, None] + torch.einsum("bij,bi->bj", M, Cpl)  # (b, 1+m)
+    y = b0 * (mu_p * Aa).sum(-1)[:, None] + _vm(Cpl, M)  # (b, 1+m)
     Q = Q.clone()
     Q[:, :, 0] += k2 * y
     Q[:, 0, :] += k2 * y
@@ -129,7 +126,15 @@ def _sym(S: Tensor) -> Tensor:
 
 def _finite_rows(*tensors: Tensor) -> Tensor:
     """(b,) True where every batched tensor's row is finite."""
-    ok = torch.isfinite(tensors[0]).reshape(tensors[0].shape[0], -1).all(-1)
-    for t in tensors[1:]:
-        ok = ok & torch.isfinite(t).reshape(t.shape[0], -1).all(-1)
-    return ok
+    b = tensors[0].shape[0]
+    return torch.isfinite(torch.cat([t.reshape(b, -1) for t in tensors], 1)).all(-1)
+
+
+def _mv(M: Tensor, v: Tensor) -> Tensor:
+    """M_b v_b: (b, i, j), (b, j) -> (b, i) (a batched product, cheaper than einsum for small b)."""
+    return (M @ v[:, :, None]).squeeze(-1)
+
+
+def _vm(v: Tensor, M: Tensor) -> Tensor:
+    """v_bᵀ M_b: (b, i), (b, i, j) -> (b, j)."""
+    return (v[:, None, :] @ M).squeeze(1)
