@@ -13,8 +13,9 @@ from __future__ import annotations
 import os
 import sys
 
-# Before torch loads: busy-waiting OpenMP threads slow small matrix work 10-20x on a loaded machine.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from experiments.app import numerics
+
+os.environ.update(numerics.pinned(os.environ))  # before torch loads: threads, MKL and ATen kernels
 
 import hydra
 from omegaconf import DictConfig

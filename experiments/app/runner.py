@@ -33,7 +33,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import get_method, instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from experiments.app import signals, store, tracking
+from experiments.app import numerics, signals, store, tracking
 from experiments.app.config import describe_overrides, to_container
 from experiments.app.validation import validate
 from experiments.errors import ConfigError
@@ -238,6 +238,7 @@ def run(cfg: DictConfig) -> float:
         The task's objective metric (what a sweep would optimise), NaN if it has none.
     """
     signals.raise_on_signals()
+    numerics.pin_threads()
     try:
         ctx = build(cfg)
         task = build_task(cfg.task)
@@ -247,7 +248,7 @@ def run(cfg: DictConfig) -> float:
     uri, parent, key = store_uri(cfg), os.environ.get(tracking.PARENT_ENV), config_key(cfg)
     earlier = store.find_run(uri, cfg.tracking.experiment, {"config_key": key}) if parent else None
     earlier = earlier if cfg.tracking.resume else None
-    tags = {"config_key": key}
+    tags = {"config_key": key, **numerics.settings()}  # what the numbers depended on
     if earlier is not None:
         tags["resumed_from"] = earlier.data.tags.get("resumed_from", earlier.info.run_id)
     start, name = time.perf_counter(), job_name(cfg)

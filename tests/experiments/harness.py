@@ -9,15 +9,16 @@ from pathlib import Path
 from mlflow.entities import Run
 from mlflow.tracking import MlflowClient
 
-from experiments.app import store
+from experiments.app import numerics, store
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def job_env(root: Path, **extra: str) -> dict[str, str]:
-    """The environment of a run.py process whose paths (store, outputs) live under ``root``."""
-    env = {**os.environ, "SAFELEARN_ROOT": str(root), "OMP_NUM_THREADS": "1", **extra}
-    for key in ("MLFLOW_TRACKING_URI", "SAFELEARN_PARENT_RUN", "SAFELEARN_SWEPT"):
+    """The environment of a run.py process whose paths (store, outputs) live under ``root``; without the pinned
+    numerics (`experiments.app.numerics`), which run.py sets itself."""
+    env = {**os.environ, "SAFELEARN_ROOT": str(root), **extra}
+    for key in ("MLFLOW_TRACKING_URI", "SAFELEARN_PARENT_RUN", "SAFELEARN_SWEPT", *numerics.PINNED):
         if key not in extra:
             env.pop(key, None)
     return env

@@ -24,6 +24,9 @@ def test_first_run_is_tracked(run_py, store, env_name):
         "PendulumEnv" if env_name == "pendulum" else "MountainCarEnv"
     )
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
+    # run.py pinned the numerics itself (job_env leaves them out) and the run records them
+    assert run.data.tags["env.MKL_CBWR"] == "COMPATIBLE" and run.data.tags["env.ATEN_CPU_CAPABILITY"] == "avx2"
+    assert run.data.tags["env.OMP_NUM_THREADS"] == "1" and run.data.tags["torch.num_threads"] == "1"
     for key in ("rollout/return", "rollout/steps", "rollout/goal", "rollout/unsafe_visits"):
         assert key in run.data.metrics
     history = store.client().get_metric_history(run.info.run_id, "rollout/steps")

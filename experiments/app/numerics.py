@@ -1,0 +1,65 @@
+"""The process settings that a job's floating-point results depend on, pinned before torch is imported.
+
+torch's CPU build does its BLAS and LAPACK in a bundled oneMKL and its elementwise kernels in ATen, vectorised
+for the CPU it finds; both choose code paths, and the thread count changes the order of reductions:
+
+    OMP_NUM_THREADS, MKL_NUM_THREADS = 1   one thread per job (and `torch.set_num_threads` in every job)
+    MKL_CBWR = COMPATIBLE                  MKL's conditional numerical reproducibility: the same kernels on every
+                                           x86 CPU (AVX2 and the like are honoured on Intel CPUs only)
+    ATEN_CPU_CAPABILITY = avx2             ATen's AVX2 kernels also on an AVX-512 machine
+    OMP_WAIT_POLICY = PASSIVE              speed only: busy-waiting threads slow small matrix work on a loaded machine
+
+`pinned` keeps a variable that is already set, so a deliberate override shows in the run's tags (`settings`).
+Entry points apply it before their first torch import: run.py, the tests, the benchmarks, the report.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+PINNED = {
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "MKL_CBWR": "COMPATIBLE",
+    "ATEN_CPU_CAPABILITY": "avx2",
+    "OMP_WAIT_POLICY": "PASSIVE",
+}
+
+
+def pinned(environ: Mapping[str, str]) -> dict[str, str]:
+    """`PINNED` with the values `environ` already sets; ``os.environ.update(pinned(os.environ))`` before torch."""
+    return {key: environ.get(key, value) for key, value in PINNED.items()}
+
+
+def pin_threads() -> None:
+    """torch's intra-op threads to OMP_NUM_THREADS (1 when pinned), whatever changed them since start-up."""
+    import torch  # here, not at the top: importing this module must not load torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", PINNED["OMP_NUM_THREADS"])))
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            return next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), "")
+    except OSError:
+        return ""
+
+
+def settings() -> dict[str, str]:
+    """Tags of what the numbers depended on: the pinned variables as set, torch's threads, kernels and CPU."""
+    import torch
+
+    tags = {f"env.{key}": os.environ.get(key, "unset") for key in PINNED}
+    tags.update(
+        {
+            "torch.version": torch.__version__,
+            "torch.num_threads": str(torch.get_num_threads()),
+            "torch.cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch.mkl": str(torch.backends.mkl.is_available()),
+            "cpu": cpu_model(),
+        }
+    )
+    return tags
