@@ -15,11 +15,14 @@ $(STAMP): pyproject.toml requirements.lock
 	$(PIP) install --quiet --no-deps -e .
 	touch $(STAMP)
 
+# Every test, slow and end-to-end ones included, on WORKERS xdist workers (the long ones start first: tests/conftest.py);
+# loadgroup keeps a module's shared tracking server on one worker. test-fast leaves out the slow and e2e tests.
+WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup -m "not slow and not e2e"
 
 # SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); 0,1,2 fits 30 minutes on 2 cores,
 # `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol (at least 31 minutes there). Experiment 1 runs seeds 0-4.
@@ -39,6 +42,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.verify
 	$(PY) -m benchmarks.qp_filter
 	$(PY) -m benchmarks.gp_fit
+	$(PY) -m benchmarks.iterations
 
 lint: $(STAMP)
 	.venv/bin/ruff check .

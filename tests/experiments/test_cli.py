@@ -12,6 +12,8 @@ from experiments.report import write as report
 
 ROOT = Path(__file__).resolve().parents[2]
 
+pytestmark = pytest.mark.e2e  # every test runs run.py in a subprocess
+
 
 @pytest.mark.parametrize("env_name", ["mountain_car", "pendulum"])
 def test_first_run_is_tracked(run_py, store, env_name):
@@ -25,7 +27,9 @@ def test_first_run_is_tracked(run_py, store, env_name):
     )
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
     # run.py pinned the numerics itself (job_env leaves them out) and the run records them
-    assert run.data.tags["env.MKL_CBWR"] == "COMPATIBLE" and run.data.tags["env.ATEN_CPU_CAPABILITY"] == "avx2"
+    assert (
+        run.data.tags["env.MKL_CBWR"] == "COMPATIBLE" and run.data.tags["env.ATEN_CPU_CAPABILITY"] == "avx2"
+    )
     assert run.data.tags["env.OMP_NUM_THREADS"] == "1" and run.data.tags["torch.num_threads"] == "1"
     for key in ("rollout/return", "rollout/steps", "rollout/goal", "rollout/unsafe_visits"):
         assert key in run.data.metrics

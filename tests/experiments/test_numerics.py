@@ -7,7 +7,10 @@ import os
 import subprocess
 import sys
 
+import pytest
 from harness import ROOT, job_env
+
+pytestmark = pytest.mark.e2e  # run.py imported in a subprocess
 
 PROBE = (
     "import json, run, torch; from experiments.app import numerics; "

@@ -16,6 +16,8 @@ import pytest
 from harness import ROOT, Store, job_env, run_command
 
 MLFLOW = str(Path(sys.executable).with_name("mlflow"))
+# run.py in subprocesses; on one xdist worker, so that the module's tracking server starts once
+pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("tracking_server")]
 
 
 def free_port() -> int:

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from harness import ROOT, Store, job_env, run_command
 
+pytestmark = pytest.mark.e2e
+
 ROLLOUT = ["-m", "env=pendulum", "explorer=random", "horizon=200"]
 JOBLIB = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
 SUBMITIT = ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10"]

@@ -7,6 +7,8 @@ import subprocess
 import pytest
 from harness import ROOT, job_env, run_command
 
+pytestmark = pytest.mark.e2e
+
 
 @pytest.mark.slow
 def test_three_first_runs_at_once_on_a_fresh_store_all_finish(tmp_path, store):
