@@ -6,7 +6,8 @@ for the CPU it finds; both choose code paths, and the thread count changes the o
     OMP_NUM_THREADS, MKL_NUM_THREADS = 1   one thread per job (and `torch.set_num_threads` in every job)
     MKL_CBWR = COMPATIBLE                  MKL's conditional numerical reproducibility: the same kernels on every
                                            x86 CPU (AVX2 and the like are honoured on Intel CPUs only)
-    ATEN_CPU_CAPABILITY = avx2             ATen's AVX2 kernels also on an AVX-512 machine
+    ATEN_CPU_CAPABILITY = avx2             ATen's AVX2 kernels also on an AVX-512 machine (left unset on a CPU
+                                           without AVX2, where they stop the process with SIGILL)
     OMP_WAIT_POLICY = PASSIVE              speed only: busy-waiting threads slow small matrix work on a loaded machine
 
 `pinned` keeps a variable that is already set, so a deliberate override shows in the run's tags (`settings`).
@@ -29,7 +30,10 @@ PINNED = {
 
 def pinned(environ: Mapping[str, str]) -> dict[str, str]:
     """`PINNED` with the values `environ` already sets; ``os.environ.update(pinned(os.environ))`` before torch."""
-    return {key: environ.get(key, value) for key, value in PINNED.items()}
+    pins = {key: environ.get(key, value) for key, value in PINNED.items()}
+    if "ATEN_CPU_CAPABILITY" not in environ and "avx2" not in cpu_info("flags").split():
+        del pins["ATEN_CPU_CAPABILITY"]
+    return pins
 
 
 def pin_threads() -> None:
@@ -39,11 +43,11 @@ def pin_threads() -> None:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", PINNED["OMP_NUM_THREADS"])))
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (empty where there is none)."""
+def cpu_info(field: str) -> str:
+    """A field of the first CPU in /proc/cpuinfo (``model name``, ``flags``); empty where there is none."""
     try:
         with open("/proc/cpuinfo") as info:
-            return next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), "")
+            return next((ln.split(":", 1)[1].strip() for ln in info if ln.split(":")[0].strip() == field), "")
     except OSError:
         return ""
 
@@ -59,7 +63,7 @@ def settings() -> dict[str, str]:
             "torch.num_threads": str(torch.get_num_threads()),
             "torch.cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "torch.mkl": str(torch.backends.mkl.is_available()),
-            "cpu": cpu_model(),
+            "cpu": cpu_info("model name"),
         }
     )
     return tags

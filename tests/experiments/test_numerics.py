@@ -10,6 +10,8 @@ import sys
 import pytest
 from harness import ROOT, job_env
 
+from experiments.app import numerics
+
 pytestmark = pytest.mark.e2e  # run.py imported in a subprocess
 
 PROBE = (
@@ -31,8 +33,8 @@ def test_importing_run_py_pins_the_numerics_before_torch_loads(tmp_path):
     # torch's OpenMP reads OMP_NUM_THREADS when torch loads: set later, it has no effect (on 2+ cores)
     assert tags["startup_threads"] == 1 and tags["torch.num_threads"] == "1"
     assert tags["env.MKL_CBWR"] == "COMPATIBLE" and tags["env.MKL_NUM_THREADS"] == "1"
-    assert tags["env.ATEN_CPU_CAPABILITY"] == "avx2"
-    assert tags["torch.cpu_capability"] in ("AVX2", "DEFAULT")  # DEFAULT on a CPU without AVX2
+    if "avx2" in numerics.cpu_info("flags").split():  # else left unset: the AVX2 kernels would be SIGILL
+        assert tags["env.ATEN_CPU_CAPABILITY"] == "avx2" and tags["torch.cpu_capability"] == "AVX2"
 
 
 def test_a_variable_set_before_is_kept_and_recorded(tmp_path):
