@@ -7,10 +7,13 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from experiments.app import numerics
 from experiments.report import exp1 as report_exp1
 from experiments.report import write as report
 
 ROOT = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.e2e  # every test runs run.py in a subprocess
 
 
 @pytest.mark.parametrize("env_name", ["mountain_car", "pendulum"])
@@ -24,6 +27,10 @@ def test_first_run_is_tracked(run_py, store, env_name):
         "PendulumEnv" if env_name == "pendulum" else "MountainCarEnv"
     )
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
+    # run.py pinned the numerics itself (job_env leaves them out) and the run records them
+    pins = {f"env.{key}": value for key, value in numerics.pinned({}).items()}
+    assert pins["env.MKL_CBWR"] == "COMPATIBLE" and {k: run.data.tags[k] for k in pins} == pins
+    assert run.data.tags["env.OMP_NUM_THREADS"] == "1" and run.data.tags["torch.num_threads"] == "1"
     for key in ("rollout/return", "rollout/steps", "rollout/goal", "rollout/unsafe_visits"):
         assert key in run.data.metrics
     history = store.client().get_metric_history(run.info.run_id, "rollout/steps")
