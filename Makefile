@@ -24,9 +24,9 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup -m "not slow and not e2e"
 
-# SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); 0,1,2 fits 30 minutes on 2 cores,
-# `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol (at least 31 minutes there). Experiment 1 runs seeds 0-4.
-SEEDS ?= 0,1,2
+# SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); the default is the 5-seed protocol that
+# results/ holds (about an hour on 2 cores, docs/operations.md); SEEDS=0,1,2 is a quicker look. Experiment 1 runs 0-4.
+SEEDS ?= 0,1,2,3,4
 
 reproduce: $(STAMP)
 	SEEDS=$(SEEDS) bash experiments/reproduce.sh

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # `make reproduce`: every sweep of Experiments 1-3, then results/.
 #
-# Experiment 1 runs over seeds 0-4; the policy-optimisation sweeps of Experiments 2-3 over SEEDS (default 0,1,2,
-# so that the whole fits in 30 minutes on 2 cores; `make reproduce SEEDS=0,1,2,3,4` is the 5-seed protocol, and
-# the shielded sweep keeps its 3 seeds either way: a QP per step). The sweeps run in two lanes side by side, one
+# Experiment 1 runs over seeds 0-4; the policy-optimisation sweeps of Experiments 2-3 over SEEDS (default
+# 0,1,2,3,4, the protocol results/ holds; SEEDS=0,1,2 is a quicker look), and the shielded sweep keeps its 3 seeds
+# either way (a QP per step). The sweeps run in two lanes side by side, one
 # job at a time each (two processes on two cores), balanced by their measured cost; each lane logs to its own
 # file and the terminal shows when each sweep starts and ends.
 set -euo pipefail
@@ -11,7 +11,7 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 ROOT="${SAFELEARN_ROOT:-.}"
 RESULTS="$ROOT/results"   # where experiments.report writes (paths.results)
-SEEDS=${SEEDS:-0,1,2}
+SEEDS=${SEEDS:-0,1,2,3,4}
 
 # Before hours of sweeps: the report at the end must be able to write results/.
 if ! { mkdir -p "$RESULTS" 2>/dev/null && probe=$(mktemp "$RESULTS/.write-check.XXXXXX" 2>/dev/null) && rm -f "$probe"; }; then
@@ -26,7 +26,7 @@ LOGS="$ROOT/multirun/reproduce-$(date +%Y-%m-%d_%H-%M-%S)"
 mkdir -p "$LOGS"
 export OMP_NUM_THREADS=1   # two lanes on two cores: one thread each
 START=$(date +%s)
-echo "make reproduce: Experiment 1 over seeds 0-4, Experiments 2-3 over seeds $SEEDS (5: SEEDS=0,1,2,3,4)"
+echo "make reproduce: Experiment 1 over seeds 0-4, Experiments 2-3 over seeds $SEEDS"
 trap 'echo "make reproduce: $(( $(date +%s) - START )) s of wall time"' EXIT
 
 sweep() {   # one multirun in the lane's log; its start and wall time on the terminal

@@ -30,8 +30,8 @@ HEADER = [
     "",
     "Written by `make reproduce` (`python -m experiments.report`) from the MLflow runs; every number below comes",
     "from the command under its heading, as mean ± sample standard deviation over the seeds named under each",
-    "table (`make reproduce` runs the policy-optimisation sweeps over 3 seeds; `make reproduce SEEDS=0,1,2,3,4`",
-    "over 5). The thesis columns are the thesis's printed values, shown only where the thesis has numbers for",
+    "table (`make reproduce` runs the policy-optimisation sweeps over 5 seeds, `make reproduce SEEDS=0,1,2` over",
+    "3). The thesis columns are the thesis's printed values, shown only where the thesis has numbers for",
     "that system.",
     "",
 ]

@@ -53,11 +53,11 @@ def test_every_sweep_runs_then_the_report_with_the_seeds_given(tmp_path):
     assert "s of wall time" in out.splitlines()[-1]
 
 
-def test_the_default_is_three_seeds_and_says_so(tmp_path):
+def test_the_default_is_the_five_seed_protocol_and_says_so(tmp_path):
     proc = run(tmp_path, fake_python(tmp_path, "exit 0"))
     out, _ = proc.communicate(timeout=60)
-    assert "run.py -m +experiment=exp3 seed=0,1,2" in calls(tmp_path)
-    assert "Experiments 2-3 over seeds 0,1,2 (5: SEEDS=0,1,2,3,4)" in out.splitlines()[0]
+    assert "run.py -m +experiment=exp3 seed=0,1,2,3,4" in calls(tmp_path)
+    assert "Experiments 2-3 over seeds 0,1,2,3,4" in out.splitlines()[0]
 
 
 def test_bad_seeds_are_refused_before_any_sweep(tmp_path):
