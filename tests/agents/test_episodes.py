@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -157,3 +158,62 @@ def test_a_shielded_policy_episode_builds_one_form_a_step_when_the_filter_shares
     assert shared.steps == 30 and n_shared == 30 and n_own == 60
     assert torch.equal(torch.stack(shared.actions), torch.stack(own.actions))
     assert shared.shield_repairs == own.shield_repairs > 0
+
+
+class Exact(Feedback):
+    """The same state feedback as a policy that samples its mean action."""
+
+    def sample(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        return self.law(x)
+
+
+def test_success_by_the_goal_needs_every_start():
+    """Cut at the median episode length, the safe threshold feedback reaches the goal from some starts only."""
+    env = MountainCarEnv(integrator="semi_implicit")
+    starts = env.start_grid([21, 1])
+    steps = evaluate_policy(env, Feedback(threshold), starts, 999).steps
+    short = evaluate_policy(env, Feedback(threshold), starts, int(steps.median()))
+    assert 0 < int(short.goal.sum()) < 21 and torch.equal(short.goal, steps <= int(steps.median()))
+    assert not short.success() and not short.safe_success()
+    assert 0.0 < short.metrics()["eval/goal"] < 1.0 and short.metrics()["eval/success"] == 0.0
+
+
+def test_a_policy_episode_flags_the_goal_only_where_it_ends_at_the_goal():
+    """An episode ended by the goal flags it; one ended by an unsafe state (terminate_unsafe) does not."""
+    env = MountainCarEnv(integrator="semi_implicit", terminate_unsafe=True)
+    model = OracleModel(env)
+
+    def episode(law):
+        agent = SimpleNamespace(actor=Exact(law))
+        generator = torch.Generator().manual_seed(0)
+        return policy_episode(
+            env, agent, model, CONSTRAINT, lam=0.0, horizon=999, generator=generator, x0=np.array([-0.5, 0.0]),
+            learn=False,
+        )  # fmt: skip
+
+    safe, pumped = episode(threshold), episode(pump)
+    assert safe.goal and safe.states[-1][0] >= 0.45 and safe.unsafe_visits == 0
+    assert pumped.unsafe_visits == 1 and not pumped.goal and pumped.states[-1][0] < -0.8
+
+
+def test_a_shielded_policy_episode_counts_as_repairs_the_solved_qps_only():
+    """Recount from the filter's own results: a repair is a step whose QP was solved, not every filtered step."""
+    statuses = []
+
+    class Recording(QPFilter):
+        def filter(self, x, u, form=None):
+            result = super().filter(x, u, form)
+            statuses.append(result.status)
+            return result
+
+    env = PendulumEnv()
+    model = OracleModel(env)
+    filt = Recording(model, env.barrier, env.action_low, env.action_high, CONSTRAINT)
+    run = policy_episode(
+        env, SimpleNamespace(actor=Exact(lambda x: torch.full((len(x), 1), -2.0, dtype=torch.float64))), model,
+        CONSTRAINT, lam=0.0, horizon=60, generator=torch.Generator().manual_seed(0), x0=np.array([math.pi, 0.0]),
+        learn=False, shield=filt,
+    )  # fmt: skip
+    assert {"unchanged", "solved"} <= set(statuses) and len(statuses) == run.steps
+    assert run.shield_repairs == statuses.count("solved")
+    assert run.shield_fallbacks == statuses.count("fallback") + statuses.count("failed")
