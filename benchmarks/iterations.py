@@ -24,6 +24,8 @@ import os
 import time
 from typing import NamedTuple
 
+os.environ.setdefault("TQDM_DISABLE", "1")  # the tasks' progress bars (tqdm reads it on import)
+
 import torch
 from tabulate import tabulate
 

@@ -119,7 +119,7 @@ def test_a_policy_optimisation_sweep_leaves_its_table_and_figures(run_py, store,
     out = run_py(
         "-m",
         f"+experiment={experiment}",
-        "seed=0,1",
+        "seed=0",  # the sweep is over lam (2 jobs); seeds are summed by assemble (tests of exp2, exp3)
         *TINY_RL,
         "hydra/launcher=joblib",
         "hydra.launcher.n_jobs=2",
@@ -128,7 +128,7 @@ def test_a_policy_optimisation_sweep_leaves_its_table_and_figures(run_py, store,
     (parent,) = store.parents()
     children = store.children(parent)
     assert parent.info.status == "FINISHED" and all(c.info.status == "FINISHED" for c in children)
-    assert len(children) == 4  # lam = 0, 0.05
+    assert len(children) == 2  # lam = 0, 0.05
     name = experiment
     artifacts = {a.path for a in store.client().list_artifacts(parent.info.run_id)}
     assert {f"{name}.csv", f"{name}.md", f"{name}_returns.png", f"{name}_trajectories_0.png"} <= artifacts

@@ -58,7 +58,7 @@ def interrupt(proc: subprocess.Popen, signum: int, to_group: bool) -> int:
     try:
         (os.killpg if to_group else os.kill)(proc.pid, signum)
         code = proc.wait(timeout=120)
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # workers end their runs in the store: slow on a loaded machine
         while group_members(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.2)
         assert group_members(proc.pid) == [], "a worker survived"
@@ -98,7 +98,7 @@ def test_a_signal_ends_every_run_killed(tmp_path, store, launcher, signum, to_gr
 @pytest.mark.slow
 def test_sigterm_to_a_joblib_sweep_kills_its_workers_and_a_rerun_resumes(tmp_path, store):
     # SIGTERM to the launching process only: its loky workers get no signal, it must stop them itself.
-    sweep = [*ROLLOUT, "episodes=100", "seed=0,1,2", *JOBLIB]
+    sweep = [*ROLLOUT, "episodes=30", "seed=0,1,2", *JOBLIB]  # seed 2 runs alone for seconds: time to catch
     proc = start(tmp_path, *sweep)
 
     def some_done_some_running(kids):
