@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 import torch
 
+from experiments.app import store
 from experiments.baselines import report as baselines_report
 from experiments.baselines import train
 from experiments.baselines.config import SystemSpec, load
@@ -23,7 +24,6 @@ from experiments.baselines.evaluate import (
     first_success,
 )
 from experiments.baselines.wrappers import SafetyCost, SafetyCounts
-from safelearn import tracking
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 SAFE = lambda o: np.where((o[:, 1] > 0) | (o[:, 0] < -0.65), 1.0, -1.0)[:, None]  # noqa: E731
@@ -200,14 +200,14 @@ def test_a_tiny_sac_and_ppo_run_writes_its_rows_and_mlflow_runs_with_the_same_nu
     assert sum(line.startswith("run ") and " FINISHED [" in line for line in out.splitlines()) == 4
     assert out.splitlines()[-1].startswith("parent run ")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    (parent,) = [r for r in tracking.iter_runs(uri, "baselines") if "mlflow.parentRunId" not in r.data.tags]
-    children = tracking.child_runs(uri, parent.info.run_id)
+    (parent,) = [r for r in store.iter_runs(uri, "baselines") if "mlflow.parentRunId" not in r.data.tags]
+    children = store.child_runs(uri, parent.info.run_id)
     assert sorted(c.info.run_id for c in children) == sorted(frame["run_id"])
     child = next(c for c in children if c.info.run_name == "pendulum sac penalty seed=0")
     assert child.data.tags["seed"] == "0" and child.data.params["penalty_weight"] == "200.0"
-    history = tracking.open_client(uri).get_metric_history(child.info.run_id, "eval/return")
+    history = store.open_client(uri).get_metric_history(child.info.run_id, "eval/return")
     assert [m.step for m in history] == [30, 60]
-    assert "baselines.csv" in tracking.list_artifacts(uri, parent.info.run_id)
+    assert "baselines.csv" in store.list_artifacts(uri, parent.info.run_id)
     again = tmp_path / "again"
     again.mkdir()
     train.main(_tiny(again, *TINY))
