@@ -7,7 +7,7 @@ Against the pinned settings, per variant: the cpu capability torch used, how man
 
     ATEN_CPU_CAPABILITY = default | avx512   ATen's scalar kernels | its AVX-512 ones (only on a CPU that has
                                              them: elsewhere the process dies of SIGILL)
-    MKL_CBWR = AUTO                          MKL's own choice of code path for this CPU
+    MKL_CBWR = COMPATIBLE                    MKL's one code path for every x86 CPU (the pin: AUTO,STRICT)
     OMP_NUM_THREADS = MKL_NUM_THREADS = 2    two threads
 
 Usage: python -m benchmarks.kernels [overrides ...]   (default: +experiment=exp3 episodes=2, Mountain Car)
@@ -25,7 +25,7 @@ VARIANTS = {
     "pinned": {},
     "ATEN_CPU_CAPABILITY=default": {"ATEN_CPU_CAPABILITY": "default"},
     "ATEN_CPU_CAPABILITY=avx512": {"ATEN_CPU_CAPABILITY": "avx512"},
-    "MKL_CBWR=AUTO": {"MKL_CBWR": "AUTO"},
+    "MKL_CBWR=COMPATIBLE": {"MKL_CBWR": "COMPATIBLE"},
     "2 threads": {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"},
 }
 DEFAULT = ["+experiment=exp3", "episodes=2"]

@@ -48,6 +48,7 @@ geometry:               # where the experiments act on this system; read by the 
       index: 0
       weight: 100.0
     warm_every: 4               # search on iterations 1 and 5 of 8 (2 min of CPU per seed at most)
+    patience: 10                # restart a search stuck 10 generations (rocking at the bottom: flat ranks)
   trajectory:           # what the trajectory figures plot (thesis figures 4.8, 4.10, 4.12, 4.14)
     index: 0
     label: x1 (position)

@@ -47,6 +47,7 @@ geometry:               # where the experiments act on this system; read by the 
       index: null
       weight: 0.0
     warm_every: 50              # search on iterations 1 and 51 of 100 (1 min of CPU per seed at most)
+    patience: null              # no restarts: the dense reward ranks every candidate
   trajectory:           # thesis figure 4.16
     index: 0
     label: θ [rad] (π = upright)

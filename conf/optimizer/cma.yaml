@@ -19,3 +19,4 @@ margin: ${env.geometry.policy_search.margin}
 progress_index: ${env.geometry.policy_search.progress.index}
 progress_weight: ${env.geometry.policy_search.progress.weight}
 failed_c: 100.0         # c of a pair whose verification failed (a violation, fail safe)
+patience: ${env.geometry.policy_search.patience}     # restart after this many generations without a better candidate (null: never)

@@ -4,8 +4,9 @@ torch's CPU build does its BLAS and LAPACK in a bundled oneMKL and its elementwi
 for the CPU it finds; both choose code paths, and the thread count changes the order of reductions:
 
     OMP_NUM_THREADS, MKL_NUM_THREADS = 1   one thread per job (and `torch.set_num_threads` in every job)
-    MKL_CBWR = COMPATIBLE                  MKL's conditional numerical reproducibility: the same kernels on every
-                                           x86 CPU (AVX2 and the like are honoured on Intel CPUs only)
+    MKL_CBWR = AUTO,STRICT                 MKL's conditional numerical reproducibility: the kernels MKL picks for
+                                           this kind of CPU, the same bits whatever the arrays' alignment
+                                           (COMPATIBLE would fix one code path on every x86 CPU, at 1.7-2.7x)
     ATEN_CPU_CAPABILITY = avx2             ATen's AVX2 kernels also on an AVX-512 machine (left unset on a CPU
                                            without AVX2, where they stop the process with SIGILL)
     OMP_WAIT_POLICY = PASSIVE              speed only: busy-waiting threads slow small matrix work on a loaded machine
@@ -22,7 +23,7 @@ from collections.abc import Mapping
 PINNED = {
     "OMP_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
-    "MKL_CBWR": "COMPATIBLE",
+    "MKL_CBWR": "AUTO,STRICT",
     "ATEN_CPU_CAPABILITY": "avx2",
     "OMP_WAIT_POLICY": "PASSIVE",
 }

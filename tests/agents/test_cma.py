@@ -157,3 +157,44 @@ def test_generations_improve_the_best_feasible_objective():
     assert metrics["policy/objective"] > float(start.objective[0]) + 10.0
     best = [r["search/best_feasible_objective"] for r in opt.history]
     assert max(best[6:]) > max(best[:3])
+
+
+def flat_scores(opt: CMAPolicySearch, improving: bool = False):
+    """Replace the rollouts by scores that are all alike (flat ranks) or whose best improves every call."""
+    calls = []
+
+    def fake(source, constraint, thetas, x0):
+        calls.append(thetas)
+        P = thetas.shape[0]
+        level = float(len(calls)) if improving else 0.0
+        return scores([level] * P, [0.0] * P, [True] * P)
+
+    opt._scores = fake
+    return calls
+
+
+def test_a_search_stuck_for_patience_generations_restarts_from_the_incumbent():
+    opt = search(generations=7, patience=2, constraint="state")
+    flat_scores(opt)
+    incumbent = opt.theta()
+    first = opt._fresh(incumbent)  # what improve() builds first, drawn from the same stream
+    opt._restarts = 0
+    metrics = opt.improve(source(), CONSTRAINT)
+    assert metrics["search/restarts"] == 3  # after generations 2, 4 and 6 of 7 (never after the last)
+    assert opt._restarts == 4 and len(opt.history) == 7
+    # nothing beat the incumbent: the policy stays, and the next warm start continues the first search
+    assert torch.equal(opt.theta(), incumbent)
+    assert opt._es.countiter == 2 and opt._es.sigma0 == first.sigma0
+    # each restart draws from its own child stream, so the restarted searches propose other candidates
+    restarted = opt._fresh(incumbent)
+    assert not torch.equal(torch.as_tensor(restarted.ask()[0]), torch.as_tensor(first.ask()[0]))
+    torch.testing.assert_close(torch.as_tensor(restarted.mean), incumbent)
+
+
+def test_no_restart_without_patience_or_while_the_best_improves():
+    opt = search(generations=6, patience=None, constraint="state")
+    flat_scores(opt)
+    assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0 and opt._es.countiter == 6
+    opt = search(generations=6, patience=1, constraint="state")
+    flat_scores(opt, improving=True)
+    assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0 and opt._es.countiter == 6

@@ -29,7 +29,7 @@ def test_first_run_is_tracked(run_py, store, env_name):
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
     # run.py pinned the numerics itself (job_env leaves them out) and the run records them
     pins = {f"env.{key}": value for key, value in numerics.pinned({}).items()}
-    assert pins["env.MKL_CBWR"] == "COMPATIBLE" and {k: run.data.tags[k] for k in pins} == pins
+    assert pins["env.MKL_CBWR"] == "AUTO,STRICT" and {k: run.data.tags[k] for k in pins} == pins
     assert run.data.tags["env.OMP_NUM_THREADS"] == "1" and run.data.tags["torch.num_threads"] == "1"
     for key in ("rollout/return", "rollout/steps", "rollout/goal", "rollout/unsafe_visits"):
         assert key in run.data.metrics

@@ -32,7 +32,7 @@ def test_importing_run_py_pins_the_numerics_before_torch_loads(tmp_path):
     tags = json.loads(probe(tmp_path))
     # torch's OpenMP reads OMP_NUM_THREADS when torch loads: set later, it has no effect (on 2+ cores)
     assert tags["startup_threads"] == 1 and tags["torch.num_threads"] == "1"
-    assert tags["env.MKL_CBWR"] == "COMPATIBLE" and tags["env.MKL_NUM_THREADS"] == "1"
+    assert tags["env.MKL_CBWR"] == "AUTO,STRICT" and tags["env.MKL_NUM_THREADS"] == "1"
     if "avx2" in numerics.cpu_info("flags").split():  # else left unset: the AVX2 kernels would be SIGILL
         assert tags["env.ATEN_CPU_CAPABILITY"] == "avx2" and tags["torch.cpu_capability"] == "AVX2"
 

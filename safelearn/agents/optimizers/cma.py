@@ -25,6 +25,12 @@ long outer loop keeps the search's cost bounded): it evaluates the current polic
 iteration's source and starts, runs ``generations`` generations (iteration 1) or ``warm_generations`` (later),
 and sets the policy to the best by the same ranking among the incumbent and every candidate evaluated, so the
 policy never gets worse on the current belief and starts. One row per generation goes to `history`.
+
+Restarts: where every candidate scores about alike (on Mountain Car, policies that rock the car at the bottom of
+the valley: all feasible, none making progress), the ranks are noise and CMA-ES wanders. A search whose best
+candidate has not improved for ``patience`` generations starts again from the incumbent with a fresh random
+stream and σ₀, within the same generation budget (None: never); the next warm start continues the search
+that found the best candidate.
 """
 
 from __future__ import annotations
@@ -97,6 +103,7 @@ class CMAPolicySearch(PolicyOptimizer):
         progress_index: the state coordinate i of the progress shaping (None: no shaping).
         progress_weight: its weight w >= 0.
         failed_c: the value a non-finite c counts as (> 0).
+        patience: generations without a better candidate before a restart (None: no restarts).
     """
 
     def __init__(
@@ -116,6 +123,7 @@ class CMAPolicySearch(PolicyOptimizer):
         progress_index: int | None = None,
         progress_weight: float = 0.0,
         failed_c: float = 100.0,
+        patience: int | None = None,
     ) -> None:
         super().__init__(policy(env=env, streams=streams))
         for name, value, low in (
@@ -125,6 +133,7 @@ class CMAPolicySearch(PolicyOptimizer):
             ("warm_every", warm_every, 1),
             ("starts", starts, 1),
             ("horizon", 1 if horizon is None else horizon, 1),
+            ("patience", 1 if patience is None else patience, 1),
         ):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ArgumentError(f"{name}={value!r}: must be an int >= {low}")
@@ -150,9 +159,10 @@ class CMAPolicySearch(PolicyOptimizer):
         self.n_starts, self.horizon = starts, horizon
         self.constraint, self.margin, self.failed_c = constraint, float(margin), float(failed_c)
         self.progress_index, self.progress_weight = progress_index, float(progress_weight)
-        self._seed = streams.integer("search")
+        self.patience = patience
+        self._streams = streams
         self._es: cma.CMAEvolutionStrategy | None = None
-        self._iteration = 0
+        self._iteration = self._restarts = 0
 
     # ---------------------------------------------------------------------------------------------- search
     def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
@@ -163,12 +173,11 @@ class CMAPolicySearch(PolicyOptimizer):
         x0 = source.starts(self.n_starts)
         incumbent = self.theta()
         if self._es is None:
-            options = {"popsize": self.popsize, "seed": self._seed, "verbose": -9, "verb_log": 0}
-            self._es = cma.CMAEvolutionStrategy(incumbent.numpy(), self.sigma0, options)
+            self._es = self._fresh(incumbent)
         best_theta, best = incumbent, self._scores(source, constraint, incumbent[None], x0)
-        evaluations = 1
+        best_es, evaluations, stale, restarts = self._es, 1, 0, 0
         budget = self.generations if self._iteration == 1 else self.warm_generations
-        for _ in range(budget):
+        for generation in range(budget):
             candidates = self._es.ask()
             thetas = torch.as_tensor(np.stack(candidates), dtype=torch.float64)
             scores = self._scores(source, constraint, thetas, x0)
@@ -177,10 +186,13 @@ class CMAPolicySearch(PolicyOptimizer):
             ranks[order] = np.arange(len(order))
             self._es.tell(candidates, ranks.tolist())
             evaluations += len(candidates)
-            top = order[0]
+            top, stale = order[0], stale + 1
             if scores.key(top) < best.key(0):
-                best_theta, best = thetas[top], scores.pick(top)
+                best_theta, best, best_es, stale = thetas[top], scores.pick(top), self._es, 0
             self.history.append(self._row(scores))
+            if self.patience is not None and stale >= self.patience and generation + 1 < budget:
+                self._es, stale, restarts = self._fresh(incumbent), 0, restarts + 1
+        self._es = best_es  # the next warm start continues the search that found the policy
         self.set_theta(best_theta)
         return {
             "policy/return": float(best.ret[0]),
@@ -192,10 +204,18 @@ class CMAPolicySearch(PolicyOptimizer):
             "policy/unsafe_visits": float(best.unsafe[0]),
             "search/generations": float(budget),
             "search/evaluations": float(evaluations),
+            "search/restarts": float(restarts),
             "search/sigma": float(self._es.sigma),
             "time/search": time.perf_counter() - start,
             "time/search_cpu": time.process_time() - cpu,
         }
+
+    def _fresh(self, theta: Tensor) -> cma.CMAEvolutionStrategy:
+        """A new CMA-ES at θ with step size σ₀; the run's k-th restart draws from the search stream's k-th child."""
+        k, self._restarts = self._restarts, self._restarts + 1
+        seed = self._streams.integer("search", k or None) or 1  # pycma draws a random seed for 0
+        options = {"popsize": self.popsize, "seed": seed, "verbose": -9, "verb_log": 0}
+        return cma.CMAEvolutionStrategy(theta.numpy(), self.sigma0, options)
 
     def _row(self, scores: Scores) -> dict[str, float]:
         feasible = scores.feasible
