@@ -13,16 +13,16 @@ and frozen, and the map is evaluated in torch, which is much faster than sklearn
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from sklearn.kernel_approximation import RBFSampler
-from sklearn.pipeline import FeatureUnion, Pipeline
-from sklearn.preprocessing import StandardScaler
 from torch import Tensor
 
 from safelearn.errors import ArgumentError
+
+if TYPE_CHECKING:
+    from sklearn.pipeline import Pipeline
 
 DTYPE = torch.float64
 
@@ -87,6 +87,12 @@ class RBFFeatures:
             raise ArgumentError(f"states must have shape (N >= 2, n >= 1); got {X.shape}")
         if not np.isfinite(X).all():
             raise ArgumentError("states must be finite; got NaN or inf")
+        # scikit-learn loads here, not with the module: a run that builds no policy (and every error message
+        # run.py prints before work starts) does not pay its ~1 s import
+        from sklearn.kernel_approximation import RBFSampler
+        from sklearn.pipeline import FeatureUnion, Pipeline
+        from sklearn.preprocessing import StandardScaler
+
         seeds = np.random.SeedSequence(self.seed).generate_state(len(self.gammas))
         union = FeatureUnion(
             [
