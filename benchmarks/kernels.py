@@ -3,7 +3,8 @@
 Each variant is a fresh process (the variables must be set before torch loads; `experiments.app.numerics`)
 that runs the task of one run in memory, as benchmarks.iterations does, and prints every logged metric value.
 Against the pinned settings, per variant: the cpu capability torch used, how many of the logged values differ
-(of all steps) and the largest relative difference of the task's returned (summary) metrics.
+(of all steps), the largest relative difference of the task's returned (summary) metrics, and the task's CPU
+time as a ratio to the pinned run's (what a setting costs; the processes run one after another).
 
     ATEN_CPU_CAPABILITY = default | avx512   ATen's scalar kernels | its AVX-512 ones (only on a CPU that has
                                              them: elsewhere the process dies of SIGILL)
@@ -18,6 +19,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 from experiments.app import numerics
 
@@ -40,9 +42,11 @@ def child(overrides: list[str]) -> None:
     numerics.pin_threads()
     (cfg,) = check_command_line(overrides)
     tracker = MemoryTracker()
+    cpu = time.process_time()
     summary = runner.build_task(cfg.task)(runner.build(cfg), tracker)
+    cpu = time.process_time() - cpu
     logged = {key: [v for _, v in values] for key, values in tracker.metrics.items()}
-    print(json.dumps({"summary": summary, "logged": logged, "settings": numerics.settings()}))
+    print(json.dumps({"summary": summary, "logged": logged, "settings": numerics.settings(), "cpu": cpu}))
 
 
 def variant(overrides: list[str], extra: dict[str, str]) -> dict:
@@ -75,7 +79,7 @@ def main(argv: list[str]) -> None:
         capability = result["settings"]["torch.cpu_capability"]
         print(
             f"{name:30s} capability {capability:8s} {differ:5d} of {total} logged values differ, "
-            f"summary max rel. diff {rel:.1e}"
+            f"summary max rel. diff {rel:.1e}, task CPU {result['cpu'] / ref['cpu']:.2f}x pinned"
         )
 
 

@@ -6,7 +6,8 @@ for the CPU it finds; both choose code paths, and the thread count changes the o
     OMP_NUM_THREADS, MKL_NUM_THREADS = 1   one thread per job (and `torch.set_num_threads` in every job)
     MKL_CBWR = AUTO,STRICT                 MKL's conditional numerical reproducibility: the kernels MKL picks for
                                            this kind of CPU, the same bits whatever the arrays' alignment
-                                           (COMPATIBLE would fix one code path on every x86 CPU, at 1.7-2.7x)
+                                           (COMPATIBLE would fix one code path on every x86 CPU, at
+                                           2.2x the CPU of the CMA-ES searches)
     ATEN_CPU_CAPABILITY = avx2             ATen's AVX2 kernels also on an AVX-512 machine (left unset on a CPU
                                            without AVX2, where they stop the process with SIGILL)
     OMP_WAIT_POLICY = PASSIVE              speed only: busy-waiting threads slow small matrix work on a loaded machine

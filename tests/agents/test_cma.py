@@ -178,10 +178,10 @@ def test_a_search_stuck_for_patience_generations_restarts_from_the_incumbent():
     flat_scores(opt)
     incumbent = opt.theta()
     first = opt._fresh(incumbent)  # what improve() builds first, drawn from the same stream
-    opt._restarts = 0
+    opt._searches = 0
     metrics = opt.improve(source(), CONSTRAINT)
     assert metrics["search/restarts"] == 3  # after generations 2, 4 and 6 of 7 (never after the last)
-    assert opt._restarts == 4 and len(opt.history) == 7
+    assert opt._searches == 4 and len(opt.history) == 7  # the first search and 3 restarts
     # nothing beat the incumbent: the policy stays, and the next warm start continues the first search
     assert torch.equal(opt.theta(), incumbent)
     assert opt._es.countiter == 2 and opt._es.sigma0 == first.sigma0

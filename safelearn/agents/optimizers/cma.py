@@ -162,7 +162,8 @@ class CMAPolicySearch(PolicyOptimizer):
         self.patience = patience
         self._streams = streams
         self._es: cma.CMAEvolutionStrategy | None = None
-        self._iteration = self._restarts = 0
+        self._iteration = 0
+        self._searches = 0  # CMA-ES instances started in this run: the first and every restart
 
     # ---------------------------------------------------------------------------------------------- search
     def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
@@ -211,9 +212,10 @@ class CMAPolicySearch(PolicyOptimizer):
         }
 
     def _fresh(self, theta: Tensor) -> cma.CMAEvolutionStrategy:
-        """A new CMA-ES at θ with step size σ₀; the run's k-th restart draws from the search stream's k-th child."""
-        k, self._restarts = self._restarts, self._restarts + 1
-        seed = self._streams.integer("search", k or None) or 1  # pycma draws a random seed for 0
+        """A new CMA-ES at θ with step size σ₀: the run's first draws from the search stream, its k-th restart
+        from the stream's k-th child."""
+        k, self._searches = self._searches, self._searches + 1
+        seed = self._streams.integer("search", k if k else None) or 1  # pycma draws a random seed for 0
         options = {"popsize": self.popsize, "seed": seed, "verbose": -9, "verb_log": 0}
         return cma.CMAEvolutionStrategy(theta.numpy(), self.sigma0, options)
 
