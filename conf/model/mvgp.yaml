@@ -5,3 +5,4 @@ _target_: experiments.app.factories.mvgp
 _partial_: true
 max_points: 500         # condition on at most 500 transitions ...
 selection: variance     # ... chosen greedily by posterior variance (keeps the seed data); newest = the last 500
+incremental: true       # between refits, condition selects among the kept and the newly appended transitions only

@@ -32,6 +32,9 @@ records `FitInfo.failed` and leaves the model as it was.
 Data budget: at most `max_points` transitions are kept (`kept_indices`, `num_dropped`), chosen by `selection`
 ("variance", the default: greedy by posterior variance, or "newest"; `selection`), under the data-based
 starting values of all the data given (a first `fit`) or the current hyperparameters (`condition`, warm fits).
+A `condition` on data that only appends rows to the last data given (the exploration loop between refits) is
+incremental (`incremental`, the default): it selects among the kept rows and the appended ones, so its cost
+does not grow with the data; a `fit`, or any other data, selects among all rows again.
 
 Numerics: float64; the model owns its k×k Cholesky (torch.linalg.cholesky_ex, bounded jitter, then a clear
 LinAlgError) and never enters gpytorch's linear-operator / iterative-solver path, so
@@ -100,6 +103,9 @@ class MatrixVariateGP(DynamicsModel):
             tolerance_change.
         max_points: keep at most this many transitions; None keeps all.
         selection: which ones, "variance" (greedy by posterior variance) or "newest" (module docstring).
+        incremental: True (default): `condition` on data that extends the last data given (rows appended)
+            selects greedily among the kept rows and the appended ones, not among all rows (module docstring,
+            data budget); False: every `condition` selects among all rows.
         warm_start: True (default): a `fit` starts from the current hyperparameters once there are any
             (fitted or given), so refits on grown data converge in a few iterations; the first fit starts
             from data-based values. False: every fit starts from data-based values.
@@ -132,6 +138,7 @@ class MatrixVariateGP(DynamicsModel):
         tolerance_change: float = 1e-9,
         max_points: int | None = None,
         selection: str = "variance",
+        incremental: bool = True,
         warm_start: bool = True,
         lengthscale_prior: Prior | str | None = "default",
         noise_floor: float = NOISE_FLOOR,
@@ -161,7 +168,7 @@ class MatrixVariateGP(DynamicsModel):
         self.n, self.m = n, m
         self.prior_mean, lengthscale_prior = _priors(prior_mean, lengthscale_prior, n, m)
         self.settings = Settings(optimizer, iterations, lr, tolerance_grad, tolerance_change)
-        self.max_points, self.selection = max_points, selection
+        self.max_points, self.selection, self.incremental = max_points, selection, bool(incremental)
         self.warm_start, self.chunk_elements = warm_start, chunk_elements
         noise_constraint = noise_constraint or GreaterThan(noise_floor)
         self.hyper = Hyperparameters(
@@ -174,6 +181,7 @@ class MatrixVariateGP(DynamicsModel):
         self.Xdot_train = torch.zeros(0, n, dtype=DTYPE)
         self.kept_indices = torch.zeros(0, dtype=torch.long)  # rows of the last data given that were kept
         self.num_dropped = 0  # rows of the last data given that were not
+        self._given: tuple[Tensor, Tensor, Tensor] | None = None  # that data, while its selection holds
         self._refresh()
 
     # ----------------------------------------------------------------------------------------------- building
@@ -218,6 +226,7 @@ class MatrixVariateGP(DynamicsModel):
             raise ArgumentError(f"noise must be finite and > {lower:g} (the noise constraint); got {noise!r}")
         self.hyper.set(ell, A, Bbar, noise)
         self.has_hyperparameters = True
+        self._given = None  # the kept rows were chosen under other hyperparameters: the next selection is new
         self._refresh()
         return self
 
@@ -277,26 +286,44 @@ class MatrixVariateGP(DynamicsModel):
         """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training), keeping
         at most `max_points` transitions chosen by `selection`."""
         X, U, Xdot = check_transitions(X, U, Xdot, self.n, self.m)
-        self._condition(X, U, Xdot, self._select(X, U))
+        self._condition(X, U, Xdot, self._select(X, U, self._appended(X, U, Xdot)))
         return self
 
     def _condition(self, X: Tensor, U: Tensor, Xdot: Tensor, keep: Tensor) -> None:
         """Store the kept rows (indexing copies: no aliasing) and refresh the caches."""
         self.X_train, self.U_train, self.Xdot_train = X[keep], U[keep], Xdot[keep]
         self.kept_indices, self.num_dropped = keep, X.shape[0] - keep.numel()
+        self._given = (X.clone(), U.clone(), Xdot.clone())
         self._refresh()
 
-    def _select(self, X: Tensor, U: Tensor) -> Tensor:
-        """Ascending indices of the rows of X (k, n), U (k, m) to keep (module docstring, data budget)."""
-        k = X.shape[0]
+    def _appended(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Tensor | None:
+        """The candidate rows of an incremental selection: the kept rows and those appended to the last data
+        given, if (X, U, Xdot) extends it; None (select among all rows) otherwise."""
+        if not self.incremental or self._given is None:
+            return None
+        k = self._given[0].shape[0]
+        if X.shape[0] < k or not all(
+            torch.equal(new[:k], old) for new, old in zip((X, U, Xdot), self._given, strict=True)
+        ):
+            return None
+        return torch.cat([self.kept_indices, torch.arange(k, X.shape[0])])
+
+    def _select(self, X: Tensor, U: Tensor, candidates: Tensor | None = None) -> Tensor:
+        """Ascending indices of the rows of X (k, n), U (k, m) to keep, chosen among ``candidates`` (ascending
+        row indices; None: all rows) (module docstring, data budget)."""
+        rows = torch.arange(X.shape[0]) if candidates is None else candidates
+        k = rows.numel()
         if self.max_points is None or k <= self.max_points:
-            return torch.arange(k)
+            return rows
         if self.selection == "newest":
-            return torch.arange(k - self.max_points, k)
+            return rows[k - self.max_points :]
         h = self.hyper
         with torch.no_grad():
-            Ubar = torch.cat([torch.ones_like(U[:, :1]), U], dim=1)
-            return greedy_variance_indices(X, Ubar, h.lengthscale, h.Bbar, float(h.noise), self.max_points)
+            Ubar = torch.cat([torch.ones_like(U[rows, :1]), U[rows]], dim=1)
+            chosen = greedy_variance_indices(
+                X[rows], Ubar, h.lengthscale, h.Bbar, float(h.noise), self.max_points
+            )
+            return rows[chosen]
 
     # ------------------------------------------------------------------------------------------- properties
     @property

@@ -9,6 +9,7 @@ from gpytorch.priors import GammaPrior
 
 from safelearn.envs import PendulumEnv
 from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel, posterior
+from safelearn.models.selection import greedy_variance_indices
 
 DT = torch.float64
 
@@ -471,6 +472,35 @@ def test_selection_is_deterministic_and_respects_the_cap():
     for cap in (1, 59, 229):
         gp = MatrixVariateGP.from_hyperparameters(**BUDGET_HYPER, X=X, U=U, Xdot=Xdot, max_points=cap)
         assert gp.num_points == cap and len(set(gp.kept_indices.tolist())) == cap
+
+
+def test_a_condition_on_appended_rows_selects_among_the_kept_and_the_appended():
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    gp = MatrixVariateGP.from_hyperparameters(
+        **BUDGET_HYPER, X=X[:150], U=U[:150], Xdot=Xdot[:150], max_points=40
+    )
+    first = gp.kept_indices
+    gp.condition(X, U, Xdot)  # rows 150.. appended
+    candidates = torch.cat([first, torch.arange(150, len(X))])
+    Ubar = torch.cat([torch.ones(len(candidates), 1, dtype=DT), U[candidates]], dim=1)
+    h = {key: torch.as_tensor(value, dtype=DT) for key, value in BUDGET_HYPER.items()}
+    expected = candidates[
+        greedy_variance_indices(X[candidates], Ubar, h["lengthscale"], h["Bbar"], float(h["noise"]), 40)
+    ]
+    assert gp.kept_indices.tolist() == expected.tolist() and gp.num_dropped == len(X) - 40
+    assert torch.equal(gp.X_train, X[gp.kept_indices])
+    full = MatrixVariateGP.from_hyperparameters(**BUDGET_HYPER, X=X, U=U, Xdot=Xdot, max_points=40)
+    assert full.kept_indices.tolist() != expected.tolist()  # the restriction is real on this data
+    # data that does not extend the last data given (a changed row), and incremental=False, select among all
+    changed = X.clone()
+    changed[0, 0] += 1e-3
+    gp.condition(changed, U, Xdot)
+    reference = MatrixVariateGP.from_hyperparameters(**BUDGET_HYPER, X=changed, U=U, Xdot=Xdot, max_points=40)
+    assert torch.equal(gp.kept_indices, reference.kept_indices)
+    plain = MatrixVariateGP.from_hyperparameters(
+        **BUDGET_HYPER, X=X[:150], U=U[:150], Xdot=Xdot[:150], max_points=40, incremental=False
+    )
+    assert torch.equal(plain.condition(X, U, Xdot).kept_indices, full.kept_indices)
 
 
 @pytest.mark.parametrize("rule", ["variance", "newest"])
