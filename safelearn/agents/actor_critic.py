@@ -45,8 +45,10 @@ from collections.abc import Callable
 from numbers import Real
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
+from torch.optim.adam import adam
 
 from safelearn.agents.features import DTYPE
 from safelearn.agents.networks import GaussianActor, LinearCritic
@@ -175,24 +177,28 @@ class ActorCritic:
         constraint: Callable[[Tensor], Tensor] | None = None,
     ) -> UpdateInfo:
         """:meth:`update` on the critic's features φ(x), φ(x') (b, n_components), computed once for a whole
-        rollout by the caller, with the batch taken as validated (the model-based inner loop)."""
+        rollout by the caller, with the batch taken as validated (the model-based inner loop).
+
+        The closed-form steps run in numpy on views of the weights (a batch is a few hundred floats, where a
+        numpy operation costs a fifth of a torch one); the parameter updates are torch's Adam (`_adam_step`)."""
         # Surrogate reward (3.13): r̃ = r − λ·penalty(c⁽ʳ⁾(x, u)); a failed c counts as a violation.
-        failed = ~torch.isfinite(c)  # (b,)
-        penalty = lam * self._penalty(c)  # (b,)
-        surrogate = reward - penalty  # (b,)
-        td_error, critic_loss = self._critic_step(phi, phi_next, terminal, surrogate)
+        c_np = c.detach().numpy()
+        failed = ~np.isfinite(c_np)  # (b,)
+        penalty = lam * self._penalty_values(c_np)  # (b,)
+        surrogate = reward.detach().numpy() - penalty  # (b,)
+        td_error, critic_loss = self._critic_step(phi.numpy(), phi_next.numpy(), terminal.numpy(), surrogate)
         phi_actor = phi if self.actor.features is self.critic.features else self.actor.features(x)
         if self.reparameterize:
             log_prob, actor_loss = self._pathwise_actor_step(
-                x, u, phi_actor, td_error, penalty, lam, constraint
+                x, u, phi_actor, torch.from_numpy(td_error), torch.from_numpy(penalty), lam, constraint
             )
         else:
-            log_prob, actor_loss = self._actor_step(u, phi_actor, td_error)
+            log_prob, actor_loss = self._actor_step(u.detach().numpy(), phi_actor.numpy(), td_error)
         return UpdateInfo(
-            td_error=td_error,
-            reward=surrogate,
-            penalty=penalty,
-            log_prob=log_prob,
+            td_error=torch.from_numpy(td_error),
+            reward=torch.from_numpy(surrogate),
+            penalty=torch.from_numpy(penalty),
+            log_prob=torch.as_tensor(log_prob),
             critic_loss=float(critic_loss),
             actor_loss=float(actor_loss),
             n_failed=int(failed.sum()),
@@ -200,41 +206,43 @@ class ActorCritic:
 
     @torch.no_grad()
     def _critic_step(
-        self, phi: Tensor, phi_next: Tensor, terminal: Tensor, surrogate: Tensor
-    ) -> tuple[Tensor, Tensor]:
+        self, phi: np.ndarray, phi_next: np.ndarray, terminal: np.ndarray, surrogate: np.ndarray
+    ) -> tuple[np.ndarray, float]:
         """The TD error (2.46) of the surrogate reward and the critic step (2.47); returns (δ (b,), the loss).
 
         The gradient of ½·mean δ² in closed form (v is linear in φ): ∂/∂w = −mean δ·φ, ∂/∂b = −mean δ."""
         head = self.critic.value_head
-        v_next = self.critic.value(phi_next)  # (b,) no bootstrap from a terminal x'
-        td_error = surrogate + self.gamma * (~terminal).to(DTYPE) * v_next - self.critic.value(phi)  # (b,)
-        critic_loss = 0.5 * td_error.pow(2).mean()
+        w, bias = head.weight.detach().numpy()[0], float(head.bias)
+        v_next = phi_next @ w + bias  # (b,) no bootstrap from a terminal x'
+        td_error = surrogate + self.gamma * ~terminal * v_next - (phi @ w + bias)  # (b,)
+        critic_loss = 0.5 * float(np.square(td_error).mean())
         grad_v = -td_error / td_error.shape[0]  # (b,) ∂ loss / ∂ v(x)
-        head.weight.grad = (grad_v @ phi)[None]  # (1, n_components)
-        head.bias.grad = grad_v.sum().reshape(1)
-        self.critic_optimizer.step()  # w ← w + η_w δ ∇_w v(x)
-        return td_error, critic_loss
+        _adam_step(self.critic_optimizer, [(grad_v @ phi)[None], grad_v.sum(keepdims=True)])
+        return td_error, critic_loss  # w ← w + η_w δ ∇_w v(x)
 
     @torch.no_grad()
-    def _actor_step(self, u: Tensor, phi: Tensor, td_error: Tensor) -> tuple[Tensor, Tensor]:
+    def _actor_step(self, u: np.ndarray, phi: np.ndarray, td_error: np.ndarray) -> tuple[np.ndarray, float]:
         """The actor step (2.49) with the critic's δ; returns (log π(u|x) (b,), the loss).
 
         The gradient of −mean δ·log π(u|x) in closed form through the heads of N(μ, σ²), σ = softplus(s) +
         min_std: ∂ log π/∂μ = (u − μ)/σ², ∂ log π/∂σ = (u − μ)²/σ³ − 1/σ, ∂σ/∂s = sigmoid(s)."""
         actor = self.actor
-        mean = actor.mean_head(phi)  # (b, m)
-        pre = actor.std_head(phi)  # (b, m)
-        std = nn.functional.softplus(pre) + actor.min_std
+        heads = (actor.mean_head, actor.std_head)
+        (Wm, bm), (Ws, bs) = ((h.weight.detach().numpy(), h.bias.detach().numpy()) for h in heads)
+        mean = phi @ Wm.T + bm  # (b, m)
+        pre = phi @ Ws.T + bs  # (b, m)
+        above = pre > 20.0  # torch's softplus threshold: softplus(s) = s there
+        std = np.where(above, pre, np.log1p(np.exp(np.minimum(pre, 20.0)))) + actor.min_std
         z = (u - mean) / std
-        log_prob = (-0.5 * z.square() - std.log() - _LOG_SQRT_2PI).sum(-1)  # (b,)  independent over m
-        actor_loss = -(td_error * log_prob).mean()
+        log_prob = (-0.5 * np.square(z) - np.log(std) - _LOG_SQRT_2PI).sum(-1)  # (b,)  independent over m
+        actor_loss = -float((td_error * log_prob).mean())
         weight = (-td_error / td_error.shape[0])[:, None]  # (b, 1) ∂ loss / ∂ log π
         grad_mean = weight * z / std  # (b, m)
-        grad_pre = weight * (z.square() - 1.0) / std * torch.where(pre > 20.0, 1.0, torch.sigmoid(pre))
-        for head, grad in ((actor.mean_head, grad_mean), (actor.std_head, grad_pre)):
-            head.weight.grad = grad.T @ phi  # (m, n_components)
-            head.bias.grad = grad.sum(0)
-        self.actor_optimizer.step()  # θ ← θ + η_θ δ ∇_θ log π(u|x)
+        grad_pre = weight * (np.square(z) - 1.0) / std * np.where(above, 1.0, 0.5 + 0.5 * np.tanh(0.5 * pre))
+        _adam_step(
+            self.actor_optimizer,
+            [grad_mean.T @ phi, grad_mean.sum(0), grad_pre.T @ phi, grad_pre.sum(0)],
+        )  # θ ← θ + η_θ δ ∇_θ log π(u|x)
         return log_prob, actor_loss
 
     def _pathwise_actor_step(
@@ -279,6 +287,11 @@ class ActorCritic:
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
 
+    def _penalty_values(self, c: np.ndarray) -> np.ndarray:
+        """penalty(c) (b,) of a batch's c as numbers: c or max(c, 0), with non-finite c replaced by failed_c."""
+        c = np.where(np.isfinite(c), c, self.failed_c)
+        return c if self.penalty == "literal" else np.maximum(c, 0.0)
+
     def _penalty(self, c: Tensor) -> Tensor:
         """penalty(c) (b,): c or max(c, 0), with non-finite c replaced by failed_c (no gradient there)."""
         c = torch.where(torch.isfinite(c), c, torch.full_like(c, self.failed_c))
@@ -310,6 +323,40 @@ class ActorCritic:
                     f"{name} must be finite; got {int((~torch.isfinite(t)).sum())} NaN/inf entries"
                 )
         return x, u, reward, x_next, terminal, c.to(DTYPE)
+
+
+def _adam_step(optimizer: torch.optim.Adam, grads: list[np.ndarray]) -> None:
+    """One step of ``optimizer`` with the given gradients of its parameters (in their order): torch's fused
+    Adam (`torch.optim.adam.adam`, what ``Adam(fused=True).step`` runs) on the optimizer's own state, so its
+    state_dict stays that of a stepped torch Adam, without the per-call bookkeeping of ``Optimizer.step``
+    (hooks, profiling, grouping), which costs four times the update itself at these sizes."""
+    (group,) = optimizer.param_groups
+    params = group["params"]
+    states = [optimizer.state[p] for p in params]
+    for p, state in zip(params, states, strict=True):
+        if not state:  # as Adam.step initialises it (a fused step counter is a float32 scalar)
+            state.update(
+                step=torch.zeros((), dtype=torch.float32),
+                exp_avg=torch.zeros_like(p, memory_format=torch.preserve_format),
+                exp_avg_sq=torch.zeros_like(p, memory_format=torch.preserve_format),
+            )
+    beta1, beta2 = group["betas"]
+    adam(
+        params,
+        [torch.from_numpy(np.ascontiguousarray(g)) for g in grads],
+        [state["exp_avg"] for state in states],
+        [state["exp_avg_sq"] for state in states],
+        [],
+        [state["step"] for state in states],
+        fused=True,
+        amsgrad=False,
+        beta1=beta1,
+        beta2=beta2,
+        lr=group["lr"],
+        weight_decay=group["weight_decay"],
+        eps=group["eps"],
+        maximize=group["maximize"],
+    )
 
 
 def _check_lam(lam: float) -> float:

@@ -156,25 +156,24 @@ def _update_pass(
     c_failed = 0
     T, b = roll.alive.shape
     phi = agent.critic.features(roll.states.reshape(-1, env.n)).view(T + 1, b, -1)  # φ of every state, once
+    # numpy views: a step's batch is indexed in a few µs (all rows while every rollout is alive)
+    alive, phi_np, states, actions = roll.alive.numpy(), phi.numpy(), roll.states.numpy(), raw.numpy()
+    rewards, terminated, c = roll.rewards.numpy(), roll.terminated.numpy(), pairs.c.numpy()
+    penalty_np = penalty.numpy()  # a view: adding to it adds to ``penalty``
     for t in range(T):
-        mask = roll.alive[t]
-        if not bool(mask.any()):
+        mask = alive[t]
+        if not mask.any():
             break
+        rows = slice(None) if mask.all() else mask
         pathwise = None  # u -> c at the step's states, for the reparameterised penalty
         if agent.reparameterize:
-            fn = pairs.constraint.function(CBCForm(*(f[pairs.index[t, mask]] for f in pairs.form)))
+            index = pairs.index[t][torch.from_numpy(mask)]
+            fn = pairs.constraint.function(CBCForm(*(f[index] for f in pairs.form)))
             pathwise = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
+        batch = (phi_np[t], phi_np[t + 1], states[t], actions[t], rewards[t], terminated[t], c[t])
         info = agent.update_on_features(  # the rollout's batches are finite by construction (`Rollout.alive`)
-            phi[t][mask],
-            phi[t + 1][mask],
-            roll.states[t][mask],
-            raw[t][mask],
-            roll.rewards[t][mask],
-            roll.terminated[t][mask],
-            pairs.c[t][mask],
-            lam,
-            constraint=pathwise,
+            *(torch.from_numpy(a[rows]) for a in batch), lam, constraint=pathwise
         )
-        penalty[mask] += info.penalty
+        penalty_np[rows] += info.penalty.numpy()
         c_failed += info.n_failed
     return c_failed
