@@ -67,7 +67,7 @@ from safelearn.models.hyperparameters import (
 )
 from safelearn.models.likelihood import KroneckerLogLikelihood
 from safelearn.models.posterior import ConditionedGP, PriorMean, prior_mean_at
-from safelearn.models.selection import SELECTIONS, greedy_variance_indices
+from safelearn.models.selection import SELECTIONS, appended_rows, kept_rows
 from safelearn.models.training import OPTIMIZERS, FitInfo, Settings, maximise
 
 
@@ -286,7 +286,8 @@ class MatrixVariateGP(DynamicsModel):
         """Condition on (X (k, n), U (k, m), Xdot (k, n)) at the current hyperparameters (no training), keeping
         at most `max_points` transitions chosen by `selection`."""
         X, U, Xdot = check_transitions(X, U, Xdot, self.n, self.m)
-        self._condition(X, U, Xdot, self._select(X, U, self._appended(X, U, Xdot)))
+        candidates = appended_rows(self._given, self.kept_indices, (X, U, Xdot)) if self.incremental else None
+        self._condition(X, U, Xdot, self._select(X, U, candidates))
         return self
 
     def _condition(self, X: Tensor, U: Tensor, Xdot: Tensor, keep: Tensor) -> None:
@@ -296,34 +297,13 @@ class MatrixVariateGP(DynamicsModel):
         self._given = (X.clone(), U.clone(), Xdot.clone())
         self._refresh()
 
-    def _appended(self, X: Tensor, U: Tensor, Xdot: Tensor) -> Tensor | None:
-        """The candidate rows of an incremental selection: the kept rows and those appended to the last data
-        given, if (X, U, Xdot) extends it; None (select among all rows) otherwise."""
-        if not self.incremental or self._given is None:
-            return None
-        k = self._given[0].shape[0]
-        if X.shape[0] < k or not all(
-            torch.equal(new[:k], old) for new, old in zip((X, U, Xdot), self._given, strict=True)
-        ):
-            return None
-        return torch.cat([self.kept_indices, torch.arange(k, X.shape[0])])
-
     def _select(self, X: Tensor, U: Tensor, candidates: Tensor | None = None) -> Tensor:
         """Ascending indices of the rows of X (k, n), U (k, m) to keep, chosen among ``candidates`` (ascending
-        row indices; None: all rows) (module docstring, data budget)."""
-        rows = torch.arange(X.shape[0]) if candidates is None else candidates
-        k = rows.numel()
-        if self.max_points is None or k <= self.max_points:
-            return rows
-        if self.selection == "newest":
-            return rows[k - self.max_points :]
+        row indices; None: all rows) by `selection` under the current hyperparameters (`kept_rows`)."""
         h = self.hyper
         with torch.no_grad():
-            Ubar = torch.cat([torch.ones_like(U[rows, :1]), U[rows]], dim=1)
-            chosen = greedy_variance_indices(
-                X[rows], Ubar, h.lengthscale, h.Bbar, float(h.noise), self.max_points
-            )
-            return rows[chosen]
+            rule = (self.selection, h.lengthscale, h.Bbar, float(h.noise))
+            return kept_rows(X, U, self.max_points, rule, candidates)
 
     # ------------------------------------------------------------------------------------------- properties
     @property

@@ -6,6 +6,9 @@
   not cover are kept, so the posterior there does not collapse when the cap is reached.
 - ``"newest"``: the last N rows (the most recent transitions).
 
+Between refits the data only grow (the exploration loop appends its transitions), and `appended_rows` makes the
+selection incremental: among the rows kept so far and the appended ones, so its cost stays O(N²·(N + new)).
+
 Greedy by variance: the point whose observation ẋ has the largest posterior variance given the points kept
 so far, d_p = K_pp − K_pS K_SS⁻¹ K_Sp. Each pick adds log d_p to log det K_S, so this is the greedy maximiser
 of the information the kept data carry about F. It is a pivoted Cholesky of K built one column
@@ -21,6 +24,36 @@ from torch import Tensor
 from safelearn.models.kernel import rbf
 
 SELECTIONS = ("variance", "newest")
+
+
+def kept_rows(
+    X: Tensor, U: Tensor, size: int | None, rule: tuple[str, Tensor, Tensor, float], candidates: Tensor | None
+) -> Tensor:
+    """Ascending indices of at most ``size`` (None: all) rows of X (k, n), U (k, m) among ``candidates``
+    (ascending row indices; None: all rows), by ``rule`` = (selection, ℓ, B̄, σ²): "newest" keeps the last
+    ones, "variance" the greedy choice of `greedy_variance_indices` under those hyperparameters."""
+    rows = torch.arange(X.shape[0]) if candidates is None else candidates
+    k = rows.numel()
+    if size is None or k <= size:
+        return rows
+    selection, lengthscale, Bbar, noise = rule
+    if selection == "newest":
+        return rows[k - size :]
+    Ubar = torch.cat([torch.ones_like(U[rows, :1]), U[rows]], dim=1)
+    return rows[greedy_variance_indices(X[rows], Ubar, lengthscale, Bbar, noise, size)]
+
+
+def appended_rows(
+    given: tuple[Tensor, ...] | None, kept: Tensor, data: tuple[Tensor, Tensor, Tensor]
+) -> Tensor | None:
+    """The candidates of an incremental selection: the ``kept`` rows of the last data ``given`` (X, U, Xdot)
+    and the rows appended to it, if ``data`` extends it; None (select among all rows) otherwise."""
+    if given is None:
+        return None
+    k, total = given[0].shape[0], data[0].shape[0]
+    if total < k or not all(torch.equal(new[:k], old) for new, old in zip(data, given, strict=True)):
+        return None
+    return torch.cat([kept, torch.arange(k, total)])
 
 
 @torch.no_grad()
