@@ -1,14 +1,32 @@
-"""Matplotlib figures of the experiments, built as `Figure` objects (no pyplot state, no display needed)."""
+"""Matplotlib figures of the experiments, built as `Figure` objects (no pyplot state, no display needed).
+
+Matplotlib loads with the first figure (`_figure`), not with this module: a run that draws nothing (every job
+of a sweep; its parent draws) does not pay its import."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 import torch
-from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+def _figure(**kwargs: Any) -> Figure:
+    """A matplotlib Figure with these keyword arguments."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
+def _integer_ticks(axis: Any) -> None:
+    """Integer tick positions on a matplotlib axis (iterations, episodes)."""
+    from matplotlib.ticker import MaxNLocator
+
+    axis.set_major_locator(MaxNLocator(integer=True))
+
 
 _STYLE = {
     "admit_safe": ("tab:green", "-"),
@@ -26,7 +44,7 @@ def confusion_curves(
     which is what the constraint claims. ``reference`` is the share of next-state-safe pairs the oracle model
     admits (the ceiling for admit_safe), drawn dotted. The columns of ``frame`` are ``episode`` and
     ``{next,cbc}/ratio/<class>``; ``spread`` (same columns: a standard deviation over seeds) shades ± spread."""
-    fig = Figure(figsize=(11.0, 4.0), layout="constrained")
+    fig = _figure(figsize=(11.0, 4.0), layout="constrained")
     axes = fig.subplots(1, 2, sharey=True)
     for ax, label, name in zip(
         axes, ("next", "cbc"), ("next-state label h(x') ≥ 0", "oracle label CBC > ζ"), strict=True
@@ -42,7 +60,7 @@ def confusion_curves(
         ax.set_xlabel("episode (GP refit after each)")
         ax.set_title(name, fontsize="medium")
         ax.set_ylim(-3, 103)
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _integer_ticks(ax.xaxis)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("share of its class [%]")
     axes[1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
@@ -56,7 +74,7 @@ def sweep_bars(table: pd.DataFrame, swept: str, title: str) -> Figure:
     classes = list(_STYLE)
     values = table[swept].to_numpy()
     thesis = all(f"{c} (thesis)" in table for c in classes)
-    fig = Figure(figsize=(3.2 * len(values), 3.6), layout="constrained")
+    fig = _figure(figsize=(3.2 * len(values), 3.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(values), sharey=True))
     x = np.arange(len(classes))
     width = 0.4 if thesis else 0.6
@@ -95,7 +113,7 @@ def pair_outcomes(
 ) -> Figure:
     """The verification set in the state plane, each pair coloured by its outcome (figure 4.5), with the unsafe
     region {h < 0} shaded. ``h`` is the barrier on the meshgrid ``grid`` (two (g1, g2) arrays)."""
-    fig = Figure(figsize=(6.4, 4.4), layout="constrained")
+    fig = _figure(figsize=(6.4, 4.4), layout="constrained")
     ax = fig.subplots()
     ax.contourf(*grid, h, levels=[-np.inf, 0.0], colors=["tab:red"], alpha=0.15)
     ax.contour(*grid, h, levels=[0.0], colors=["tab:red"], linewidths=1.0)
@@ -122,7 +140,7 @@ def pair_outcomes(
 def return_curves(curves: dict[str, list[pd.DataFrame]], metric: str, title: str) -> Figure:
     """Figures 4.7/4.9/4.11/4.13/4.15: ``metric`` per episode, mean over the frames (seeds) of each group with a
     min–max band and the individual seeds faint. Each frame has columns ``episode`` and ``metric``."""
-    fig = Figure(figsize=(7.5, 4.0), layout="constrained")
+    fig = _figure(figsize=(7.5, 4.0), layout="constrained")
     ax = fig.subplots()
     for i, (label, frames) in enumerate(sorted(curves.items())):
         color = f"C{i}"
@@ -137,7 +155,7 @@ def return_curves(curves: dict[str, list[pd.DataFrame]], metric: str, title: str
         ax.fill_between(mean.index, low.to_numpy(), high.to_numpy(), color=color, alpha=0.15, lw=0)
     ax.set_xlabel("episode")
     ax.set_ylabel(metric.replace("/", " ") + " (mean, min–max band, seeds faint)")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    _integer_ticks(ax.xaxis)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
@@ -151,7 +169,7 @@ def trajectories(
     columns ``start``, ``time``, ``state``), with the unsafe values of that coordinate shaded (h < 0 with the
     other coordinates at 0) and the goal line where the system has one; ``geometry`` may give ``label``, ``goal``
     and ``range`` (the values the axis shows at least)."""
-    fig = Figure(figsize=(7.5, 4.0), layout="constrained")
+    fig = _figure(figsize=(7.5, 4.0), layout="constrained")
     ax = fig.subplots()
     values = pd.concat([f["state"] for frames in series.values() for f in frames if not f.empty])
     lo, hi = (float(values.min()), float(values.max())) if len(values) else (-1.0, 1.0)

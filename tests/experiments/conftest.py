@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+import shutil
+import signal
 import subprocess
 from collections.abc import Callable
 from pathlib import Path
@@ -9,10 +12,28 @@ from pathlib import Path
 import pytest
 from harness import ROOT, Store, job_env, run_command
 
+from experiments.app import store as tracking_store
+
+
+@pytest.fixture(scope="session")
+def migrated_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An empty store created and migrated once per test process (MLflow's table creation takes ~2 s)."""
+    path = tmp_path_factory.mktemp("template") / "mlflow.db"
+    tracking_store.open_store(f"sqlite:///{path}")
+    return path
+
 
 @pytest.fixture
-def store(tmp_path: Path) -> Store:
-    """The default store of run.py under SAFELEARN_ROOT=tmp_path."""
+def store(tmp_path: Path, migrated_store: Path) -> Store:
+    """The default store of run.py under SAFELEARN_ROOT=tmp_path, already created and empty (a copy of
+    `migrated_store`); `fresh_store` is one that does not exist yet."""
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    return Store(f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "mlflow.db")
+
+
+@pytest.fixture
+def fresh_store(tmp_path: Path) -> Store:
+    """The default store of run.py under SAFELEARN_ROOT=tmp_path, not created yet (run.py creates it)."""
     return Store(f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "mlflow.db")
 
 
@@ -31,3 +52,25 @@ def run_py(tmp_path: Path) -> Callable[..., subprocess.CompletedProcess[str]]:
         )
 
     return run
+
+
+@pytest.fixture
+def cli(tmp_path, monkeypatch, capsys):
+    """Call run.py's `cli` with SAFELEARN_ROOT=tmp_path; returns (exit code, non-empty stderr lines)."""
+    spec = importlib.util.spec_from_file_location("safelearn_run", ROOT / "run.py")
+    entry = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(entry)
+    monkeypatch.setenv("SAFELEARN_ROOT", str(tmp_path))
+    for key in ("MLFLOW_TRACKING_URI", "SAFELEARN_PARENT_RUN", "SAFELEARN_SWEPT"):
+        monkeypatch.delenv(key, raising=False)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def call(*args: str) -> tuple[int, list[str]]:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as done:
+            entry.cli(list(args))
+        return done.value.code, [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+
+    yield call
+    for signum, handler in handlers.items():  # cli() makes SIGINT/SIGTERM raise; give pytest its own back
+        signal.signal(signum, handler)

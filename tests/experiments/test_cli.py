@@ -76,7 +76,7 @@ def test_multirun_with_joblib_is_one_parent_with_finished_children(run_py, store
 @pytest.mark.slow
 def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, run_py, store, monkeypatch):
     command = "+experiment=exp1 zeta=0.1,1 seed=0,1 task.n_pairs=60 task.n_init=30"
-    out = run_py("-m", *command.split(), "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    out = run_py("-m", *command.split())  # the basic launcher: a joblib exp1 sweep is test_scale_out's
     assert out.returncode == 0, out.stderr
     (parent,) = store.parents()
     assert parent.info.status == "FINISHED" and parent.info.run_name.startswith("exp1 zeta=0.1,1 ")
@@ -138,15 +138,3 @@ def test_a_policy_optimisation_sweep_leaves_its_table_and_figures(run_py, store,
             child.data.metrics
         )
         assert "policy.pt" in {a.path for a in store.client().list_artifacts(child.info.run_id)}
-
-
-@pytest.mark.parametrize("bad", ["lam=-1", "optimizer=nope", "optimizer.gamma=2"])
-def test_bad_policy_optimisation_input_is_one_line_and_no_run(run_py, store, bad):
-    out = run_py("+experiment=exp2", bad)
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    assert (
-        out.returncode == 2
-        and len(lines) == 1
-        and lines[0].startswith(f"error: {bad.split('.')[0].split('=')[0]}")
-    )
-    assert store.runs() == []

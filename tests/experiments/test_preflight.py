@@ -3,9 +3,7 @@ and no MLflow run (run.py's `cli` in this process: everything here happens befor
 
 from __future__ import annotations
 
-import importlib.util
 import os
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -13,28 +11,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture
-def cli(tmp_path, monkeypatch, capsys):
-    """Call run.py's `cli` with SAFELEARN_ROOT=tmp_path; returns (exit code, non-empty stderr lines)."""
-    spec = importlib.util.spec_from_file_location("safelearn_run", ROOT / "run.py")
-    entry = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(entry)
-    monkeypatch.setenv("SAFELEARN_ROOT", str(tmp_path))
-    for key in ("MLFLOW_TRACKING_URI", "SAFELEARN_PARENT_RUN", "SAFELEARN_SWEPT"):
-        monkeypatch.delenv(key, raising=False)
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def call(*args: str) -> tuple[int, list[str]]:
-        capsys.readouterr()
-        with pytest.raises(SystemExit) as done:
-            entry.cli(list(args))
-        return done.value.code, [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-
-    yield call
-    for signum, handler in handlers.items():  # cli() makes SIGINT/SIGTERM raise; give pytest its own back
-        signal.signal(signum, handler)
 
 
 @pytest.mark.parametrize(
@@ -73,6 +49,13 @@ def test_bad_input_is_one_line_and_no_run(cli, tmp_path, args, line):
     assert len(lines) == 1 and lines[0].startswith(line), lines
     assert not (tmp_path / "mlflow.db").exists()  # no store, so no run either
     assert not Path("/nonexistent").exists()  # a store directory is never created
+
+
+@pytest.mark.parametrize("bad", ["lam=-1", "optimizer=nope", "optimizer.gamma=2"])
+def test_bad_policy_optimisation_input_is_one_line_and_no_run(cli, tmp_path, bad):
+    code, lines = cli("+experiment=exp2", bad)
+    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {bad.split('.')[0].split('=')[0]}")
+    assert not (tmp_path / "mlflow.db").exists()
 
 
 def test_an_unreachable_server_fails_within_seconds(cli, tmp_path):

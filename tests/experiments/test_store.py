@@ -11,7 +11,8 @@ pytestmark = pytest.mark.e2e
 
 
 @pytest.mark.slow
-def test_three_first_runs_at_once_on_a_fresh_store_all_finish(tmp_path, store):
+def test_three_first_runs_at_once_on_a_fresh_store_all_finish(tmp_path, fresh_store):
+    store = fresh_store
     assert not store.path.exists()
     procs = [
         subprocess.Popen(
