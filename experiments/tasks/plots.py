@@ -14,6 +14,7 @@ import torch
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+
 def _figure(**kwargs: Any) -> Figure:
     """A matplotlib Figure with these keyword arguments."""
     from matplotlib.figure import Figure

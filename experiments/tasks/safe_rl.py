@@ -127,6 +127,9 @@ class Session(Record):
     what safe exploration gathers)."""
 
     data: Transitions = field(init=False)
+    _evaluated: list[torch.Tensor] = field(
+        default_factory=list, init=False
+    )  # the policy state last evaluated
 
     def __post_init__(self) -> None:
         ctx, streams = self.ctx, self.ctx.streams
@@ -194,13 +197,23 @@ class Session(Record):
         return out | fit_metrics(ctx.model)
 
     def evaluate(self) -> dict[str, float]:
-        """The current policy's mean action on the true system from the grid of starts (no learning)."""
+        """The current policy's mean action on the true system from the grid of starts (no learning). A policy
+        whose state (its state_dict: weights and buffers) has not changed since the last evaluation (the
+        iterations between two CMA-ES searches) keeps that evaluation (``eval/reused`` = 1): the system and the
+        starts are deterministic, so a rerun would repeat it step for step, and it spends no ``eval_steps``."""
         start_time = time.perf_counter()
-        result = evaluate_policy(self.ctx.env, self.ctx.optimizer.policy, self.starts, self.ctx.horizon)
-        self.eval_steps += int(result.steps.sum())
-        self.last_eval = result
+        weights = [t.detach().clone() for t in self.ctx.optimizer.policy.state_dict().values()]
+        reused = self.last_eval is not None and all(
+            torch.equal(a, b) for a, b in zip(weights, self._evaluated, strict=True)
+        )
+        if not reused:
+            result = evaluate_policy(self.ctx.env, self.ctx.optimizer.policy, self.starts, self.ctx.horizon)
+            self.eval_steps += int(result.steps.sum())
+            self.last_eval, self._evaluated = result, weights
+        result = self.last_eval
         out = result.metrics(target=self.params["success_return"])
         out["eval/min_state"] = _min_state(result, self.params["trajectory_index"])
+        out["eval/reused"] = float(reused)
         out["time/eval"] = time.perf_counter() - start_time
         if isinstance(self.source, LearnedModel):
             out["model/rollout_error"] = rollout_error(

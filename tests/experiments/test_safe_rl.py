@@ -89,13 +89,12 @@ def test_the_model_based_loop_takes_only_exploration_steps_on_the_true_system():
 
 
 class ThresholdActor(GaussianActor):
-    """A Gaussian actor whose mean is the safe goal-reaching Mountain Car feedback once ``on`` is set."""
-
-    on = False
+    """A Gaussian actor whose mean is the safe goal-reaching Mountain Car feedback once its buffer ``on`` is set
+    (a buffer: part of the state the loop compares to tell whether the policy changed)."""
 
     def forward(self, x):
         mean, std = super().forward(x)
-        if not self.on:
+        if not bool(self.on):
             return mean, std
         right = (x[:, 1:2] > 0) | (x[:, 0:1] < -0.65)
         return torch.where(right, 1.0, -1.0).to(mean), std
@@ -106,12 +105,13 @@ class SwitchOn(PolicyOptimizer):
 
     def __init__(self, policy: GaussianActor) -> None:
         policy.__class__ = ThresholdActor
+        policy.register_buffer("on", torch.tensor(False))
         super().__init__(policy)
         self.calls = 0
 
     def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
         self.calls += 1
-        self.policy.on = self.calls >= 2
+        self.policy.on.fill_(self.calls >= 2)
         return {"policy/switched": float(self.policy.on)}
 
 
@@ -183,3 +183,38 @@ def test_a_system_without_the_geometry_an_experiment_needs_is_refused_naming_eve
         "explore.horizon",
     ):
         assert f"env.geometry.{key}" in message
+
+
+def test_an_unchanged_policy_keeps_its_evaluation_and_spends_no_eval_steps(monkeypatch):
+    """CMA-ES searches on iterations 1 and 3 only: iteration 2's policy is iteration 1's, so its evaluation is
+    kept (the system and the grid of starts are deterministic; so is iteration 3's where its one generation keeps
+    the incumbent), and a fresh evaluation equals the kept one."""
+    ctx, params = build(
+        "optimizer=cma",
+        "optimizer.generations=2",
+        "optimizer.warm_generations=1",
+        "optimizer.warm_every=2",
+        "optimizer.starts=2",
+        "episodes=3",
+        experiment="exp3",
+    )
+    calls = []
+    real = safe_rl.evaluate_policy
+
+    def counted(*args, **kwargs):
+        calls.append(real(*args, **kwargs))
+        return calls[-1]
+
+    monkeypatch.setattr(safe_rl, "evaluate_policy", counted)
+    tracker = MemoryTracker()
+    summary = safe_rl.train(ctx, tracker, **params)
+    episodes = pd.read_csv(io.StringIO(tracker.artifacts["episodes.csv"]))
+    reused = list(episodes["eval/reused"])
+    assert reused[:3] == [0, 0, 1] and len(calls) == reused.count(0)
+    for i in (i for i, flag in enumerate(reused) if flag):
+        for key in ("eval/return", "eval/min_h", "eval/steps", "eval/min_state", "eval/safe_success"):
+            assert episodes.iloc[i][key] == episodes.iloc[i - 1][key]
+    assert summary["summary/eval_steps"] == sum(int(c.steps.sum()) for c in calls)
+    fresh = real(ctx.env, ctx.optimizer.policy, ctx.env.start_grid(params["eval_grid"]), ctx.horizon)
+    last = calls[-1]
+    assert torch.equal(fresh.returns, last.returns) and torch.equal(fresh.rollout.states, last.rollout.states)
