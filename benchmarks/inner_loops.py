@@ -1,10 +1,13 @@
 """Speed of the per-step inner loops of Experiments 2-3, each against the code it replaced, in one process.
 
-    actor-critic update   `ActorCritic.update_on_features` (closed-form gradients of (2.47)/(2.49), fused Adam)
-                          against the autograd step it replaced (the same losses, backward, torch's Adam), on
-                          the 400 RBF features with a batch of 32 (a model-based step) and of 1 (a true-system step)
+    actor-critic update   `ActorCritic.update_on_features` (closed-form gradients of (2.47)/(2.49) in numpy,
+                          torch's functional fused Adam) against the autograd step it replaced (the same losses,
+                          backward, torch's Adam), on the 400 RBF features with a batch of 32 (a model-based
+                          step) and of 1 (a true-system step)
     one-state CBC form    `safety.cbc_form` at one state of a GP on k = 500 points, the triangular solve with L
                           against the GEMM with the cached H (`posterior._SMALL` = 0)
+    GP condition          `MatrixVariateGP.condition` (max_points = 500) on 100 rows appended to 9 900: the
+                          incremental selection against a selection among all rows (``incremental=False``)
 
 Best of `repeats` timings of `calls` calls each; the ratio is old / new (> 1: faster).
 
@@ -92,12 +95,32 @@ def form_row(calls: int, repeats: int) -> list:
     return ["one-state CBC form, k = 500", old, new, old / new]
 
 
+def condition_row(repeats: int) -> list:
+    """Best time of the condition on the grown data, each after an untimed condition on the last data given."""
+    env, gen = MountainCarEnv(), torch.Generator().manual_seed(0)
+    X = torch.tensor([-1.1, -0.06], dtype=DT) + torch.tensor([1.1, 0.12], dtype=DT) * torch.rand(
+        10_000, 2, generator=gen, dtype=DT
+    )
+    U = 2 * torch.rand(10_000, 1, generator=gen, dtype=DT) - 1
+    Xdot = env.xdot(X, U)
+    times = []
+    for incremental in (False, True):
+        model, runs = MatrixVariateGP(n=2, m=1, max_points=500, incremental=incremental), []
+        for _ in range(repeats):
+            model.condition(X[:9_900], U[:9_900], Xdot[:9_900])
+            start = time.perf_counter()
+            model.condition(X, U, Xdot)
+            runs.append((time.perf_counter() - start) * 1e3)
+        times.append(min(runs))
+    return ["GP condition on 100 appended rows, k = 10 000", times[0], times[1], times[0] / times[1]]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer calls and repeats")
     args = parser.parse_args()
     calls, repeats = (50, 2) if args.quick else (300, 5)
-    rows = [*update_rows(calls, repeats), form_row(calls, repeats)]
+    rows = [*update_rows(calls, repeats), form_row(calls, repeats), condition_row(repeats)]
     headers = ["inner loop", "old ms/call", "new ms/call", "old / new"]
     print(tabulate(rows, headers=headers, floatfmt=".3f"))
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")

@@ -9,7 +9,9 @@ time as a ratio to the pinned run's (what a setting costs; the processes run one
     ATEN_CPU_CAPABILITY = default | avx512   ATen's scalar kernels | its AVX-512 ones (only on a CPU that has
                                              them: elsewhere the process dies of SIGILL)
     MKL_CBWR = COMPATIBLE                    MKL's one code path for every x86 CPU (the pin: AUTO,STRICT)
-    OMP_NUM_THREADS = MKL_NUM_THREADS = 2    two threads
+    OPENBLAS_CORETYPE = Sandybridge          numpy's OpenBLAS on its AVX kernels (the pin: Haswell, AVX2)
+    OMP_NUM_THREADS = MKL_NUM_THREADS =      two threads
+        OPENBLAS_NUM_THREADS = 2
 
 Usage: python -m benchmarks.kernels [overrides ...]   (default: +experiment=exp3 episodes=2, Mountain Car)
 """
@@ -28,7 +30,8 @@ VARIANTS = {
     "ATEN_CPU_CAPABILITY=default": {"ATEN_CPU_CAPABILITY": "default"},
     "ATEN_CPU_CAPABILITY=avx512": {"ATEN_CPU_CAPABILITY": "avx512"},
     "MKL_CBWR=COMPATIBLE": {"MKL_CBWR": "COMPATIBLE"},
-    "2 threads": {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"},
+    "OPENBLAS_CORETYPE=Sandybridge": {"OPENBLAS_CORETYPE": "Sandybridge"},
+    "2 threads": {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2"},
 }
 DEFAULT = ["+experiment=exp3", "episodes=2"]
 

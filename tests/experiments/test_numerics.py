@@ -35,11 +35,16 @@ def test_importing_run_py_pins_the_numerics_before_torch_loads(tmp_path):
     assert tags["env.MKL_CBWR"] == "AUTO,STRICT" and tags["env.MKL_NUM_THREADS"] == "1"
     if "avx2" in numerics.cpu_info("flags").split():  # else left unset: the AVX2 kernels would be SIGILL
         assert tags["env.ATEN_CPU_CAPABILITY"] == "avx2" and tags["torch.cpu_capability"] == "AVX2"
+        assert tags["env.OPENBLAS_CORETYPE"] == "Haswell" and tags["numpy.openblas"].endswith(" Haswell")
+    assert tags["env.OPENBLAS_NUM_THREADS"] == "1"
 
 
 def test_a_variable_set_before_is_kept_and_recorded(tmp_path):
-    tags = json.loads(probe(tmp_path, ATEN_CPU_CAPABILITY="default", MKL_CBWR="AUTO"))
+    tags = json.loads(
+        probe(tmp_path, ATEN_CPU_CAPABILITY="default", MKL_CBWR="AUTO", OPENBLAS_CORETYPE="Sandybridge")
+    )
     assert tags["env.ATEN_CPU_CAPABILITY"] == "default" and tags["torch.cpu_capability"] == "DEFAULT"
+    assert tags["numpy.openblas"].endswith(" Sandybridge")  # OpenBLAS runs the kernel set it is told
     assert tags["env.MKL_CBWR"] == "AUTO" and tags["env.OMP_NUM_THREADS"] == "1"
 
 
