@@ -10,6 +10,7 @@ to show that the finite-difference error is negligible.
 import math
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 import torch
 
@@ -434,21 +435,21 @@ def test_failed_factorisation_is_rejected(monkeypatch: pytest.MonkeyPatch, model
     model, (_, barrier, _, _) = model_for("pendulum", "trained"), SYSTEMS["pendulum"]
     x, u = _states("pendulum", 4, seed=90), torch.zeros(4, 1, dtype=DT)
     assert verify(model, barrier, x, u, 0.9, 0.0).n_failed == 0
-    eigh = torch.linalg.eigh
+    eigh = np.linalg.eigh  # the form's eigendecomposition (safelearn.moments.project_psd)
 
-    def raising(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        raise torch.linalg.LinAlgError("eigh failed to converge")
+    def raising(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise np.linalg.LinAlgError("eigh failed to converge")
 
-    def nan_row(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def nan_row(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lam, vec = eigh(Q)
-        lam = lam.clone()
+        lam = lam.copy()
         lam[..., 2:, 0] = float("nan")  # rows 2.. of a batch; a single (unbatched) call has no rows 2..
         return lam, vec
 
-    monkeypatch.setattr(torch.linalg, "eigh", raising)
+    monkeypatch.setattr(np.linalg, "eigh", raising)
     res = verify(model, barrier, x, u, 0.9, 0.0)
     assert res.n_failed == 4 and not res.admit.any() and torch.isinf(res.c).all()
-    monkeypatch.setattr(torch.linalg, "eigh", nan_row)
+    monkeypatch.setattr(np.linalg, "eigh", nan_row)
     res = verify(model, barrier, x, u, 0.9, 0.0)
     assert res.n_failed == 2 and not res.admit[2:].any() and torch.isfinite(res.c[:2]).all()
 
