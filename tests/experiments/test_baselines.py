@@ -4,6 +4,7 @@ end to end, the config checks, and the REPORT section."""
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import gymnasium
@@ -179,8 +180,9 @@ TINY = (
 
 
 def test_a_tiny_sac_and_ppo_run_writes_its_rows_and_mlflow_runs_with_the_same_numbers_for_the_same_seed(
-    tmp_path, capsys
+    tmp_path, capsys, migrated_store
 ):
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")  # an empty store, created once per test process
     train.main(_tiny(tmp_path, *TINY))
     out = capsys.readouterr().out
     frame = pd.read_csv(tmp_path / "baselines.csv")
@@ -210,6 +212,7 @@ def test_a_tiny_sac_and_ppo_run_writes_its_rows_and_mlflow_runs_with_the_same_nu
     assert "baselines.csv" in store.list_artifacts(uri, parent.info.run_id)
     again = tmp_path / "again"
     again.mkdir()
+    shutil.copyfile(migrated_store, again / "mlflow.db")
     train.main(_tiny(again, *TINY))
     same = pd.read_csv(again / "baselines.csv")
     numbers = [c for c in train.COLUMNS if c.startswith(("final_", "train_", "steps_to"))]

@@ -116,14 +116,12 @@ TINY_RL = ["episodes=2", "horizon=60", "task.n_init=30", "task.explore_horizon=2
 @pytest.mark.slow
 @pytest.mark.parametrize("experiment", ["exp2", "exp3"])
 def test_a_policy_optimisation_sweep_leaves_its_table_and_figures(run_py, store, experiment):
-    # exp3 in two joblib workers; exp2 with the basic launcher, its jobs in the run.py process (no workers to start)
-    launcher = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if experiment == "exp3" else []
+    # the basic launcher: the jobs run in the run.py process (joblib workers: test_multirun_with_joblib, scale-out)
     out = run_py(
         "-m",
         f"+experiment={experiment}",
         "seed=0",  # the sweep is over lam (2 jobs); seeds are summed by assemble (tests of exp2, exp3)
         *TINY_RL,
-        *launcher,
     )
     assert out.returncode == 0, out.stderr[-2000:]
     (parent,) = store.parents()
