@@ -40,11 +40,11 @@ sweep() {   # one multirun in the lane's log; its start and wall time on the ter
     echo "make reproduce [$LANE]: $* took $(( $(date +%s) - t0 )) s"
 }
 
-lane_a() {   # about half of the work: the pendulum's policy search, the model-free Mountain Car sweeps and Experiment 1
+lane_a() {   # about half of the work: the pendulum's model-based sweeps, the shielded sweep, the explorers and Experiment 1
     LANE=a
     sweep +experiment=exp3_pendulum_cma seed="$SEEDS"        # model-based pendulum with CMA-ES policy search (beyond the thesis)
     sweep +experiment=exp2_shield                            # the policy shielded by the QP filter (beyond the thesis), seeds 0-2
-    sweep +experiment=exp2 seed="$SEEDS"                     # figures 4.7-4.10: model-free, lam = 0 and 0.05
+    sweep +experiment=exp3_pendulum seed="$SEEDS"            # figures 4.15-4.16: model-based pendulum, lam = 0.1
     sweep +experiment=exp1_episodic                          # figure 4.6 and the explorer comparison
     sweep +experiment=explore_pendulum                       # the same protocol where the QP filter has authority
     sweep +experiment=exp1                                   # Table 4.3 (zeta sweep, GP model)
@@ -52,11 +52,11 @@ lane_a() {   # about half of the work: the pendulum's policy search, the model-f
     sweep +experiment=exp1_oracle                            # Table 4.3 with the true dynamics
 }
 
-lane_b() {   # the rest: model-based Mountain Car (actor-critic and CMA-ES) and the actor-critic on the pendulum
+lane_b() {   # the rest: model-based Mountain Car (actor-critic and CMA-ES) and the model-free sweeps
     LANE=b
     sweep +experiment=exp3 seed="$SEEDS"                     # figures 4.11-4.14: model-based, lam = 0 and 0.05
     sweep +experiment=exp3_cma seed="$SEEDS"                 # the same with CMA-ES policy search (beyond the thesis)
-    sweep +experiment=exp3_pendulum seed="$SEEDS"            # figures 4.15-4.16: model-based pendulum, lam = 0.1
+    sweep +experiment=exp2 seed="$SEEDS"                     # figures 4.7-4.10: model-free, lam = 0 and 0.05
     sweep +experiment=exp2_pendulum seed="$SEEDS"            # model-free reference on the pendulum (beyond the thesis)
 }
 
