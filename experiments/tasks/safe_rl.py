@@ -127,9 +127,8 @@ class Session(Record):
     what safe exploration gathers)."""
 
     data: Transitions = field(init=False)
-    _evaluated: list[torch.Tensor] = field(
-        default_factory=list, init=False
-    )  # the policy state last evaluated
+    # the policy's state (state_dict values) at the last evaluation
+    _evaluated: list[torch.Tensor] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         ctx, streams = self.ctx, self.ctx.streams

@@ -182,9 +182,9 @@ class ActorCritic:
         The closed-form steps run in numpy on views of the weights (a batch is a few hundred floats, where a
         numpy operation costs a fifth of a torch one); the parameter updates are torch's Adam (`_adam_step`)."""
         # Surrogate reward (3.13): r̃ = r − λ·penalty(c⁽ʳ⁾(x, u)); a failed c counts as a violation.
-        c_np = c.detach().numpy()
-        failed = ~np.isfinite(c_np)  # (b,)
-        penalty = lam * self._penalty_values(c_np)  # (b,)
+        c = c.detach()
+        failed = ~np.isfinite(c.numpy())  # (b,)
+        penalty = lam * self._penalty(c).numpy()  # (b,)
         surrogate = reward.detach().numpy() - penalty  # (b,)
         td_error, critic_loss = self._critic_step(phi.numpy(), phi_next.numpy(), terminal.numpy(), surrogate)
         phi_actor = phi if self.actor.features is self.critic.features else self.actor.features(x)
@@ -286,11 +286,6 @@ class ActorCritic:
         self.critic.load_state_dict(state["critic"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-
-    def _penalty_values(self, c: np.ndarray) -> np.ndarray:
-        """penalty(c) (b,) of a batch's c as numbers: c or max(c, 0), with non-finite c replaced by failed_c."""
-        c = np.where(np.isfinite(c), c, self.failed_c)
-        return c if self.penalty == "literal" else np.maximum(c, 0.0)
 
     def _penalty(self, c: Tensor) -> Tensor:
         """penalty(c) (b,): c or max(c, 0), with non-finite c replaced by failed_c (no gradient there)."""
