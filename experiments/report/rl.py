@@ -139,17 +139,29 @@ def rl_section(key: str) -> Callable[[Source], list[str]]:
 
 
 def timing(children: list) -> list[str]:
-    """Where an iteration's time goes: the last iteration's ``time/*`` metrics, mean over the runs."""
+    """Where an iteration's time goes: the last iteration's ``time/*`` metrics, mean over the runs; and the CPU
+    of the policy searches of a run (mean ± sd over the runs that searched). Times stay out of the tables."""
     times = pd.DataFrame(
         [{k[5:]: v for k, v in c.data.metrics.items() if k.startswith("time/")} for c in children]
     )
     if times.empty:
         return []
     parts = ", ".join(f"{name} {times[name].mean():.2f} s" for name in times.columns)
-    return [
-        f"Time of the last iteration, mean over {len(times)} runs: {parts} (total {times.sum(1).mean():.2f} s).",
-        "",
+    lines = [
+        f"Time of the last iteration, mean over {len(times)} runs: {parts} (total {times.sum(1).mean():.2f} s)."
     ]
+    searched = [c for c in children if c.data.metrics.get(s.SEARCH_CPU, 0.0) > 0]
+    if searched:
+        frame = pd.DataFrame([{**c.data.params, "cpu": c.data.metrics[s.SEARCH_CPU]} for c in searched])
+        by = [k for k in t.GROUPS if k in frame.columns and frame[k].nunique() > 1]
+        for key, group in frame.groupby(by) if by else [((), frame)]:
+            label = ", ".join(f"{k.split('.')[-1]} = {v}" for k, v in zip(by, key, strict=True))
+            sd = f" ± {group['cpu'].std():.1f}" if len(group) > 1 else ""
+            lines.append(
+                f"CPU of a run's policy searches{f' ({label})' if label else ''}: "
+                f"{group['cpu'].mean():.1f}{sd} s over {len(group)} runs."
+            )
+    return [" ".join(lines), ""]
 
 
 def _parent_artifacts(source: Source) -> list[str]:

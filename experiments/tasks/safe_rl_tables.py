@@ -1,6 +1,8 @@
 """The sweep table of Experiments 2-3 and its figures: per group (optimiser, λ, any other swept knob), each
 summary metric of `experiments.tasks.safe_rl_summary` over the seeds, in a column declared here once as a
 `Column` (its label in the table, the metric it is the mean of); the report reads the same constants.
+No column is a time: a table is a function of the configs, the seeds and the code, so a rerun writes the same
+bytes (the report states the times beside it, `experiments.report.rl.timing`).
 """
 
 from __future__ import annotations
@@ -45,7 +47,6 @@ TRUE_STEPS = Column("true steps", s.TRUE_STEPS)
 TO_SUCCESS = Column("true steps to first success", s.TRUE_STEPS_TO_SUCCESS)
 TO_SAFE_SUCCESS = Column("true steps to first safe success", s.TRUE_STEPS_TO_SAFE_SUCCESS)
 FINAL_LAM = Column("final λ", s.LAM)
-SEARCH_CPU = Column("search CPU s", s.SEARCH_CPU)  # only where a policy search ran
 # Only where the sweep evaluated the final policy behind the CBF-QP filter (task.shield=qp_filter).
 SHIELDED_SAFE = Column("shielded: seeds without an unsafe state", "shielded_safe")  # a count
 SHIELDED_RETURN = Column("shielded eval return", s.SHIELDED_EVAL_RETURN)
@@ -71,8 +72,6 @@ def columns(frame: pd.DataFrame, target: float | None) -> list[Column]:
     out = [success(target), SAFELY] + ([GOAL_SHARE] if target is None else [])
     out += [EVAL_RETURN, WORST_RETURN, MIN_STATE, EVAL_UNSAFE, ORACLE_VIOLATIONS, TRAINING_UNSAFE]
     out += [EXPLORATION_UNSAFE, TRUE_STEPS, TO_SUCCESS, TO_SAFE_SUCCESS, FINAL_LAM]
-    if frame.get(s.SEARCH_CPU, pd.Series([0.0])).fillna(0).gt(0).any():  # a policy search ran
-        out.append(SEARCH_CPU)
     if s.SHIELDED_EVAL_RETURN in frame.columns:  # task.shield: the final policy behind the filter
         out += [SHIELDED_SAFE, SHIELDED_RETURN, SHIELDED_UNSAFE, SHIELD_REPAIRS, SHIELD_FALLBACKS]
     return out

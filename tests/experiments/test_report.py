@@ -202,6 +202,34 @@ def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed()
     assert row0["optimiser"] == "actor-critic, λ = 0"
 
 
+def _searched(constraint: str, cpu: float, fit: float):
+    """A CMA-ES child run: its search CPU and the time of its last iteration's fit."""
+    return SimpleNamespace(
+        data=SimpleNamespace(
+            params={"optimizer._target_": "x.CMAPolicySearch", "optimizer.constraint": constraint},
+            metrics={"summary/search_cpu": cpu, "time/fit": fit},
+        )
+    )
+
+
+def test_the_timing_line_gives_the_search_cpu_per_group():
+    children = [_searched("chance", 60.0, 1.0), _searched("chance", 62.0, 3.0), _searched("state", 23.0, 2.0)]
+    (line, _) = report_rl.timing(children)
+    assert line.startswith("Time of the last iteration, mean over 3 runs: fit 2.00 s (total 2.00 s).")
+    assert "policy searches (constraint = chance): 61.0 ± 1.4 s over 2 runs." in line
+    assert line.endswith("policy searches (constraint = state): 23.0 s over 1 runs.")
+    assert "searches" not in report_rl.timing([_searched("chance", 0.0, 1.0)])[0]  # no search ran
+
+
+@pytest.mark.parametrize(  # baselines.csv is `make baselines`'s log of its runs: their ids and wall times
+    "table", sorted(p for p in RESULTS.glob("*.csv") if p.stem != "baselines"), ids=lambda p: p.stem
+)
+def test_no_table_of_make_reproduce_holds_a_time(table):
+    """A rerun must write the same bytes: times are in REPORT.md's timing lines, never in a table."""
+    header = table.read_text().splitlines()[0].lower()
+    assert not any(word in header for word in ("cpu", "time", "seconds", "wall")), header
+
+
 def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
     """The comparison draws on four sweeps: the report prints neither its selecting command nor that one parent.
     A single section prints the command its sweep was run with, seed list included."""
