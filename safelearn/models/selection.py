@@ -18,10 +18,9 @@ lowest index.
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
-
-from safelearn.models.kernel import rbf
 
 SELECTIONS = ("variance", "newest")
 
@@ -66,21 +65,27 @@ def greedy_variance_indices(
     d_i = K_ii − K_iS K_SS⁻¹ K_Si (>= σ²) is the variance of observation i given the chosen set S, builds
     the factor column l = (K[:, p] − L_S L_S[p]ᵀ)/√d_p from K[:, p] = κ(X, x_p)∘(ŪB̄ū_p) + σ²e_p and
     updates d −= l² (the chosen entries are masked out, so the pivot's own entry l_p is never needed).
-    O(size²·k) time, O(size·k) memory; ties go to the lowest index (deterministic).
+    O(size²·k) time, O(size·k) memory; ties go to the lowest index (deterministic). The size steps run in
+    numpy, whose per-call cost on these short vectors is a fraction of torch's.
     """
-    k = X.shape[0]
-    Xs = X / lengthscale
-    W = Ubar @ Bbar  # (k, 1+m)
-    d = (W * Ubar).sum(1) + noise  # (k,) K_ii, κ(x, x) = 1
-    factor = X.new_zeros(size, k)  # row j: column j of the pivoted factor
-    chosen = torch.empty(size, dtype=torch.long)
-    taken = torch.zeros(k, dtype=torch.bool)
+    Xs = (X / lengthscale).numpy()
+    Ub = Ubar.numpy()
+    W = Ub @ Bbar.numpy()  # (k, 1+m)
+    half_sq = 0.5 * np.einsum("ij,ij->i", Xs, Xs)
+    d = (W * Ub).sum(1) + noise  # (k,) K_ii, κ(x, x) = 1
+    k = Xs.shape[0]
+    factor = np.zeros((size, k))  # row j: column j of the pivoted factor
+    chosen = np.empty(size, dtype=np.int64)
+    taken = np.zeros(k, dtype=bool)
     for j in range(size):
-        p = int(torch.argmax(d))
+        p = int(np.argmax(d))
         chosen[j], taken[p] = p, True
-        col = rbf(Xs, Xs[p : p + 1])[:, 0] * (W @ Ubar[p])  # K[:, p] off the diagonal (l_p is unused)
-        col -= factor[:j].T @ factor[:j, p]
-        col /= d[p].sqrt()
+        log_k = Xs @ Xs[p] - half_sq[p] - half_sq  # as `kernel.rbf`: −½‖x_i − x_p‖²/ℓ², at most 0
+        col = np.exp(np.minimum(log_k, 0.0, out=log_k), out=log_k) * (W @ Ub[p])  # K[:, p] off the diagonal
+        col -= factor[:j, p] @ factor[:j]
+        col /= math.sqrt(d[p])
         factor[j] = col
-        d.sub_(col.square()).clamp_(min=noise).masked_fill_(taken, -math.inf)  # d >= σ² in exact arithmetic
-    return chosen.sort().values
+        d -= col * col
+        np.maximum(d, noise, out=d)  # d >= σ² in exact arithmetic
+        d[taken] = -np.inf
+    return torch.from_numpy(np.sort(chosen))
