@@ -23,6 +23,7 @@ Only applied transitions are gathered, as (x, u, ẋ) with ẋ the forward finit
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -36,6 +37,7 @@ from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 from safelearn.exploration.base import Explorer, Proposal
 from safelearn.models.base import DynamicsModel
+from safelearn.safety import CBCForm, chance_constraint
 
 ON_INFEASIBLE = ("skip", "apply")
 
@@ -114,21 +116,21 @@ class _Gathered:
 
 def admitted(
     proposal: Proposal,
-    model: DynamicsModel,
-    env: ControlAffineEnv,
-    x: Tensor,
+    form: CBCForm,
     constraint: ChanceConstraint,
     settings: Exploration,
     stats: EpisodeStats,
 ) -> bool:
-    """Lines 9–11 (and 13–16): whether the proposal is applied; counts rejections, repairs and failures."""
-    check = constraint.verify(model, env.barrier, x[None], proposal.u[None])
-    failed, admit = check.n_failed > 0, bool(check.admit[0])
+    """Lines 9–11 (and 13–16): whether the proposal is applied, by (3.7) on the cone form of its state (as
+    `ChanceConstraint.verify`: +inf where not computable, a failure); counts rejections, repairs and failures."""
+    c = float(chance_constraint(form, proposal.u[None], constraint.p, constraint.zeta, constraint.bound)[0])
+    check_failed = math.isinf(c)
+    failed, admit = check_failed, c < 0
     if proposal.filtered:
         stats.filtered += proposal.status == "solved"
         stats.infeasible += proposal.status == "fallback"
         failed = failed or proposal.status == "failed"  # one failure per step, the filter's or the check's
-        apply = settings.on_infeasible == "apply" and not check.n_failed
+        apply = settings.on_infeasible == "apply" and not check_failed
         admit = admit or (proposal.status == "fallback" and apply)
     stats.failed += failed
     stats.rejected += not admit
@@ -163,6 +165,9 @@ def explore_episode(
     obs, _ = env.reset(seed=seed, options=options)
     explorer.reset()
     stats, gathered, streak = EpisodeStats(), _Gathered(), 0  # streak: consecutive proposals not applied
+    at: tuple[Tensor, CBCForm] | None = (
+        None  # the cone form of the last state verified: a rejection keeps x_t
+    )
     for _ in range(settings.horizon):
         if settings.patience is not None and streak >= settings.patience:
             if settings.restart is None:
@@ -173,7 +178,8 @@ def explore_episode(
         stats.attempts += 1
         x = torch.as_tensor(obs, dtype=torch.float64)
         proposal = explorer.propose(x)  # line 8 (and 13 for a filter)
-        if not admitted(proposal, model, env, x, constraint, settings, stats):
+        at = at if at and torch.equal(at[0], x) else (x, constraint.form(model, env.barrier, x[None]))
+        if not admitted(proposal, at[1], constraint, settings, stats):
             streak += 1
             continue
         obs, reward, terminated, _, info = env.step(

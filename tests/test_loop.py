@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -44,6 +46,31 @@ def test_a_rejected_action_is_never_applied(car):
     data, stats = explore_episode(car, untrained, explorer, CONSTRAINT, Exploration(20), seed=0, x0=x0)
     assert (stats.applied, stats.rejected, len(data)) == (0, 20, 0)
     np.testing.assert_array_equal(car.state, x0)
+
+
+def test_each_state_is_verified_on_one_cone_form_and_every_proposal_as_verify_decides(car, monkeypatch):
+    """A rejection keeps x_t, so the next proposal reuses its form; each decision equals `verify`'s own."""
+    model = OracleModel(car)
+    forms, decisions = [], []
+    form = CONSTRAINT.form
+
+    def counted(model, barrier, x):
+        forms.append(x.clone())
+        return form(model, barrier, x)
+
+    class Recording(RandomExplorer):
+        def propose(self, x):
+            proposal = super().propose(x)
+            decisions.append(bool(CONSTRAINT.verify(model, car.barrier, x[None], proposal.u[None]).admit[0]))
+            return proposal
+
+    monkeypatch.setattr(ChanceConstraint, "form", lambda self, *args: counted(*args))
+    explorer = Recording(car.action_low, car.action_high, seed=1, hold=5)
+    x0 = np.array([-0.7, -0.03])  # heading left near x1 = -0.8: some random actions are refused
+    _, stats = explore_episode(car, model, explorer, CONSTRAINT, Exploration(300), seed=0, x0=x0)
+    assert stats.rejected > 0 and stats.applied <= len(forms) <= stats.applied + 1  # x_0 and each new state
+    assert not any(torch.equal(a, b) for a, b in itertools.pairwise(forms))  # a new form at a new state only
+    assert stats.applied == sum(decisions) and stats.rejected == len(decisions) - sum(decisions)
 
 
 class _StubFilter(Explorer):
