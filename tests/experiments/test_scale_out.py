@@ -4,6 +4,7 @@ sqlite backend and artifacts in tmp), from joblib workers and from submitit jobs
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -27,9 +28,11 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    """A tracking server with a fresh sqlite backend, serving artifacts from its own directory."""
+def server(tmp_path_factory, migrated_store):
+    """A tracking server on an empty, already migrated sqlite backend, serving artifacts from its own directory
+    (without MLflow's job executor, which these runs never use)."""
     root = tmp_path_factory.mktemp("server")
+    shutil.copyfile(migrated_store, root / "server.db")
     port = free_port()
     uri = f"http://127.0.0.1:{port}"
     log = (root / "server.log").open("w")
@@ -40,6 +43,7 @@ def server(tmp_path_factory):
         stdout=log,
         stderr=subprocess.STDOUT,
         start_new_session=True,
+        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
     )
     try:
         deadline = time.monotonic() + 180
