@@ -3,9 +3,9 @@
 #
 # Experiment 1 runs over seeds 0-4; the policy-optimisation sweeps of Experiments 2-3 over SEEDS (default
 # 0,1,2,3,4, the protocol results/ holds; SEEDS=0,1,2 is a quicker look), and the shielded sweep keeps its 3 seeds
-# either way (a QP per step). The sweeps run in two lanes side by side, one
-# job at a time each (two processes on two cores), balanced by their measured cost; each lane logs to its own
-# file and the terminal shows when each sweep starts and ends.
+# either way (a QP per step). The sweeps run in two lanes side by side, one job at a time each (two processes on
+# two cores), which take them from one queue, longest first; each lane logs to its own file and the terminal
+# shows when each sweep starts and ends.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -40,30 +40,48 @@ sweep() {   # one multirun in the lane's log; its start and wall time on the ter
     echo "make reproduce [$LANE]: $* took $(( $(date +%s) - t0 )) s"
 }
 
-lane_a() {   # about half of the work: the pendulum's model-based sweeps, the shielded sweep, the explorers and Experiment 1
-    LANE=a
-    sweep +experiment=exp3_pendulum_cma seed="$SEEDS"        # model-based pendulum with CMA-ES policy search (beyond the thesis)
-    sweep +experiment=exp2_shield                            # the policy shielded by the QP filter (beyond the thesis), seeds 0-2
-    sweep +experiment=exp3_pendulum seed="$SEEDS"            # figures 4.15-4.16: model-based pendulum, lam = 0.1
-    sweep +experiment=exp1_episodic                          # figure 4.6 and the explorer comparison
-    sweep +experiment=explore_pendulum                       # the same protocol where the QP filter has authority
-    sweep +experiment=exp1                                   # Table 4.3 (zeta sweep, GP model)
-    sweep +experiment=exp1_p                                 # Table 4.4 (p sweep, GP model)
-    sweep +experiment=exp1_oracle                            # Table 4.3 with the true dynamics
+# Every sweep, longest first (their measured wall times, docs/operations.md): two lanes take the next one
+# whenever they are free, so they end within about one short sweep of each other whatever a machine's speed.
+SWEEPS=(
+    "+experiment=exp3_pendulum_cma seed=$SEEDS"   # model-based pendulum with CMA-ES policy search (beyond the thesis)
+    "+experiment=exp3_cma seed=$SEEDS"            # Mountain Car with CMA-ES policy search (beyond the thesis)
+    "+experiment=exp3 seed=$SEEDS"                # figures 4.11-4.14: model-based, lam = 0 and 0.05
+    "+experiment=exp3_pendulum seed=$SEEDS"       # figures 4.15-4.16: model-based pendulum, lam = 0.1
+    "+experiment=exp2 seed=$SEEDS"                # figures 4.7-4.10: model-free, lam = 0 and 0.05
+    "+experiment=exp2_pendulum seed=$SEEDS"       # model-free reference on the pendulum (beyond the thesis)
+    "+experiment=exp2_shield"                     # the policy shielded by the QP filter (beyond the thesis), seeds 0-2
+    "+experiment=exp1_episodic"                   # figure 4.6 and the explorer comparison
+    "+experiment=explore_pendulum"                # the same protocol where the QP filter has authority
+    "+experiment=exp1_oracle"                     # Table 4.3 with the true dynamics
+    "+experiment=exp1"                            # Table 4.3 (zeta sweep, GP model)
+    "+experiment=exp1_p"                          # Table 4.4 (p sweep, GP model)
+)
+QUEUE="$LOGS/next"   # the index of the next sweep no lane has taken, under flock
+echo 0 >"$QUEUE"
+
+take() {   # prints the index of the next sweep and moves the queue on; fails when every sweep is taken
+    local i
+    {
+        flock 9
+        i=$(<"$QUEUE")
+        echo $((i + 1)) >"$QUEUE"
+    } 9>"$QUEUE.lock"
+    ((i < ${#SWEEPS[@]})) && echo "$i"
 }
 
-lane_b() {   # the rest: model-based Mountain Car (actor-critic and CMA-ES) and the model-free sweeps
-    LANE=b
-    sweep +experiment=exp3 seed="$SEEDS"                     # figures 4.11-4.14: model-based, lam = 0 and 0.05
-    sweep +experiment=exp3_cma seed="$SEEDS"                 # the same with CMA-ES policy search (beyond the thesis)
-    sweep +experiment=exp2 seed="$SEEDS"                     # figures 4.7-4.10: model-free, lam = 0 and 0.05
-    sweep +experiment=exp2_pendulum seed="$SEEDS"            # model-free reference on the pendulum (beyond the thesis)
+lane() {   # the sweeps this lane takes from the queue, one at a time, until none is left
+    LANE=$1
+    local i
+    while i=$(take); do
+        # shellcheck disable=SC2086  # a sweep's overrides are separate words
+        sweep ${SWEEPS[$i]} || return 1
+    done
 }
 
 # Each lane in its own process group (set -m), so that an interrupt ends both: their runs end KILLED.
 set -m
-lane_a & A=$!
-lane_b & B=$!
+lane a & A=$!
+lane b & B=$!
 set +m
 stop() { kill -TERM -- "-$A" "-$B" 2>/dev/null || true; wait || true; }
 trap 'echo "make reproduce: interrupted; stopping both lanes" >&2; stop; exit 130' INT TERM

@@ -253,9 +253,7 @@ def test_make_reproduce_runs_every_sweep_the_report_selects():
     script = [
         line.strip() for line in (RESULTS.parent / "experiments" / "reproduce.sh").read_text().splitlines()
     ]
-    commands = [
-        line.split("#")[0].removeprefix("sweep ").strip() for line in script if line.startswith("sweep +")
-    ]
+    commands = [line.split("#")[0].strip().strip('"') for line in script if line.startswith('"+experiment=')]
     assert len(commands) == 12 and not any(extra_overrides(c) for c in commands)
     run = {c.split()[0].removeprefix("+experiment=") for c in commands}
     assert {s.sweep for s in sections()} | {sweep for _, _, sweep, _ in COMPARISON} <= run
