@@ -92,8 +92,9 @@ def test_bad_values_are_refused_and_the_policy_explorer_builds(override, key):
 @pytest.mark.slow
 def test_a_cma_policy_reaches_gymnasiums_goal_from_101_starts_without_entering_the_unsafe_set(tmp_path):
     """The policy-search issue's check: one seed of `+experiment=exp3 optimizer=cma` (the thesis's chance
-    constraint on the GP), its policy.pt loaded with load_policy, on gymnasium's own MountainCarContinuous-v0."""
-    (cfg,) = check_command_line(["+experiment=exp3", "optimizer=cma", "episodes=2", "seed=0"])
+    constraint on the GP), its policy.pt loaded with load_policy, on gymnasium's own MountainCarContinuous-v0.
+    One iteration: its 40-generation search is the policy the protocol keeps until iteration 5 (warm_every 4)."""
+    (cfg,) = check_command_line(["+experiment=exp3", "optimizer=cma", "episodes=1", "seed=0"])
     ctx = runner.build(cfg)
     tracker = MemoryTracker()
     summary = train(ctx, tracker)
