@@ -41,7 +41,7 @@ baselines: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.verify
 	$(PY) -m benchmarks.qp_filter
-	$(PY) -m benchmarks.gp_fit
+	$(PY) -m benchmarks.gp_fit --against
 	$(PY) -m benchmarks.iterations
 
 lint: $(STAMP)

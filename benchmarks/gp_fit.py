@@ -12,17 +12,25 @@ u ~ U(±7.5)). Measured in one process, best of `repeats` wall times, each fit o
                       experiment's refit after an episode)
 
 and J, the per-datum objective (log p(Y) + log priors) / (kn), of the Adam and the L-BFGS fit. The target is a
-cold fit at k = 500 at least 5x faster than the 200 Adam steps; the ratio against the code before this
-training (commit 0e7695c, measured in a subprocess) is in the README's reproduction notes.
+cold fit at k = 500 at least 5x faster than the 200 Adam steps.
 
-Usage: python -m benchmarks.gp_fit [--quick]
+``--against REV`` also times the fit of the code at commit REV (default 0e7695c, the last before this training,
+with the model config its experiments used: 200 Adam steps from a data-based start) against the working tree's
+default fit, on the same Mountain Car data at k = 500: each in a fresh subprocess with this process's environment
+(the pinned numerics), REV's `safelearn/` unpacked by `git archive` into a temporary directory.
+
+Usage: python -m benchmarks.gp_fit [--quick] [--against REV]
 """
 
 import argparse
 import math
 import os
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from tabulate import tabulate
@@ -32,6 +40,23 @@ from safelearn.models.mvgp import MatrixVariateGP
 
 DT = torch.float64
 TARGET = 5.0  # cold L-BFGS fit vs 200 Adam steps at k = 500
+ROOT = Path(__file__).resolve().parents[1]
+BEFORE = "0e7695c"  # the last commit before the MAP training (issue 17)
+# the model its experiments used (conf/model/mvgp.yaml at BEFORE)
+BEFORE_MODEL = "MatrixVariateGP(2, 1, iterations=200, optimizer='adam', lr=0.1, warm_start=False)"
+TIMER = """
+import sys, time, torch
+from safelearn.models.mvgp import MatrixVariateGP
+X, U, Xdot = torch.load(sys.argv[1])
+make = lambda: {model}
+make().fit(X[:30], U[:30], Xdot[:30])  # warm-up (gpytorch, autograd)
+best = float("inf")
+for _ in range(int(sys.argv[2])):
+    start = time.perf_counter()
+    make().fit(X, U, Xdot)
+    best = min(best, time.perf_counter() - start)
+print(best)
+"""
 
 
 def car_data(k: int, gen: torch.Generator) -> tuple[torch.Tensor, ...]:
@@ -102,9 +127,36 @@ def measure(data: tuple[torch.Tensor, ...], repeats: int) -> dict[str, object]:
     }
 
 
+def against(rev: str, data: tuple[torch.Tensor, ...], repeats: int) -> tuple[float, float]:
+    """Best wall time of a cold fit on `data` by the code at commit `rev` (BEFORE_MODEL) and by the working tree
+    (the defaults), each in a fresh subprocess with this process's environment."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        torch.save(data, tmp / "data.pt")
+        (tmp / "before").mkdir()
+        archive = subprocess.run(
+            ["git", "archive", rev, "safelearn"], cwd=ROOT, capture_output=True, check=True
+        )
+        subprocess.run(["tar", "-x", "-C", str(tmp / "before")], input=archive.stdout, check=True)
+
+        def seconds(cwd: Path, model: str) -> float:  # `python -c` imports safelearn from cwd first
+            timer = [sys.executable, "-c", TIMER.format(model=model), str(tmp / "data.pt"), str(repeats)]
+            out = subprocess.run(timer, cwd=cwd, capture_output=True, text=True, check=True)
+            return float(out.stdout.split()[-1])
+
+        return seconds(tmp / "before", BEFORE_MODEL), seconds(ROOT, "MatrixVariateGP(2, 1)")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="k = 100 and 500 on Mountain Car, one repeat")
+    parser.add_argument(
+        "--against",
+        nargs="?",
+        const=BEFORE,
+        metavar="REV",
+        help=f"also time the fit at REV (default {BEFORE})",
+    )
     args = parser.parse_args(argv)
     cases = [("Mountain Car", car_data, 100), ("Mountain Car", car_data, 500)]
     if not args.quick:
@@ -154,6 +206,13 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"cold fit at k = 500 (Mountain Car): {ratio_500:.1f}x the 200 Adam steps, {verdict} the target {TARGET:g}x"
     )
+    if args.against:
+        before, now = against(args.against, car_data(500, torch.Generator().manual_seed(1)), repeats)
+        verdict = "meets" if before / now >= TARGET else "MISSES"
+        print(
+            f"cold fit at k = 500 (Mountain Car), fresh subprocesses: {args.against} {before:.3f} s, this tree "
+            f"{now:.3f} s: {before / now:.1f}x, {verdict} the target {TARGET:g}x"
+        )
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
 
 
