@@ -146,10 +146,11 @@ def timing(children: list) -> list[str]:
     )
     if times.empty:
         return []
-    parts = ", ".join(f"{name} {times[name].mean():.2f} s" for name in times.columns)
-    lines = [
-        f"Time of the last iteration, mean over {len(times)} runs: {parts} (total {times.sum(1).mean():.2f} s)."
-    ]
+    wall = [name for name in times.columns if not name.endswith("_cpu")]  # a *_cpu is a CPU time, not a part
+    parts = ", ".join(f"{name} {times[name].mean():.2f} s" for name in wall)
+    cpu = "".join(f"; {name} {times[name].mean():.2f} s" for name in times.columns if name not in wall)
+    total = times[wall].sum(axis=1).mean()
+    lines = [f"Time of the last iteration, mean over {len(times)} runs: {parts} (total {total:.2f} s{cpu})."]
     searched = [c for c in children if c.data.metrics.get(s.SEARCH_CPU, 0.0) > 0]
     if searched:
         frame = pd.DataFrame([{**c.data.params, "cpu": c.data.metrics[s.SEARCH_CPU]} for c in searched])

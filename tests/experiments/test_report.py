@@ -221,6 +221,17 @@ def test_the_timing_line_gives_the_search_cpu_per_group():
     assert "searches" not in report_rl.timing([_searched("chance", 0.0, 1.0)])[0]  # no search ran
 
 
+def test_the_last_iterations_total_adds_its_wall_times_not_the_search_cpu():
+    """time/search_cpu is the CPU of time/search's wall time: the total adds the parts, the CPU shows beside it."""
+    run = _searched("chance", 60.0, 1.0)
+    run.data.metrics |= {"time/search": 10.0, "time/search_cpu": 9.5, "time/explore": 0.5}
+    (line, _) = report_rl.timing([run])
+    assert line.startswith(
+        "Time of the last iteration, mean over 1 runs: fit 1.00 s, search 10.00 s, explore 0.50 s "
+        "(total 11.50 s; search_cpu 9.50 s)."
+    )
+
+
 @pytest.mark.parametrize(  # baselines.csv is `make baselines`'s log of its runs: their ids and wall times
     "table", sorted(p for p in RESULTS.glob("*.csv") if p.stem != "baselines"), ids=lambda p: p.stem
 )
