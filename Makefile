@@ -25,7 +25,7 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup -m "not slow and not e2e"
 
 # SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); the default is the 5-seed protocol that
-# results/ holds (about 26 minutes on 2 cores, docs/operations.md); SEEDS=0,1,2 is a quicker look. Experiment 1 runs 0-4.
+# results/ holds (24-26 minutes on 2 cores, docs/operations.md); SEEDS=0,1,2 is a quicker look. Experiment 1 runs 0-4.
 SEEDS ?= 0,1,2,3,4
 
 reproduce: $(STAMP)
