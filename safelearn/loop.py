@@ -124,8 +124,8 @@ def admitted(
     """Lines 9–11 (and 13–16): whether the proposal is applied, by (3.7) on the cone form of its state (as
     `ChanceConstraint.verify`: +inf where not computable, a failure); counts rejections, repairs and failures."""
     c = float(chance_constraint(form, proposal.u[None], constraint.p, constraint.zeta, constraint.bound)[0])
-    check_failed = math.isinf(c)
-    failed, admit = check_failed, c < 0
+    check_failed, admit = math.isinf(c), c < 0
+    failed = check_failed
     if proposal.filtered:
         stats.filtered += proposal.status == "solved"
         stats.infeasible += proposal.status == "fallback"
@@ -165,9 +165,8 @@ def explore_episode(
     obs, _ = env.reset(seed=seed, options=options)
     explorer.reset()
     stats, gathered, streak = EpisodeStats(), _Gathered(), 0  # streak: consecutive proposals not applied
-    at: tuple[Tensor, CBCForm] | None = (
-        None  # the cone form of the last state verified: a rejection keeps x_t
-    )
+    # the cone form of the last state verified: a rejection keeps x_t, so the next proposal reuses it
+    at: tuple[Tensor, CBCForm] | None = None
     for _ in range(settings.horizon):
         if settings.patience is not None and streak >= settings.patience:
             if settings.restart is None:
