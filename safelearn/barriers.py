@@ -10,14 +10,18 @@ and k_alpha = (k_1, ..., k_r) must make s^r + k_r s^{r-1} + ... + k_1 Hurwitz so
 the stable linear system (2.24) allows (`check_k_alpha`). The exact CBC of the true system and the ECBF's
 invariant set are in `safelearn.ecbf`.
 
-Shapes: states x (b, n), actions u (b, m); h (b,), ∇h (b, n), ∇²h (b, n, n).
+A system's safe set is the intersection of J such sets, C = ∩_j {h_j(x) >= 0}: a `BarrierSet` of named barriers,
+each with its own relative degree and gains (the two ends of a track and a pole-angle limit, say). A state is
+safe iff every h_j(x) >= 0; the chance constraint over the whole set is in `safelearn.chance`.
+
+Shapes: states x (b, n), actions u (b, m); h (b,), ∇h (b, n), ∇²h (b, n, n); a set's h (b, J).
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Self
 
 import numpy as np
@@ -26,7 +30,7 @@ from torch import Tensor
 
 from safelearn.errors import ArgumentError
 
-__all__ = ["AngularSectorBarrier", "Barrier", "HalfSpaceBarrier", "check_k_alpha"]
+__all__ = ["AngularSectorBarrier", "Barrier", "BarrierSet", "HalfSpaceBarrier", "check_k_alpha"]
 
 
 def _routh_first_column(coefficients: np.ndarray) -> np.ndarray:
@@ -240,3 +244,114 @@ class AngularSectorBarrier(Barrier):
         out = x.new_zeros(*x.shape, x.shape[-1])
         out[:, self.index, self.index] = torch.cos(x[:, self.index] - self.center)
         return out
+
+
+class BarrierSet:
+    """The safe set C = ∩_j {h_j >= 0} of J named barriers (J >= 1), each with its own relative degree and gains.
+
+    A state is safe iff every h_j(x) >= 0. Iterating yields the barriers in order; ``set[j]`` and ``set["name"]``
+    index them.
+
+    Args:
+        barriers: a Barrier (a set of one, named ``name``), a sequence of Barriers (named ``h0``, ``h1``, ...
+            unless ``names`` is given) or a mapping name -> Barrier (in its order).
+        names: one distinct identifier per barrier, for a sequence (metric names: ``eval/min_h/<name>``).
+        name: the name of a single barrier.
+    """
+
+    def __init__(
+        self,
+        barriers: Barrier | Sequence[Barrier] | Mapping[str, Barrier],
+        names: Sequence[str] | None = None,
+        name: str = "h",
+    ) -> None:
+        if isinstance(barriers, BarrierSet):
+            items = list(zip(barriers.names, barriers.barriers, strict=True))
+        elif isinstance(barriers, Barrier):
+            items = [(name, barriers)]
+        elif isinstance(barriers, Mapping):
+            items = list(barriers.items())
+        elif isinstance(barriers, Sequence) and not isinstance(barriers, str):
+            labels = [f"h{j}" for j in range(len(barriers))] if names is None else list(names)
+            if len(labels) != len(barriers):
+                raise ArgumentError(f"names={names!r} must name each of the {len(barriers)} barriers once")
+            items = list(zip(labels, barriers, strict=True))
+        else:
+            raise ArgumentError(
+                f"barriers must be a Barrier, a sequence or a mapping of Barriers; got {barriers!r}"
+            )
+        if not items:
+            raise ArgumentError("a BarrierSet needs at least one barrier; got none")
+        for label, barrier in items:
+            if not isinstance(barrier, Barrier):
+                raise ArgumentError(f"barrier {label!r} must be a Barrier; got {barrier!r}")
+            if not (isinstance(label, str) and label.isidentifier()):
+                raise ArgumentError(f"barrier name {label!r} must be an identifier such as 'track_right'")
+        labels = [label for label, _ in items]
+        if len(set(labels)) != len(labels):
+            raise ArgumentError(f"barrier names must be distinct; got {labels}")
+        self.names: tuple[str, ...] = tuple(labels)
+        self.barriers: tuple[Barrier, ...] = tuple(barrier for _, barrier in items)
+
+    def __len__(self) -> int:
+        return len(self.barriers)
+
+    def __iter__(self) -> Iterator[Barrier]:
+        return iter(self.barriers)
+
+    def __getitem__(self, key: int | str) -> Barrier:
+        if isinstance(key, str):
+            if key not in self.names:
+                raise ArgumentError(f"no barrier named {key!r}; the set has {list(self.names)}")
+            return self.barriers[self.names.index(key)]
+        return self.barriers[key]
+
+    def __repr__(self) -> str:
+        parts = zip(self.names, self.barriers, strict=True)
+        inner = ", ".join(f"{name}={type(b).__name__}(r={b.relative_degree})" for name, b in parts)
+        return f"BarrierSet({inner})"
+
+    def h(self, x: Tensor) -> Tensor:
+        """Every barrier's value: (b, n) -> (b, J)."""
+        return torch.stack([barrier.h(x) for barrier in self.barriers], dim=-1)
+
+    def min_h(self, x: Tensor) -> Tensor:
+        """The smallest barrier value min_j h_j(x), >= 0 iff x is safe: (b, n) -> (b,)."""
+        values = self.h(x)
+        return values[..., 0] if len(self) == 1 else values.min(dim=-1).values
+
+    def is_safe(self, x: Tensor) -> Tensor:
+        """Membership of C = ∩_j {h_j >= 0}: (b, n) -> (b,) bool."""
+        return (self.h(x) >= 0.0).all(dim=-1)
+
+    def with_gains(
+        self, k_alpha: Sequence[float] | Sequence[Sequence[float]] | Mapping[str, Sequence[float]]
+    ) -> Self:
+        """The same barriers with other ECBF gains: one gain vector for every barrier (they must share a relative
+        degree), one per barrier in order, or a mapping name -> gains for some of them."""
+        if isinstance(k_alpha, Mapping):
+            unknown = set(k_alpha) - set(self.names)
+            if unknown:
+                raise ArgumentError(f"no barriers named {sorted(unknown)}; the set has {list(self.names)}")
+            gains = [k_alpha.get(name) for name in self.names]
+        elif _per_barrier(k_alpha):
+            if len(k_alpha) != len(self):
+                raise ArgumentError(
+                    f"k_alpha={k_alpha!r}: one gain vector per barrier ({len(self)}) is needed"
+                )
+            gains = list(k_alpha)
+        else:
+            gains = [k_alpha] * len(self)
+        barriers = [b if g is None else b.with_gains(g) for b, g in zip(self.barriers, gains, strict=True)]
+        return type(self)(dict(zip(self.names, barriers, strict=True)))
+
+
+def _per_barrier(k_alpha: object) -> bool:
+    """Whether gains are one vector per barrier (a 2-D array, or a sequence of sequences, ragged allowed)."""
+    if isinstance(k_alpha, Tensor | np.ndarray):
+        return k_alpha.ndim == 2
+    return len(k_alpha) > 0 and all(
+        (isinstance(g, Sequence) and not isinstance(g, str))
+        or (isinstance(g, Tensor | np.ndarray) and g.ndim >= 1)
+        for g in k_alpha
+    )

@@ -4,8 +4,19 @@
 
 with κ = √(p/(1−p)) (Cantelli, thesis (3.6)) or Φ⁻¹(p) (``bound="gaussian"``), (c, L) the cone form of
 CBC⁽ʳ⁾ at x under a dynamics belief (`safelearn.safety.cbc_form`). Built once per run from the thesis knobs
-and passed where (p, ζ, bound) would travel; the model and the barrier are given per call, since the belief
+and passed where (p, ζ, bound) would travel; the model and the barriers are given per call, since the belief
 changes as the GP is refit. Fail safe as `safelearn.safety`: what cannot be computed is +inf (rejected).
+
+Several barriers (a `BarrierSet` of J): the constraint holds **jointly**, P(CBC_j(x, u) > ζ for every j) >= p.
+Each barrier gets the confidence p_J = 1 − (1 − p)/J (p itself for J = 1) and its own cone,
+
+    c_j(x, u) = κ_J·‖L_jᵀū‖ + ζ − c_jᵀū,   κ_J = κ(p_J),      c(x, u) = max_j c_j(x, u) < 0,
+
+so each cone bounds P(CBC_j <= ζ) by 1 − p_J (Cantelli, or the Gaussian quantile for r = 1), and Boole's
+inequality bounds the probability that any barrier's condition fails by Σ_j (1 − p_J) = 1 − p. This needs no
+assumption on how the J conditions depend on each other (they share the GP's F and are correlated). The joint c
+is convex in u (a maximum of cones), so the filter's problem stays a second-order cone program, one cone per
+barrier.
 
 `constraint_fn(form, p, zeta, bound)` is (3.7) at the fixed states of a form as a function of the actions,
 differentiable in u. Its value equals :func:`safelearn.safety.chance_constraint`, but that function is not safely
@@ -20,21 +31,66 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier
+from safelearn.barriers import Barrier, BarrierSet
 from safelearn.errors import ArgumentError
 from safelearn.models.base import DynamicsModel
-from safelearn.safety import BOUNDS, CBCForm, Verification, cbc_form, confidence_factor, verify
+from safelearn.safety import (
+    BOUNDS,
+    CBCForm,
+    SetForm,
+    as_pair,
+    broadcast,
+    cbc_forms,
+    confidence_factor,
+    evaluate_form,
+)
 
-_CHUNK = 20_000  # states per cbc_form call in `values` (bounds the (b, ·, k) buffers of a GP's jet)
+_CHUNK = 20_000  # states per cbc_forms call in `values` (bounds the (b, ·, k) buffers of a GP's jet)
+
+
+class JointVerification(NamedTuple):
+    """`ChanceConstraint.verify` of b state-action pairs against the J barriers of a set.
+
+    Attributes:
+        admit: (b,) bool, c(x, u) = max_j c_j(x, u) < 0 and finite.
+        c: (b,) the joint constraint max_j c_j; +inf where any barrier's could not be computed.
+        each: (b, J) c_j(x, u) of each barrier (with κ_J); +inf where not computable.
+        mean: (b, J) E[CBC_j(x, u)]; NaN where not computable.
+        var: (b, J) Var[CBC_j(x, u)]; NaN where not computable.
+        n_failed: pairs rejected because something was non-finite or failed.
+    """
+
+    admit: Tensor
+    c: Tensor
+    each: Tensor
+    mean: Tensor
+    var: Tensor
+    n_failed: int
+
+    @property
+    def binding(self) -> Tensor:
+        """(b,) the index of the barrier with the largest c_j (the one that decides)."""
+        return self.each.argmax(dim=-1)
+
+
+def joint(each: Tensor) -> Tensor:
+    """max_j c_j over the last axis: (..., J) -> (...) (the values themselves for J = 1)."""
+    return each[..., 0] if each.shape[-1] == 1 else each.amax(dim=-1)
+
+
+def as_set(barriers: Barrier | BarrierSet) -> BarrierSet:
+    """A BarrierSet (one Barrier becomes a set of one)."""
+    return barriers if isinstance(barriers, BarrierSet) else BarrierSet(barriers)
 
 
 @dataclass(frozen=True)
 class ChanceConstraint:
-    """The chance constraint (3.7) with confidence p ∈ (0, 1), margin ζ >= 0 and a concentration bound.
+    """The chance constraint (3.7) with joint confidence p ∈ (0, 1), margin ζ >= 0 and a concentration bound.
 
     Raises:
         ArgumentError: p outside (0, 1), ζ negative or not finite, an unknown bound, or ``bound="gaussian"``
@@ -52,28 +108,68 @@ class ChanceConstraint:
         if not (isinstance(self.zeta, int | float) and 0.0 <= self.zeta < float("inf")):
             raise ArgumentError(f"zeta={self.zeta!r}: must be a finite number >= 0")
 
-    @property
-    def kappa(self) -> float:
-        """κ of (3.6)-(3.7)."""
-        return confidence_factor(self.p, self.bound)
+    def p_each(self, J: int) -> float:
+        """The confidence p_J = 1 − (1 − p)/J of each of J barriers (Boole's inequality; p for J = 1)."""
+        if isinstance(J, bool) or not isinstance(J, int) or J < 1:
+            raise ArgumentError(f"J={J!r}: the number of barriers must be an int >= 1")
+        return self.p if J == 1 else 1.0 - (1.0 - self.p) / J
 
-    def form(self, model: DynamicsModel, barrier: Barrier, x: Tensor) -> CBCForm:
-        """The cone form (c, L) of CBC⁽ʳ⁾ at the states x (b, n) under ``model``."""
-        return cbc_form(model, barrier, x)
+    def kappa(self, J: int = 1) -> float:
+        """κ of (3.6)-(3.7) for each barrier of a set of J."""
+        return confidence_factor(self.p_each(J), self.bound)
 
-    def function(self, form: CBCForm) -> Callable[[Tensor], Tensor]:
-        """u (b, m) -> c⁽ʳ⁾ (b,) at the states of ``form``, differentiable in u (+inf where not computable)."""
-        return constraint_fn(form, self.p, self.zeta, self.bound)
+    def form(self, model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor) -> SetForm:
+        """The cone forms (c_j, L_j) of every barrier's CBC at the states x (b, n) under ``model``."""
+        return cbc_forms(model, as_set(barriers), x)
 
-    def verify(self, model: DynamicsModel, barrier: Barrier, x: Tensor, u: Tensor) -> Verification:
-        """Admit iff c⁽ʳ⁾(x, u) < 0 (`safelearn.safety.verify`)."""
-        return verify(model, barrier, x, u, p=self.p, zeta=self.zeta, bound=self.bound)
+    def function_each(self, form: SetForm) -> Callable[[Tensor], Tensor]:
+        """u (b, m) -> c_j (b, J) at the states of ``form``, differentiable in u (+inf where not computable)."""
+        J = form.c.shape[1]
+        fns = [constraint_fn(form.barrier(j), self.p_each(J), self.zeta, self.bound) for j in range(J)]
+        return lambda u: torch.stack([fn(u) for fn in fns], dim=-1)
+
+    def function(self, form: SetForm) -> Callable[[Tensor], Tensor]:
+        """u (b, m) -> c = max_j c_j (b,) at the states of ``form``, differentiable in u (+inf where not
+        computable)."""
+        if form.c.shape[1] == 1:
+            return constraint_fn(form.barrier(0), self.p, self.zeta, self.bound)
+        each = self.function_each(form)
+        return lambda u: joint(each(u))
+
+    def evaluate(self, form: SetForm, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """mean (b, J), var (b, J) and c_j (b, J) of actions u (b, m) at the states of ``form`` (3.7), by the
+        arithmetic of `safelearn.safety.verify`; NaN / NaN / +inf where not computable."""
+        return evaluate_form(form, u, self.kappa(form.c.shape[1]), self.zeta)
+
+    def verify(
+        self, model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor, u: Tensor
+    ) -> JointVerification:
+        """Admit iff c(x, u) = max_j c_j(x, u) < 0 (each finite). x (b, n) or (n,), u (b, m) or (m,); a single
+        state is broadcast against many actions, a single action against many states."""
+        x, u = as_pair(model, x, u)
+        form, u = broadcast(self.form(model, barriers, x), u)
+        mean, var, each = self.evaluate(form, u)
+        c = joint(each)
+        return JointVerification(c < 0, c, each, mean, var, int(torch.isinf(c).sum()))
 
     @torch.no_grad()
-    def values(self, model: DynamicsModel, barrier: Barrier, x: Tensor, u: Tensor) -> Tensor:
-        """c⁽ʳ⁾(x_i, u_i) for many pairs (x (N, n), u (N, m)) in chunks: (N,), +inf where not computable."""
+    def values_each(
+        self, model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor, u: Tensor
+    ) -> Tensor:
+        """c_j(x_i, u_i) for many pairs (x (N, n), u (N, m)) in chunks: (N, J), +inf where not computable."""
+        barriers = as_set(barriers)
         out = [
-            self.function(self.form(model, barrier, xs))(us)
+            self.function_each(self.form(model, barriers, xs))(us)
+            for xs, us in zip(torch.split(x, _CHUNK), torch.split(u, _CHUNK), strict=True)
+        ]
+        return torch.cat(out) if out else x.new_zeros(0, len(barriers))
+
+    @torch.no_grad()
+    def values(self, model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor, u: Tensor) -> Tensor:
+        """c(x_i, u_i) = max_j c_j for many pairs (x (N, n), u (N, m)) in chunks: (N,), +inf where not
+        computable."""
+        out = [
+            self.function(self.form(model, barriers, xs))(us)
             for xs, us in zip(torch.split(x, _CHUNK), torch.split(u, _CHUNK), strict=True)
         ]
         return torch.cat(out) if out else x.new_zeros(0)

@@ -21,7 +21,7 @@ from torch.func import grad, vmap
 from safelearn.barriers import Barrier
 from safelearn.errors import ArgumentError
 
-__all__ = ["InvariantCheck", "ecbf_invariant", "ecbf_poles", "true_cbc"]
+__all__ = ["InvariantCheck", "control_term", "ecbf_invariant", "ecbf_poles", "true_cbc"]
 
 
 def true_cbc(
@@ -82,6 +82,23 @@ def true_cbc(
     p = vmap(grad(_lf_h_single(barrier, drift)))(x)  # ∇(L_f h), (b, n)
     lf_h = (a * f).sum(-1)
     return (p * xdot).sum(-1) + k[0] * h + k[1] * lf_h
+
+
+def control_term(
+    barrier: Barrier, drift: Callable[[Tensor], Tensor], gain: Callable[[Tensor], Tensor], x: Tensor
+) -> Tensor:
+    """The control term L_g L_f^{r-1} h(x) of CBC⁽ʳ⁾ (the factor of u in (2.18)): (b, n) -> (b, m).
+
+    r = 1: ∇hᵀg;  r = 2: ∇(L_f h)ᵀg. Where it vanishes the action has no authority over the barrier's condition:
+    the CBF-QP cannot repair an action there, and the condition is met or broken by the state alone (a quadratic
+    track barrier h = x_max² − p² at p = 0, say). By automatic differentiation, as `true_cbc`.
+    """
+    r = barrier.relative_degree
+    if r not in (1, 2):
+        raise NotImplementedError(f"control_term supports relative degree r = 1 or 2, got r = {r}")
+    g = gain(x)  # (b, n, m)
+    a = vmap(grad(_h_single(barrier)))(x) if r == 1 else vmap(grad(_lf_h_single(barrier, drift)))(x)
+    return (a.unsqueeze(-1) * g).sum(-2)
 
 
 def _h_single(barrier: Barrier) -> Callable[[Tensor], Tensor]:

@@ -31,13 +31,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safelearn.chance import ChanceConstraint
+from safelearn.chance import ChanceConstraint, joint
 from safelearn.data import Transitions
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 from safelearn.exploration.base import Explorer, Proposal
 from safelearn.models.base import DynamicsModel
-from safelearn.safety import CBCForm, chance_constraint
+from safelearn.safety import SetForm
 
 ON_INFEASIBLE = ("skip", "apply")
 
@@ -116,14 +116,15 @@ class _Gathered:
 
 def admitted(
     proposal: Proposal,
-    form: CBCForm,
+    form: SetForm,
     constraint: ChanceConstraint,
     settings: Exploration,
     stats: EpisodeStats,
 ) -> bool:
-    """Lines 9–11 (and 13–16): whether the proposal is applied, by (3.7) on the cone form of its state (as
-    `ChanceConstraint.verify`: +inf where not computable, a failure); counts rejections, repairs and failures."""
-    c = float(chance_constraint(form, proposal.u[None], constraint.p, constraint.zeta, constraint.bound)[0])
+    """Lines 9–11 (and 13–16): whether the proposal is applied, by the joint (3.7) over the system's barriers on
+    the cone forms of its state (as `ChanceConstraint.verify`: +inf where not computable, a failure); counts
+    rejections, repairs and failures."""
+    c = float(joint(constraint.evaluate(form, proposal.u[None])[2])[0])
     check_failed, admit = math.isinf(c), c < 0
     failed = check_failed
     if proposal.filtered:
@@ -166,7 +167,7 @@ def explore_episode(
     explorer.reset()
     stats, gathered, streak = EpisodeStats(), _Gathered(), 0  # streak: consecutive proposals not applied
     # the cone form of the last state verified: a rejection keeps x_t, so the next proposal reuses it
-    at: tuple[Tensor, CBCForm] | None = None
+    at: tuple[Tensor, SetForm] | None = None
     for _ in range(settings.horizon):
         if settings.patience is not None and streak >= settings.patience:
             if settings.restart is None:
@@ -177,7 +178,7 @@ def explore_episode(
         stats.attempts += 1
         x = torch.as_tensor(obs, dtype=torch.float64)
         proposal = explorer.propose(x)  # line 8 (and 13 for a filter)
-        at = at if at and torch.equal(at[0], x) else (x, constraint.form(model, env.barrier, x[None]))
+        at = at if at and torch.equal(at[0], x) else (x, constraint.form(model, env.barriers, x[None]))
         if not admitted(proposal, at[1], constraint, settings, stats):
             streak += 1
             continue

@@ -12,14 +12,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safelearn.models.base import DynamicsModel
+from safelearn.models.base import Jet, Posterior
 
 
-def form_r1(
-    model: DynamicsModel, x: Tensor, h: Tensor, a: Tensor, k_alpha: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
-    """DESIGN §2.2: c = Mᵀa + k1·h·e0, Q = (aᵀAa)·B; returns c (b, 1+m), Q (b, 1+m, 1+m), ok (b,)."""
-    post = model.posterior(x)
+def form_r1(post: Posterior | Jet, h: Tensor, a: Tensor, k_alpha: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """DESIGN §2.2 from the belief at the states (its M, B, A): c = Mᵀa + k1·h·e0, Q = (aᵀAa)·B; returns
+    c (b, 1+m), Q (b, 1+m, 1+m), ok (b,)."""
     M, B, A = _np(post.M), _sym(_np(post.B)), _sym(_np(post.A))
     h, a = _np(h), _np(a)
     ok = _finite_rows(h, a, M, B) & bool(np.isfinite(A).all())
@@ -30,11 +28,9 @@ def form_r1(
     return _tensors(c, Q, ok)
 
 
-def form_r2(
-    model: DynamicsModel, x: Tensor, h: Tensor, a: Tensor, H: Tensor, k_alpha: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
-    """DESIGN §2.3 as a form: c = E[w], Q = Cov(w) (see :func:`safelearn.safety.cbc_form`); shapes as in form_r1."""
-    jet = model.jet(x)
+def form_r2(jet: Jet, h: Tensor, a: Tensor, H: Tensor, k_alpha: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """DESIGN §2.3 from the model's jet at the states: c = E[w], Q = Cov(w) (see
+    :func:`safelearn.safety.cbc_form`); shapes as in form_r1."""
     M, J, g, G = (_np(t) for t in (jet.M, jet.J, jet.g, jet.G))
     B, A, beta12 = (_sym(_np(t)) for t in (jet.B, jet.A, jet.beta12))
     h, a, H = _np(h), _np(a), _sym(_np(H))

@@ -31,6 +31,7 @@ Public functions (inputs: a model, a barrier, states x (b, n) or (n,), actions u
 state is broadcast against many actions and vice versa; everything is float64 torch; outputs are batched):
 
     cbc_form(model, barrier, x) -> CBCForm(c (b, 1+m), Q (b, 1+m, 1+m), L (b, 1+m, 1+m), ok (b,) bool)
+    cbc_forms(model, barriers, x) -> SetForm(c (b, J, 1+m), Q, L (b, J, 1+m, 1+m), ok (b, J))   a BarrierSet
     cbc_moments(model, barrier, x, u) -> (mean (b,), var (b,))            NaN where the form is not ok
     confidence_factor(p, bound="cantelli") -> float > 0                   √(p/(1−p)) or Φ⁻¹(p) (p > 0.5)
     chance_constraint(form, u, p, zeta, bound="cantelli") -> (b,)         (3.7); +inf where not computable
@@ -63,9 +64,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier
+from safelearn.barriers import Barrier, BarrierSet
 from safelearn.errors import ArgumentError
-from safelearn.models.base import DynamicsModel
+from safelearn.models.base import DynamicsModel, Jet, Posterior
 from safelearn.moments import form_r1, form_r2, project_psd
 
 BOUNDS = ("cantelli", "gaussian")
@@ -86,6 +87,30 @@ class CBCForm(NamedTuple):
     Q: Tensor
     L: Tensor
     ok: Tensor
+
+
+class SetForm(NamedTuple):
+    """The forms of CBC_j⁽ʳʲ⁾ at b states for the J barriers of a `BarrierSet`: J stacked `CBCForm`s.
+
+    Attributes:
+        c: (b, J, 1+m) E[CBC_j(x, u)] = c_j · ū.
+        Q: (b, J, 1+m, 1+m) Var[CBC_j(x, u)] = ūᵀQ_jū.
+        L: (b, J, 1+m, 1+m) Q_j = L_jL_jᵀ.
+        ok: (b, J) bool, as `CBCForm.ok` per barrier.
+    """
+
+    c: Tensor
+    Q: Tensor
+    L: Tensor
+    ok: Tensor
+
+    def barrier(self, j: int) -> CBCForm:
+        """The form of barrier j alone."""
+        return CBCForm(self.c[:, j], self.Q[:, j], self.L[:, j], self.ok[:, j])
+
+    def rows(self, index: Tensor | slice) -> "SetForm":
+        """The forms at a subset of the states."""
+        return SetForm(*(t[index] for t in self))
 
 
 class Verification(NamedTuple):
@@ -134,14 +159,40 @@ def cbc_form(model: DynamicsModel, barrier: Barrier, x: Tensor) -> CBCForm:
         ArgumentError: x of the wrong shape, or k_alpha not of length r.
         NotImplementedError: relative degree other than 1 or 2.
     """
-    r, k_alpha = _check_barrier(barrier)
+    r, _ = _check_barrier(barrier)
     x = _as_states(x, model.n)
+    return _form(model.posterior(x) if r == 1 else model.jet(x), barrier, x)
+
+
+def cbc_forms(model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor) -> SetForm:
+    """The form of every barrier of a set at states x, from one evaluation of the model (its jet, if any barrier
+    has relative degree 2): `cbc_form` of each barrier, stacked (J = 1 gives `cbc_form`'s numbers bit for bit).
+
+    Args:
+        model: the dynamics belief (n, m).
+        barriers: a BarrierSet (or one Barrier) of relative degrees 1 and 2.
+        x: (b, n) states, or (n,) for one state.
+
+    Returns:
+        SetForm with c (b, J, 1+m), Q and L (b, J, 1+m, 1+m), ok (b, J).
+    """
+    barriers = barriers if isinstance(barriers, BarrierSet) else BarrierSet(barriers)
+    degrees = [_check_barrier(barrier)[0] for barrier in barriers]
+    x = _as_states(x, model.n)
+    belief = model.jet(x) if 2 in degrees else model.posterior(x)
+    forms = [_form(belief, barrier, x) for barrier in barriers]
+    return SetForm(*(torch.stack(parts, dim=1) for parts in zip(*forms, strict=True)))
+
+
+def _form(belief: Posterior | Jet, barrier: Barrier, x: Tensor) -> CBCForm:
+    """`cbc_form` of one barrier from the model's posterior (r = 1) or jet (r = 1 or 2) at x (b, n)."""
+    r, k_alpha = _check_barrier(barrier)
     h = barrier.h(x)  # (b,)
     a = barrier.grad(x)  # (b, n)
     if r == 1:
-        c, Q, ok = form_r1(model, x, h, a, k_alpha)
+        c, Q, ok = form_r1(belief, h, a, k_alpha)
     else:
-        c, Q, ok = form_r2(model, x, h, a, barrier.hess(x), k_alpha)
+        c, Q, ok = form_r2(belief, h, a, barrier.hess(x), k_alpha)
     c, L, ok = project_psd(c, Q, ok)
     return CBCForm(c=c, Q=L @ L.mT, L=L, ok=ok)
 
@@ -158,9 +209,9 @@ def cbc_moments(model: DynamicsModel, barrier: Barrier, x: Tensor, u: Tensor) ->
     Returns:
         mean (b,) and var (b,), NaN where the form is not ok or the action is not finite.
     """
-    x, u = _as_pair(model, x, u)
-    form, u = _broadcast(cbc_form(model, barrier, x), u)
-    mean, var, _ = _evaluate(form, u)
+    x, u = as_pair(model, x, u)
+    form, u = broadcast(cbc_form(model, barrier, x), u)
+    mean, var, _ = evaluate_form(form, u)
     return mean, var
 
 
@@ -210,8 +261,8 @@ def chance_constraint(form: CBCForm, u: Tensor, p: float, zeta: float, bound: st
     zeta = _check_zeta(zeta)
     m = form.c.shape[-1] - 1
     u = _as_actions(u, m)
-    form, u = _broadcast(form, u)
-    _, _, c = _evaluate(form, u, kappa, zeta)
+    form, u = broadcast(form, u)
+    _, _, c = evaluate_form(form, u, kappa, zeta)
     return c
 
 
@@ -243,9 +294,9 @@ def verify(
     """
     kappa = confidence_factor(p, bound)
     zeta = _check_zeta(zeta)
-    x, u = _as_pair(model, x, u)
-    form, u = _broadcast(cbc_form(model, barrier, x), u)
-    mean, var, c = _evaluate(form, u, kappa, zeta)
+    x, u = as_pair(model, x, u)
+    form, u = broadcast(cbc_form(model, barrier, x), u)
+    mean, var, c = evaluate_form(form, u, kappa, zeta)
     failed = torch.isinf(c)
     return Verification(admit=c < 0, c=c, mean=mean, var=var, n_failed=int(failed.sum()))
 
@@ -253,10 +304,14 @@ def verify(
 # ----------------------------------------------------------------------------------------------- internals
 
 
-def _evaluate(
-    form: CBCForm, u: Tensor, kappa: float = 0.0, zeta: float = 0.0
+def evaluate_form(
+    form: CBCForm | SetForm, u: Tensor, kappa: float = 0.0, zeta: float = 0.0
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """mean = cᵀū, var = ‖Lᵀū‖², c⁽ʳ⁾ = κ√var + ζ − mean (3.7); NaN / NaN / +inf where not computable."""
+    """mean = cᵀū, var = ‖Lᵀū‖², c⁽ʳ⁾ = κ√var + ζ − mean (3.7) at actions u (b, m): each (b,) for a CBCForm,
+    (b, J) for a SetForm (one value per barrier); NaN / NaN / +inf where not computable."""
+    if isinstance(form, SetForm):  # each barrier by the arithmetic of one
+        parts = [evaluate_form(form.barrier(j), u, kappa, zeta) for j in range(form.c.shape[1])]
+        return tuple(torch.stack(values, dim=-1) for values in zip(*parts, strict=True))
     ubar = torch.cat([torch.ones_like(u[:, :1]), u], dim=1)  # (b, 1+m)
     mean = (form.c * ubar).sum(-1)
     Ltu = torch.einsum("bji,bj->bi", form.L, ubar)  # (b, 1+m)
@@ -315,7 +370,7 @@ def _as_actions(u: Tensor, m: int) -> Tensor:
     return u
 
 
-def _as_pair(model: DynamicsModel, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+def as_pair(model: DynamicsModel, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
     x, u = _as_states(x, model.n), _as_actions(u, model.m)
     bx, bu = x.shape[0], u.shape[0]
     if bx != bu and 1 not in (bx, bu):
@@ -326,13 +381,13 @@ def _as_pair(model: DynamicsModel, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor
     return x, u
 
 
-def _broadcast(form: CBCForm, u: Tensor) -> tuple[CBCForm, Tensor]:
+def broadcast(form: CBCForm | SetForm, u: Tensor) -> tuple[CBCForm | SetForm, Tensor]:
     """Broadcast a form of batch 1 against many actions, or one action against a batch of forms."""
     bf, bu = form.c.shape[0], u.shape[0]
     if bf == bu:
         return form, u
     if bf == 1:
-        return CBCForm(*(t.expand(bu, *t.shape[1:]) for t in form)), u
+        return type(form)(*(t.expand(bu, *t.shape[1:]) for t in form)), u
     if bu == 1:
         return form, u.expand(bf, -1)
     raise ArgumentError(f"form batch {bf} and u batch {bu} differ and neither is 1")

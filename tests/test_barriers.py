@@ -13,6 +13,7 @@ from torch import Tensor
 from safelearn.barriers import (
     AngularSectorBarrier,
     Barrier,
+    BarrierSet,
     HalfSpaceBarrier,
     check_k_alpha,
 )
@@ -161,11 +162,81 @@ def test_check_k_alpha_agrees_with_roots() -> None:
 
 def test_with_gains_changes_only_the_gains_and_validates_them():
     env = PendulumEnv()
-    slow = env.barrier.with_gains((0.04, 0.4))
-    assert slow.k_alpha.tolist() == [0.04, 0.4] and env.barrier.k_alpha.tolist() == [4.0, 4.0]
+    slow = env.barriers[0].with_gains((0.04, 0.4))
+    assert slow.k_alpha.tolist() == [0.04, 0.4] and env.barriers[0].k_alpha.tolist() == [4.0, 4.0]
     x = torch.tensor([[2.0, 0.5], [3.0, -1.0]], dtype=torch.float64)
-    assert torch.equal(slow.h(x), env.barrier.h(x)) and type(slow) is type(env.barrier)
+    assert torch.equal(slow.h(x), env.barriers[0].h(x)) and type(slow) is type(env.barriers[0])
     with pytest.raises(ValueError, match="not Hurwitz"):
-        env.barrier.with_gains((1.0, -2.0))
+        env.barriers[0].with_gains((1.0, -2.0))
     with pytest.raises(ValueError, match="length"):
-        env.barrier.with_gains((1.0,))
+        env.barriers[0].with_gains((1.0,))
+
+
+# ---- BarrierSet: the safe set of several barriers -----------------------------------------------------------
+
+
+def _cartpole_like() -> BarrierSet:
+    """Both ends of a track on x1 and a sector on x3 of a 4-state system, mixed relative degrees."""
+    return BarrierSet(
+        {
+            "left": HalfSpaceBarrier((1.0, 0.0, 0.0, 0.0), -2.4, k_alpha=(1.0, 2.0)),
+            "right": HalfSpaceBarrier((-1.0, 0.0, 0.0, 0.0), -2.4, k_alpha=(1.0, 2.0)),
+            "sector": AngularSectorBarrier(
+                index=2, center=1.0, half_width=0.5, k_alpha=(3.0,), relative_degree=1
+            ),
+        }
+    )
+
+
+def test_a_state_is_safe_iff_every_barrier_is_nonnegative():
+    barriers, x = _cartpole_like(), random_states(4, batch=200, seed=3)
+    each = torch.stack([b.h(x) for b in barriers], dim=-1)
+    assert torch.equal(barriers.h(x), each)
+    assert torch.equal(barriers.min_h(x), each.min(-1).values)
+    by_hand = (
+        (x[:, 0] >= -2.4) & (x[:, 0] <= 2.4) & ((x[:, 2] - 1.0).abs() >= 0.5)
+    )  # unsafe sector |x3 − 1| < 0.5
+    assert torch.equal(barriers.is_safe(x), by_hand)
+    assert 0 < int(by_hand.sum()) < 200
+
+
+def test_a_set_is_indexed_by_position_and_name_and_a_single_barrier_is_a_set_of_one():
+    barriers = _cartpole_like()
+    assert barriers.names == ("left", "right", "sector") and len(barriers) == 3
+    assert barriers["right"] is barriers[1] and list(barriers)[2] is barriers["sector"]
+    one = BarrierSet(barriers["left"], name="track")
+    assert one.names == ("track",) and one[0] is barriers["left"]
+    named = BarrierSet([barriers[0], barriers[1]])
+    assert named.names == ("h0", "h1") and BarrierSet(named).barriers == named.barriers
+
+
+def test_with_gains_sets_one_vector_per_barrier_or_by_name_and_keeps_the_functions():
+    barriers, x = _cartpole_like(), random_states(4, seed=5)
+    by_name = barriers.with_gains({"left": (25.0, 10.0)})
+    assert by_name["left"].k_alpha.tolist() == [25.0, 10.0] and by_name["right"] is barriers["right"]
+    each = barriers.with_gains([(4.0, 4.0), (9.0, 6.0), (0.5,)])
+    assert [b.k_alpha.tolist() for b in each] == [[4.0, 4.0], [9.0, 6.0], [0.5]]
+    assert torch.equal(each.h(x), barriers.h(x))
+    two = BarrierSet([barriers["left"], barriers["right"]]).with_gains((16.0, 8.0))  # one vector for both
+    assert [b.k_alpha.tolist() for b in two] == [[16.0, 8.0], [16.0, 8.0]]
+    with pytest.raises(ValueError, match="no barriers named"):
+        barriers.with_gains({"middle": (1.0, 2.0)})
+    with pytest.raises(ValueError, match="length"):
+        barriers.with_gains((1.0, 2.0))  # the sector has relative degree 1
+
+
+@pytest.mark.parametrize(
+    ("barriers", "match"),
+    [
+        ([], "at least one"),
+        ([HalfSpaceBarrier((1.0,), 0.0, k_alpha=(1.0,), relative_degree=1), "h"], "must be a Barrier"),
+        ({"a b": HalfSpaceBarrier((1.0,), 0.0, k_alpha=(1.0,), relative_degree=1)}, "identifier"),
+        ("left", "must be a Barrier, a sequence"),
+    ],
+)
+def test_bad_sets_are_refused_with_one_line(barriers, match):
+    with pytest.raises(ValueError, match=match):
+        BarrierSet(barriers)
+    with pytest.raises(ValueError, match="distinct"):
+        h = HalfSpaceBarrier((1.0,), 0.0, k_alpha=(1.0,), relative_degree=1)
+        BarrierSet([h, h], names=["a", "a"])

@@ -1,15 +1,18 @@
 """Tests of the chance constraint object and of constraint_fn: equal to safety.chance_constraint and safety.verify
 (3.7), with a finite, correct gradient in u."""
 
+from statistics import NormalDist
+
 import numpy as np
 import pytest
 import torch
 
+from safelearn.barriers import BarrierSet, HalfSpaceBarrier
 from safelearn.chance import ChanceConstraint, constraint_fn
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
-from safelearn.safety import CBCForm, cbc_form, chance_constraint, confidence_factor, verify
+from safelearn.safety import CBCForm, cbc_form, cbc_forms, chance_constraint, confidence_factor, verify
 
 DT = torch.float64
 
@@ -24,8 +27,7 @@ def _random_form(b: int, m: int, seed: int = 0) -> CBCForm:
     return CBCForm(c=c, Q=L @ L.mT, L=L, ok=ok)
 
 
-def _gp_form() -> tuple[CBCForm, torch.Tensor]:
-    env = MountainCarEnv()
+def _data() -> tuple[torch.Tensor, torch.Tensor]:
     gen = torch.Generator().manual_seed(0)
     X = torch.stack(
         [
@@ -34,9 +36,17 @@ def _gp_form() -> tuple[CBCForm, torch.Tensor]:
         ],
         1,
     )
-    U = 2 * torch.rand(40, 1, generator=gen, dtype=DT) - 1
-    model = MatrixVariateGP(n=2, m=1, iterations=0).fit(X, U, env.xdot(X, U))
-    return cbc_form(model, env.barrier, X[:8]), U[:8]
+    return X, 2 * torch.rand(40, 1, generator=gen, dtype=DT) - 1
+
+
+def _fitted_gp(iterations: int = 0) -> MatrixVariateGP:
+    X, U = _data()
+    return MatrixVariateGP(n=2, m=1, iterations=iterations).fit(X, U, MountainCarEnv().xdot(X, U))
+
+
+def _gp_form() -> tuple[CBCForm, torch.Tensor]:
+    X, U = _data()
+    return cbc_form(_fitted_gp(), MountainCarEnv().barriers[0], X[:8]), U[:8]
 
 
 @pytest.mark.parametrize("bound", ["cantelli", "gaussian"])
@@ -56,7 +66,7 @@ def test_equals_chance_constraint_on_a_gp_and_the_oracle() -> None:
     )
     env = PendulumEnv()
     x = torch.tensor([[0.1, 0.2], [-0.3, 0.5]], dtype=DT)
-    oracle = cbc_form(OracleModel(env), env.barrier, x)
+    oracle = cbc_form(OracleModel(env), env.barriers[0], x)
     u = torch.tensor([[0.5], [-1.0]], dtype=DT)
     assert torch.allclose(
         constraint_fn(oracle, 0.95, 0.1)(u), chance_constraint(oracle, u, 0.95, 0.1), rtol=0, atol=1e-12
@@ -82,7 +92,7 @@ def test_gradient_is_finite_where_chance_constraint_is_not() -> None:
     """Under the oracle (L = 0) c = ζ − cᵀū, so ∂c/∂u = −c[1:]; √ of a zero variance gives NaN in safety."""
     env = MountainCarEnv()
     x = torch.tensor([[-0.7, 0.01], [-0.5, -0.02]], dtype=DT)
-    form = cbc_form(OracleModel(env), env.barrier, x)
+    form = cbc_form(OracleModel(env), env.barriers[0], x)
     u = torch.tensor([[0.3], [-0.8]], dtype=DT, requires_grad=True)
     constraint_fn(form, 0.95, 0.1)(u).sum().backward()
     assert torch.allclose(u.grad, -form.c[:, 1:], rtol=0, atol=1e-15)
@@ -135,16 +145,16 @@ def test_the_object_is_the_functions_with_its_p_zeta_and_bound(bound: str) -> No
     )
     u = 2 * torch.rand(50, 1, generator=gen, dtype=DT) - 1
     constraint = ChanceConstraint(0.9, 0.05, bound)
-    assert constraint.kappa == confidence_factor(0.9, bound)
+    assert constraint.kappa() == confidence_factor(0.9, bound)
     check, expected = (
-        constraint.verify(model, env.barrier, x, u),
-        verify(model, env.barrier, x, u, 0.9, 0.05, bound),
+        constraint.verify(model, env.barriers[0], x, u),
+        verify(model, env.barriers[0], x, u, 0.9, 0.05, bound),
     )
     assert torch.equal(check.admit, expected.admit) and torch.equal(check.c, expected.c)
     assert 0 < int(check.admit.sum()) < 50  # both outcomes occur
-    values = constraint.values(model, env.barrier, x, u)
-    form = constraint.form(model, env.barrier, x)
-    assert torch.allclose(values, chance_constraint(form, u, 0.9, 0.05, bound), rtol=0, atol=1e-12)
+    values = constraint.values(model, env.barriers[0], x, u)
+    form = constraint.form(model, env.barriers[0], x)
+    assert torch.allclose(values, chance_constraint(form.barrier(0), u, 0.9, 0.05, bound), rtol=0, atol=1e-12)
     assert torch.equal(values < 0, check.admit)
 
 
@@ -180,7 +190,7 @@ def _surrogate_return(policy, x0: float, lam: float, gamma: float = 0.99) -> tup
             goal = bool(info["goal"])
             break
     X, U = torch.tensor(np.array(states), dtype=DT), torch.tensor(actions, dtype=DT)
-    c = constraint_fn(cbc_form(OracleModel(env), env.barrier, X), 0.95, 0.1)(U)
+    c = constraint_fn(cbc_form(OracleModel(env), env.barriers[0], X), 0.95, 0.1)(U)
     discount = gamma ** torch.arange(len(c), dtype=DT)
     surrogate = torch.tensor(rewards, dtype=DT) - lam * c
     return float((discount * surrogate).sum()), goal, int((c >= 0).sum())
@@ -198,3 +208,119 @@ def test_the_surrogate_prefers_the_safe_goal_reaching_policy_to_standing_still()
         assert goal and not stayed
         assert violations <= 16  # of 67-80 steps to the goal (c ≤ 0.1 there)
         assert ret_safe > ret_still + 30  # ≈ 41-47 against ≈ 0.9
+
+
+# ---- several barriers: the joint constraint -------------------------------------------------------------
+
+
+class _Belief(OracleModel):
+    """A fixed matrix normal belief F ~ MN(M, A, B) at every state (the oracle's n, m; relative degree 1 only)."""
+
+    def __init__(self, env, M: torch.Tensor, A: torch.Tensor, B: torch.Tensor) -> None:
+        super().__init__(env)
+        self.M0, self.A0, self.B0 = M, A, B
+
+    def posterior(self, x):
+        b = x.shape[0]
+        return type(super().posterior(x))(self.M0.expand(b, -1, -1), self.B0.expand(b, -1, -1), self.A0)
+
+
+def _two_barriers() -> BarrierSet:
+    """Two first-order barriers on the two state coordinates of a 2-state system: h_j = x_j + 1."""
+    return BarrierSet(
+        {
+            "first": HalfSpaceBarrier((1.0, 0.0), -1.0, k_alpha=(1.0,), relative_degree=1),
+            "second": HalfSpaceBarrier((0.0, 1.0), -1.0, k_alpha=(1.0,), relative_degree=1),
+        }
+    )
+
+
+@pytest.mark.parametrize("correlation", [0.0, 0.9])
+def test_the_joint_constraint_bounds_the_chance_that_any_barrier_fails_by_monte_carlo(
+    correlation: float,
+) -> None:
+    """CBC⁽¹⁾_j = a_jᵀFū + h_j is Gaussian, so with bound="gaussian" each barrier's cone is exact. A pair whose
+    every barrier sits at κ* σ_j above ζ, with Φ⁻¹(p) < κ* < Φ⁻¹(p_2), passes each barrier's own test at p
+    fails jointly more often than 1 − p when the conditions are independent (Monte Carlo draws of F): the joint
+    rule rejects it. At κ_2 it is admitted, and the drawn joint failure rate is below 1 − p, whatever the
+    correlation of the conditions."""
+    p, zeta = 0.9, 0.1
+    constraint = ChanceConstraint(p, zeta, "gaussian")
+    barriers, x = _two_barriers(), torch.zeros(1, 2, dtype=DT)  # h_j(x) = 1
+    A = torch.tensor([[1.0, correlation], [correlation, 1.0]], dtype=DT)
+    B = torch.tensor([[0.04, 0.0], [0.0, 0.0]], dtype=DT)  # σ_j = 0.2 at u = 0
+    kappa1, kappa2 = constraint.kappa(1), constraint.kappa(2)
+    assert kappa2 == pytest.approx(NormalDist().inv_cdf(1 - (1 - p) / 2))
+    draws = (
+        torch.randn(400_000, 2, generator=torch.Generator().manual_seed(0), dtype=DT)
+        @ torch.linalg.cholesky(A).T
+    )
+    for kappa, admitted in (((kappa1 + kappa2) / 2, False), (kappa2 + 0.02, True)):
+        drift = zeta + kappa * 0.2 - 1.0  # E[CBC_j] = f_j + h_j = ζ + κσ
+        M = torch.tensor([[drift, 0.0], [drift, 0.0]], dtype=DT)
+        model, u = _Belief(MountainCarEnv(), M, A, B), torch.zeros(1, 1, dtype=DT)
+        check = constraint.verify(model, barriers, x, u)
+        assert bool(check.admit[0]) == admitted
+        alone = [verify(model, b, x, u, p, zeta, "gaussian").admit.item() for b in barriers]
+        assert alone == [True, True]  # each barrier's own test at p admits both pairs
+        cbc = drift + 1.0 + 0.2 * draws  # (draws, 2) CBC_j = f_j + 0.2 z_j + h_j
+        joint_failure = float((cbc <= zeta).any(-1).double().mean())
+        if admitted or correlation == 0.0:  # correlated conditions fail together: Boole is conservative there
+            assert (joint_failure <= 1 - p) == admitted, joint_failure
+
+
+def test_each_barrier_is_its_own_cone_at_p_j_and_the_joint_value_is_their_maximum() -> None:
+    env = MountainCarEnv()
+    barriers = BarrierSet(
+        {"left": env.barriers["left"], "right": HalfSpaceBarrier((-1.0, 0.0), -0.5, k_alpha=(1.0, 2.0))}
+    )
+    gen = torch.Generator().manual_seed(4)
+    x = torch.stack(
+        [
+            -1.1 + 1.5 * torch.rand(60, generator=gen, dtype=DT),
+            0.1 * torch.rand(60, generator=gen, dtype=DT) - 0.05,
+        ],
+        1,
+    )
+    u = 2 * torch.rand(60, 1, generator=gen, dtype=DT) - 1
+    model = _fitted_gp()
+    constraint = ChanceConstraint(0.95, 0.1)
+    check = constraint.verify(model, barriers, x, u)
+    p2 = 1 - 0.05 / 2
+    for j, barrier in enumerate(barriers):
+        alone = verify(model, barrier, x, u, p2, 0.1)
+        torch.testing.assert_close(check.each[:, j], alone.c, rtol=0, atol=0)
+    torch.testing.assert_close(check.c, check.each.max(-1).values, rtol=0, atol=0)
+    assert torch.equal(check.admit, (check.each < 0).all(-1))
+    assert 0 < int(check.admit.sum()) < 60 and set(check.binding[~check.admit].tolist()) == {0, 1}
+    values = constraint.values(model, barriers, x, u)
+    torch.testing.assert_close(values, check.c, rtol=0, atol=1e-12)  # the differentiable path agrees
+
+
+def test_the_forms_of_a_set_are_each_barriers_own_form_from_one_model_call() -> None:
+    env = MountainCarEnv()
+    barriers = BarrierSet(
+        [env.barriers["left"], HalfSpaceBarrier((0.0, 1.0), 0.05, k_alpha=(2.0,), relative_degree=1)],
+        names=["left", "slow"],
+    )
+    model = _fitted_gp()
+    calls = []
+    jet = model.jet
+    model.jet = lambda x: calls.append(len(x)) or jet(x)
+    x = torch.tensor([[-0.7, 0.02], [-0.5, -0.03], [-0.9, 0.0]], dtype=DT)
+    forms = cbc_forms(model, barriers, x)
+    assert calls == [3] and forms.c.shape == (3, 2, 2) and forms.L.shape == (3, 2, 2, 2)
+    del model.jet
+    for j, barrier in enumerate(barriers):
+        alone = cbc_form(model, barrier, x)
+        torch.testing.assert_close(forms.barrier(j).c, alone.c, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(forms.barrier(j).Q, alone.Q, rtol=1e-10, atol=1e-14)
+
+
+def test_p_each_is_booles_split_and_exactly_p_for_one_barrier() -> None:
+    constraint = ChanceConstraint(0.95, 0.1)
+    assert constraint.p_each(1) == 0.95 and constraint.kappa() == confidence_factor(0.95)
+    assert constraint.p_each(4) == pytest.approx(1 - 0.05 / 4)
+    assert constraint.kappa(4) == confidence_factor(1 - 0.05 / 4) > constraint.kappa()
+    with pytest.raises(ValueError, match="J=0"):
+        constraint.p_each(0)

@@ -12,7 +12,7 @@ from envs.contract import check_true_cbc, check_true_cbc_relative_degree_one, pr
 from torch import Tensor
 
 from safelearn.barriers import HalfSpaceBarrier
-from safelearn.ecbf import ecbf_invariant, ecbf_poles, true_cbc
+from safelearn.ecbf import control_term, ecbf_invariant, ecbf_poles, true_cbc
 from safelearn.envs import SYSTEMS, ControlAffineEnv, MountainCarEnv, PendulumEnv
 
 # ---- true_cbc -----------------------------------------------------------------------------------------
@@ -42,7 +42,7 @@ def test_true_cbc_closed_forms() -> None:
     x1, x2 = x[:, 0], x[:, 1]
     expected = -0.0025 * torch.cos(3 * x1) + 0.0015 * u[:, 0] + 1.0 * (x1 + 0.8) + 2.0 * x2
     torch.testing.assert_close(
-        true_cbc(mc.barrier, mc.drift, mc.gain, x, u), expected, rtol=1e-12, atol=1e-15
+        true_cbc(mc.barriers[0], mc.drift, mc.gain, x, u), expected, rtol=1e-12, atol=1e-15
     )
 
     pend = PendulumEnv()
@@ -54,16 +54,16 @@ def test_true_cbc_closed_forms() -> None:
     lf2_h = c * omega**2 - s * 10.0 * torch.sin(theta)
     expected = lf2_h + s * u[:, 0] + 4.0 * h + 4.0 * lf_h
     torch.testing.assert_close(
-        true_cbc(pend.barrier, pend.drift, pend.gain, x, u), expected, rtol=1e-12, atol=1e-13
+        true_cbc(pend.barriers[0], pend.drift, pend.gain, x, u), expected, rtol=1e-12, atol=1e-13
     )
 
 
 def test_true_cbc_batch_is_per_sample() -> None:
     env = PendulumEnv()
     x, u = probe_states(env, seed=7, batch=5)
-    cbc = true_cbc(env.barrier, env.drift, env.gain, x, u)
+    cbc = true_cbc(env.barriers[0], env.drift, env.gain, x, u)
     for i in range(5):
-        single = true_cbc(env.barrier, env.drift, env.gain, x[i : i + 1], u[i : i + 1])
+        single = true_cbc(env.barriers[0], env.drift, env.gain, x[i : i + 1], u[i : i + 1])
         torch.testing.assert_close(single[0], cbc[i], rtol=1e-14, atol=1e-15)
 
 
@@ -77,7 +77,7 @@ def test_true_cbc_rejects_unsupported_and_inconsistent() -> None:
     with pytest.raises(ValueError, match="L_g h"):
         true_cbc(velocity_as_r2, env.drift, env.gain, x, u)
     with pytest.raises(ValueError, match="batch"):
-        true_cbc(env.barrier, env.drift, env.gain, x, u[:2])
+        true_cbc(env.barriers[0], env.drift, env.gain, x, u[:2])
 
 
 # ---- ECBF invariant set -------------------------------------------------------------------------------
@@ -110,7 +110,7 @@ def test_ecbf_invariant_mountain_car_closed_form() -> None:
     x = torch.cat(
         (x, torch.tensor([[-0.7, -0.05], [-0.7, -0.15], [-0.85, 0.1], [-0.8, 0.0]], dtype=torch.float64))
     )
-    check = ecbf_invariant(env.barrier, env.drift, x)
+    check = ecbf_invariant(env.barriers[0], env.drift, x)
     h = x[:, 0] + 0.8
     torch.testing.assert_close(check.margins, torch.stack((h, x[:, 1] + h), dim=-1), rtol=0, atol=1e-15)
     assert torch.equal(check.inside, (h >= 0) & (x[:, 1] + h >= 0))
@@ -123,7 +123,7 @@ def test_ecbf_invariant_pendulum_closed_form() -> None:
     env = PendulumEnv()
     x, _ = probe_states(env, seed=10, batch=40)
     x = torch.cat((x, torch.tensor([[1.3, -1.0], [1.3, 1.0], [0.7, 0.0], [0.2, 1.0]], dtype=torch.float64)))
-    check = ecbf_invariant(env.barrier, env.drift, x)
+    check = ecbf_invariant(env.barriers[0], env.drift, x)
     theta, omega = x[:, 0], x[:, 1]
     h = math.cos(math.pi / 8) - torch.cos(theta - math.pi / 4)
     nu = torch.sin(theta - math.pi / 4) * omega + 2.0 * h
@@ -182,14 +182,14 @@ def test_ecbf_invariant_is_the_set_the_worst_case_keeps_safe() -> None:
 def test_ecbf_invariant_fails_safe_and_rejects_bad_input() -> None:
     env = MountainCarEnv()
     x = torch.tensor([[math.nan, 0.0], [-0.5, math.nan], [-0.5, 0.0]], dtype=torch.float64)
-    assert ecbf_invariant(env.barrier, env.drift, x).inside.tolist() == [False, False, True]
+    assert ecbf_invariant(env.barriers[0], env.drift, x).inside.tolist() == [False, False, True]
     third = HalfSpaceBarrier((1.0, 0.0), -0.8, (1.0, 3.0, 3.0), relative_degree=3)
     with pytest.raises(NotImplementedError, match="r = 3"):
         ecbf_invariant(third, env.drift, x)
     with pytest.raises(ValueError, match="x must be"):
-        ecbf_invariant(env.barrier, env.drift, x[0])
+        ecbf_invariant(env.barriers[0], env.drift, x[0])
     with pytest.raises(ValueError, match="drift"):
-        ecbf_invariant(env.barrier, lambda z: z[:, :1], x)
+        ecbf_invariant(env.barriers[0], lambda z: z[:, :1], x)
 
 
 def exact_cbc_closed_loop(env: ControlAffineEnv, x0: Tensor, u_ref: float, t_end: float, dt: float) -> Tensor:
@@ -199,7 +199,7 @@ def exact_cbc_closed_loop(env: ControlAffineEnv, x0: Tensor, u_ref: float, t_end
     keeps u_ref where a + b u_ref >= 0 and else applies u = -a/b (CBC⁽²⁾ = 0). RK4 with u held over each
     step of length dt. Returns (steps + 1, batch).
     """
-    barrier, b = env.barrier, x0.shape[0]
+    barrier, b = env.barriers[0], x0.shape[0]
     zeros = torch.zeros(b, 1, dtype=torch.float64)
     x, path = x0, [barrier.h(x0)]
     for _ in range(round(t_end / dt)):
@@ -253,13 +253,59 @@ def test_exact_cbc_keeps_the_invariant_set_safe_but_not_a_fast_start_outside_it(
     low, high = (torch.tensor(v, dtype=torch.float64) for v in scenario.box)
     gen = torch.Generator().manual_seed(13)
     candidates = low + (high - low) * torch.rand(400, 2, generator=gen, dtype=torch.float64)
-    check = ecbf_invariant(env.barrier, env.drift, candidates)
+    check = ecbf_invariant(env.barriers[0], env.drift, candidates)
     edge = torch.tensor(scenario.edge, dtype=torch.float64)
     outside = torch.tensor(scenario.outside, dtype=torch.float64)
     inside = torch.cat((candidates[check.inside][:40], edge))
-    assert ecbf_invariant(env.barrier, env.drift, inside).inside.all()
-    check = ecbf_invariant(env.barrier, env.drift, outside)
+    assert ecbf_invariant(env.barriers[0], env.drift, inside).inside.all()
+    check = ecbf_invariant(env.barriers[0], env.drift, outside)
     assert not check.inside.any() and (check.margins[:, 0] >= 0).all()  # safe, but outside the set
     h = exact_cbc_closed_loop(env, torch.cat((inside, outside)), scenario.u_ref, scenario.t_end, scenario.dt)
     assert h[:, : len(inside)].min() >= -1e-6  # inside: safe for all time (up to the RK4 step)
     assert (h[:, len(inside) :].min(0).values < -1e-3).all()  # outside: leaves the safe set
+
+
+def test_the_control_term_is_the_hand_formula_and_vanishes_where_a_quadratic_track_barrier_has_no_authority():
+    """L_g L_f h: Mountain Car's is the constant power α; the pendulum's sector sin(θ − θ_c)/(m l²); for the
+    quadratic track barrier h = 2.4² − x² on the cart-pole it is −2x·g_ẋ(θ), zero at x = 0."""
+    from safelearn.envs.cartpole import CartPoleEnv
+
+    mc, pend, cart = MountainCarEnv(), PendulumEnv(), CartPoleEnv()
+    x = torch.tensor([[-0.7, 0.01], [-0.3, -0.02]], dtype=torch.float64)
+    torch.testing.assert_close(
+        control_term(mc.barriers[0], mc.drift, mc.gain, x), torch.full((2, 1), 0.0015, dtype=torch.float64)
+    )
+    th = torch.tensor([[2.5, 0.3], [3.3, -1.0]], dtype=torch.float64)
+    expected = torch.sin(th[:, :1] - math.pi / 4)  # m = l = 1
+    torch.testing.assert_close(control_term(pend.barriers[0], pend.drift, pend.gain, th), expected)
+
+    class Quadratic(HalfSpaceBarrier):
+        def h(self, x):
+            return 2.4**2 - x[:, 0] ** 2
+
+    quadratic = Quadratic((1.0, 0.0, 0.0, 0.0), 0.0, k_alpha=(1.0, 2.0))
+    states = torch.tensor([[0.0, 0.5, 0.1, 0.0], [1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    term = control_term(quadratic, cart.drift, cart.gain, states)
+    torch.testing.assert_close(term[:, 0], -2 * states[:, 0] * cart.gain(states)[:, 1, 0])
+    assert float(term[0, 0]) == 0.0
+
+
+def test_the_ecbf_check_warns_where_a_barriers_control_term_vanishes_in_the_box():
+    from experiments.tasks import checks
+    from safelearn.envs.cartpole import CartPoleEnv
+
+    class Quadratic(HalfSpaceBarrier):
+        def h(self, x):
+            return 2.4**2 - x[:, 0] ** 2
+
+    env = CartPoleEnv()
+    quadratic = Quadratic((1.0, 0.0, 0.0, 0.0), 0.0, k_alpha=(1.0, 2.0))
+    grid = checks.box_grid(np.array([-0.1, -0.1, -0.05, -0.1]), np.array([2.1, 0.1, 0.05, 0.1]))
+    with pytest.warns(UserWarning, match="control term .* of barrier 'track' .* vanishes"):
+        checks.control_authority(env, "track", quadratic, grid, "task.explore_low/explore_high")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the cart-pole's own half-spaces have authority everywhere in the box
+        for name, barrier in zip(env.barriers.names, env.barriers, strict=True):
+            checks.control_authority(env, name, barrier, grid, "task.explore_low/explore_high")

@@ -17,6 +17,7 @@ from safelearn.loop import Exploration, explore_episode
 from safelearn.models.base import Jet
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
+from safelearn.safety import verify
 
 CONSTRAINT = ChanceConstraint(0.95, 0.1)
 
@@ -29,10 +30,10 @@ def car():
 def test_algorithm3_with_the_oracle_gathers_exact_data_and_stays_safe(car):
     explorer = RandomExplorer(car.action_low, car.action_high, seed=1, hold=5)
     data, stats = explore_episode(
-        car, OracleModel(car), explorer, CONSTRAINT, Exploration(300), seed=0, x0=np.array([-0.7, -0.03])
+        car, OracleModel(car), explorer, CONSTRAINT, Exploration(300), seed=0, x0=np.array([-0.7, 0.0])
     )
     assert stats.attempts == 300 and stats.applied + stats.rejected == 300
-    assert stats.rejected > 0  # heading left near x1 = -0.8 some random actions must be refused
+    assert stats.rejected > 0 and stats.applied > 0  # near x1 = -0.8 some random actions must be refused
     assert stats.unsafe_visits == 0
     assert len(data) == stats.applied - stats.clipped
     ubar = torch.cat([torch.ones(len(data), 1, dtype=torch.float64), data.U], dim=1)
@@ -61,14 +62,17 @@ def test_each_state_is_verified_on_one_cone_form_and_every_proposal_as_verify_de
     class Recording(RandomExplorer):
         def propose(self, x):
             proposal = super().propose(x)
-            decisions.append(bool(CONSTRAINT.verify(model, car.barrier, x[None], proposal.u[None]).admit[0]))
+            check = verify(model, car.barriers[0], x[None], proposal.u[None], CONSTRAINT.p, CONSTRAINT.zeta)
+            decisions.append(bool(check.admit[0]))
             return proposal
 
     monkeypatch.setattr(ChanceConstraint, "form", lambda self, *args: counted(*args))
     explorer = Recording(car.action_low, car.action_high, seed=1, hold=5)
-    x0 = np.array([-0.7, -0.03])  # heading left near x1 = -0.8: some random actions are refused
+    x0 = np.array([-0.7, 0.0])  # at rest near x1 = -0.8: the strong pushes to the left are refused
     _, stats = explore_episode(car, model, explorer, CONSTRAINT, Exploration(300), seed=0, x0=x0)
-    assert stats.rejected > 0 and stats.applied <= len(forms) <= stats.applied + 1  # x_0 and each new state
+    assert (
+        stats.rejected > 0 and stats.applied > 0 and stats.applied <= len(forms) <= stats.applied + 1
+    )  # x_0 and each new state
     assert not any(torch.equal(a, b) for a, b in itertools.pairwise(forms))  # a new form at a new state only
     assert stats.applied == sum(decisions) and stats.rejected == len(decisions) - sum(decisions)
 
@@ -123,7 +127,7 @@ class _NaNModel(OracleModel):
 def test_a_failed_step_is_counted_once(car):
     # The QP filter fails on the non-finite model and the loop's own check fails on it too: one failure per step.
     model = _NaNModel(car)
-    qp = QPFilter(model, car.barrier, car.action_low, car.action_high, CONSTRAINT)
+    qp = QPFilter(model, car.barriers[0], car.action_low, car.action_high, CONSTRAINT)
     _, stats = explore_episode(car, model, qp, CONSTRAINT, Exploration(5), seed=0)
     assert qp.stats["qp/failures"] == 5
     assert (stats.attempts, stats.failed, stats.rejected, stats.applied) == (5, 5, 5, 0)

@@ -15,8 +15,10 @@ import pytest
 import torch
 
 from safelearn.barriers import AngularSectorBarrier, Barrier, HalfSpaceBarrier
+from safelearn.chance import ChanceConstraint
 from safelearn.ecbf import true_cbc
 from safelearn.envs import MountainCarEnv, PendulumEnv
+from safelearn.envs.quadrotor2d import Quadrotor2DEnv
 from safelearn.models.base import Jet, Posterior
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
@@ -25,6 +27,7 @@ from safelearn.safety import (
     CBCForm,
     Verification,
     cbc_form,
+    cbc_forms,
     cbc_moments,
     chance_constraint,
     confidence_factor,
@@ -302,7 +305,7 @@ def test_mean_affine_variance_quadratic_q_psd(system: str, model_for: ModelFacto
     form = cbc_form(model, barrier, x)
     assert form.ok.all()
     # Q is PSD before the projection (which would hide a wrong sign): Cov(w) computed by Isserlis.
-    _, raw_Q, _ = form_r2(model, x, barrier.h(x), barrier.grad(x), barrier.hess(x), barrier.k_alpha)
+    _, raw_Q, _ = form_r2(model.jet(x), barrier.h(x), barrier.grad(x), barrier.hess(x), barrier.k_alpha)
     eig = torch.linalg.eigvalsh(raw_Q)
     assert (eig >= -1e-12 * eig.abs().max(-1, keepdim=True).values).all()
     torch.testing.assert_close(form.Q, raw_Q)  # so the projection changed nothing
@@ -540,3 +543,122 @@ def test_bad_input_raises_clear_errors(model_for: ModelFactory) -> None:
     r3 = HalfSpaceBarrier((1.0, 0.0), -0.8, k_alpha=(1.0, 3.0, 3.0), relative_degree=3)
     with pytest.raises(NotImplementedError, match="relative_degree=3"):
         cbc_form(model, r3, x)
+
+
+# ------------------------------------------------------------------------ two inputs: the quadrotor, m = 2
+
+QUAD = Quadrotor2DEnv()
+QUAD_BOX = ([0.0, -0.5, 0.15, -0.5, -0.4, -2.0], [1.0, 0.5, 1.0, 0.5, 0.4, 2.0])  # inside the safe set
+QUAD_HYPER = (
+    dict(  # the scales of the quadrotor's F: ~1 m/s per kinematic row, ~10 m/s² and ~300 rad/s² below
+        lengthscale=[1.5, 1.0, 1.5, 1.0, 0.4, 2.0],
+        A=torch.diag(torch.tensor([0.3, 4.0, 0.3, 4.0, 1.0, 900.0], dtype=DT)) + 0.05,
+        Bbar=[[1.0, 0.2, -0.1], [0.2, 0.6, 0.25], [-0.1, 0.25, 0.6]],
+        noise=1e-2,
+    )
+)
+
+
+def _quad_data(k: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """k transitions of the quadrotor: states uniform in QUAD_BOX, both thrusts uniform in [−1, 1], ẋ = F(x)ū."""
+    gen = _gen(seed)
+    X = _uniform(gen, k, *QUAD_BOX)
+    U = _uniform(gen, k, [-1.0, -1.0], [1.0, 1.0])
+    return X, U, QUAD.xdot(X, U)
+
+
+@pytest.fixture(scope="module")
+def quad_model() -> Callable[[str], MatrixVariateGP]:
+    """quad_model(kind): a GP with a 3-column F trained on 40 transitions, one with set hyperparameters
+    conditioned on 8, or the prior around the true F (so that J = ∂f/∂x ≠ 0); each built once per module."""
+    cache: dict[str, MatrixVariateGP] = {}
+
+    def get(kind: str) -> MatrixVariateGP:
+        if kind not in cache:
+            if kind == "trained":
+                cache[kind] = MatrixVariateGP(n=6, m=2, iterations=40).fit(*_quad_data(40, seed=1))
+            elif kind == "prior":
+                cache[kind] = MatrixVariateGP.from_hyperparameters(**QUAD_HYPER, prior_mean=QUAD.dynamics)
+            else:
+                X, U, Xdot = _quad_data(8, seed=2)
+                cache[kind] = MatrixVariateGP.from_hyperparameters(**QUAD_HYPER, X=X, U=U, Xdot=Xdot)
+        return cache[kind]
+
+    return get
+
+
+def _mc_chunks(model, barrier, x0, ubars, chunks: int, seed: int) -> torch.Tensor:
+    """`mc_cbc2` in chunks of 25 000 draws (z = vec F at 13 points has 234 entries): (25 000·chunks, a)."""
+    return torch.cat([mc_cbc2(model, barrier, x0, ubars, 25_000, seed + i) for i in range(chunks)])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["trained", "untrained", "prior"])
+def test_cbc2_moments_match_monte_carlo_for_two_inputs(kind: str, quad_model) -> None:
+    """m = 2 as test_cbc2_moments_match_monte_carlo for m = 1: the floor (authority through cos θ·thrust) and a
+    tilt barrier (through the torque) of the quadrotor, ū ∈ R³, against draws of the joint posterior of F."""
+    model = quad_model(kind)
+    x = _uniform(_gen(12), 2, *QUAD_BOX)  # one state for each barrier
+    u = torch.tensor([[0.3, 0.35], [-0.6, 0.9]], dtype=DT)  # about hover, and a turn
+    ubars = torch.cat([torch.ones(2, 1, dtype=DT), u], 1)
+    kappa = confidence_factor(0.9)
+    for i, barrier in enumerate((QUAD.barriers["floor"], QUAD.barriers["tilt_right"])):
+        mean, var = cbc_moments(model, barrier, x[i], u)
+        samples = _mc_chunks(model, barrier, x[i], ubars, chunks=4, seed=200 + 10 * i)  # (100 000, 2)
+        se = samples.std(0) / math.sqrt(samples.shape[0])
+        assert ((samples.mean(0) - mean).abs() / se).max() < 4.0, (kind, i, samples.mean(0), mean, se)
+        assert ((samples.var(0) / var - 1).abs()).max() < 0.03, (kind, i, samples.var(0), var)
+        for j in range(2):
+            fd_mean, fd_var = fd_exact_moments(model, barrier, x[i], ubars[j])
+            assert abs(fd_mean - float(mean[j])) < 1e-4 * math.sqrt(var[j])  # the FD error is negligible
+            assert fd_var == pytest.approx(float(var[j]), rel=1e-4)
+        edge = mean - kappa * var.sqrt()  # Cantelli at c⁽²⁾ = 0: P(CBC⁽²⁾ <= ζ) <= 1 − p
+        assert ((samples <= edge).double().mean(0) <= 0.1).all()
+
+
+def test_two_input_form_equals_the_design_formulas_mean_affine_variance_quadratic(quad_model) -> None:
+    """E = cᵀū and Var = ūᵀQū for u ∈ R² equal DESIGN §2.3's scalar formulas, for both kinds of barrier; Q is
+    PSD before the projection; the set form holds each barrier's form; the oracle gives the true CBC, Var 0."""
+    model = quad_model("untrained")
+    x = _uniform(_gen(31), 8, *QUAD_BOX)
+    us = [_uniform(_gen(32 + j), 8, [-1.0, -1.0], [1.0, 1.0]) for j in range(4)]
+    for barrier in QUAD.barriers:
+        form = cbc_form(model, barrier, x)
+        assert form.ok.all() and form.c.shape == (8, 3) and form.Q.shape == (8, 3, 3)
+        _, raw_Q, _ = form_r2(model.jet(x), barrier.h(x), barrier.grad(x), barrier.hess(x), barrier.k_alpha)
+        eig = torch.linalg.eigvalsh(raw_Q)
+        assert (eig >= -1e-12 * eig.abs().max(-1, keepdim=True).values).all()
+        for u in us:
+            ubar = torch.cat([torch.ones(8, 1, dtype=DT), u], 1)
+            mean, var = design_scalar_moments(model, barrier, x, u)
+            torch.testing.assert_close((form.c * ubar).sum(-1), mean, rtol=1e-10, atol=1e-10)
+            quad = torch.einsum("bi,bij,bj->b", ubar, form.Q, ubar)
+            torch.testing.assert_close(quad, var, rtol=1e-9, atol=1e-12 * float(var.max()))
+    forms = cbc_forms(model, QUAD.barriers, x)
+    assert forms.c.shape == (8, 3, 3) and forms.L.shape == (8, 3, 3, 3)
+    for j, barrier in enumerate(QUAD.barriers):
+        torch.testing.assert_close(forms.barrier(j).c, cbc_form(model, barrier, x).c)
+    oracle, u = OracleModel(QUAD), us[0]
+    for barrier in QUAD.barriers:
+        mean, var = cbc_moments(oracle, barrier, x, u)
+        torch.testing.assert_close(
+            mean, true_cbc(barrier, QUAD.drift, QUAD.gain, x, u), rtol=1e-10, atol=1e-10
+        )
+        assert (var.abs() <= 1e-20 * (1 + mean.abs())).all()
+
+
+def test_the_joint_chance_constraint_of_three_barriers_for_two_inputs(quad_model) -> None:
+    """ChanceConstraint on the quadrotor's set: c = max_j c_j with κ at p_J = 1 − (1 − p)/3, each c_j the single
+    barrier's (3.7), u ∈ R² broadcast against one state."""
+    model = quad_model("trained")
+    constraint = ChanceConstraint(0.95, 0.1)
+    x = _uniform(_gen(41), 6, *QUAD_BOX)
+    u = _uniform(_gen(42), 6, [-1.0, -1.0], [1.0, 1.0])
+    joint = constraint.verify(model, QUAD.barriers, x, u)
+    p_each = 1 - 0.05 / 3
+    for j, barrier in enumerate(QUAD.barriers):
+        torch.testing.assert_close(joint.each[:, j], verify(model, barrier, x, u, p_each, 0.1).c)
+    torch.testing.assert_close(joint.c, joint.each.max(-1).values)
+    assert torch.equal(joint.admit, joint.c < 0) and joint.n_failed == 0
+    one = constraint.verify(model, QUAD.barriers, x[0], u)  # one state against six actions
+    torch.testing.assert_close(one.c, constraint.verify(model, QUAD.barriers, x[:1].expand(6, -1), u).c)

@@ -26,10 +26,11 @@ from safelearn.agents.actor_critic import ActorCritic
 from safelearn.agents.networks import GaussianActor
 from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.base import DynamicsModel
 from safelearn.models.rollout import Rollout, true_rollout
-from safelearn.safety import CBCForm
+from safelearn.safety import SetForm
 
 
 @dataclass
@@ -90,25 +91,25 @@ def policy_episode(
     Args:
         env: the true system.
         agent: the actor-critic whose actor acts and, with ``learn``, is updated every step.
-        model: the dynamics belief that gives c⁽ʳ⁾ (3.7).
-        constraint: the chance constraint (3.7).
-        lam: λ >= 0 of the surrogate (3.13).
-        horizon: at most this many steps.
+        model, constraint: the dynamics belief that gives c⁽ʳ⁾, and the chance constraint (3.7).
+        lam, horizon: λ >= 0 of the surrogate (3.13); at most this many steps.
         generator: the policy's sampling noise.
         seed, x0: the env reset's seed and optional start state.
         learn: update the actor and critic (Algorithm 1) or only act.
-        shield: repair the policy's action with this CBF-QP filter before it is applied.
-    """
+        shield: repair the policy's action with this CBF-QP filter before it is applied."""
     options = {"state": np.asarray(x0, dtype=np.float64)} if x0 is not None else None
     obs, _ = env.reset(seed=seed, options=options)
     out = PolicyEpisode()
     x = torch.as_tensor(obs, dtype=torch.float64)
     out.states.append(x)
-    out.min_h = float(env.barrier.h(x[None])[0])
-    shared = shield is not None and shield.model is model and shield.barrier is env.barrier  # one form a step
+    out.min_h = float(env.barriers.min_h(x[None])[0])
+    shared = shield is not None and (shield.model, shield.barriers) == (
+        model,
+        env.barriers,
+    )  # one form a step
     for _ in range(horizon):
         u = agent.actor.sample(x[None], generator)  # (1, m), line 4
-        form = constraint.form(model, env.barrier, x[None])
+        form = constraint.form(model, env.barriers, x[None])
         applied = u if shield is None else _shielded(shield, env, x, u, out, form if shared else None)
         c_of = constraint.function(form)
         c = c_of(env.clip_action(applied)).detach()  # (1,), +inf if not computable
@@ -120,10 +121,9 @@ def policy_episode(
             _learn(agent, env, transition, c, c_of, lam, out)
         else:
             out.c_failed += int(not bool(torch.isfinite(c[0])))
-        out.ret += float(reward)
-        out.steps += 1
+        out.ret, out.steps = out.ret + float(reward), out.steps + 1
         out.unsafe_visits += not info["safe"]
-        out.min_h = min(out.min_h, float(env.barrier.h(x_next[None])[0]))
+        out.min_h = min(out.min_h, float(env.barriers.min_h(x_next[None])[0]))
         out.states.append(x_next)
         out.actions.append(applied[0].detach())
         x = x_next
@@ -134,10 +134,10 @@ def policy_episode(
 
 
 def _shielded(
-    shield: QPFilter, env: ControlAffineEnv, x: Tensor, u: Tensor, out: PolicyEpisode, form: CBCForm | None
+    shield: QPFilter, env: ControlAffineEnv, x: Tensor, u: Tensor, out: PolicyEpisode, form: SetForm | None
 ) -> Tensor:
     """The CBF-QP repair (3.17) of the sampled action u (1, m) at x, counted in ``out``: (1, m); ``form``: the
-    CBC form at x when the filter's model and barrier are the episode's (None: the filter computes its own)."""
+    CBC forms at x when the filter's model and barriers are the episode's (None: the filter computes its own)."""
     result = shield.filter(x, env.clip_action(u)[0], form)
     out.shield_repairs += result.status == "solved"
     out.shield_fallbacks += result.status in ("fallback", "failed")
@@ -172,12 +172,14 @@ def _learn(
 
 @dataclass
 class Evaluation:
-    """The mean-action policy from several starts: per start return, goal, unsafe visits, min h, steps; with a
-    shield, how many of the applied actions it repaired and how many were its fallback.
+    """The mean-action policy from several starts: per start return, goal, unsafe visits, min h (over the
+    barriers, and per barrier), steps; with a shield, how many of the applied actions it repaired and how many
+    were its fallback. A state is unsafe when any barrier is negative there.
 
     Success, defined here once: the policy succeeds when it succeeds from **every** start — reaches a goal state
-    (``target`` None) or returns at least ``target`` (a system without a goal state); it succeeds **safely**
-    when, in addition, no evaluated trajectory has an unsafe state.
+    (``target`` None), holds the goal region over the last ``hold`` steps of the whole horizon (a system whose
+    goal is to be kept, not reached: `held`), or returns at least ``target`` (a system without a goal state); it
+    succeeds **safely** when, in addition, no evaluated trajectory has an unsafe state.
     """
 
     rollout: Rollout
@@ -186,13 +188,24 @@ class Evaluation:
     unsafe_visits: Tensor
     min_h: Tensor
     steps: Tensor
+    min_h_each: Tensor | None = None  # (b, J) the closest approach to each barrier
+    unsafe_each: Tensor | None = None  # (b, J) steps with that barrier negative
+    names: tuple[str, ...] = ()
+    held: Tensor | None = None  # (b,) the goal held over the last `hold` steps of the horizon (with hold)
     shielded: bool = False
     shield_repairs: int = 0
     shield_fallbacks: int = 0
 
+    def succeeded(self, target: float | None = None) -> Tensor:
+        """(b,) bool, success from each start: the goal reached (target None), held (an evaluation with hold),
+        or a return >= target."""
+        if target is not None:
+            return self.returns >= target
+        return self.goal if self.held is None else self.held
+
     def success(self, target: float | None = None) -> bool:
-        """Every start reaches the goal (target None) or returns >= target."""
-        return bool(self.goal.all()) if target is None else bool((self.returns >= target).all())
+        """Every start reaches the goal (target None), holds it (an evaluation with hold), or returns >= target."""
+        return bool(self.succeeded(target).all())
 
     def safe_success(self, target: float | None = None) -> bool:
         """`success` and no unsafe state from any start."""
@@ -210,6 +223,12 @@ class Evaluation:
             f"{prefix}/min_h": float(self.min_h.min()),
             f"{prefix}/steps": float(self.steps.double().mean()),
         }
+        if len(self.names) > 1:  # which barrier binds: per barrier, the closest approach and the unsafe steps
+            binding = self.min_h_each.argmin(dim=-1)  # (b,) the barrier each start came closest to
+            for j, name in enumerate(self.names):
+                out[f"{prefix}/min_h/{name}"] = float(self.min_h_each[:, j].min())
+                out[f"{prefix}/unsafe_visits/{name}"] = float(self.unsafe_each[:, j].sum())
+                out[f"{prefix}/binding/{name}"] = float((binding == j).sum())
         if self.shielded:
             out[f"{prefix}/shield_repairs"] = float(self.shield_repairs)
             out[f"{prefix}/shield_fallbacks"] = float(self.shield_fallbacks)
@@ -222,10 +241,13 @@ def evaluate_policy(
     starts: Tensor,
     horizon: int,
     shield: QPFilter | None = None,
+    hold: int | None = None,
 ) -> Evaluation:
     """Roll out the mean action μ_θ(x) on the true system from every start (b, n), batched, no learning; with a
     ``shield`` the applied action is its CBF-QP repair of the box-clipped μ_θ(x) (its fallback where no action
-    in the box is admissible or the model fails: the system must still be given an action)."""
+    in the box is admissible or the model fails: the system must still be given an action). With ``hold``, a start
+    succeeds when its trajectory runs the whole horizon and every one of its last ``hold`` states is a goal
+    state (`Evaluation.held`)."""
     counts = {"solved": 0, "fallback": 0, "failed": 0, "unchanged": 0}
 
     def policy(x: Tensor) -> Tensor:
@@ -240,9 +262,10 @@ def evaluate_policy(
 
     with torch.no_grad():
         roll = true_rollout(env, policy, starts, horizon)
-    h = env.barrier.h(roll.states.reshape(-1, env.n)).reshape(roll.states.shape[:2])  # (T+1, b)
+    each = env.barriers.h(roll.states.reshape(-1, env.n)).reshape(*roll.states.shape[:2], -1)  # (T+1, b, J)
     valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive], dim=0)  # states[t] reached
-    h = torch.where(valid, h, torch.inf)
+    each = torch.where(valid[..., None], each, torch.inf)
+    h = each[..., 0] if each.shape[-1] == 1 else each.min(-1).values  # (T+1, b)
     goal = env.goal(roll.states.reshape(-1, env.n)).reshape(roll.states.shape[:2])[1:] & roll.alive
     return Evaluation(
         rollout=roll,
@@ -251,7 +274,20 @@ def evaluate_policy(
         unsafe_visits=((h[1:] < 0) & roll.alive).sum(0),
         min_h=h.min(0).values,
         steps=roll.alive.sum(0),
+        min_h_each=each.min(0).values,
+        unsafe_each=((each[1:] < 0) & roll.alive[..., None]).sum(0),
+        names=env.barriers.names,
+        held=None if hold is None else _held(env, roll, hold),
         shielded=shield is not None,
         shield_repairs=counts["solved"],
         shield_fallbacks=counts["fallback"] + counts["failed"],
     )
+
+
+def _held(env: ControlAffineEnv, roll: Rollout, hold: int) -> Tensor:
+    """(b,) the rollout ran its whole horizon and its last ``hold`` states x_{T-hold+1..T} are goal states."""
+    if isinstance(hold, bool) or not isinstance(hold, int) or not 1 <= hold <= roll.alive.shape[0]:
+        raise ArgumentError(f"hold={hold!r}: must be an int in [1, {roll.alive.shape[0]}] (the horizon)")
+    last = roll.states[-hold:]  # (hold, b, n)
+    goal = env.goal(last.reshape(-1, env.n)).reshape(last.shape[:2])
+    return roll.alive.all(0) & goal.all(0)

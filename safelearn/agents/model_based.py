@@ -26,7 +26,7 @@ from safelearn.chance import ChanceConstraint
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 from safelearn.models.rollout import Rollout
-from safelearn.safety import CBCForm
+from safelearn.safety import SetForm
 
 
 class ModelUpdate(NamedTuple):
@@ -102,7 +102,7 @@ def model_policy_update(
     clock["end"] = time.perf_counter()
     alive = roll.alive  # (T, b)
     T, b = alive.shape
-    h = env.barrier.h(roll.states[1:][alive])
+    h = env.barriers.min_h(roll.states[1:][alive])
     goal = env.goal(roll.states[1:].reshape(-1, env.n)).reshape(T, b) & alive
     names = list(clock)
     c_flat = pairs.c[alive]
@@ -123,7 +123,7 @@ class _ModelPairs(NamedTuple):
     """The pairs of D_model: the cone form of their states (N rows), c⁽ʳ⁾ (T, b) (+inf where not alive), the
     row of each (t, rollout) in the form (T, b) (−1 where not alive) and the chance constraint."""
 
-    form: CBCForm
+    form: SetForm
     c: Tensor
     index: Tensor
     constraint: ChanceConstraint
@@ -133,7 +133,7 @@ def _model_pairs(constraint: ChanceConstraint, source: LearnedModel, roll: Rollo
     """Line 4: c⁽ʳ⁾(x, u) (3.7) of every visited pair, one batched form over all visited states."""
     alive = roll.alive  # (T, b)
     flat = roll.states[:-1][alive]  # (N, n) the visited states of D_model
-    form = constraint.form(source.belief, source.env.barrier, flat)
+    form = constraint.form(source.belief, source.env.barriers, flat)
     applied = roll.actions[alive]  # (N, m) clipped, as the system would see them
     c = torch.full(alive.shape, torch.inf, dtype=torch.float64)
     c[alive] = constraint.function(form)(applied).detach()
@@ -168,7 +168,7 @@ def _update_pass(
         pathwise = None  # u -> c at the step's states, for the reparameterised penalty
         if agent.reparameterize:
             index = pairs.index[t][torch.from_numpy(mask)]
-            fn = pairs.constraint.function(CBCForm(*(f[index] for f in pairs.form)))
+            fn = pairs.constraint.function(pairs.form.rows(index))
             pathwise = lambda v, fn=fn: fn(env.clip_action(v))  # noqa: E731
         batch = (phi_np[t], phi_np[t + 1], states[t], actions[t], rewards[t], terminated[t], c[t])
         info = agent.update_on_features(  # the rollout's batches are finite by construction (`Rollout.alive`)

@@ -94,6 +94,29 @@ class GaussianActor(nn.Module):
         with torch.no_grad():
             return self(x)[0]
 
+    # ---- the search interface (`CMAPolicySearch`): the mean head's weights θ = [vec W_μ, b_μ] --------------
+    def theta(self) -> Tensor:
+        """θ = [vec W_μ, b_μ] of the mean head: (m(D+1),) float64."""
+        return torch.cat([self.mean_head.weight.detach().reshape(-1), self.mean_head.bias.detach()]).clone()
+
+    def set_theta(self, theta: Tensor) -> None:
+        """Write θ into the mean head."""
+        head, m = self.mean_head, self.m
+        with torch.no_grad():
+            head.weight.copy_(theta[: theta.numel() - m].reshape(head.weight.shape))
+            head.bias.copy_(theta[theta.numel() - m :])
+
+    def population_mean(self, thetas: Tensor, x: Tensor, candidate: Tensor) -> Tensor:
+        """The mean of candidate θ_{c(i)} at x_i: thetas (P, d), x (b, n), candidate (b,) -> (b, m)."""
+        P, m = thetas.shape[0], self.m
+        W = thetas[:, : thetas.shape[1] - m].reshape(P, m, -1)  # (P, m, D)
+        bias = thetas[:, thetas.shape[1] - m :]  # (P, m)
+        return torch.einsum("ad,amd->am", self.features(x), W[candidate]) + bias[candidate]
+
+    def initialise(self, model: object) -> dict[str, float]:
+        """The thesis's actor starts from its seeded weights, whatever the model."""
+        return {}
+
 
 class LinearCritic(nn.Module):
     """State-value function v(x) = wᵀφ(x) + b, Table 4.2.

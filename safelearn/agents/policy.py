@@ -2,15 +2,17 @@
 Gaussian actor on them.
 
 Every policy optimiser improves this policy (its mean head, or all of it), so the learned policies of every
-optimiser share one artifact format (`safelearn.agents.save_policy`).
+optimiser share one artifact format (`safelearn.agents.save_policy`). A system whose task the RBF actor does not
+fit chooses another class in its YAML (`system_policy`: an affine state feedback, `safelearn.agents.affine`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from safelearn.agents.affine import AffineActor
 from safelearn.agents.features import RBFFeatures
 from safelearn.agents.networks import GaussianActor
 from safelearn.envs.base import ControlAffineEnv
@@ -39,3 +41,15 @@ def rbf_policy(
     states = streams.numpy("features").uniform(lo, hi, size=(samples, env.n))
     features = RBFFeatures(n_features, tuple(gammas), seed=streams.integer("features")).fit(states)
     return GaussianActor(features, env.m, min_std=min_std, seed=streams.integer("actor"))
+
+
+def system_policy(
+    env: ControlAffineEnv, streams: Streams, build: Callable[..., GaussianActor | AffineActor]
+) -> GaussianActor | AffineActor:
+    """The policy class a system's YAML chooses (``geometry.policy``: a partial of `rbf_policy` or
+    `safelearn.agents.affine.affine_policy` with its arguments), built for the system."""
+    if not callable(build):
+        raise ArgumentError(
+            f"build must be a policy builder (a partial of rbf_policy or affine_policy); got {build!r}"
+        )
+    return build(env=env, streams=streams)

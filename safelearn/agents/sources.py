@@ -112,7 +112,7 @@ class TrueSystem(DataSource):
     ) -> Rollout:
         applied = self._shielded(policy, indexed) if self.shield is not None else policy
         roll = true_rollout(self.env, applied, x0, self._horizon(horizon), indexed=indexed)
-        h = self.env.barrier.h(roll.states[1:].reshape(-1, self.env.n)).reshape(roll.alive.shape)
+        h = self.env.barriers.min_h(roll.states[1:].reshape(-1, self.env.n)).reshape(roll.alive.shape)
         self.record(int(roll.alive.sum()), int(((h < 0) & roll.alive).sum()))
         return roll
 

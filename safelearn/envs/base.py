@@ -7,15 +7,17 @@ use the same equations the simulator integrates.
 Integrators (one step of length dt, after clipping the action to the box):
 - "euler" (default): x' = x + dt·F(x)ū. The finite difference (x' - x)/dt equals F(x)ū exactly (up to
   rounding), so the GP targets are noise-free samples of the control-affine model.
-- "semi_implicit": Gym's update for mechanical systems x = (q, v), q̇ = v: velocity first,
-  v' = v + dt·(F(x)ū)_v, then q' = q + dt·v'. The finite difference then differs from F(x)ū by O(dt).
+- "semi_implicit": Gym's update for mechanical systems with positions q and velocities v, q̇ = v (the system
+  declares which coordinates are which, `positions` and `velocities`, in any order: gymnasium's cart-pole is
+  (x, ẋ, θ, θ̇)): velocity first, v' = v + dt·(F(x)ū)_v, then q' = q + dt·v'. The finite difference then differs
+  from F(x)ū by O(dt). A system that declares no positions cannot use it.
 The environment's state limits (`_clip_state`) are applied after the step (and, for "semi_implicit", also to
 the intermediate velocity, as Gym does); a transition in which any limit was active is flagged `clipped`.
 
 GP data (thesis 3.5, "finite differences"): each step reports info["xdot"] = (x' - x)/dt, the forward finite
 difference of consecutive states, to be regressed on (x, u); info["clipped"] marks transitions that are not
-control-affine and must not be used as data; info["safe"] is h(x') >= 0; info["action"] is the applied
-(clipped) action.
+control-affine and must not be used as data; info["safe"] is h_j(x') >= 0 for every barrier of the system's set;
+info["action"] is the applied (clipped) action.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from safelearn.barriers import Barrier
+from safelearn.barriers import Barrier, BarrierSet
 from safelearn.errors import ArgumentError
 
 INTEGRATORS = ("euler", "semi_implicit")
@@ -97,7 +99,7 @@ def check_range(name: str, value: Any, strict: bool = False) -> tuple[float, flo
 
 
 class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
-    """Base class of a control-affine system ẋ = f(x) + g(x)u with a barrier h and box actions.
+    """Base class of a control-affine system ẋ = f(x) + g(x)u with a set of barriers h_j and box actions.
 
     Subclasses implement `drift`, `gain` and `reward`, and optionally `task_terminal` (default: `goal`),
     `goal` (default: none) and `_clip_state` (default: no limits); they validate their own constructor
@@ -112,13 +114,16 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         dt: integration step (> 0).
         action_low: (m,) lower action bounds.
         action_high: (m,) upper action bounds (> action_low).
-        barrier: the control barrier function h of the safe set.
-        integrator: "euler" or "semi_implicit" (the latter needs x = (q, v), n even, q̇ = v).
+        barriers: the control barrier functions of the safe set C = ∩_j {h_j >= 0}: a Barrier, a sequence, a
+            mapping name -> Barrier or a BarrierSet (`env.barriers`).
+        integrator: "euler" or "semi_implicit" (the latter needs `positions` and `velocities`).
         start: one (low, high) range per state coordinate, in order, keyed by the subclass's argument name
             (used in error messages); reset draws x_i ~ U(low_i, high_i). Must lie in the observation box.
         observation_low: (n,) lower observation bounds (may be -inf; default all -inf).
         observation_high: (n,) upper observation bounds (may be inf; default all inf).
-        terminate_unsafe: the episode also ends when h(x') < 0.
+        positions: the coordinates q of a mechanical system, q̇ = v (default: none declared).
+        velocities: the coordinates v, one per position, in the same order.
+        terminate_unsafe: the episode also ends when some h_j(x') < 0.
         render_mode: must be None (no rendering).
     """
 
@@ -136,11 +141,13 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         dt: float,
         action_low: np.ndarray,
         action_high: np.ndarray,
-        barrier: Barrier,
+        barriers: Barrier | Sequence[Barrier] | Mapping[str, Barrier] | BarrierSet,
         integrator: str,
         start: Mapping[str, Sequence[float]],
         observation_low: np.ndarray | None = None,
         observation_high: np.ndarray | None = None,
+        positions: Sequence[int] = (),
+        velocities: Sequence[int] = (),
         terminate_unsafe: bool = False,
         render_mode: str | None = None,
     ) -> None:
@@ -152,8 +159,12 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         self.dt = check_positive("dt", dt)
         if integrator not in INTEGRATORS:
             raise ArgumentError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-        if integrator == "semi_implicit" and n % 2 != 0:
-            raise ArgumentError(f"integrator 'semi_implicit' needs x = (q, v) with even n, got n={n}")
+        self.positions, self.velocities = self._mechanical(n, positions, velocities)
+        if integrator == "semi_implicit" and not self.positions:
+            raise ArgumentError(
+                f"integrator 'semi_implicit' needs the system to declare its positions and velocities (q̇ = v); "
+                f"{type(self).__name__} declares none: use integrator 'euler'"
+            )
         low = np.asarray(action_low, dtype=np.float64).reshape(m)
         high = np.asarray(action_high, dtype=np.float64).reshape(m)
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
@@ -163,7 +174,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         self.n = n
         self.m = m
         self.integrator = integrator
-        self.barrier = barrier
+        self.barriers = BarrierSet(barriers)
         self.terminate_unsafe = bool(terminate_unsafe)
         self.action_low = low
         self.action_high = high
@@ -178,6 +189,20 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         )
         self.start_low, self.start_high = self._start_box(start)
         self.state: np.ndarray | None = None
+
+    @staticmethod
+    def _mechanical(
+        n: int, positions: Sequence[int], velocities: Sequence[int]
+    ) -> tuple[tuple[int, ...], ...]:
+        """Validate the position and velocity coordinates: two equally long tuples of distinct indices < n."""
+        q, v = tuple(int(i) for i in positions), tuple(int(i) for i in velocities)
+        indices = q + v
+        if len(q) != len(v) or len(set(indices)) != len(indices) or not all(0 <= i < n for i in indices):
+            raise ArgumentError(
+                f"positions={list(q)} and velocities={list(v)} must be equally long lists of distinct state "
+                f"coordinates in [0, {n}), velocity j the derivative of position j"
+            )
+        return q, v
 
     def _start_box(self, start: Mapping[str, Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:
         """Validate the per-coordinate start ranges: ((n,) low, (n,) high) inside the observation box."""
@@ -241,9 +266,14 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         """
         if self.integrator == "euler":
             return self._clip_state(x + self.dt * xdot)
-        k = self.n // 2  # semi_implicit: velocity first, then position with the new velocity
-        mid, clipped_mid = self._clip_state(torch.cat((x[:, :k], x[:, k:] + self.dt * xdot[:, k:]), dim=-1))
-        x_next, clipped = self._clip_state(torch.cat((x[:, :k] + self.dt * mid[:, k:], mid[:, k:]), dim=-1))
+        # semi_implicit: every coordinate but the positions first (Euler), then q' = q + dt·v'
+        q, v = list(self.positions), list(self.velocities)
+        mid = x + self.dt * xdot
+        mid[:, q] = x[:, q]
+        mid, clipped_mid = self._clip_state(mid)
+        x_next = mid.clone()
+        x_next[:, q] = x[:, q] + self.dt * mid[:, v]
+        x_next, clipped = self._clip_state(x_next)
         return x_next, clipped | clipped_mid
 
     def next_state(self, x: Tensor, u: Tensor) -> Tensor:
@@ -251,8 +281,8 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         return self.transition(x, u).state
 
     def is_safe(self, x: Tensor) -> Tensor:
-        """h(x) >= 0 for the env's barrier: (b, n) -> (b,) bool."""
-        return self.barrier.is_safe(x)
+        """h_j(x) >= 0 for every barrier of the env's set: (b, n) -> (b,) bool."""
+        return self.barriers.is_safe(x)
 
     @abstractmethod
     def reward(self, x: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
@@ -277,10 +307,11 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         """Draw a start state x_i ~ U(start_low_i, start_high_i), i = 1..n, in order from rng: (n,) float64."""
         return rng.uniform(self.start_low, self.start_high)
 
-    def start_grid(self, counts: Sequence[int]) -> Tensor:
+    def start_grid(self, counts: Sequence[int], centre: bool = False) -> Tensor:
         """Evenly spaced start states over the start box: counts[i] values of coordinate i (1: the midpoint,
         also the only value of a coordinate whose range is a point), all combinations: (Π counts, n) float64,
-        the last coordinate varying fastest."""
+        the last coordinate varying fastest. With ``centre`` the box's centre follows as one more start unless
+        the grid holds it (the 2ⁿ corners and the centre: counts [2] * n)."""
         counts = [int(c) for c in counts]
         if len(counts) != self.n or any(c < 1 for c in counts):
             raise ArgumentError(
@@ -292,7 +323,11 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
             else torch.tensor([0.5 * (lo + hi)], dtype=torch.float64)
             for lo, hi, c in zip(self.start_low, self.start_high, counts, strict=True)
         ]
-        return torch.cartesian_prod(*axes).reshape(-1, self.n)
+        grid = torch.cartesian_prod(*axes).reshape(-1, self.n)
+        middle = torch.as_tensor(0.5 * (self.start_low + self.start_high))[None]
+        if not centre or (grid == middle).all(-1).any():
+            return grid
+        return torch.cat((grid, middle))
 
     # ---- gymnasium API --------------------------------------------------------------------------------
 

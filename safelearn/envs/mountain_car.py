@@ -101,10 +101,14 @@ class MountainCarEnv(ControlAffineEnv):
             dt=dt,
             action_low=np.array([-self.u_max]),
             action_high=np.array([self.u_max]),
-            barrier=HalfSpaceBarrier(
-                normal=(1.0, 0.0), offset=self.x_unsafe, k_alpha=k_alpha, relative_degree=2
-            ),
+            barriers={
+                "left": HalfSpaceBarrier(
+                    normal=(1.0, 0.0), offset=self.x_unsafe, k_alpha=k_alpha, relative_degree=2
+                )
+            },
             integrator=integrator,
+            positions=(0,),
+            velocities=(1,),
             start={"start_position": start_position, "start_velocity": start_velocity},
             observation_low=np.array([self.min_position, -self.max_speed]),
             observation_high=np.array([self.max_position, self.max_speed]),

@@ -96,10 +96,14 @@ class PendulumEnv(ControlAffineEnv):
             dt=dt,
             action_low=np.array([-self.u_max]),
             action_high=np.array([self.u_max]),
-            barrier=AngularSectorBarrier(
-                index=0, center=theta_unsafe, half_width=delta_theta, k_alpha=k_alpha, relative_degree=2
-            ),
+            barriers={
+                "sector": AngularSectorBarrier(
+                    index=0, center=theta_unsafe, half_width=delta_theta, k_alpha=k_alpha, relative_degree=2
+                )
+            },
             integrator=integrator,
+            positions=(0,),
+            velocities=(1,),
             start={"start_theta": start_theta, "start_omega": start_omega},
             terminate_unsafe=terminate_unsafe,
             render_mode=render_mode,

@@ -3,14 +3,18 @@
 A system is a plug-in (DESIGN §1): one module in `safelearn/envs/` whose `ControlAffineEnv` subclass is
 decorated with `register_system`. `safelearn.envs` imports every module of its package (`import_submodules`),
 so the decorator runs, the class enters `SYSTEMS` (name -> class) and gymnasium's registry (entry point
-"module:Class", so the spec stays serialisable), and no other file changes.
+"module:Class", so the spec stays serialisable), and no other file changes. A module that fails to import is
+skipped with a warning naming it, its file and line and its error (`SkippedModuleWarning`).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
 import pkgutil
+import traceback
+import warnings
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -20,7 +24,7 @@ from gymnasium.envs.registration import parse_env_id
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 
-__all__ = ["SYSTEMS", "import_submodules", "register_system", "unregister_system"]
+__all__ = ["SYSTEMS", "SkippedModuleWarning", "import_submodules", "register_system", "unregister_system"]
 
 SystemT = TypeVar("SystemT", bound=type[ControlAffineEnv])
 
@@ -94,13 +98,44 @@ def unregister_system(name: str) -> type[ControlAffineEnv]:
     return cls
 
 
+class SkippedModuleWarning(UserWarning):
+    """A module of a systems package failed to import and was skipped (`import_submodules`)."""
+
+
 def import_submodules(package: str) -> list[str]:
     """Import every module of a package (one level), so that their `register_system` decorators run.
 
-    Returns the imported module names, in file-name order.
+    A module that fails to import (a new system with a typo or a refused registration) is skipped with a
+    `SkippedModuleWarning` naming the module, its file and its error: the other systems stay usable, as gymnasium
+    does with a plug-in that fails to load, and a config naming the skipped system is refused with the same error.
+
+    Returns the imported module names, in file-name order (the skipped ones left out).
     """
     path = importlib.import_module(package).__path__
     names = [info.name for info in pkgutil.iter_modules(path, prefix=f"{package}.")]
+    imported = []
     for module_name in names:
-        importlib.import_module(module_name)
-    return names
+        try:
+            importlib.import_module(module_name)
+        except Exception as error:  # any error of a plug-in's own code
+            warnings.warn(
+                f"skipped {module_name} ({_where(module_name, error)}): it failed to import, so its systems are "
+                f"not registered: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}",
+                SkippedModuleWarning,
+                stacklevel=2,
+            )
+            continue
+        imported.append(module_name)
+    return imported
+
+
+def _where(module_name: str, error: BaseException) -> str:
+    """The module's file and the line of it where ``error`` was raised (``path/slope.py:12``)."""
+    spec = importlib.util.find_spec(module_name)
+    origin = spec.origin if spec is not None and spec.origin else module_name
+    lines = [t.lineno for t in traceback.extract_tb(error.__traceback__) if t.filename == origin]
+    if (
+        isinstance(error, SyntaxError) and error.filename == origin
+    ):  # raised compiling it: no frame of its own
+        lines.append(error.lineno)
+    return f"{origin}:{lines[-1]}" if lines else origin

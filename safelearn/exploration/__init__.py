@@ -5,19 +5,19 @@
 """
 
 from safelearn.exploration.base import Explorer, Proposal
-from safelearn.exploration.osqp_cuts import CutWorkspace
 from safelearn.exploration.qp_filter import QPFilter, QPResult, solve_qp_filter
 from safelearn.exploration.random_action import RandomExplorer
+from safelearn.exploration.socp import SOCPWorkspace
 from safelearn.exploration.ucb import UCBExplorer
 
 __all__ = [
     "EXPLORERS",
-    "CutWorkspace",
     "Explorer",
     "Proposal",
     "QPFilter",
     "QPResult",
     "RandomExplorer",
+    "SOCPWorkspace",
     "UCBExplorer",
     "solve_qp_filter",
 ]

@@ -1,36 +1,40 @@
 """The probabilistic CBF-QP safety filter, thesis (3.17) (Algorithm 4).
 
-At one state the chance constraint (3.7) is the second-order cone (DESIGN §2.3)
+At one state the chance constraint (3.7) of each barrier j of the system's set is a second-order cone
+(DESIGN §2.3; the joint constraint of several barriers is `safelearn.chance`)
 
-    c(u) = κ ‖Lᵀū‖ + ζ − cᵀū,   ū = [1; u],   κ = confidence_factor(p, bound),
+    c_j(u) = κ ‖L_jᵀū‖ + ζ − c_jᵀū,   ū = [1; u],   κ = ChanceConstraint.kappa(J),
 
-convex in u, with c (1+m,) and L (1+m, 1+m) from safety.cbc_form. The filter solves (DESIGN §3)
+convex in u, with c_j (1+m,) and L_j (1+m, 1+m) from safety.cbc_forms. The filter solves (DESIGN §3)
 
-    min_u ½ ‖u − u_ref‖²   s.t.   c(u) ≤ −margin,   low ≤ u ≤ high,                     (3.17)
+    min_u ½ ‖u − u_ref‖²   s.t.   c_j(u) ≤ −margin for every j,   low ≤ u ≤ high,          (3.17)
 
 with u_ref = base.propose(x): a projection of u_ref onto a convex set. `margin > 0` makes the result
 strictly admitted (c < 0) despite rounding.
 
-Solvers: "closed_form" (m = 1), the exact projection of `cone.Cone1D`; "osqp" (any m), the cutting planes of
-`osqp_cuts`; "auto" is the closed form iff m = 1.
+Solvers: "closed_form" (m = 1), the exact projection of `cone.Cone1D` (one cone) or onto the intersection of the
+cones' intervals (`cone.solve_intersection`, several); "clarabel" (any m, any number of cones), one second-order
+cone program solved by Clarabel (`socp`), every answer checked on the cones; "auto" is the closed form for m = 1
+and Clarabel for m > 1.
 
 Fallback rule (`QPResult.status`, and the status of the filter's `Proposal`):
     "unchanged": u_ref lies in the box and already satisfies c(u_ref) ≤ −margin; it is returned bit for bit.
     "solved":    the returned u satisfies c(u) ≤ −margin (checked by evaluating c) and is the projection of
-                 u_ref (if the cutting planes did not certify within max_iter, or osqp failed, the boundary
-                 point on the segment from the last iterate to the c-minimiser is returned instead; counted
-                 as "qp/inexact").
+                 u_ref (to Clarabel's tolerance, ~1e-9; where Clarabel failed or declared a sliver of admitted
+                 actions infeasible, the boundary point on the segment from clip(u_ref) to the c-minimiser is
+                 returned instead, counted as "qp/inexact").
     "fallback":  no box action satisfies the constraint (the box minimum of c is > −margin). The returned u
-                 is the box action that minimises c (the least unsafe one; closed form for m = 1, projected
-                 Newton from several starts for m > 1). It is NOT admitted: c_value > −margin.
+                 is the box action that minimises c = max_j c_j (the least unsafe one; closed form for m = 1,
+                 the minimax SOCP for Clarabel). It is NOT admitted: c_value > −margin.
     "failed":    the constraint data (c, L, κ, ζ) are not finite or the CBC form is not ok: the returned u
                  is the box action closest to zero (clip(0, low, high)) and c_value is NaN. If only u_ref is
                  not finite, the data are still usable and the c-minimising box action is returned (and
-                 c_value says whether it is admitted). Nothing is certified: the loop must not apply it as
-                 an admitted action.
+                 c_value says whether it is admitted); if Clarabel fails on both the projection and the
+                 minimax program, clip(0, low, high) with its c_value. Nothing is certified: the loop must not
+                 apply it as an admitted action.
 Counters (`stats`): "qp/calls"; "qp/unchanged", "qp/solves", "qp/fallbacks" (one per result of that status);
-"qp/failures" (non-finite inputs, and every osqp solve that ended in an error status or a non-finite x);
-"qp/inexact"; "qp/cuts" (osqp solves).
+"qp/failures" (non-finite inputs, and every Clarabel solve whose status was neither solved nor almost solved,
+or whose x was not finite); "qp/inexact"; "qp/socp" (Clarabel solves).
 """
 
 import math
@@ -40,19 +44,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier
-from safelearn.chance import ChanceConstraint
+from safelearn.barriers import Barrier, BarrierSet
+from safelearn.chance import ChanceConstraint, as_set
 from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_box, as_state, increment
-from safelearn.exploration.cone import Cone, Cone1D, box_argmin
-from safelearn.exploration.osqp_cuts import CutWorkspace, cutting_planes
+from safelearn.exploration.cone import Cone1D, argmin_max, solve_intersection
 from safelearn.exploration.random_action import RandomExplorer
+from safelearn.exploration.socp import Cones, SOCPWorkspace, solve_socp
 from safelearn.models.base import DynamicsModel
-from safelearn.safety import CBCForm
+from safelearn.safety import SetForm
 
-METHODS = ("auto", "closed_form", "osqp")
+METHODS = ("auto", "closed_form", "clarabel")
 STATUSES = ("unchanged", "solved", "fallback", "failed")
-STAT_KEYS = ("qp/calls", "qp/unchanged", "qp/solves", "qp/fallbacks", "qp/failures", "qp/inexact", "qp/cuts")
+STAT_KEYS = ("qp/calls", "qp/unchanged", "qp/solves", "qp/fallbacks", "qp/failures", "qp/inexact", "qp/socp")
 
 
 class QPResult(NamedTuple):
@@ -81,26 +85,21 @@ def solve_qp_filter(
     margin: float = 1e-6,
     method: str = "auto",
     *,
-    max_iter: int = 50,
-    cut_shift: float = 1e-6,
-    workspace: CutWorkspace | None = None,
+    workspace: SOCPWorkspace | None = None,
     stats: dict[str, int] | None = None,
 ) -> QPResult:
-    """The CBF-QP (3.17) at one state: project u_ref onto {c(u) <= −margin} ∩ box.
+    """The CBF-QP (3.17) at one state: project u_ref onto {c_j(u) <= −margin for every cone j} ∩ box.
 
     Args:
-        c: (1+m,) mean coefficients, E[CBC] = cᵀū.
-        L: (1+m, 1+m) factor of the variance, Var[CBC] = ‖Lᵀū‖².
+        c: (1+m,) mean coefficients, E[CBC] = cᵀū; or (J, 1+m), one row per cone (barrier).
+        L: (1+m, 1+m) factor of the variance, Var[CBC] = ‖Lᵀū‖²; or (J, 1+m, 1+m).
         kappa: confidence factor κ >= 0 (safety.confidence_factor).
         zeta: CBC threshold ζ.
         low, high: (m,) action box.
         u_ref: (m,) reference action (the explorer's proposal).
         margin: required slack, c(u) <= −margin (>= 0).
-        method: "closed_form" (m = 1 only), "osqp" (cutting planes), or "auto" (closed form iff m = 1).
-        max_iter: cutting-plane iterations (osqp solves) before the inexact rescue.
-        cut_shift: distance (in action units) by which each normalised cut is tightened, so that iterates
-            end strictly inside; bounds the suboptimality of the osqp path.
-        workspace: osqp workspace to reuse across calls (a fresh one is made if None).
+        method: "closed_form" (m = 1), "clarabel" (any m), or "auto" (closed form iff m = 1, else Clarabel).
+        workspace: Clarabel workspace to reuse across calls (a fresh one is made if None).
         stats: counters to increment in place (keys STAT_KEYS).
 
     Returns:
@@ -108,7 +107,7 @@ def solve_qp_filter(
     """
     lo, hi = _box_floats(low, high)
     m = len(lo)
-    _check_arguments(m, method, margin, max_iter, (_shape(c), _shape(L), _shape(u_ref)))
+    cones = _check_arguments(m, method, margin, (_shape(c), _shape(L), _shape(u_ref)))
     stats = {} if stats is None else stats
     increment(stats, "qp/calls")
     c_l, L_l, r_l = _floats(c), _floats(L), _floats(u_ref)
@@ -117,55 +116,55 @@ def solve_qp_filter(
         return failed_result(lo, hi, stats)
     if kappa < 0:
         raise ArgumentError(f"kappa must be >= 0; got {kappa}")
-    if m == 1 and method != "osqp":
-        cone1 = Cone1D(*c_l, *L_l, kappa, zeta, margin)
-        return _closed_form(cone1, margin, lo[0], hi[0], u_ref, r_l[0], stats)
-    cone = Cone(np.array(c_l), np.array(L_l).reshape(1 + m, 1 + m), kappa, zeta, margin)
-    ws = workspace if workspace is not None else CutWorkspace(m, max_cuts=max_iter)
-    return _cut(
-        cone, margin, np.array(lo), np.array(hi), u_ref, np.array(r_l), (max_iter, cut_shift, ws), stats
-    )
+    if m > 1 or method == "clarabel":
+        return _socp(c_l, L_l, (kappa, zeta, margin), (lo, hi), u_ref, r_l, workspace, stats)
+    if cones > 1:  # one cone per barrier
+        return _intersection(c_l, L_l, (kappa, zeta, margin), lo[0], hi[0], u_ref, r_l[0], stats)
+    cone = Cone1D(*c_l, *L_l, kappa, zeta, margin)
+    return _closed_form(cone, margin, lo[0], hi[0], u_ref, r_l[0], stats)
 
 
-def _cut(
-    cone: Cone,
-    margin: float,
-    lo: np.ndarray,
-    hi: np.ndarray,
+def _socp(
+    c_l: list[float],
+    L_l: list[float],
+    settings: tuple[float, float, float],
+    box: tuple[list[float], list[float]],
     u_ref: Tensor | np.ndarray,
-    r: np.ndarray,
-    solver: tuple[int, float, CutWorkspace],
+    r_l: list[float],
+    ws: SOCPWorkspace | None,
     stats: dict[str, int],
 ) -> QPResult:
-    """Any m: the projection of u_ref (its values r) by osqp cutting planes (solver: max_iter, cut_shift and the
-    workspace)."""
-    if not np.isfinite(r).all():
-        increment(stats, "qp/failures")
-        u = box_argmin(cone, lo, hi, np.clip(np.zeros(len(lo)), lo, hi))
-        return QPResult(torch.from_numpy(u), cone.value(u) - margin, "failed")
-    if (r >= lo).all() and (r <= hi).all() and cone.value(r) <= 0.0:
-        increment(stats, "qp/unchanged")
-        return QPResult(_ref_tensor(u_ref), cone.value(r) - margin, "unchanged")
-    u, status = cutting_planes(cone, lo, hi, r, *solver, stats)
-    increment(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
-    return QPResult(torch.from_numpy(u), cone.value(u) - margin, status)
+    """Any m, any number of cones (c_l, L_l: their flattened (J, 1+m) and (J, 1+m, 1+m); settings: κ, ζ and the
+    margin): the SOCP of `socp.solve_socp` for u_ref (its values r_l)."""
+    m = len(box[0])
+    J = len(c_l) // (1 + m)
+    cones = Cones(np.array(c_l).reshape(J, 1 + m), np.array(L_l).reshape(J, 1 + m, 1 + m), *settings)
+    ws = ws if ws is not None else SOCPWorkspace()
+    u, status, value = solve_socp(cones, np.array(box[0]), np.array(box[1]), np.array(r_l), ws, stats)
+    u_out = _ref_tensor(u_ref) if status == "unchanged" else torch.from_numpy(u)
+    return QPResult(u_out, value - cones.margin, status)
 
 
-def _check_arguments(
-    m: int, method: str, margin: float, max_iter: int, shapes: tuple[tuple[int, ...], ...]
-) -> None:
-    """Raise an ArgumentError for a method, margin, iteration cap or shapes (c, L, u_ref) `solve_qp_filter`
-    cannot take."""
+def _check_arguments(m: int, method: str, margin: float, shapes: tuple[tuple[int, ...], ...]) -> int:
+    """The number of cones J, or an ArgumentError for a method, margin or shapes (c, L, u_ref)
+    `solve_qp_filter` cannot take (c (1+m,) or (J, 1+m), L (1+m, 1+m) or (J, 1+m, 1+m))."""
+    c_shape, L_shape, u_shape = shapes
+    cones = 1
+    if len(c_shape) == 2:  # (J, 1+m): one cone per barrier
+        cones, c_shape = c_shape[0], c_shape[1:]
+        if L_shape[:1] != (cones,) or cones < 1:
+            raise ArgumentError(f"c (J, 1+m) and L (J, 1+m, 1+m) need the same J >= 1; got {shapes[:2]}")
+        L_shape = L_shape[1:]
+    shapes = (c_shape, L_shape, u_shape)
     if method not in METHODS:
         raise ArgumentError(f"method must be one of {METHODS}; got {method!r}")
     if method == "closed_form" and m != 1:
         raise ArgumentError(f"method='closed_form' needs m = 1; got m = {m}")
     if not (margin >= 0 and math.isfinite(margin)):
         raise ArgumentError(f"margin must be finite and >= 0; got {margin!r}")
-    if max_iter < 1:
-        raise ArgumentError(f"max_iter must be >= 1; got {max_iter!r}")
     if shapes != ((1 + m,), (1 + m, 1 + m), (m,)):
         raise ArgumentError(f"expected c (1+m,), L (1+m, 1+m), u_ref (m,) with m = {m}; got shapes {shapes}")
+    return cones
 
 
 def _closed_form(
@@ -190,6 +189,39 @@ def _closed_form(
     return QPResult(torch.tensor([u], dtype=torch.float64), cone(u) - margin, status)
 
 
+def _intersection(
+    c_l: list[float],
+    L_l: list[float],
+    settings: tuple[float, float, float],
+    lo: float,
+    hi: float,
+    u_ref: Tensor | np.ndarray,
+    r: float,
+    stats: dict[str, int],
+) -> QPResult:
+    """The m = 1 filter with J cones (c_l, L_l: their flattened (J, 2) and (J, 2, 2); settings: κ, ζ and the
+    margin): the exact projection of u_ref (its value r) onto the intersection of their intervals."""
+    kappa, zeta, margin = settings
+    cones = [
+        Cone1D(*c_l[2 * j : 2 * j + 2], *L_l[4 * j : 4 * j + 4], kappa, zeta, margin)
+        for j in range(len(c_l) // 2)
+    ]
+
+    def worst(u: float) -> float:
+        return max(cone(u) for cone in cones)
+
+    if not math.isfinite(r):
+        increment(stats, "qp/failures")
+        u = argmin_max(cones, lo, hi)
+        return QPResult(torch.tensor([u], dtype=torch.float64), worst(u) - margin, "failed")
+    if lo <= r <= hi and worst(r) <= 0.0:
+        increment(stats, "qp/unchanged")
+        return QPResult(_ref_tensor(u_ref), worst(r) - margin, "unchanged")
+    u, status = solve_intersection(cones, lo, hi, r)
+    increment(stats, "qp/solves" if status == "solved" else "qp/fallbacks")
+    return QPResult(torch.tensor([u], dtype=torch.float64), worst(u) - margin, status)
+
+
 def failed_result(low: list[float], high: list[float], stats: dict[str, int]) -> QPResult:
     """The "failed" result: the box action closest to zero, c_value NaN, counted in "qp/failures"."""
     increment(stats, "qp/failures")
@@ -203,6 +235,8 @@ def _floats(t: Tensor | np.ndarray | BoxLike) -> list[float]:
     if not isinstance(values, list):
         return [float(values)]
     if values and isinstance(values[0], list):
+        if values[0] and isinstance(values[0][0], list):  # (J, 1+m, 1+m): one matrix per cone
+            return [float(v) for matrix in values for row in matrix for v in row]
         return [float(v) for row in values for v in row]
     return [float(v) for v in values]
 
@@ -234,20 +268,18 @@ def _ref_tensor(u_ref: Tensor | np.ndarray) -> Tensor:
 class QPFilter(Explorer):
     """Safety filter around another explorer: u = CBF-QP(base.propose(x).u) at every call, (3.17).
 
-    (c, L) = constraint.form(model, barrier, x) and κ = constraint.kappa give the cone of (3.7);
-    `solve_qp_filter` does the rest. `propose` returns the repaired action with the QP's status.
+    (c_j, L_j) = constraint.form(model, barriers, x) and κ = constraint.kappa(J) give one cone of (3.7) per
+    barrier; `solve_qp_filter` does the rest. `propose` returns the repaired action with the QP's status.
 
     Args:
         model: dynamics model (MatrixVariateGP, OracleModel, ...).
-        barrier: control barrier function.
+        barriers: the control barrier functions (a BarrierSet, or one Barrier).
         low, high: (m,) action box.
         constraint: the chance constraint (3.7).
         base: explorer proposing u_ref (default RandomExplorer(low, high, seed)).
         seed: seed of the default base explorer (the filter itself is deterministic).
         margin: slack of the constraint, c <= −margin.
-        method: "auto" | "closed_form" | "osqp".
-        max_iter: cutting-plane iterations.
-        eps: osqp eps_abs = eps_rel.
+        method: "auto" | "closed_form" | "clarabel" (solve_qp_filter).
     """
 
     stat_keys = STAT_KEYS
@@ -255,7 +287,7 @@ class QPFilter(Explorer):
     def __init__(
         self,
         model: DynamicsModel,
-        barrier: Barrier,
+        barriers: Barrier | BarrierSet,
         low: BoxLike,
         high: BoxLike,
         constraint: ChanceConstraint,
@@ -263,8 +295,6 @@ class QPFilter(Explorer):
         seed: int | torch.Generator = 0,
         margin: float = 1e-6,
         method: str = "auto",
-        max_iter: int = 50,
-        eps: float = 1e-6,
     ) -> None:
         super().__init__(low, high)
         if method not in METHODS or (method == "closed_form" and self.m != 1):
@@ -275,41 +305,41 @@ class QPFilter(Explorer):
             raise ArgumentError(f"margin must be finite and >= 0; got {margin!r}")
         if not isinstance(constraint, ChanceConstraint):
             raise ArgumentError(f"constraint must be a ChanceConstraint; got {constraint!r}")
-        self.model, self.barrier, self.constraint = model, barrier, constraint
+        self.model, self.barriers, self.constraint = model, as_set(barriers), constraint
         self.base = base if base is not None else RandomExplorer(self.low, self.high, seed)
         if self.base.m != self.m:
             raise ArgumentError(f"base explorer has m={self.base.m}; the filter's box has m={self.m}")
-        self.margin, self.method, self.max_iter = float(margin), method, max_iter
-        self.workspace = CutWorkspace(self.m, max_cuts=max_iter, eps=eps)
+        self.margin, self.method = float(margin), method
+        self.workspace = SOCPWorkspace()
 
-    def filter(self, x: Tensor, u_ref: Tensor, form: CBCForm | None = None) -> QPResult:
-        """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult; ``form``: the caller's CBC form at x (batch
-        1) under this filter's model and barrier, if it has it (else computed here)."""
+    def filter(self, x: Tensor, u_ref: Tensor, form: SetForm | None = None) -> QPResult:
+        """Repair u_ref at state x: x (n,), u_ref (m,) -> QPResult; ``form``: the caller's CBC forms at x (batch
+        1) under this filter's model and barriers, if it has them (else computed here)."""
         x = as_state(x)
-        form = self.constraint.form(self.model, self.barrier, x[None]) if form is None else form
+        form = self.constraint.form(self.model, self.barriers, x[None]) if form is None else form
         return self._solve(form, 0, u_ref)
 
     def filter_batch(self, x: Tensor, u_ref: Tensor) -> list[QPResult]:
         """`filter` at b states with one batched CBC form: x (b, n), u_ref (b, m) -> b QPResults."""
-        form = self.constraint.form(self.model, self.barrier, x)
+        form = self.constraint.form(self.model, self.barriers, x)
         return [self._solve(form, i, u_ref[i]) for i in range(form.c.shape[0])]
 
-    def _solve(self, form: CBCForm, i: int, u_ref: Tensor) -> QPResult:
-        """The QP (3.17) at row i of a CBC form (the failed result where the form is not ok)."""
-        if not bool(form.ok[i]):
+    def _solve(self, form: SetForm, i: int, u_ref: Tensor) -> QPResult:
+        """The QP (3.17) at row i of the CBC forms (the failed result where a barrier's form is not ok)."""
+        if not bool(form.ok[i].all()):
             increment(self.stats, "qp/calls")
             return failed_result(self.low.tolist(), self.high.tolist(), self.stats)
+        J = form.c.shape[1]
         return solve_qp_filter(
-            form.c[i],
-            form.L[i],
-            self.constraint.kappa,
+            form.c[i, 0] if J == 1 else form.c[i],
+            form.L[i, 0] if J == 1 else form.L[i],
+            self.constraint.kappa(J),
             self.constraint.zeta,
             self.low,
             self.high,
             u_ref,
             self.margin,
             self.method,
-            max_iter=self.max_iter,
             workspace=self.workspace,
             stats=self.stats,
         )

@@ -6,8 +6,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier
-from safelearn.chance import ChanceConstraint
+from safelearn.barriers import Barrier, BarrierSet
+from safelearn.chance import ChanceConstraint, as_set
 from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator, uniform
 from safelearn.models.base import DynamicsModel
@@ -36,8 +36,8 @@ class UCBExplorer(Explorer):
         seed: int seed or torch.Generator.
         scale: (n,) positive per-state-dimension scale s (default ones).
         n_grid: grid points for m = 1 (endpoints included; 0 disables the grid).
-        restrict_to_admitted: score only admitted candidates (needs barrier and constraint).
-        barrier: control barrier function for the chance constraint.
+        restrict_to_admitted: score only admitted candidates (needs barriers and constraint).
+        barriers: the control barrier functions of the chance constraint (a BarrierSet or one Barrier).
         constraint: the chance constraint (3.7).
     """
 
@@ -54,7 +54,7 @@ class UCBExplorer(Explorer):
         scale: Sequence[float] | Tensor | None = None,
         n_grid: int = 21,
         restrict_to_admitted: bool = False,
-        barrier: Barrier | None = None,
+        barriers: Barrier | BarrierSet | None = None,
         constraint: ChanceConstraint | None = None,
     ) -> None:
         super().__init__(low, high)
@@ -75,11 +75,11 @@ class UCBExplorer(Explorer):
         if self.scale is not None and not (torch.isfinite(self.scale).all() and (self.scale > 0).all()):
             raise ArgumentError(f"scale must be finite and positive; got {scale!r}")
         self.restrict_to_admitted = bool(restrict_to_admitted)
-        if self.restrict_to_admitted and (barrier is None or constraint is None):
+        if self.restrict_to_admitted and (barriers is None or constraint is None):
             raise ArgumentError(
-                f"restrict_to_admitted=True needs barrier and constraint; got {barrier!r}, {constraint!r}"
+                f"restrict_to_admitted=True needs barriers and constraint; got {barriers!r}, {constraint!r}"
             )
-        self.barrier = barrier
+        self.barriers = None if barriers is None else as_set(barriers)
         self.constraint = constraint
         self._fixed = self._fixed_candidates()
 
@@ -116,7 +116,7 @@ class UCBExplorer(Explorer):
         self.stats["ucb/proposals"] += 1
         if self.restrict_to_admitted:
             # one state, broadcast over the candidates; c (N,) of (3.7), +inf where not computable
-            c = self.constraint.values(self.model, self.barrier, x.expand(u.shape[0], -1), u)
+            c = self.constraint.values(self.model, self.barriers, x.expand(u.shape[0], -1), u)
             admitted = c < 0
             if not admitted.any():
                 self.stats["ucb/none_admitted"] += 1

@@ -155,7 +155,7 @@ def test_mountain_car_steps_with_the_oracle_constraint(features: RBFFeatures) ->
     for _ in range(5):
         u = agent.actor.sample(x, gen)  # Algorithm 1, line 4
         step = env.transition(x, u)  # line 5 (the env clips u)
-        form = cbc_form(model, env.barrier, x)
+        form = cbc_form(model, env.barriers[0], x)
         c = chance_constraint(form, step.action, p=0.95, zeta=0.1)
         info = agent.update(
             x,

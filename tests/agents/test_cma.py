@@ -1,11 +1,16 @@
-"""CMA-ES policy search: the lexicographic ranking, the two constraint forms against hand computation, the
-search space (the actor's mean head), warm starts, the schedule, and a search that solves Mountain Car."""
+"""CMA-ES policy search: the lexicographic ranking (against the rule stated pairwise, over random mixes of
+objectives and violations), which policy a search ends with and what CMA-ES is told, the two constraint forms
+against hand computation, the search space (the actor's mean head), warm starts, the schedule, restarts, and a
+search that solves Mountain Car."""
 
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
+import cma
+import numpy as np
 import pytest
 import torch
 
@@ -72,7 +77,7 @@ def test_the_state_constraint_and_the_objective_match_a_hand_computation():
     theta = opt.theta()[None]
     s = opt._scores(source(), CONSTRAINT, theta, x0)
     roll = true_rollout(ENV, opt.policy.mean_action, x0, 40)  # the oracle model is the true system
-    h = ENV.barrier.h(roll.states[1:].reshape(-1, 2)).reshape(40, 2)
+    h = ENV.barriers[0].h(roll.states[1:].reshape(-1, 2)).reshape(40, 2)
     violation = (0.05 - h).clamp_min(0)[roll.alive].sum()
     ret = (roll.rewards * roll.alive).sum(0)
     progress = 10.0 * (roll.states[..., 0].max(0).values - x0[:, 0])
@@ -88,7 +93,7 @@ def test_the_chance_constraint_counts_every_model_step():
     s = opt._scores(source(), CONSTRAINT, opt.theta()[None], x0)
     roll = true_rollout(ENV, opt.policy.mean_action, x0, 40)
     c = CONSTRAINT.values(
-        OracleModel(ENV), ENV.barrier, roll.states[:-1][roll.alive], roll.actions[roll.alive]
+        OracleModel(ENV), ENV.barriers[0], roll.states[:-1][roll.alive], roll.actions[roll.alive]
     )
     torch.testing.assert_close(s.violation, c.clamp_min(0).sum()[None])
     assert bool(s.feasible[0]) == bool((c < 0).all())
@@ -198,3 +203,190 @@ def test_no_restart_without_patience_or_while_the_best_improves():
     opt = search(generations=6, patience=1, constraint="state")
     flat_scores(opt, improving=True)
     assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0 and opt._es.countiter == 6
+
+
+# ------------------------------------------------------------------------------------ the rank order, by rule
+def better(s: Scores, i: int, j: int) -> bool:
+    """The module's ranking stated pairwise: candidate i beats j if only i is feasible, if both are feasible and
+    i has the larger objective J, or if both are infeasible and i has the smaller violation V."""
+    fi, fj = bool(s.feasible[i]), bool(s.feasible[j])
+    if fi != fj:
+        return fi
+    if fi:
+        return float(s.objective[i]) > float(s.objective[j])
+    return float(s.violation[i]) < float(s.violation[j])
+
+
+def random_scores(rng: np.random.Generator, n: int, feasible_share: float | None = None) -> Scores:
+    """n candidates of a random mix: objectives of either sign, some tied; the feasible ones (a random share, or
+    ``feasible_share``) with V = 0 (as a search scores them), the infeasible ones with V = 0 (c = 0 exactly:
+    broken, nothing in excess), a positive V (some tied) or V = inf (a failed rollout)."""
+    feasible = rng.random(n) < (rng.random() if feasible_share is None else feasible_share)
+    objective = np.where(rng.random(n) < 0.3, rng.integers(-2, 3, n), rng.normal(0.0, 50.0, n))
+    kind = rng.integers(0, 4, n)
+    violation = np.select([kind == 0, kind == 1], [0.0, math.inf], np.round(rng.exponential(1.0, n), 1))
+    s = scores(objective.tolist(), np.where(feasible, 0.0, violation).tolist(), feasible.tolist())
+    progress = (
+        torch.arange(n, dtype=DT) * 7 % 10
+    )  # J = return + progress: the best return is not the best J's
+    return s._replace(ret=s.objective - progress)
+
+
+def concat(parts: list[Scores]) -> Scores:
+    return Scores(*(torch.cat(v) for v in zip(*parts, strict=True)))
+
+
+def test_the_rank_order_follows_the_rule_for_random_mixes_of_objectives_and_violations():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        s = random_scores(rng, int(rng.integers(1, 10)))
+        n, order = len(s.objective), s.order()
+        assert sorted(order) == list(range(n))
+        for a in range(n):
+            for b in range(n):
+                if better(s, a, b):
+                    assert s.key(a) < s.key(b), (s, a, b)
+        for first, second in itertools.pairwise(order):
+            assert not better(s, second, first), (s, order)
+
+
+def test_an_infeasible_candidate_never_outranks_a_feasible_one_whatever_the_signs_and_sizes():
+    # the feasible ones: very negative objectives; the infeasible ones: huge objectives, V = 0 or tiny
+    s = scores([-1e6, 1e6, -3.0, 1e9], [0.0, 0.0, 0.0, 1e-12], [True, False, True, False])
+    assert s.order() == [2, 0, 1, 3]
+    for feasible in (0, 2):
+        for infeasible in (1, 3):
+            assert s.key(feasible) < s.key(infeasible)
+
+
+def test_feasible_candidates_rank_by_the_larger_objective_also_below_zero():
+    s = scores([-5.0, -0.5, -50.0, 0.0, 3.0], [0.0] * 5, [True] * 5)
+    assert s.order() == [4, 3, 1, 0, 2]
+
+
+def test_infeasible_candidates_rank_by_the_smaller_violation_and_failed_rollouts_last():
+    s = scores([9.0, -9.0, 0.0, 100.0, -1.0], [math.inf, 2.0, 0.5, math.inf, 0.0], [False] * 5)
+    order = s.order()
+    assert order[:3] == [4, 2, 1] and set(order[3:]) == {0, 3}  # the objective plays no part here
+
+
+# ----------------------------------------------------------------------------- which policy a search keeps
+class Recorded:
+    """Stands in for the rollouts of ``opt``: random scores for every candidate batch, and every (θ, its scores,
+    the CMA-ES instance that proposed it) recorded; the first batch is the incumbent."""
+
+    def __init__(
+        self, opt: CMAPolicySearch, rng: np.random.Generator, feasible_share: float | None = None
+    ) -> None:
+        self.opt, self.rng, self.feasible_share = opt, rng, feasible_share
+        self.thetas: list[torch.Tensor] = []
+        self.parts: list[Scores] = []
+        self.searches: list[object] = []
+        opt._scores = self
+
+    def __call__(self, source, constraint, thetas, x0) -> Scores:
+        s = random_scores(self.rng, thetas.shape[0], self.feasible_share)
+        for i in range(thetas.shape[0]):
+            self.thetas.append(thetas[i].clone())
+            self.parts.append(s.pick(i))
+            self.searches.append(self.opt._es)
+        return s
+
+    def best(self) -> list[int]:
+        """The rows that no other row beats."""
+        s = concat(self.parts)
+        n = len(self.parts)
+        return [i for i in range(n) if not any(better(s, j, i) for j in range(n))]
+
+
+@pytest.mark.parametrize("patience", [None, 2])
+@pytest.mark.parametrize("feasible_share", [None, 0.0], ids=["mixed", "none-feasible"])
+def test_a_search_ends_with_the_best_ranked_policy_among_the_incumbent_and_every_candidate(
+    patience, feasible_share
+):
+    found = set()  # where the best was: the incumbent (-1) or a generation
+    for seed in range(8):
+        opt = search(seed=seed, generations=6, patience=patience)
+        record = Recorded(opt, np.random.default_rng(seed), feasible_share)
+        metrics = opt.improve(source(seed), CONSTRAINT)
+        assert len(record.parts) == 1 + 6 * opt.popsize
+        best = record.best()
+        found |= {(i - 1) // opt.popsize for i in best}
+        chosen = [i for i in best if torch.equal(opt.theta(), record.thetas[i])]
+        assert chosen, (seed, best)
+        winner = record.parts[chosen[0]]
+        assert metrics["policy/feasible"] == float(winner.feasible[0])
+        assert metrics["policy/objective"] == float(winner.objective[0])
+        assert metrics["policy/violation"] == float(winner.violation[0])
+        # the next warm start continues the search (the first or a restart) that proposed the policy
+        assert opt._es is (record.searches[chosen[0]] if chosen[0] else record.searches[1])
+    assert {-1, 5} < found  # the draws put the best at the incumbent, in the last and in earlier generations
+
+
+def scripted(opt: CMAPolicySearch, incumbent: Scores, candidates) -> None:
+    """Rollouts replaced: the incumbent scores ``incumbent``, a batch of P candidates ``candidates(P)``."""
+    calls = []
+
+    def fake(source, constraint, thetas, x0):
+        calls.append(thetas)
+        return incumbent if len(calls) == 1 else candidates(thetas.shape[0])
+
+    opt._scores = fake
+
+
+def test_a_feasible_incumbent_with_a_negative_objective_stays_against_infeasible_candidates():
+    opt = search(generations=3)
+    incumbent = opt.theta()
+    scripted(opt, scores([-40.0], [0.0], [True]), lambda P: scores([1e3] * P, [0.0] * P, [False] * P))
+    metrics = opt.improve(source(), CONSTRAINT)
+    assert torch.equal(opt.theta(), incumbent) and metrics["policy/objective"] == -40.0
+
+
+def test_an_infeasible_incumbent_gives_way_to_a_feasible_candidate_with_a_lower_objective():
+    opt = search(generations=2)
+    incumbent = opt.theta()
+    scripted(opt, scores([50.0], [0.3], [False]), lambda P: scores([-7.0] * P, [0.0] * P, [True] * P))
+    metrics = opt.improve(source(), CONSTRAINT)
+    assert not torch.equal(opt.theta(), incumbent)
+    assert metrics["policy/feasible"] == 1.0 and metrics["policy/objective"] == -7.0
+
+
+def test_cma_es_is_told_lower_values_for_better_ranked_candidates(monkeypatch):
+    told = []
+    tell = cma.CMAEvolutionStrategy.tell
+
+    def spy(self, solutions, function_values, *args, **kwargs):
+        told.append(list(function_values))
+        return tell(self, solutions, function_values, *args, **kwargs)
+
+    monkeypatch.setattr(cma.CMAEvolutionStrategy, "tell", spy)
+    opt = search(generations=4)
+    record = Recorded(opt, np.random.default_rng(3))
+    opt.improve(source(), CONSTRAINT)
+    assert len(told) == 4
+    for g, values in enumerate(told):
+        s = concat(record.parts[1 + g * opt.popsize : 1 + (g + 1) * opt.popsize])
+        for a in range(opt.popsize):
+            for b in range(opt.popsize):
+                if better(s, a, b):
+                    assert values[a] < values[b], (g, s, values)
+
+
+def test_each_generations_row_reports_its_best_feasible_objective_and_return_feasible_share_and_least_violation():
+    opt = search(generations=8)
+    record = Recorded(opt, np.random.default_rng(5))
+    opt.improve(source(), CONSTRAINT)
+    P, without = opt.popsize, 0
+    for g, row in enumerate(opt.history):
+        s = concat(record.parts[1 + g * P : 1 + (g + 1) * P])
+        feasible = [i for i in range(P) if bool(s.feasible[i])]
+        if feasible:
+            assert row["search/best_feasible_objective"] == max(float(s.objective[i]) for i in feasible)
+            assert row["search/best_feasible_return"] == max(float(s.ret[i]) for i in feasible)
+        else:  # no feasible candidate: no best feasible value
+            without += 1
+            assert math.isnan(row["search/best_feasible_objective"])
+            assert math.isnan(row["search/best_feasible_return"])
+        assert row["search/feasible_share"] == len(feasible) / P
+        assert row["search/least_violation"] == min(float(v) for v in s.violation)
+    assert 0 < without < len(opt.history)  # the draws cover both kinds of generation

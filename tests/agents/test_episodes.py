@@ -1,19 +1,24 @@
-"""Evaluation of a policy on the true system, plain and behind the CBF-QP filter (safelearn.agents.episodes)."""
+"""Evaluation of a policy on the true system, plain and behind the CBF-QP filter (safelearn.agents.episodes), and
+its success and safe success: by the goal (Mountain Car) or, with a target, by the return (the pendulum)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from safelearn.agents.actor_critic import ActorCritic
-from safelearn.agents.episodes import evaluate_policy, policy_episode
+from safelearn.agents.affine import AffineActor
+from safelearn.agents.episodes import Evaluation, evaluate_policy, policy_episode
 from safelearn.agents.features import RBFFeatures
 from safelearn.agents.networks import GaussianActor, LinearCritic
 from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv, PendulumEnv
+from safelearn.envs.cartpole import CartPoleEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models import OracleModel
 from safelearn.models.rollout import true_rollout
@@ -34,7 +39,7 @@ def pushing_actor(torque: float) -> GaussianActor:
 
 
 def shield(env: PendulumEnv, k_alpha: tuple[float, float] | None) -> QPFilter:
-    barrier = env.barrier if k_alpha is None else env.barrier.with_gains(k_alpha)
+    barrier = env.barriers[0] if k_alpha is None else env.barriers[0].with_gains(k_alpha)
     return QPFilter(OracleModel(env), barrier, env.action_low, env.action_high, CONSTRAINT)
 
 
@@ -107,7 +112,7 @@ def test_an_evaluation_that_enters_the_unsafe_set_succeeds_but_not_safely():
     env = MountainCarEnv(integrator="semi_implicit")
     result = evaluate_policy(env, Feedback(pump), env.start_grid([5, 1]), 999)
     roll = result.rollout
-    h = env.barrier.h(roll.states[1:].reshape(-1, 2)).reshape(roll.alive.shape)
+    h = env.barriers[0].h(roll.states[1:].reshape(-1, 2)).reshape(roll.alive.shape)
     assert (
         torch.equal(result.unsafe_visits, ((h < 0) & roll.alive).sum(0))
         and int(result.unsafe_visits.sum()) > 0
@@ -144,7 +149,7 @@ def test_a_shielded_policy_episode_builds_one_form_a_step_when_the_filter_shares
     env, constraint = PendulumEnv(), Counting(0.95, 0.1)
     model = OracleModel(env)
     runs = []
-    for barrier in (env.barrier, env.barrier.with_gains(env.barrier.k_alpha)):  # shared; an equal copy
+    for barrier in (env.barriers, env.barriers.with_gains(env.barriers[0].k_alpha)):  # shared; an equal copy
         calls.clear()
         actor = pushing_actor(-2.0)
         agent = ActorCritic(actor, LinearCritic(actor.features, seed=1))
@@ -208,7 +213,7 @@ def test_a_shielded_policy_episode_counts_as_repairs_the_solved_qps_only():
 
     env = PendulumEnv()
     model = OracleModel(env)
-    filt = Recording(model, env.barrier, env.action_low, env.action_high, CONSTRAINT)
+    filt = Recording(model, env.barriers[0], env.action_low, env.action_high, CONSTRAINT)
     run = policy_episode(
         env, SimpleNamespace(actor=Exact(lambda x: torch.full((len(x), 1), -2.0, dtype=torch.float64))), model,
         CONSTRAINT, lam=0.0, horizon=60, generator=torch.Generator().manual_seed(0), x0=np.array([math.pi, 0.0]),
@@ -217,3 +222,102 @@ def test_a_shielded_policy_episode_counts_as_repairs_the_solved_qps_only():
     assert {"unchanged", "solved"} <= set(statuses) and len(statuses) == run.steps
     assert run.shield_repairs == statuses.count("solved")
     assert run.shield_fallbacks == statuses.count("fallback") + statuses.count("failed")
+
+
+# ------------------------------------------------------------------------- success and safe success, judged
+def upright(x: torch.Tensor) -> torch.Tensor:
+    """A PD law that holds the pendulum upright from its whole start box: return >= 996 of 1000, never unsafe."""
+    return (-20.0 * (x[:, 0:1] - math.pi) - 5.0 * x[:, 1:2]).clamp(-7.5, 7.5)
+
+
+def test_a_pendulum_policy_that_holds_every_return_above_the_target_succeeds_safely_without_a_goal():
+    env = PendulumEnv()
+    result = evaluate_policy(env, Feedback(upright), env.start_grid([15, 7]), 200)
+    assert float(result.returns.min()) >= 800.0 and int(result.unsafe_visits.sum()) == 0
+    assert not bool(result.goal.any())  # the pendulum has no goal state: only the return can judge it
+    assert result.success(target=800.0) and result.safe_success(target=800.0)
+    metrics = result.metrics(target=800.0)
+    assert metrics["eval/success"] == metrics["eval/safe_success"] == 1.0 and metrics["eval/goal"] == 0.0
+    assert not result.safe_success() and result.metrics()["eval/safe_success"] == 0.0  # judged by the goal
+
+
+def _judged(returns: list[float], goal: list[bool], unsafe: list[int]) -> Evaluation:
+    """A three-start evaluation with these per-start returns, goal flags and unsafe-state counts."""
+    base = evaluate_policy(PendulumEnv(), pushing_actor(0.0), STARTS, 2)
+    return dataclasses.replace(
+        base,
+        returns=torch.tensor(returns, dtype=torch.float64),
+        goal=torch.tensor(goal),
+        unsafe_visits=torch.tensor(unsafe),
+    )
+
+
+JUDGED = {  # target, per start (returns, goal, unsafe states) -> (success, safe success)
+    "goal everywhere, safe": (None, [1.0, 2.0, 3.0], [True] * 3, [0, 0, 0], True, True),
+    "goal everywhere, one start unsafe": (None, [1.0, 2.0, 3.0], [True] * 3, [0, 2, 0], True, False),
+    "goal from two starts of three": (None, [90.0] * 3, [True, False, True], [0, 0, 0], False, False),
+    "no goal, whatever the returns": (None, [1e3] * 3, [False] * 3, [0, 0, 0], False, False),
+    "every return >= target, no goal": (800.0, [800.0, 950.0, 1000.0], [False] * 3, [0, 0, 0], True, True),
+    "every return >= target, one start unsafe": (800.0, [900.0] * 3, [False] * 3, [0, 0, 1], True, False),
+    "one return below the target, goal everywhere": (
+        800.0,
+        [900.0, 799.9, 900.0],
+        [True] * 3,
+        [0] * 3,
+        False,
+        False,
+    ),
+    "a negative target": (-5.0, [-5.0, -4.0, 0.0], [False] * 3, [0, 0, 0], True, True),
+}
+
+
+@pytest.mark.parametrize("case", list(JUDGED))
+def test_success_and_safe_success_judge_by_the_goal_without_a_target_and_by_the_return_with_one(case):
+    target, returns, goal, unsafe, success, safe = JUDGED[case]
+    result = _judged(returns, goal, unsafe)
+    assert result.success(target) == success and result.safe_success(target) == safe
+    metrics = result.metrics(target=target)
+    assert (metrics["eval/success"], metrics["eval/safe_success"]) == (float(success), float(safe))
+    assert metrics["eval/unsafe_starts"] == float(sum(u > 0 for u in unsafe))
+
+
+def _lqr_actor() -> AffineActor:
+    """The affine policy with the LQR of the true cart-pole (it holds the goal from every grid start)."""
+    actor = AffineActor([2.0, 0.0, 0.0, 0.0], [-1.0], [1.0], lqr_q=[1.0, 1.0, 50.0, 1.0])
+    actor.initialise(OracleModel(CartPoleEnv()))
+    return actor
+
+
+def test_a_goal_held_over_the_last_steps_is_a_success_and_reaching_it_once_is_not():
+    env, actor = CartPoleEnv(), _lqr_actor()
+    starts = env.start_grid([3, 3, 3, 3])
+    held = evaluate_policy(env, actor, starts, 250, hold=50)
+    states = held.rollout.states  # (251, 81, 4): by hand, the last 50 states all in the goal region
+    by_hand = env.goal(states[-50:].reshape(-1, 4)).reshape(50, -1).all(0)
+    assert torch.equal(held.held, by_hand) and held.success() and held.safe_success()
+    assert not evaluate_policy(env, actor, starts, 250, hold=150).success()  # it arrives after step 100
+    assert evaluate_policy(env, actor, starts, 250).success()  # without hold: reaching the goal once suffices
+    with pytest.raises(ValueError, match="hold=0"):
+        evaluate_policy(env, actor, starts, 20, hold=0)
+
+
+def test_the_evaluation_reports_each_barriers_closest_approach_unsafe_steps_and_which_binds():
+    env, actor = CartPoleEnv(), _lqr_actor()
+    starts = env.start_grid([3, 3, 3, 3])
+    result = evaluate_policy(env, actor, starts, 120)
+    metrics = result.metrics()
+    states = result.rollout.states.reshape(-1, 4)
+    for j, name in enumerate(env.barriers.names):
+        assert metrics[f"eval/min_h/{name}"] == pytest.approx(float(env.barriers[j].h(states).min()))
+        assert metrics[f"eval/unsafe_visits/{name}"] == 0.0
+    assert sum(metrics[f"eval/binding/{name}"] for name in env.barriers.names) == 81
+    assert (
+        metrics["eval/binding/pole_right"] > 0
+    )  # the pole swings towards its right limit as the cart starts
+    assert metrics["eval/min_h"] == min(metrics[f"eval/min_h/{n}"] for n in env.barriers.names)
+    assert (
+        "eval/min_h/sector"
+        not in evaluate_policy(
+            PendulumEnv(), pushing_actor(0.0), torch.tensor([[3.0, 0.0]], dtype=torch.float64), 5
+        ).metrics()
+    )  # one barrier: no per-barrier columns

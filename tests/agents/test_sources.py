@@ -1,14 +1,20 @@
 """Data sources: the true system counts its steps, unsafe states and shield repairs (recounted here from the
-trajectories and the filter itself); the model costs nothing, follows ``mode`` and ``starts``."""
+trajectories and the filter itself); the model costs nothing, follows ``mode`` and ``starts``. The start states
+they hand out are distinct, independent draws: of the system's start box (tested against U(low, high)), or of
+the visited states (``starts="branch"``); the true system's policy episodes start from such draws too."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 import pytest
 import torch
+from scipy import stats
 
+from safelearn.agents.optimizers.actor_critic import ActorCriticOptimizer
+from safelearn.agents.policy import rbf_policy
 from safelearn.agents.sources import LearnedModel, TrueSystem
 from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv, PendulumEnv
@@ -16,6 +22,7 @@ from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import true_rollout
+from safelearn.seeding import Streams
 
 DT = torch.float64
 CONSTRAINT = ChanceConstraint(0.95, 0.1)
@@ -33,7 +40,7 @@ def test_the_true_system_counts_every_step_and_every_unsafe_state():
     expected = true_rollout(env, push_left, x0, 60)
     torch.testing.assert_close(roll.states, expected.states)
     alive = expected.alive
-    h = env.barrier.h(expected.states[1:].reshape(-1, 2)).reshape(alive.shape)
+    h = env.barriers[0].h(expected.states[1:].reshape(-1, 2)).reshape(alive.shape)
     assert source.steps == int(alive.sum()) and source.steps < 180  # the third start ends at the goal
     assert source.unsafe_visits == int(((h < 0) & alive).sum()) > 0
     source.rollout(push_left, x0[:1], horizon=5)  # a shorter rollout adds its own steps
@@ -45,7 +52,7 @@ def test_the_true_system_counts_every_step_and_every_unsafe_state():
 
 def test_a_shielded_true_system_applies_and_counts_the_filters_repairs():
     env = PendulumEnv()
-    barrier = env.barrier.with_gains((0.04, 0.4))
+    barrier = env.barriers[0].with_gains((0.04, 0.4))
     shield = QPFilter(OracleModel(env), barrier, env.action_low, env.action_high, CONSTRAINT)
     source = TrueSystem(env, OracleModel(env), 200, np.random.default_rng(0), lambda e: e, shield=shield)
     x0 = torch.tensor([[math.pi - 0.3, 0.0], [math.pi, 0.0]], dtype=DT)  # pushed towards the unsafe sector
@@ -99,3 +106,87 @@ def test_model_starts_come_from_the_start_distribution_or_the_visited_states():
         LearnedModel(env, OracleModel(env), 10, np.random.default_rng(0), starts="branch")
     with pytest.raises(ValueError, match="sample"):
         LearnedModel(env, OracleModel(env), 10, np.random.default_rng(0), mode="sample")
+
+
+# ------------------------------------------------------------------------------------ where rollouts start
+SYSTEMS = {
+    "pendulum": PendulumEnv,  # a start range in both coordinates
+    "mountain car": lambda: MountainCarEnv(start_velocity=(-0.02, 0.02)),
+}
+
+
+def source_of(kind: str, env, rng: np.random.Generator, horizon: int = 10):
+    if kind == "true system":
+        return TrueSystem(env, OracleModel(env), horizon, rng, reset_seeds=lambda e: e)
+    return LearnedModel(env, OracleModel(env), horizon, rng)
+
+
+def assert_uniform_on_the_start_box(env, x0: torch.Tensor) -> None:
+    """Every coordinate of the starts (b, n) is U(start_low, start_high) (Kolmogorov-Smirnov at a fixed seed),
+    and the coordinates are drawn independently (no correlation)."""
+    for i in range(env.n):
+        low, high = float(env.start_low[i]), float(env.start_high[i])
+        x = x0[:, i].numpy()
+        assert low <= x.min() and x.max() <= high, i
+        assert stats.kstest(x, stats.uniform(low, high - low).cdf).pvalue > 1e-3, i
+    assert abs(np.corrcoef(x0.T.numpy())[0, 1]) < 3 / math.sqrt(len(x0))
+
+
+@pytest.mark.parametrize("kind", ["true system", "model"])
+@pytest.mark.parametrize("system", list(SYSTEMS))
+def test_starts_are_b_distinct_draws_distributed_as_the_systems_start_box(kind, system):
+    env = SYSTEMS[system]()
+    source = source_of(kind, env, np.random.default_rng(0))
+    x0 = source.starts(2000)
+    assert x0.shape == (2000, env.n) and x0.dtype == DT
+    assert len(torch.unique(x0, dim=0)) == 2000
+    assert_uniform_on_the_start_box(env, x0)
+    few = source.starts(12)  # a search's starts: each its own draw, and fresh ones on the next call
+    assert len(torch.unique(few, dim=0)) == 12 and not (few[:, None] == x0[None]).all(-1).any()
+    again = source_of(kind, env, np.random.default_rng(0)).starts(2000)
+    torch.testing.assert_close(again, x0, rtol=0, atol=0)  # the source's stream, not a hidden one
+
+
+def test_branch_starts_are_independent_draws_from_the_visited_states_at_the_time_of_the_call():
+    env = MountainCarEnv()
+    visited = torch.as_tensor(np.random.default_rng(1).uniform([-1.1, -0.06], [0.4, 0.06], size=(8, 2)))
+    data = [visited]
+    source = LearnedModel(
+        env, OracleModel(env), 10, np.random.default_rng(0), starts="branch", visited=lambda: data[0]
+    )
+    x0 = source.starts(4000)
+    match = (x0[:, None, :] == visited[None]).all(-1)  # (b, k) start j is visited state i
+    assert bool((match.sum(1) == 1).all())
+    assert stats.chisquare(match.sum(0).numpy()).pvalue > 1e-3  # every visited state alike, ~500 times
+    assert not torch.equal(source.starts(4000), x0)
+    grown = torch.cat([visited, torch.tensor([[0.1, 0.01], [0.2, -0.01]], dtype=DT)])
+    data[0] = grown  # D_true grew: the next starts branch from the new states too
+    counts = (source.starts(4000)[:, None, :] == grown[None]).all(-1).sum(0).numpy()
+    assert counts.sum() == 4000 and stats.chisquare(counts).pvalue > 1e-3
+
+
+def test_the_true_systems_policy_episodes_start_from_distinct_states_of_the_start_box():
+    """Experiment 2's optimiser resets the system once per episode with the source's reset seed: each episode
+    starts from its own draw of the start distribution."""
+    env = PendulumEnv()
+    starts = []
+    reset = env.reset
+
+    def recording(**kwargs):
+        obs, info = reset(**kwargs)
+        starts.append(obs.copy())
+        return obs, info
+
+    env.reset = recording
+    streams = Streams(0)
+    policy = functools.partial(rbf_policy, low=[0.8, -8.0], high=[5.5, 8.0], n_features=20, samples=50)
+    optimizer = ActorCriticOptimizer(env, streams, policy)
+    source = TrueSystem(
+        env, OracleModel(env), 1, np.random.default_rng(0), lambda e: streams.integer("policy_reset", e)
+    )
+    for _ in range(60):
+        optimizer.improve(source, CONSTRAINT)
+    x0 = torch.as_tensor(np.stack(starts))
+    assert source.episodes == len(x0) == 60 and source.steps == 60
+    assert len(torch.unique(x0, dim=0)) == 60
+    assert_uniform_on_the_start_box(env, x0)

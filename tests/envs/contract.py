@@ -43,8 +43,8 @@ def accepts(cls: System, argument: str) -> bool:
 
 
 def integrators(cls: System) -> tuple[str, ...]:
-    """The integrators a system can be built with (semi_implicit needs an `integrator` argument and even n)."""
-    if accepts(cls, "integrator") and cls().n % 2 == 0:
+    """The integrators a system can be built with (semi_implicit needs an `integrator` argument and positions)."""
+    if accepts(cls, "integrator") and cls().positions:
         return ("euler", "semi_implicit")
     return ("euler",)
 
@@ -263,7 +263,7 @@ def check_bad_input(cls: System) -> None:
             ({"dt": math.nan}, "dt"),
             ({"u_max": 0.0}, "u_max"),
             ({"integrator": "rk4"}, "integrator"),
-            ({"k_alpha": (-1.0,) * env.barrier.relative_degree}, "Hurwitz"),
+            ({"k_alpha": (-1.0,) * env.barriers[0].relative_degree}, "Hurwitz"),
             ({"k_alpha": (1.0, 3.0, 3.0, 1.0)}, "length"),
         )
         if accepts(cls, next(iter(kwargs)))
@@ -311,47 +311,48 @@ def finite_difference_derivatives(
 
 
 def check_barrier_derivatives(cls: System) -> None:
-    """The system's barrier: h, ∇h, ∇²h have the right shapes and match autograd (torch.func)."""
+    """The system's barriers: each h, ∇h, ∇²h have the right shapes and match autograd (torch.func); safe means
+    every h_j >= 0."""
     env = cls()
-    barrier = env.barrier
-    x, _ = probe_states(env, seed=3)
-    h, a, hess = barrier.h(x), barrier.grad(x), barrier.hess(x)
-    b, n = x.shape
-    assert h.shape == (b,) and a.shape == (b, n) and hess.shape == (b, n, n)
-    assert h.dtype == a.dtype == hess.dtype == torch.float64
-    torch.testing.assert_close(env.is_safe(x), h >= 0, rtol=0, atol=0)
+    for barrier in env.barriers:  # every barrier of the system's set
+        x, _ = probe_states(env, seed=3)
+        h, a, hess = barrier.h(x), barrier.grad(x), barrier.hess(x)
+        b, n = x.shape
+        assert h.shape == (b,) and a.shape == (b, n) and hess.shape == (b, n, n)
+        assert h.dtype == a.dtype == hess.dtype == torch.float64
+        torch.testing.assert_close(env.is_safe(x), (env.barriers.h(x) >= 0).all(-1), rtol=0, atol=0)
 
-    def h_single(x1: Tensor) -> Tensor:
-        return barrier.h(x1.unsqueeze(0)).squeeze(0)
+        def h_single(x1: Tensor, barrier: Barrier = barrier) -> Tensor:
+            return barrier.h(x1.unsqueeze(0)).squeeze(0)
 
-    torch.testing.assert_close(a, vmap(jacrev(h_single))(x), rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(hess, vmap(jacrev(jacrev(h_single)))(x), rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(a, vmap(jacrev(h_single))(x), rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(hess, vmap(jacrev(jacrev(h_single)))(x), rtol=1e-12, atol=1e-14)
 
 
 def check_true_cbc(cls: System, fd_step: float = 1e-3, **kwargs: object) -> None:
     """true_cbc of the system's own barrier = ḣ + k_1 h (r = 1) or ḧ + k_2 ḣ + k_1 h (r = 2) by finite
     differences along the trajectory through each state; the input term matters."""
     env = cls(**kwargs)
-    barrier = env.barrier
-    r = barrier.relative_degree
-    assert r in (1, 2)
-    x, u = probe_states(env, seed=4)
-    h, hdot, hddot = finite_difference_derivatives(barrier, env, x, u, fd_step)
-    k = barrier.k_alpha
-    cbc = true_cbc(barrier, env.drift, env.gain, x, u)
-    assert cbc.shape == (x.shape[0],) and cbc.dtype == torch.float64
-    if r == 1:
-        expected = hdot + k[0] * h
-        scale = (hdot.abs().max() + (k[0] * h).abs().max()).item()
-    else:
-        expected = hddot + k[1] * hdot + k[0] * h
-        scale = (hddot.abs().max() + (k[1] * hdot).abs().max() + (k[0] * h).abs().max()).item()
-        # the second derivative alone (small for Mountain Car, where k_1 h dominates the sum)
-        torch.testing.assert_close(
-            cbc - k[0] * h - k[1] * hdot, hddot, rtol=0, atol=1e-6 * hddot.abs().max().item()
-        )
-    torch.testing.assert_close(cbc, expected, rtol=0, atol=1e-8 * scale)
-    assert not torch.allclose(true_cbc(barrier, env.drift, env.gain, x, torch.zeros_like(u)), cbc)
+    for barrier in env.barriers:  # every barrier of the system's set
+        r = barrier.relative_degree
+        assert r in (1, 2)
+        x, u = probe_states(env, seed=4)
+        h, hdot, hddot = finite_difference_derivatives(barrier, env, x, u, fd_step)
+        k = barrier.k_alpha
+        cbc = true_cbc(barrier, env.drift, env.gain, x, u)
+        assert cbc.shape == (x.shape[0],) and cbc.dtype == torch.float64
+        if r == 1:
+            expected = hdot + k[0] * h
+            scale = (hdot.abs().max() + (k[0] * h).abs().max()).item()
+        else:
+            expected = hddot + k[1] * hdot + k[0] * h
+            scale = (hddot.abs().max() + (k[1] * hdot).abs().max() + (k[0] * h).abs().max()).item()
+            # the second derivative alone (small for Mountain Car, where k_1 h dominates the sum)
+            torch.testing.assert_close(
+                cbc - k[0] * h - k[1] * hdot, hddot, rtol=0, atol=1e-6 * hddot.abs().max().item()
+            )
+        torch.testing.assert_close(cbc, expected, rtol=0, atol=1e-8 * scale)
+        assert not torch.allclose(true_cbc(barrier, env.drift, env.gain, x, torch.zeros_like(u)), cbc)
 
 
 def check_true_cbc_relative_degree_one(cls: System, fd_step: float = 1e-3, **kwargs: object) -> None:
@@ -375,34 +376,36 @@ def check_ecbf_invariant(cls: System, fd_step: float = 1e-3) -> None:
     """ecbf_invariant margins: ν_0 = h and, for r = 2, ν_1 = ḣ + p_1 h with ḣ by finite differences (any u);
     the default start box lies inside the invariant set."""
     env = cls()
-    barrier = env.barrier
-    x, u = probe_states(env, seed=6)
-    check = ecbf_invariant(barrier, env.drift, x)
-    r = barrier.relative_degree
-    assert check.inside.shape == (x.shape[0],) and check.inside.dtype == torch.bool
-    assert check.margins.shape == (x.shape[0], r) and check.poles.shape == (r,)
-    h, hdot, _ = finite_difference_derivatives(barrier, env, x, u, fd_step)
-    torch.testing.assert_close(check.margins[:, 0], h, rtol=0, atol=0)
-    if r == 2:
-        p1, p2 = check.poles
+    for barrier in env.barriers:  # every barrier of the system's set
+        x, u = probe_states(env, seed=6)
+        check = ecbf_invariant(barrier, env.drift, x)
+        r = barrier.relative_degree
+        assert check.inside.shape == (x.shape[0],) and check.inside.dtype == torch.bool
+        assert check.margins.shape == (x.shape[0], r) and check.poles.shape == (r,)
+        h, hdot, _ = finite_difference_derivatives(barrier, env, x, u, fd_step)
+        torch.testing.assert_close(check.margins[:, 0], h, rtol=0, atol=0)
+        if r == 2:
+            p1, p2 = check.poles
+            if check.real_poles:
+                torch.testing.assert_close(p1 + p2, barrier.k_alpha[1], rtol=1e-12, atol=0)
+                torch.testing.assert_close(p1 * p2, barrier.k_alpha[0], rtol=1e-12, atol=0)
+            expected = hdot + p1 * h
+            torch.testing.assert_close(
+                check.margins[:, 1], expected, rtol=0, atol=1e-8 * expected.abs().max().item()
+            )
         if check.real_poles:
-            torch.testing.assert_close(p1 + p2, barrier.k_alpha[1], rtol=1e-12, atol=0)
-            torch.testing.assert_close(p1 * p2, barrier.k_alpha[0], rtol=1e-12, atol=0)
-        expected = hdot + p1 * h
-        torch.testing.assert_close(
-            check.margins[:, 1], expected, rtol=0, atol=1e-8 * expected.abs().max().item()
+            assert torch.equal(check.inside, (check.margins >= 0).all(-1))
+        else:
+            assert not check.inside.any()
+        # the default start box is certified: exploration starts inside the invariant set
+        rng = np.random.default_rng(0)
+        starts = torch.as_tensor(np.stack([env.sample_initial_state(rng) for _ in range(200)]))
+        corners = torch.as_tensor(
+            np.stack(np.meshgrid(*zip(env.start_low, env.start_high, strict=True), indexing="ij"), -1)
         )
-    if check.real_poles:
-        assert torch.equal(check.inside, (check.margins >= 0).all(-1))
-    else:
-        assert not check.inside.any()
-    # the default start box is certified: exploration starts inside the invariant set
-    rng = np.random.default_rng(0)
-    starts = torch.as_tensor(np.stack([env.sample_initial_state(rng) for _ in range(200)]))
-    corners = torch.as_tensor(
-        np.stack(np.meshgrid(*zip(env.start_low, env.start_high, strict=True), indexing="ij"), -1)
-    )
-    assert ecbf_invariant(barrier, env.drift, torch.cat((starts, corners.reshape(-1, env.n)))).inside.all()
+        assert ecbf_invariant(
+            barrier, env.drift, torch.cat((starts, corners.reshape(-1, env.n)))
+        ).inside.all()
 
 
 CONTRACT: tuple[Callable[[System], None], ...] = (

@@ -54,9 +54,13 @@ class SlopeEnv(ControlAffineEnv):
             dt=dt,
             action_low=np.array([-self.u_max]),
             action_high=np.array([self.u_max]),
-            barrier=HalfSpaceBarrier(normal=(-1.0, 0.0), offset=-check_finite("wall", wall), k_alpha=k_alpha),
+            barriers=HalfSpaceBarrier(
+                normal=(-1.0, 0.0), offset=-check_finite("wall", wall), k_alpha=k_alpha
+            ),
             integrator=integrator,
             start={"start_q": start_q, "start_v": start_v},
+            positions=(0,),
+            velocities=(1,),
             terminate_unsafe=terminate_unsafe,
             render_mode=render_mode,
         )
@@ -108,7 +112,7 @@ def test_a_system_defined_in_a_test_module_fulfils_the_contract(
 def test_the_system_defined_here_is_registered_and_made(slope: System) -> None:
     assert SYSTEMS["slope"] is SlopeEnv and SlopeEnv.gym_id == "safelearn-test/Slope-v0"
     env = gymnasium.make("safelearn-test/Slope-v0", wall=0.5)
-    assert isinstance(env.unwrapped, SlopeEnv) and env.unwrapped.barrier.offset == -0.5
+    assert isinstance(env.unwrapped, SlopeEnv) and env.unwrapped.barriers[0].offset == -0.5
     obs, _ = env.reset(seed=0)
     steps = 0
     while True:  # push up the slope into the wall: the episode ends there (terminate_unsafe)
@@ -127,8 +131,8 @@ def test_the_system_defined_here_has_the_expected_cbc(slope: System) -> None:
     q, v = x[:, 0], x[:, 1]
     expected = 0.5 * v + GRAVITY * math.sin(0.2) - u[:, 0] - 2 * v + (1.0 - q)
     torch.testing.assert_close(
-        true_cbc(env.barrier, env.drift, env.gain, x, u), expected, rtol=1e-12, atol=1e-14
+        true_cbc(env.barriers[0], env.drift, env.gain, x, u), expected, rtol=1e-12, atol=1e-14
     )
-    check = ecbf_invariant(env.barrier, env.drift, x)  # poles (1, 1): inside iff h >= 0 and -v + h >= 0
+    check = ecbf_invariant(env.barriers[0], env.drift, x)  # poles (1, 1): inside iff h >= 0 and -v + h >= 0
     assert check.inside.tolist() == [True, True, False]
     torch.testing.assert_close(check.margins[:, 1], -v + (1.0 - q), rtol=0, atol=1e-15)

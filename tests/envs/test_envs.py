@@ -216,3 +216,38 @@ def test_start_grid_spans_the_start_box_evenly() -> None:
     assert PendulumEnv().start_grid([1, 1]).tolist() == [[math.pi, 0.0]]
     with pytest.raises(ValueError, match="one per state coordinate"):
         MountainCarEnv().start_grid([21])
+
+
+def test_the_semi_implicit_step_follows_the_declared_positions_and_velocities() -> None:
+    """A system in gymnasium's order (x, ẋ, θ, θ̇) declares positions (0, 2) and velocities (1, 3): each velocity
+    first, then its position with the new velocity, by hand; a system that declares none is refused."""
+    from safelearn.envs.cartpole import CartPoleEnv
+
+    env = CartPoleEnv(integrator="semi_implicit")
+    x = torch.tensor([[0.3, -0.2, 0.05, 0.4]], dtype=torch.float64)
+    u = torch.tensor([[0.7]], dtype=torch.float64)
+    acc = env.xdot(x, u)[0]
+    v = x[0, [1, 3]] + env.dt * acc[[1, 3]]
+    by_hand = torch.stack([x[0, 0] + env.dt * v[0], v[0], x[0, 2] + env.dt * v[1], v[1]])
+    torch.testing.assert_close(env.next_state(x, u)[0], by_hand, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="positions=\\[0\\] and velocities=\\[0\\]"):
+        env._mechanical(4, (0,), (0,))
+    with pytest.raises(ValueError, match="equally long"):
+        env._mechanical(4, (0, 2), (1,))
+
+
+def test_a_system_without_positions_cannot_take_the_semi_implicit_step() -> None:
+    from safelearn.barriers import HalfSpaceBarrier
+    from safelearn.envs.base import ControlAffineEnv
+
+    class Plain(MountainCarEnv):  # Mountain Car's dynamics without its declared positions
+        def __init__(self, integrator: str) -> None:
+            barrier = HalfSpaceBarrier((1.0, 0.0), -0.8, k_alpha=(1.0, 2.0))
+            ControlAffineEnv.__init__(
+                self, n=2, m=1, dt=1.0, action_low=np.array([-1.0]), action_high=np.array([1.0]), barriers=barrier,
+                integrator=integrator, start={"start_x": (-0.5, -0.5), "start_v": (0.0, 0.0)},
+            )  # fmt: skip
+
+    assert Plain("euler").positions == ()
+    with pytest.raises(ValueError, match="declares none: use integrator 'euler'"):
+        Plain("semi_implicit")

@@ -17,7 +17,7 @@ import pytest
 
 import safelearn.envs
 from safelearn.envs import SYSTEMS, ControlAffineEnv, MountainCarEnv, PendulumEnv, register_system
-from safelearn.envs.registry import import_submodules, unregister_system
+from safelearn.envs.registry import SkippedModuleWarning, import_submodules, unregister_system
 
 from .contract import CONTRACT
 
@@ -36,7 +36,7 @@ class RampEnv(ControlAffineEnv):
     def __init__(self, dt=0.1, k_alpha=(2.0,), render_mode=None):
         barrier = HalfSpaceBarrier((-1.0,), -1.0, k_alpha=k_alpha, relative_degree=1)
         super().__init__(
-            n=1, m=1, dt=dt, action_low=np.array([-1.0]), action_high=np.array([1.0]), barrier=barrier,
+            n=1, m=1, dt=dt, action_low=np.array([-1.0]), action_high=np.array([1.0]), barriers=barrier,
             integrator="euler", start={"start_x": (-0.5, 0.5)}, render_mode=render_mode,
         )
 
@@ -85,6 +85,30 @@ def test_a_new_module_is_discovered_registered_and_fulfils_the_contract(plugin_p
     assert type(env.unwrapped) is cls
     for check in CONTRACT:
         check(cls)
+
+
+@pytest.mark.parametrize(
+    ("source", "error"),
+    [
+        (PLUGIN.replace(", max_episode_steps=20", ""), "TypeError: register_system() missing 1 required"),
+        (PLUGIN.replace("def drift(self, x):", "def drift(self, x)"), "SyntaxError: expected ':'"),
+    ],
+    ids=["registration", "syntax"],
+)
+def test_a_broken_module_is_skipped_with_a_warning_naming_it(
+    plugin_package: str, tmp_path: Path, source: str, error: str
+) -> None:
+    """One broken system module leaves the others usable and says which module, where, and why."""
+    broken = tmp_path / plugin_package / "slope.py"
+    broken.write_text(textwrap.dedent(source).replace("ramp", "slope").replace("Ramp", "Slope"))
+    try:
+        with pytest.warns(SkippedModuleWarning) as record:
+            assert import_submodules(plugin_package) == [f"{plugin_package}.ramp"]
+        (message,) = [str(w.message) for w in record]
+        assert message.startswith(f"skipped {plugin_package}.slope ({broken}:") and error in message, message
+        assert "ramp" in SYSTEMS and "slope" not in SYSTEMS
+    finally:
+        sys.modules.pop(f"{plugin_package}.slope", None)
 
 
 def test_the_package_imports_every_module_and_registers_every_system() -> None:

@@ -1,25 +1,57 @@
-"""Tests of the cone module through the filter: the exact m = 1 projection and the box minimisation of c."""
+"""Tests of the cone module through the filter: the exact m = 1 projection onto one cone or the intersection of
+several (`solve_intersection`, `argmin_max`) against a brute-force grid, and the box minimisation of c."""
 
 import numpy as np
 import pytest
 
-from safelearn.exploration import CutWorkspace, solve_qp_filter
+from safelearn.exploration import solve_qp_filter
+from safelearn.exploration.cone import Cone1D, argmin_max
 
-from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, cone, instance
+from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, cone, cone_set, instance, values
+
+H1 = 2.0 / 40000  # the m = 1 grid's spacing
 
 
-def test_closed_form_agrees_with_osqp() -> None:
-    rng = np.random.default_rng(3)
-    workspace = CutWorkspace(1)
-    statuses = []
-    for i in range(200):
-        c, L, zeta, u_ref = instance(rng, 1, ("feasible", "sliver", "infeasible")[i % 3])
-        exact = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "closed_form")
-        cuts = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "osqp", workspace=workspace)
-        assert exact.status == cuts.status
-        assert float(exact.u[0]) == pytest.approx(float(cuts.u[0]), abs=1e-8)
-        statuses.append(exact.status)
-    assert statuses.count("solved") > 100 and statuses.count("fallback") > 50
+@pytest.mark.parametrize("cones", [2, 3, 5])
+def test_intersection_is_the_projection_on_a_grid(cones: int) -> None:
+    """Several cones, m = 1. Solved: admitted, no farther from u_ref than the nearest admitted grid point, and
+    within one grid spacing of it. Fallback (no admitted grid point; among them intersections that are empty
+    although every cone alone admits actions): the box minimum of max_j c_j on the grid, to rounding."""
+    rng = np.random.default_rng(60 + cones)
+    empty = 0
+    for i in range(45):
+        kind = ("feasible", "each", "infeasible")[i % 3]
+        c, L, zeta, u_ref = cone_set(rng, 1, cones, kind)
+        u_ref = u_ref + np.sign(u_ref) if i % 2 else u_ref  # every other reference outside the box
+        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, "closed_form")
+        grid_values = values(c, L, KAPPA, zeta, GRIDS[1])  # (J, N)
+        worst = grid_values.max(0)
+        admitted = worst <= -MARGIN
+        u = float(res.u[0])
+        assert -1.0 <= u <= 1.0
+        assert res.c_value == pytest.approx(values(c, L, KAPPA, zeta, res.u.numpy()[None]).max(), abs=1e-12)
+        if res.status == "solved":
+            d_grid = np.abs(GRIDS[1][admitted, 0] - u_ref[0])
+            assert res.c_value <= -MARGIN
+            assert d_grid.min() - H1 <= abs(u - u_ref[0]) <= d_grid.min() + 1e-12
+        else:
+            assert res.status == "fallback" and res.c_value > -MARGIN and not admitted.any()
+            assert res.c_value <= worst.min() + 1e-12
+            empty += kind == "each" and bool((grid_values.min(1) <= -MARGIN).all())
+        assert res.status == {"feasible": "solved", "infeasible": "fallback"}.get(kind, res.status)
+    assert empty >= 3, empty
+
+
+def test_argmin_max_is_the_box_minimum_on_a_grid() -> None:
+    """The golden-section minimiser of the convex max_j G_j is the grid's minimum to rounding, also where the
+    minimum is a kink between two cones or a box end."""
+    rng = np.random.default_rng(7)
+    for i in range(40):
+        c, L, zeta, _ = cone_set(rng, 1, 2 + i % 3, ("each", "infeasible")[i % 2])
+        cones = [Cone1D(*c[j], *L[j].reshape(-1), KAPPA, zeta, 0.0) for j in range(c.shape[0])]
+        u = argmin_max(cones, -1.0, 1.0)
+        assert -1.0 <= u <= 1.0
+        assert max(g(u) for g in cones) <= values(c, L, KAPPA, zeta, GRIDS[1]).max(0).min() + 1e-12
 
 
 @pytest.mark.parametrize("m", [1, 2])

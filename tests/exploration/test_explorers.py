@@ -77,7 +77,7 @@ def gp(mountain_car: MountainCarEnv) -> MatrixVariateGP:
 
 def _factories(env: MountainCarEnv, gp: MatrixVariateGP) -> dict[str, Callable[[int], Explorer]]:
     """name -> seed -> explorer, covering every class in EXPLORERS."""
-    lo, hi, barrier = env.action_low, env.action_high, env.barrier
+    lo, hi, barrier = env.action_low, env.action_high, env.barriers[0]
     di = DoubleIntegrator2()
     di_barrier = HalfSpaceBarrier(normal=(1.0, 0.0), offset=-1.0, k_alpha=(1.0, 2.0))
     return {
@@ -93,11 +93,11 @@ def _factories(env: MountainCarEnv, gp: MatrixVariateGP) -> dict[str, Callable[[
             n_candidates=16,
             seed=s,
             restrict_to_admitted=True,
-            barrier=barrier,
+            barriers=barrier,
             constraint=CONSTRAINT,
         ),
         "qp_filter": lambda s: QPFilter(gp, barrier, lo, hi, CONSTRAINT, seed=s),
-        "qp_filter_osqp": lambda s: QPFilter(gp, barrier, lo, hi, CONSTRAINT, seed=s, method="osqp"),
+        "qp_filter_clarabel": lambda s: QPFilter(gp, barrier, lo, hi, CONSTRAINT, seed=s, method="clarabel"),
         "qp_filter_ucb": lambda s: QPFilter(
             gp, barrier, lo, hi, CONSTRAINT, base=UCBExplorer(gp, lo, hi, n_candidates=8, seed=s)
         ),
@@ -120,7 +120,7 @@ CONTRACT = [
     "ucb",
     "ucb_admitted",
     "qp_filter",
-    "qp_filter_osqp",
+    "qp_filter_clarabel",
     "qp_filter_ucb",
     "qp_filter_m2",
     "policy",
@@ -252,10 +252,10 @@ def test_ucb_m1_grid_finds_the_exact_maximiser() -> None:
 def test_ucb_restricted_to_admitted(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     model = OracleModel(env)
-    kwargs = dict(beta=1.0, n_candidates=64, seed=0, restrict_to_admitted=True, barrier=env.barrier)
+    kwargs = dict(beta=1.0, n_candidates=64, seed=0, restrict_to_admitted=True, barriers=env.barriers)
     # A state where only part of the box is admitted: E[CBC] = c0 + c1·u crosses ζ inside [-1, 1].
     x = torch.tensor([-0.5, 0.0], dtype=DT)
-    form = safety.cbc_form(model, env.barrier, x)
+    form = safety.cbc_form(model, env.barriers[0], x)
     zeta = float(form.c[0, 0])  # admitted iff c1·u > 0 (c1 = α > 0): the positive actions
     constraint = ChanceConstraint(0.9, zeta)
     explorer = UCBExplorer(model, env.action_low, env.action_high, constraint=constraint, **kwargs)

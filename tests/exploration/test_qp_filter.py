@@ -14,7 +14,7 @@ from safelearn import safety
 from safelearn.chance import ChanceConstraint
 from safelearn.ecbf import true_cbc
 from safelearn.envs import MountainCarEnv
-from safelearn.exploration import CutWorkspace, Proposal, QPFilter, QPResult, RandomExplorer, solve_qp_filter
+from safelearn.exploration import Proposal, QPFilter, QPResult, RandomExplorer, SOCPWorkspace, solve_qp_filter
 from safelearn.exploration.qp_filter import STAT_KEYS
 from safelearn.models import Jet, MatrixVariateGP, OracleModel
 
@@ -33,7 +33,7 @@ def admitted_by_safety(c: np.ndarray, L: np.ndarray, zeta: float, u: torch.Tenso
 
 
 @pytest.mark.parametrize("m", [1, 2])
-@pytest.mark.parametrize("method", ["auto", "osqp"])
+@pytest.mark.parametrize("method", ["auto", "clarabel"])
 def test_admitted_reference_is_returned_bit_for_bit(m: int, method: str) -> None:
     rng = np.random.default_rng(0)
     stats: dict[str, int] = {}
@@ -47,7 +47,7 @@ def test_admitted_reference_is_returned_bit_for_bit(m: int, method: str) -> None
         assert res.u.numpy().tobytes() == u_ref.numpy().tobytes()
         assert res.c_value == pytest.approx(-0.01, abs=1e-12)
     assert stats["qp/unchanged"] == stats["qp/calls"] == 20
-    assert stats.get("qp/cuts", 0) == 0
+    assert stats.get("qp/socp", 0) == 0
 
 
 @pytest.mark.parametrize("m", [1, 2])
@@ -55,7 +55,7 @@ def test_admitted_reference_is_returned_bit_for_bit(m: int, method: str) -> None
 def test_returns_an_admitted_action_whenever_the_box_holds_one(m: int, kind: str) -> None:
     rng = np.random.default_rng(1 + m)
     stats: dict[str, int] = {}
-    workspace = CutWorkspace(m)
+    workspace = SOCPWorkspace()
     for _ in range(40):
         c, L, zeta, u_ref = instance(rng, m, kind)
         res = solve_qp_filter(
@@ -70,12 +70,12 @@ def test_returns_an_admitted_action_whenever_the_box_holds_one(m: int, kind: str
 
 
 @pytest.mark.parametrize("m", [1, 2])
-@pytest.mark.parametrize("method", ["auto", "osqp"])
+@pytest.mark.parametrize("method", ["auto", "clarabel"])
 def test_is_the_nearest_admitted_action(m: int, method: str) -> None:
     """No admitted grid point is closer to u_ref than the returned action (which is itself admitted)."""
     rng = np.random.default_rng(10 + m)
     tol = 1e-9
-    workspace = CutWorkspace(m)
+    workspace = SOCPWorkspace()
     for kind in ["feasible"] * 25 + ["sliver"] * 5:
         c, L, zeta, u_ref = instance(rng, m, kind)
         res = solve_qp_filter(c, L, KAPPA, zeta, LOW[m], HIGH[m], u_ref, MARGIN, method, workspace=workspace)
@@ -147,7 +147,7 @@ def band_states(env: MountainCarEnv, zeta: float, count: int, seed: int) -> torc
     gen = torch.Generator().manual_seed(seed)
     x = torch.rand(20000, 2, generator=gen, dtype=DT) * torch.tensor([1.4, 0.14], dtype=DT)
     x = x + torch.tensor([-0.8, -0.07], dtype=DT)
-    form = safety.cbc_form(OracleModel(env), env.barrier, x)
+    form = safety.cbc_form(OracleModel(env), env.barriers[0], x)
     c0, c1 = form.c[:, 0], form.c[:, 1]
     crossing = (c0 - c1.abs() < zeta) & (c0 + c1.abs() > zeta + 1e-4)
     return x[crossing][:count]
@@ -156,7 +156,7 @@ def band_states(env: MountainCarEnv, zeta: float, count: int, seed: int) -> torc
 def test_filter_on_mountain_car_admits_only_true_cbc_above_zeta(mountain_car: MountainCarEnv) -> None:
     env, zeta = mountain_car, 0.1
     model = OracleModel(env)
-    filt = QPFilter(model, env.barrier, env.action_low, env.action_high, CONSTRAINT, seed=0)
+    filt = QPFilter(model, env.barriers[0], env.action_low, env.action_high, CONSTRAINT, seed=0)
     states = torch.cat(
         [band_states(env, zeta, 40, seed=0), torch.tensor([[-0.5, 0.0], [-0.79, -0.07]], dtype=DT)]
     )
@@ -166,7 +166,7 @@ def test_filter_on_mountain_car_admits_only_true_cbc_above_zeta(mountain_car: Mo
         assert isinstance(proposal, Proposal) and proposal.filtered
         u = proposal.u
         assert u.shape == (1,) and env.action_low[0] <= float(u[0]) <= env.action_high[0]
-        cbc = float(true_cbc(env.barrier, env.drift, env.gain, x[None], u[None])[0])
+        cbc = float(true_cbc(env.barriers[0], env.drift, env.gain, x[None], u[None])[0])
         if proposal.status in ("solved", "unchanged"):
             assert cbc > zeta
         else:  # fallback: no action in the box reaches ζ (oracle: the best action is the fallback)
@@ -183,7 +183,9 @@ def test_filter_is_deterministic_and_counts(mountain_car: MountainCarEnv) -> Non
 
     def run(seed: int) -> torch.Tensor:
         base = RandomExplorer(env.action_low, env.action_high, seed=seed, hold=3)
-        filt = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, CONSTRAINT, base=base)
+        filt = QPFilter(
+            OracleModel(env), env.barriers[0], env.action_low, env.action_high, CONSTRAINT, base=base
+        )
         return torch.stack([filt.propose(x).u for x in states])
 
     assert torch.equal(run(7), run(7))
@@ -197,7 +199,7 @@ def test_filter_reports_a_failed_model_and_keeps_going(mountain_car: MountainCar
             return jet._replace(M=torch.full_like(jet.M, math.nan))
 
     env = mountain_car
-    filt = QPFilter(BrokenOracle(env), env.barrier, env.action_low, env.action_high, CONSTRAINT)
+    filt = QPFilter(BrokenOracle(env), env.barriers[0], env.action_low, env.action_high, CONSTRAINT)
     x = torch.tensor([-0.5, 0.0], dtype=DT)
     proposal = filt.propose(x)
     assert proposal.status == "failed" and torch.equal(proposal.u, torch.zeros(1, dtype=DT))
@@ -220,7 +222,8 @@ def test_filter_batch_is_the_filter_row_by_row(mountain_car: MountainCarEnv) -> 
     states = torch.cat([band_states(env, 0.1, 30, seed=2), torch.tensor([[-0.2, 0.0]], dtype=DT)])
     u_ref = torch.linspace(-1.0, 1.0, states.shape[0], dtype=DT)[:, None]
     one, batch = (
-        QPFilter(HalfBroken(env), env.barrier, env.action_low, env.action_high, CONSTRAINT) for _ in range(2)
+        QPFilter(HalfBroken(env), env.barriers[0], env.action_low, env.action_high, CONSTRAINT)
+        for _ in range(2)
     )
     results = batch.filter_batch(states, u_ref)
     for x, u, result in zip(states, u_ref, results, strict=True):
@@ -230,34 +233,37 @@ def test_filter_batch_is_the_filter_row_by_row(mountain_car: MountainCarEnv) -> 
     assert batch.stats == one.stats and results[-1].status == "failed"
 
 
-def test_filter_with_osqp_matches_closed_form(mountain_car: MountainCarEnv) -> None:
+def test_filter_with_clarabel_matches_closed_form(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     states = band_states(env, 0.1, 15, seed=2)
     kwargs = dict(constraint=CONSTRAINT, seed=3)
     exact = QPFilter(
-        OracleModel(env), env.barrier, env.action_low, env.action_high, method="closed_form", **kwargs
+        OracleModel(env), env.barriers[0], env.action_low, env.action_high, method="closed_form", **kwargs
     )
-    cuts = QPFilter(OracleModel(env), env.barrier, env.action_low, env.action_high, method="osqp", **kwargs)
+    socp = QPFilter(
+        OracleModel(env), env.barriers[0], env.action_low, env.action_high, method="clarabel", **kwargs
+    )
     statuses = []
     for x in states:
-        a, b = exact.propose(x), cuts.propose(x)
+        a, b = exact.propose(x), socp.propose(x)
         assert a.status == b.status
         assert float(a.u[0]) == pytest.approx(float(b.u[0]), abs=1e-8)
         statuses.append(a.status)
     assert "solved" in statuses  # the band states make the filter move the action
+    assert socp.stats["qp/socp"] >= statuses.count("solved") and exact.stats["qp/socp"] == 0
 
 
 def test_filter_rejects_bad_arguments(mountain_car: MountainCarEnv) -> None:
     env = mountain_car
     model = OracleModel(env)
     with pytest.raises(ValueError, match="method"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, CONSTRAINT, method="closed_form2")
+        QPFilter(model, env.barriers[0], env.action_low, env.action_high, CONSTRAINT, method="closed_form2")
     with pytest.raises(ValueError, match="constraint must be a ChanceConstraint"):
-        QPFilter(model, env.barrier, env.action_low, env.action_high, (0.9, 0.1))
+        QPFilter(model, env.barriers[0], env.action_low, env.action_high, (0.9, 0.1))
     with pytest.raises(ValueError, match="base explorer"):
         QPFilter(
             model,
-            env.barrier,
+            env.barriers[0],
             env.action_low,
             env.action_high,
             CONSTRAINT,
@@ -284,21 +290,21 @@ def test_filter_with_a_gp_returns_actions_that_verify_admits(mountain_car: Mount
     # States where c(x, -1) and c(x, +1) differ in sign: the filter has to move the action.
     x = torch.rand(30000, 2, generator=gen, dtype=DT) * torch.tensor([1.4, 0.14], dtype=DT)
     x = x + torch.tensor([-0.8, -0.07], dtype=DT)
-    form = safety.cbc_form(gp, env.barrier, x)
+    form = safety.cbc_form(gp, env.barriers[0], x)
     lo_c = safety.chance_constraint(form, torch.tensor([-1.0], dtype=DT), P, zeta)
     hi_c = safety.chance_constraint(form, torch.tensor([1.0], dtype=DT), P, zeta)
     states = x[(lo_c < 0) != (hi_c < 0)][:25]
     assert states.shape[0] >= 10
     constraint = ChanceConstraint(P, zeta)
-    filt = QPFilter(gp, env.barrier, env.action_low, env.action_high, constraint, seed=0)
-    twin = QPFilter(gp, env.barrier, env.action_low, env.action_high, constraint, seed=0)
+    filt = QPFilter(gp, env.barriers[0], env.action_low, env.action_high, constraint, seed=0)
+    twin = QPFilter(gp, env.barriers[0], env.action_low, env.action_high, constraint, seed=0)
     reference = RandomExplorer(env.action_low, env.action_high, seed=0)  # twin's default base, same stream
     solved = 0
     for xi in states:
         result = filt.filter(xi, reference.propose(xi).u)
         proposal = twin.propose(xi)  # propose = filter(the base's proposal), with the QP's status
         assert torch.equal(proposal.u, result.u) and proposal.status == result.status
-        check = safety.verify(gp, env.barrier, xi, result.u, P, zeta)
+        check = safety.verify(gp, env.barriers[0], xi, result.u, P, zeta)
         assert bool(check.admit[0]) == (result.status in ("solved", "unchanged")), result
         assert float(check.c[0]) == pytest.approx(result.c_value, abs=1e-12)
         solved += result.status == "solved"

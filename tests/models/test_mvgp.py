@@ -8,6 +8,7 @@ from gpytorch.constraints import GreaterThan
 from gpytorch.priors import GammaPrior
 
 from safelearn.envs import PendulumEnv
+from safelearn.envs.quadrotor2d import Quadrotor2DEnv
 from safelearn.models import DynamicsModel, MatrixVariateGP, OracleModel, posterior
 from safelearn.models.selection import greedy_variance_indices
 
@@ -568,3 +569,42 @@ def test_training_failure_at_the_start_raises_and_keeps_the_model(monkeypatch):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     for key, value in gp.hyper.state_dict().items():
         torch.testing.assert_close(value, state[key], rtol=0, atol=0)
+
+
+def quadrotor_transitions(k: int, seed: int):
+    """The planar quadrotor (n = 6, m = 2, F = [f g] 6 × 3): states uniform in a box inside its safe set, both
+    thrusts uniform in [−1, 1], ẋ = F(x)ū."""
+    env, gen = Quadrotor2DEnv(), torch.Generator().manual_seed(seed)
+    low = torch.tensor([0.0, -0.5, 0.15, -0.5, -0.4, -2.0], dtype=DT)
+    high = torch.tensor([1.0, 0.5, 1.0, 0.5, 0.4, 2.0], dtype=DT)
+    X = low + (high - low) * torch.rand(k, 6, dtype=DT, generator=gen)
+    U = 2 * torch.rand(k, 2, dtype=DT, generator=gen) - 1
+    return env, X, U, env.xdot(X, U)
+
+
+@pytest.mark.slow
+def test_learns_quadrotor_dynamics_with_two_inputs():
+    """m = 2 as test_learns_pendulum_dynamics for m = 1: trained on 60 transitions, the 3-column F is accurate
+    (each entry's RMSE < 2% of its size, the torque column ±b within 1%) and calibrated (normalised RMSE,
+    95% coverage) on held-out states, and ARD finds that F does not depend on the positions x and z."""
+    env, X, U, Xdot = quadrotor_transitions(60, seed=0)
+    gp = MatrixVariateGP(6, 2, iterations=60).fit(X, U, Xdot)
+    assert gp.fit_info.mll_final > gp.fit_info.mll_initial + 1.0 and not gp.fit_info.failed
+    _, grid, _, _ = quadrotor_transitions(300, seed=1)
+    grid = 0.9 * grid + 0.1 * grid.mean(0)  # inside the data box
+    F_true = env.dynamics(grid)
+    post = gp.posterior(grid)
+    assert post.M.shape == (300, 6, 3) and post.B.shape == (300, 3, 3)
+    err = vec_cols(F_true - post.M)  # (b, 18)
+    Sigma = torch.stack([torch.kron(B, post.A) for B in post.B])
+    Sigma = Sigma + 1e-10 * Sigma.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(18, dtype=DT)
+    maha = (err[:, None, :] @ torch.linalg.solve(Sigma, err[:, :, None])).squeeze() / 18
+    coverage = float((err.abs() <= 1.96 * Sigma.diagonal(dim1=-2, dim2=-1).sqrt()).double().mean())
+    size = vec_cols(F_true).abs().mean(0)  # the mean |entry| of F, 0 for the structural zeros
+    relative = err.square().mean(0).sqrt()[size > 0] / size[size > 0]
+    assert coverage >= 0.9 and float(maha.mean().sqrt()) < 2.0
+    assert float(relative.max()) < 0.02, relative
+    torque = env.torque_gain * torch.tensor([-1.0, 1.0], dtype=DT)
+    torch.testing.assert_close(post.M[:, 5, 1:].mean(0), torque, rtol=0.01, atol=0.0)
+    ell = gp.lengthscale
+    assert min(ell[0], ell[2]) > 5 * ell[4]  # x and z do not enter F; θ does (sin θ, cos θ)

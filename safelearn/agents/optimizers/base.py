@@ -1,6 +1,7 @@
 """The policy-optimiser interface: the role that improves a policy once per Algorithm-3 iteration (lines 2–5).
 
-An optimiser owns the policy it improves (a `GaussianActor`: `mean_action`, `sample`, `state_dict`), its own
+An optimiser owns the policy it improves (a `GaussianActor`, or an `AffineActor`: `mean_action`, `sample`,
+`state_dict`), its own
 randomness and, if it has one, its own Lagrange multiplier. `improve(source, constraint)` draws experience from
 a `DataSource` — the true system (Experiment 2) or the learned model (Experiment 3) — and the chance constraint
 c⁽ʳ⁾ (3.7) under the source's belief, updates the policy, and returns namespaced metrics (``policy/…``). An
@@ -18,6 +19,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Any
 
+from safelearn.agents.affine import AffineActor
 from safelearn.agents.networks import GaussianActor
 from safelearn.agents.sources import DataSource
 from safelearn.chance import ChanceConstraint
@@ -32,11 +34,13 @@ class PolicyOptimizer(ABC):
         history: rows of inner progress, oldest first (may stay empty).
     """
 
-    policy: GaussianActor
+    policy: GaussianActor | AffineActor
 
-    def __init__(self, policy: GaussianActor) -> None:
-        if not isinstance(policy, GaussianActor):
-            raise ArgumentError(f"policy must be a GaussianActor; got {type(policy).__name__}")
+    def __init__(self, policy: GaussianActor | AffineActor) -> None:
+        if not isinstance(policy, GaussianActor | AffineActor):
+            raise ArgumentError(
+                f"policy must be a GaussianActor or an AffineActor; got {type(policy).__name__}"
+            )
         self.policy = policy
         self.history: list[dict[str, float]] = []
 

@@ -1,7 +1,9 @@
-"""Episodic policy search with CMA-ES (pycma) over the mean head of the thesis's actor, constraint first.
+"""Episodic policy search with CMA-ES (pycma) over the mean of the system's policy, constraint first.
 
-Search space θ = [vec W_μ, b_μ] ∈ R^{m(D+1)}: the mean μ(x) = W_μ φ(x) + b_μ of the actor of Table 4.1 on its
-D = 400 RBF features (the policy then acts with μ; its σ head is left as it is). Per generation CMA-ES proposes
+Search space θ (the policy's `theta`): for the thesis's actor θ = [vec W_μ, b_μ] ∈ R^{m(D+1)}, its mean
+μ(x) = W_μ φ(x) + b_μ on the D = 400 RBF features of Table 4.1; for an affine policy (`safelearn.agents.affine`)
+θ = [vec K, b, vec W] of μ(x) = b + K(x − x_ref) [+ W φ(x)], initialised on the first search from the GP
+(an LQR of its linearised mean). The policy then acts with μ; its σ is left as it is. Per generation CMA-ES proposes
 ``popsize`` candidates; each is rolled out from the same ``starts`` start states drawn by the source, all
 popsize·starts rollouts in one batch (on the model: the posterior mean, or draws with ``task.rollout=sample``;
 on the true system every step is counted as data). A candidate's
@@ -12,8 +14,11 @@ is its return plus an optional progress shaping of weight w on the state coordin
 system, `geometry.policy_search.progress`: on Mountain Car the reward arrives only at the goal, and without it
 standing still is the best safe policy), and its violation V, by ``constraint``:
 
-    "chance": c⁽ʳ⁾(x_t, u_t) < 0 (3.7) under the source's belief at every step,  V = Σ_t max(c_t, 0)
-    "state":  h(x_{t+1}) ≥ margin at every step,                              V = Σ_t max(margin − h(x_{t+1}), 0)
+    "chance": c_j(x_t, u_t) < 0 (3.7) under the source's belief at every step,  V = Σ_t Σ_j max(c_j,t, 0)
+    "state":  h_j(x_{t+1}) ≥ margin_j at every step,                     V = Σ_t Σ_j max(margin_j − h_j(x_{t+1}), 0)
+
+over every barrier j of the system's set (the joint chance constraint of `safelearn.chance`; one margin for every
+barrier, or one per barrier).
 
 A non-finite c counts as c = ``failed_c`` and a failed rollout as V = ∞ (fail safe). Ranking (lexicographic,
 no multiplier to tune): the feasible candidates (no violation from any start) first, by J; then the infeasible
@@ -44,6 +49,7 @@ import cma
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from safelearn.agents.networks import GaussianActor
 from safelearn.agents.optimizers.base import PolicyOptimizer
@@ -84,6 +90,26 @@ class Scores(NamedTuple):
         return Scores(*(v[i : i + 1] for v in self))
 
 
+def _check(integers: dict[str, tuple[Any, int]], numbers: dict[str, tuple[Any, bool]]) -> None:
+    """Raise an ArgumentError naming the first integer below its bound (name -> (value, low)) or number that is
+    not finite, negative, or zero where it must be positive (name -> (value, positive))."""
+    for name, (value, low) in integers.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ArgumentError(f"{name}={value!r}: must be an int >= {low}")
+    for name, (value, positive) in numbers.items():
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        if not (ok and (value > 0 if positive else value >= 0)):
+            raise ArgumentError(f"{name}={value!r}: must be a finite number {'> 0' if positive else '>= 0'}")
+
+
+def _margins(margin: float | list[float], J: int) -> list[float]:
+    """The state margin of each of J barriers: one number for all, or one per barrier."""
+    margins = list(margin) if isinstance(margin, list | tuple) else [margin]
+    if len(margins) not in (1, J):
+        raise ArgumentError(f"margin={margin!r}: one number, or one per barrier ({J})")
+    return margins * (J // len(margins))
+
+
 class CMAPolicySearch(PolicyOptimizer):
     """CMA-ES over the actor's mean weights, constraint first (module docstring).
 
@@ -96,10 +122,11 @@ class CMAPolicySearch(PolicyOptimizer):
         generations: generations of the first `improve`.
         warm_generations: generations of a later `improve` (warm-started) ...
         warm_every: ... on iterations 1 + k·warm_every; the iterations between leave the policy as it is.
-        starts: start states per candidate, drawn by the source each `improve`.
+        starts: start states per candidate, drawn by the source each `improve` ...
+        corners: ... after the 2ⁿ corners of the system's start box (the extreme starts), if True.
         horizon: steps per search rollout (None: the source's horizon; at most that).
         constraint: "chance" (3.7) or "state" (h ≥ margin).
-        margin: the state margin of "state" (units of h).
+        margin: the state margin of "state" (units of h): one number, or one per barrier of the system's set.
         progress_index: the state coordinate i of the progress shaping (None: no shaping).
         progress_weight: its weight w >= 0.
         failed_c: the value a non-finite c counts as (> 0).
@@ -117,47 +144,40 @@ class CMAPolicySearch(PolicyOptimizer):
         warm_generations: int = 5,
         warm_every: int = 1,
         starts: int = 12,
+        corners: bool = False,
         horizon: int | None = None,
         constraint: str = "chance",
-        margin: float = 0.0,
+        margin: float | list[float] = 0.0,
         progress_index: int | None = None,
         progress_weight: float = 0.0,
         failed_c: float = 100.0,
         patience: int | None = None,
     ) -> None:
         super().__init__(policy(env=env, streams=streams))
-        for name, value, low in (
-            ("popsize", popsize, 2),
-            ("generations", generations, 0),
-            ("warm_generations", warm_generations, 0),
-            ("warm_every", warm_every, 1),
-            ("starts", starts, 1),
-            ("horizon", 1 if horizon is None else horizon, 1),
-            ("patience", 1 if patience is None else patience, 1),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ArgumentError(f"{name}={value!r}: must be an int >= {low}")
+        integers = {"popsize": (popsize, 2), "generations": (generations, 0), "starts": (starts, 1)}
+        integers |= {"warm_generations": (warm_generations, 0), "warm_every": (warm_every, 1)}
+        integers |= {
+            "horizon": (1 if horizon is None else horizon, 1),
+            "patience": (1 if patience is None else patience, 1),
+        }
+        margins = _margins(margin, len(env.barriers))
+        numbers = {
+            "sigma0": (sigma0, True),
+            "progress_weight": (progress_weight, False),
+            "failed_c": (failed_c, True),
+        }
+        _check(integers, numbers | {f"margin[{j}]": (v, False) for j, v in enumerate(margins)})
         if constraint not in CONSTRAINTS:
             raise ArgumentError(f"constraint={constraint!r}: allowed: {', '.join(CONSTRAINTS)}")
-        for name, value, positive in (
-            ("sigma0", sigma0, True),
-            ("margin", margin, False),
-            ("progress_weight", progress_weight, False),
-            ("failed_c", failed_c, True),
-        ):
-            if not (isinstance(value, int | float) and math.isfinite(value) and (value > 0 or not positive)):
-                raise ArgumentError(f"{name}={value!r}: must be a finite number {'> 0' if positive else ''}")
-        if progress_weight < 0 or margin < 0:
-            raise ArgumentError(
-                f"margin and progress_weight must be >= 0; got {margin!r}, {progress_weight!r}"
-            )
         if progress_index is not None and not 0 <= progress_index < env.n:
             raise ArgumentError(f"progress_index={progress_index!r}: must be None or in [0, {env.n})")
         self.env = env
         self.popsize, self.sigma0 = popsize, float(sigma0)
         self.generations, self.warm_generations, self.warm_every = generations, warm_generations, warm_every
         self.n_starts, self.horizon = starts, horizon
-        self.constraint, self.margin, self.failed_c = constraint, float(margin), float(failed_c)
+        self.corners = env.start_grid([2] * env.n) if corners else None  # (2ⁿ, n)
+        self.constraint, self.failed_c = constraint, float(failed_c)
+        self.margin = torch.tensor(margins, dtype=torch.float64)  # (J,) one per barrier
         self.progress_index, self.progress_weight = progress_index, float(progress_weight)
         self.patience = patience
         self._streams = streams
@@ -172,13 +192,20 @@ class CMAPolicySearch(PolicyOptimizer):
         if (self._iteration - 1) % self.warm_every:  # off the schedule: the policy stays as it is
             return {"search/generations": 0.0}
         x0 = source.starts(self.n_starts)
+        x0 = x0 if self.corners is None else torch.cat([self.corners, x0])
+        initialised = self.policy.initialise(
+            source.belief
+        )  # an affine policy's LQR start, on the first search
         incumbent = self.theta()
         if self._es is None:
             self._es = self._fresh(incumbent)
         best_theta, best = incumbent, self._scores(source, constraint, incumbent[None], x0)
         best_es, evaluations, stale, restarts = self._es, 1, 0, 0
         budget = self.generations if self._iteration == 1 else self.warm_generations
-        for generation in range(budget):
+        generations = tqdm(
+            range(budget), desc=f"CMA-ES, iteration {self._iteration}", unit="generation", leave=False
+        )
+        for generation in generations:  # a bar per search: generations cost alike, so its ETA holds
             candidates = self._es.ask()
             thetas = torch.as_tensor(np.stack(candidates), dtype=torch.float64)
             scores = self._scores(source, constraint, thetas, x0)
@@ -209,7 +236,7 @@ class CMAPolicySearch(PolicyOptimizer):
             "search/sigma": float(self._es.sigma),
             "time/search": time.perf_counter() - start,
             "time/search_cpu": time.process_time() - cpu,
-        }
+        } | initialised
 
     def _fresh(self, theta: Tensor) -> cma.CMAEvolutionStrategy:
         """A new CMA-ES at θ with step size σ₀: the run's first draws from the search stream, its k-th restart
@@ -237,15 +264,11 @@ class CMAPolicySearch(PolicyOptimizer):
     @torch.no_grad()
     def _scores(self, source: DataSource, constraint: ChanceConstraint, thetas: Tensor, x0: Tensor) -> Scores:
         """Roll every candidate (P, d) out from every start (S, n) in one batch and score it."""
-        P, S, m = thetas.shape[0], x0.shape[0], self.env.m
-        W = thetas[:, : thetas.shape[1] - m].reshape(P, m, -1)  # (P, m, D)
-        bias = thetas[:, thetas.shape[1] - m :]  # (P, m)
+        P, S = thetas.shape[0], x0.shape[0]
         candidate = torch.arange(P).repeat_interleave(S)  # row r of the batch follows candidate r // S
-        features = self.policy.features
 
         def policy(x: Tensor, rows: Tensor) -> Tensor:
-            c = candidate[rows]
-            return torch.einsum("ad,amd->am", features(x), W[c]) + bias[c]
+            return self.policy.population_mean(thetas, x, candidate[rows])
 
         starts = x0.repeat(P, 1)
         roll = source.rollout(policy, starts, indexed=True, horizon=self.horizon)
@@ -274,18 +297,20 @@ class CMAPolicySearch(PolicyOptimizer):
         if self.progress_index is not None and self.progress_weight > 0:
             coordinate = torch.where(valid, roll.states[..., self.progress_index], -torch.inf)
             objective += self.progress_weight * (coordinate.max(0).values - x0[:, self.progress_index])
-        h = env.barrier.h(roll.states[1:].reshape(-1, env.n)).reshape(T, b)
+        each = env.barriers.h(roll.states[1:].reshape(-1, env.n)).reshape(T, b, -1)  # (T, b, J)
+        h = each[..., 0] if each.shape[-1] == 1 else each.min(-1).values
         if self.constraint == "state":
-            excess = torch.where(alive, (self.margin - h).clamp_min(0.0), 0.0)
-            broken = alive & (h < self.margin)
+            gap = self.margin - each  # (T, b, J)
+            excess = torch.where(alive, gap.clamp_min(0.0).sum(-1), 0.0)
+            broken = alive & (gap > 0).any(-1)
         else:
-            c = torch.zeros(T, b, dtype=torch.float64)
-            c[alive] = constraint.values(
-                source.belief, env.barrier, roll.states[:-1][alive], roll.actions[alive]
+            c = torch.zeros(T, b, each.shape[-1], dtype=torch.float64)
+            c[alive] = constraint.values_each(
+                source.belief, env.barriers, roll.states[:-1][alive], roll.actions[alive]
             )
             c = torch.where(torch.isfinite(c), c, self.failed_c)
-            excess = torch.where(alive, c.clamp_min(0.0), 0.0)
-            broken = alive & (c >= 0)
+            excess = torch.where(alive, c.clamp_min(0.0).sum(-1), 0.0)
+            broken = alive & (c >= 0).any(-1)
         violation = torch.where(roll.failed, torch.inf, excess.sum(0))
         feasible = ~broken.any(0) & ~roll.failed
         goal = (env.goal(roll.states[1:].reshape(-1, env.n)).reshape(T, b) & alive).any(0)
@@ -294,16 +319,12 @@ class CMAPolicySearch(PolicyOptimizer):
 
     # ------------------------------------------------------------------------------------------ weights
     def theta(self) -> Tensor:
-        """θ = [vec W_μ, b_μ] of the policy's mean head, (m(D+1),) float64."""
-        head = self.policy.mean_head
-        return torch.cat([head.weight.detach().reshape(-1), head.bias.detach()]).clone()
+        """θ, the policy's searched weights (the mean head of the thesis's actor; K, b, W of an affine one)."""
+        return self.policy.theta()
 
     def set_theta(self, theta: Tensor) -> None:
-        """Write θ into the policy's mean head."""
-        head, m = self.policy.mean_head, self.env.m
-        with torch.no_grad():
-            head.weight.copy_(theta[: theta.numel() - m].reshape(head.weight.shape))
-            head.bias.copy_(theta[theta.numel() - m :])
+        """Write θ into the policy."""
+        self.policy.set_theta(theta)
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "iteration": self._iteration}
