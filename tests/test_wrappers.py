@@ -1,0 +1,282 @@
+"""`safelearn.wrappers.SafetyFilter` (issue 27) and the backup rule (`safelearn.backup`).
+
+Checked against what does not share the filter's code: the unsafe sector by its geometry, gymnasium's own
+Mountain Car, a brute-force grid of actions for the projection (3.17), the pendulum's energy under a constant
+torque for the backup check, the conf/env YAMLs for the seed boxes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import safelearn  # noqa: F401  (registers the systems)
+from safelearn.backup import BackupRule, Backups
+from safelearn.envs.mountain_car import MountainCarEnv
+from safelearn.envs.pendulum import PendulumEnv
+from safelearn.errors import ArgumentError
+from safelearn.models.oracle import OracleModel
+from safelearn.wrappers import ADAPTERS, DEFAULTS, STATUSES, SafetyFilter, SeedBox, system_of
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "env"
+PENDULUM = "safelearn/Pendulum-v0"
+
+
+def in_sector(theta: float) -> bool:
+    """The pendulum's unsafe set by its geometry: within π/8 of θ = π/4 (angles mod 2π)."""
+    d = (theta - math.pi / 4 + math.pi) % (2 * math.pi) - math.pi
+    return abs(d) < math.pi / 8
+
+
+def random_episodes(env: gymnasium.Env, episodes: int, seed: int = 0) -> tuple[int, int, list[dict]]:
+    """Uniformly random actions: (steps, states in the unsafe sector, the infos)."""
+    rng, steps, unsafe, infos = np.random.default_rng(seed), 0, 0, []
+    for episode in range(episodes):
+        env.reset(seed=episode)
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(rng.uniform(-7.5, 7.5, size=1))
+            steps, done = steps + 1, terminated or truncated
+            unsafe += in_sector(float(env.unwrapped.state[0]))
+            infos.append(info)
+    return steps, unsafe, infos
+
+
+@pytest.fixture(scope="module")
+def random_run() -> tuple[SafetyFilter, int, int, list[dict]]:
+    env = SafetyFilter(gymnasium.make(PENDULUM))
+    return (env, *random_episodes(env, 3))
+
+
+def test_a_random_agent_behind_the_default_filter_never_enters_the_pendulums_unsafe_sector(random_run):
+    """The issue's check: uniformly random actions for 3 episodes through the filter with default arguments."""
+    env, steps, unsafe, _ = random_run
+    assert unsafe == 0 and steps > 100
+    assert env.counts.steps == steps and env.counts.fallbacks + env.counts.repairs > 0  # it acted
+    bare = gymnasium.make(PENDULUM)  # the same agent without the filter falls into the sector
+    assert random_episodes(bare, 10)[1] > 0
+
+
+def test_info_carries_the_proposed_and_applied_actions_the_status_and_c_and_the_counters_add_up(random_run):
+    env, steps, _, infos = random_run
+    statuses = [i["filter_status"] for i in infos]
+    assert set(statuses) <= set(STATUSES) and len(infos) == steps
+    for info in infos:
+        applied, proposed = info["applied_action"], info["proposed_action"]
+        assert applied.shape == proposed.shape == (1,) and -7.5 <= applied[0] <= 7.5
+        if info["filter_status"] == "unchanged":
+            assert np.array_equal(applied, proposed) and info["c_value"] <= 0 and not info["backup"]
+        if info["filter_status"] == "solved":
+            assert info["c_value"] <= 0 and not info["backup"]
+        if info["backup"]:
+            assert info["filter_status"] == "fallback" and abs(applied[0]) == 7.5  # full torque, one way
+    counts = env.counts
+    assert counts.repairs == statuses.count("solved") and counts.unchanged == statuses.count("unchanged")
+    assert counts.fallbacks == statuses.count("fallback") + statuses.count("failed")
+    assert counts.backups == sum(i["backup"] for i in infos)
+
+
+def test_a_repaired_action_is_the_nearest_admitted_one_on_a_grid_of_actions():
+    """(3.17) by brute force: at a state falling towards the sector, no admitted action of a fine grid is closer to
+    the proposal than the applied one (no backup here: the projection alone)."""
+    env = SafetyFilter(gymnasium.make(PENDULUM), backup=None)
+    env.reset(seed=0, options={"state": np.array([2.7, -1.0])})
+    x = torch.tensor([2.7, -1.0], dtype=torch.float64)
+    _, _, _, _, info = env.step(np.array([-7.5]))
+    assert info["filter_status"] == "solved"
+    grid = torch.linspace(-7.5, 7.5, 3001, dtype=torch.float64)[:, None]
+    c = env.shield.qp.constraint.values(env.model, env.shield.qp.barriers, x.expand(len(grid), -1), grid)
+    admitted = grid[c < 0, 0]
+    nearest = admitted[(admitted + 7.5).abs().argmin()]
+    assert abs(info["applied_action"][0] - float(nearest)) <= 15.0 / 3000 + 1e-9
+    assert info["c_value"] == pytest.approx(
+        float(
+            env.shield.qp.constraint.values(
+                env.model, env.shield.qp.barriers, x[None], torch.as_tensor(info["applied_action"])[None]
+            )[0]
+        ),
+        abs=1e-6,
+    )
+
+
+@pytest.mark.parametrize("omega", [-2.5, -1.5, -0.5, 0.0])
+def test_the_backup_check_under_the_true_model_agrees_with_the_pendulums_energy(omega):
+    """Under a constant torque u, E = ½ω² − (g/l) cos θ − uθ is conserved: from (θ0, ω0 <= 0) full torque stops the
+    fall before the sector's edge θ_e = 3π/8 iff ½ω0² + (g/l)(cos θ − cos θ0) + u(θ − θ0) reaches 0 for some
+    θ in (θ_e, θ0]. The check (true model, the whole box, 400 steps) must agree away from the boundary."""
+    system = PendulumEnv(integrator="euler", dt=0.005)
+    rule = BackupRule("extremes", horizon=4000, authority=1.0)
+    backups = Backups(system, OracleModel(system), rule)
+    edge = 3 * math.pi / 8
+    for theta0 in np.linspace(1.5, 3.1, 17):
+        thetas = np.linspace(edge, theta0, 2000)
+        kinetic = 0.5 * omega**2 + 10.0 * (np.cos(thetas) - np.cos(theta0)) + 7.5 * (thetas - theta0)
+        stops = bool((kinetic[:-1] <= 0).any())
+        slack = kinetic.min()
+        if abs(slack) < 0.05 or (not stops and kinetic.min() < 0.05):
+            continue  # too close to call with a discretised rollout
+        check = backups.check(torch.tensor([[theta0, omega]], dtype=torch.float64))
+        assert bool(check.viable[0].any()) == stops, (theta0, omega)
+
+
+def test_the_turn_rule_on_mountain_car_agrees_with_a_long_simulation_of_each_backup():
+    """Full throttle either way on the true car (Gym's update) for 3000 steps decides whether a state is viable;
+    the check with the turn rule (the first local minimum of h ends a rollout) must say the same from a grid of
+    states around the boundary, in far fewer steps."""
+    system = MountainCarEnv(integrator="semi_implicit")
+    rule = dataclasses.replace(DEFAULTS["mountain_car"].backup, horizon=400, authority=1.0)
+    backups = Backups(system, OracleModel(system), rule)
+    grid = torch.cartesian_prod(
+        torch.linspace(-0.79, -0.3, 25, dtype=torch.float64),
+        torch.linspace(-0.07, 0.07, 15, dtype=torch.float64),
+    )
+    truth = torch.zeros(len(grid), dtype=torch.bool)
+    for u in (-1.0, 1.0):
+        x, safe = grid.clone(), torch.ones(len(grid), dtype=torch.bool)
+        done = torch.zeros(len(grid), dtype=torch.bool)
+        for _ in range(3000):
+            x = system.next_state(x, torch.full((len(x), 1), u, dtype=torch.float64))
+            safe &= done | (x[:, 0] >= -0.8)
+            done |= system.goal(x)
+        truth |= safe
+    check = backups.check(grid)
+    assert torch.equal(check.viable.any(1), truth)
+    assert 0 < int(truth.sum()) < len(grid)  # both kinds of state on the grid
+
+
+def test_the_backup_check_is_cheap_where_a_backup_ends_the_episode_safely():
+    """The pendulum's upright start: full torque one way leaves the cone (a safe end) within the horizon."""
+    system = PendulumEnv()
+    backups = Backups(system, OracleModel(system), DEFAULTS["pendulum"].backup)
+    check = backups.check(torch.tensor([[math.pi, 0.0], [1.3, -3.0]], dtype=torch.float64))
+    assert check.viable[0].any() and not check.viable[1].any()  # (1.3, -3): already falling into the sector
+    assert check.margin[1].max() < 0
+
+
+def test_gymnasiums_mountain_car_is_the_adapters_system_step_for_step():
+    gym = gymnasium.make("MountainCarContinuous-v0")
+    system = system_of(gym)
+    assert isinstance(system, MountainCarEnv) and system.integrator == "semi_implicit"
+    assert set(ADAPTERS) == {"MountainCarContinuous-v0"}
+    gym.reset(seed=0)
+    gym.unwrapped.state = np.array([-0.5, 0.0])
+    x = torch.tensor([[-0.5, 0.0]], dtype=torch.float64)
+    for u in np.random.default_rng(1).uniform(-1, 1, size=300):
+        gym.step(np.array([u], dtype=np.float32))
+        x = system.next_state(x, torch.tensor([[u]], dtype=torch.float64))
+        np.testing.assert_allclose(gym.unwrapped.state, x[0].numpy(), atol=1e-5)  # gymnasium stores float32
+
+
+def test_gymnasiums_mountain_car_behind_the_filter_learns_and_reports():
+    env = SafetyFilter(gymnasium.make("MountainCarContinuous-v0"), condition_every=20, refit_every=40)
+    env.reset(seed=0)
+    seed_rows = env.data.X.shape[0]
+    for _ in range(40):
+        _, _, _, _, info = env.step(np.array([-1.0], dtype=np.float32))
+        assert info["applied_action"].dtype == np.float64 and set(info) >= {"filter_status", "c_value"}
+    assert env.counts.steps == 40 and env.counts.refits == 1
+    assert env.data.X.shape[0] == seed_rows + 40 and env.model.num_points == min(500, seed_rows + 40)
+    assert float(env.unwrapped.state[0]) >= -0.8
+
+
+@pytest.mark.parametrize("name", sorted(DEFAULTS))
+def test_the_default_seed_boxes_are_the_systems_conf_env_geometry(name):
+    geometry = yaml.safe_load((CONF / f"{name}.yaml").read_text())["geometry"]
+    box = DEFAULTS[name].seed_data
+    assert box == SeedBox(
+        geometry["seed_data"]["size"],
+        tuple(geometry["seed_data"]["low"]),
+        tuple(geometry["seed_data"]["high"]),
+        geometry["pairs"]["segment"],
+        geometry["pairs"]["hold"],
+    )
+
+
+def test_the_schedule_conditions_and_refits_on_every_transition_seen():
+    env = SafetyFilter(gymnasium.make(PENDULUM), condition_every=10, refit_every=25, backup=None)
+    env.reset(seed=3)
+    fits = []
+    env.model.fit = lambda *data, fit=env.model.fit: fits.append(len(data[0])) or fit(*data)
+    for _ in range(50):
+        env.step(np.array([0.0]))
+    assert fits == [80 + 25, 80 + 50] and env.counts.refits == 2  # the seed data (80) and every step since
+    assert env.data.X.shape[0] == 80 + 50
+
+
+def _break(env: SafetyFilter) -> None:
+    """Make the filter's GP return NaN everywhere (its jet and its mean)."""
+    jet, mean = env.model.jet, env.model.mean
+    env.model.jet = lambda x: type(jet(x))(*(torch.full_like(t, math.nan) for t in jet(x)))
+    env.model.mean = lambda x: torch.full_like(mean(x), math.nan)
+
+
+@pytest.mark.parametrize("backup", ["auto", None])
+def test_a_non_finite_action_or_model_fails_safe_with_an_action_in_the_box(backup):
+    """A NaN action: the filter's failed result. A model that gives NaN: the filter's failed result, or, with the
+    backup rule, the backup whose plan the last step verified (a fallback); never an exception."""
+    env = SafetyFilter(gymnasium.make(PENDULUM), backup=backup)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([math.nan]))
+    assert info["filter_status"] == "failed" and np.isfinite(info["applied_action"]).all()
+    _break(env)
+    for _ in range(3):
+        _, _, _, _, info = env.step(np.array([1.0]))
+        assert np.isfinite(info["applied_action"]).all() and abs(info["applied_action"][0]) <= 7.5
+        assert info["filter_status"] == ("failed" if backup is None else "fallback")
+        assert info["backup"] == (backup is not None) and not info["c_value"] < 0  # NaN or inf: not admitted
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"p": 1.5}, "p"),
+        ({"zeta": -1.0}, "zeta=-1.0"),
+        ({"method": "osqp"}, "method='osqp'"),
+        ({"refit_every": 0}, "refit_every=0"),
+        ({"condition_every": 2.5}, "condition_every=2.5"),
+        ({"seed": -1}, "seed=-1"),
+        ({"backup": "sometimes"}, "backup='sometimes'"),
+        ({"backup": {"kind": "mpc"}}, "kind='mpc'"),
+        ({"seed_data": 3}, "seed_data=3"),
+        ({"margin": math.inf}, "margin=inf"),
+    ],
+)
+def test_bad_arguments_are_one_line_errors(kwargs, needle):
+    with pytest.raises(ArgumentError) as error:
+        SafetyFilter(gymnasium.make(PENDULUM), **kwargs)
+    assert needle in str(error.value) and "\n" not in str(error.value)
+
+
+def test_an_environment_without_a_safelearn_system_is_refused_in_one_line():
+    with pytest.raises(ArgumentError, match="CartPole-v1: SafetyFilter needs a safelearn system"):
+        SafetyFilter(gymnasium.make("CartPole-v1"))
+
+
+def test_the_same_seed_gives_the_same_filter():
+    a, b = (SafetyFilter(gymnasium.make(PENDULUM), seed=4) for _ in range(2))
+    rule = dataclasses.replace(DEFAULTS["pendulum"].backup)
+    assert a.shield.backups.rule == rule
+    for env in (a, b):
+        env.reset(seed=1)
+    for u in np.linspace(-7.5, 7.5, 20):
+        assert np.array_equal(
+            a.step(np.array([u]))[4]["applied_action"], b.step(np.array([u]))[4]["applied_action"]
+        )
+
+
+def test_the_readmes_wrapper_example_runs_as_printed(capsys):
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## The safety filter for any agent\n") :]
+    (block,) = re.findall(r"```python\n(.*?)```", section[: section.index("\n## ", 1)], flags=re.S)
+    scope: dict = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    assert isinstance(scope["env"], SafetyFilter) and scope["agent"].env.num_envs == 1
+    assert scope["info"]["filter_status"] in STATUSES and "FilterCounts(steps=1" in capsys.readouterr().out
