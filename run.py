@@ -1,17 +1,21 @@
 """safelearn runner: ``python run.py +experiment=exp1 zeta=0.1``, ``python run.py -m +experiment=exp1``.
 
-Before Hydra launches anything, the command line is composed and checked (`check_command_line`), the objects
-are built once, the output directories are probed and the tracking store is opened (`preflight.check`, which
-creates and migrates a new store): a bad key, value, directory or store exits 2 with one line and no MLflow run.
-A multirun (``-m``) gets one parent run with one child run per job (`experiments.app.sweep`); afterwards the task's
-``assemble`` step writes the sweep's tables into the parent. SIGINT and SIGTERM end every run KILLED and exit
-128 + the signal number (`experiments.app.signals`).
+Before Hydra launches anything, the command line is checked in two steps. First, before torch and MLflow are
+imported (a second, not the imports' five to ten): every job's config is composed and its knobs, keys, groups and
+interpolations are checked (`check_command_line` with ``typed=False``, the task schemas left out); ``--help`` and
+``--cfg`` answer from this step too. Then, with the libraries loaded, the task schemas, the objects built once,
+the output directories and the tracking store (`preflight.check`, which creates and migrates a new store). A bad
+key, value, directory or store exits 2 with one line and no MLflow run. A multirun (``-m``) gets one parent run
+with one child run per job (`experiments.app.sweep`); afterwards the task's ``assemble`` step writes the sweep's
+tables into the parent. SIGINT and SIGTERM end every run KILLED and exit 128 + the signal number
+(`experiments.app.signals`).
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from typing import NoReturn
 
 from experiments.app import numerics
 
@@ -20,17 +24,18 @@ os.environ.update(numerics.pinned(os.environ))  # before torch loads: threads, M
 import hydra
 from omegaconf import DictConfig
 
-from experiments.app import preflight, runner, signals, sweep
+from experiments.app import signals
 from experiments.app.config import check_command_line, sweep_overrides
 from experiments.app.schema import CONF_DIR, register_schema
-from experiments.app.store import StoreError
 from experiments.errors import ConfigError
 
-register_schema()
+HYDRA_FLAGS = ("-h", "--help", "--hydra-help", "--info", "-c", "--cfg", "--resolve")
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
+    from experiments.app import runner  # torch and MLflow: only once a run starts
+
     return runner.run(cfg)
 
 
@@ -40,8 +45,14 @@ def _user_overrides(argv: list[str]) -> tuple[list[str], bool]:
     return overrides, multirun
 
 
+def _refuse(error: Exception) -> NoReturn:
+    print(f"error: {error}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
 def cli(argv: list[str]) -> None:
-    if any(a in ("-h", "--help", "--hydra-help", "--info", "-c", "--cfg", "--resolve") for a in argv):
+    register_schema(typed=False)  # the command line is read before torch and MLflow load
+    if any(a in HYDRA_FLAGS for a in argv):
         main()
         return
     signals.raise_on_signals()
@@ -50,14 +61,22 @@ def cli(argv: list[str]) -> None:
     try:
         if multirun:
             overrides = sweep_overrides(overrides)
+        check_command_line(overrides, typed=False)  # the knobs, keys and groups of every job
+    except ConfigError as error:
+        _refuse(error)
+    except KeyboardInterrupt as stop:
+        raise SystemExit(signals.exit_code(stop)) from None
+    from experiments.app import preflight, runner, sweep  # torch and MLflow load here
+    from experiments.app.store import StoreError
+
+    try:
         configs = check_command_line(overrides)
         for cfg in configs:
             runner.build(cfg)  # constructor arguments of env, model and explorer, before any run exists
             runner.build_task(cfg.task)
         preflight.check(configs[0], overrides, multirun)
     except (ConfigError, StoreError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
+        _refuse(error)
     except KeyboardInterrupt as stop:
         raise SystemExit(signals.exit_code(stop)) from None
     try:

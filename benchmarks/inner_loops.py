@@ -86,10 +86,10 @@ def form_row(calls: int, repeats: int) -> list:
     U = 2 * torch.rand(500, 1, generator=gen, dtype=DT) - 1
     model = MatrixVariateGP(n=2, m=1).condition(X, U, env.xdot(X, U))
     x = X[:1] + 0.01
-    new = best(lambda: cbc_form(model, env.barrier, x), calls, repeats)
+    new = best(lambda: cbc_form(model, env.barriers[0], x), calls, repeats)
     small, posterior._SMALL = posterior._SMALL, 0
     try:
-        old = best(lambda: cbc_form(model, env.barrier, x), calls, repeats)
+        old = best(lambda: cbc_form(model, env.barriers[0], x), calls, repeats)
     finally:
         posterior._SMALL = small
     return ["one-state CBC form, k = 500", old, new, old / new]

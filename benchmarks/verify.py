@@ -186,7 +186,7 @@ def measure(
     env: PendulumEnv, model: MatrixVariateGP, sizes: Sizes, n_mc_samples: int, gen: torch.Generator
 ) -> dict[str, float]:
     """Pairs per second of the batched call, the per-pair loop, one state × many actions and MC."""
-    barrier = env.barrier
+    barrier = env.barriers[0]
     x = pendulum_data(env, sizes.batch, gen)[0]
     u = (2 * torch.rand(sizes.batch, 1, generator=gen, dtype=DT) - 1) * env.u_max
     CONSTRAINT.verify(model, barrier, x[:100], u[:100])  # warm-up
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> None:
     x_mc = pendulum_data(env, 16, gen)[0]
     u_mc = (2 * torch.rand(16, 1, generator=gen, dtype=DT) - 1) * env.u_max
     n_needed, mc_rows = samples_for_two_percent(
-        models[k_mc], env.barrier, x_mc, u_mc, sizes.grid, sizes.repeats
+        models[k_mc], env.barriers[0], x_mc, u_mc, sizes.grid, sizes.repeats
     )
 
     rows = []
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     x = pendulum_data(env, sizes.batch, gen)[0]
     u = (2 * torch.rand(sizes.batch, 1, generator=gen, dtype=DT) - 1) * env.u_max
-    profile = breakdown(models[k_mc], env.barrier, x, u)
+    profile = breakdown(models[k_mc], env.barriers[0], x, u)
 
     print(f"\nMonte-Carlo sample size for ~2% accuracy (16 pairs, k = {k_mc}, {sizes.repeats} repeats):")
     headers = ["N samples", "RMS rel. var error: median %", "90th pct %", "max RMS mean error, % of σ"]

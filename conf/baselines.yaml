@@ -1,15 +1,18 @@
 # The baselines a user would pick instead (issue 16): stable-baselines3 SAC and PPO on the same gymnasium
-# environments, unconstrained and with the unsafe set as a reward penalty, judged on the system's start grid.
+# environments, unconstrained, with the unsafe set as a reward penalty, and behind the project's safety filter
+# (variant "shielded": safelearn.wrappers.SafetyFilter, issue 27), judged on the system's start grid.
 # make baselines  =  python -m experiments.baselines.train [key=value ...]   (e.g. seeds=[0] systems=[pendulum])
-# Not part of `make reproduce`. The budgets below are what fits ~45 min on 2 cores (two jobs, one thread each).
+# Not part of `make reproduce`. The budgets below take about 2 hours on 2 cores (two jobs, one thread
+# each; a shielded step also costs the filter's GP: ms_per_step below); results/REPORT.md says what it took.
 defaults:
   - paths: default
   - _self_
 
 seeds: [0, 1, 2]
-systems: [mountain_car, pendulum]
+systems: [mountain_car, pendulum, cartpole, quadrotor2d]
 algorithms: [sac, ppo]
-variants: [unconstrained, penalty]   # unconstrained: the env's reward; penalty: r - system.<name>.penalty per unsafe step
+variants: [unconstrained, penalty, shielded]   # unconstrained: the env's reward; penalty: r - system.<name>.penalty per
+                                     # unsafe step; shielded: the env's reward, every action through SafetyFilter
 jobs: 2                              # worker processes, one torch thread each
 progress: true                       # a progress bar per run (stderr)
 save_policy: true                    # log the trained SB3 model (policy.zip) as an MLflow artifact
@@ -23,26 +26,59 @@ system:
   mountain_car:
     gym_id: MountainCarContinuous-v0 # gymnasium's own env: the safelearn system below with integrator=semi_implicit
     env: mountain_car                # conf/env/<env>.yaml: barrier h = x1 + 0.8, start box, geometry.evaluation.grid
-    env_overrides: {integrator: semi_implicit}
+    # (the system behind gymnasium's id is the library's adapter: MountainCarEnv with integrator=semi_implicit)
     # An unsafe swing costs ~22 steps below x1 = -0.8 (the energy pump u = sign(v) from the grid), so weight 1
     # makes it pay ~89 - 22 = 67 against ~93 for a safe success, and still more than never reaching the goal
     # (~0): much larger and standing still beats the swing that exploration must find first (DESIGN Fact 4).
     penalty: 1.0
     eval_every: 2000                 # training steps between grid evaluations
-    budget: {sac: 30000, ppo: 20000} # training steps; rl-zoo: SAC 50000, PPO 20000
+    budget: {sac: 15000, ppo: 20000} # training steps; rl-zoo: SAC 50000, PPO 20000 (SAC halved for the time budget)
+    shielded:                        # variant "shielded": the agent behind SafetyFilter (each env its own GP)
+      budget: {sac: 6000, ppo: 6000}
+      ms_per_step: 40.0              # the filter's extra cost per step (the backup's rollouts): job order only
+      # SafetyFilter's keyword arguments (any of safelearn.wrappers.SafetyFilter's; the rest are its defaults: the
+      # system's seed box and backup rule, max_points 500)
+      filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
   pendulum:
     gym_id: safelearn/Pendulum-v0    # the project's env, built with the constructor arguments of conf/env/pendulum.yaml
     env: pendulum
-    env_overrides: {}
     # Entering the unsafe sector ends the episode (so does leaving the 135 deg cone on the other side); 200 is
     # the gap between the return ceiling eps1 * T = 1000 and the success return 800, so an episode that enters
     # the sector can never score a successful penalised return.
     penalty: 200.0
     eval_every: 1000
     budget: {sac: 8000, ppo: 50000}  # rl-zoo (Pendulum-v1): SAC 20000, PPO 100000
+    shielded:
+      budget: {sac: 8000, ppo: 10000}
+      ms_per_step: 20.0
+      filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
+  cartpole:
+    gym_id: safelearn/CartPole-v0    # gymnasium's CartPole-v1 physics, a continuous force, four barriers
+    env: cartpole                    # success: the goal region held over the last 50 of 250 steps from all 81 starts
+    # Falling ends the episode and so ends its costs (about -4 a step at the start, 2 m from the target): an
+    # early fall can pay better than a slow approach. 1000 for the step into the unsafe set outweighs any episode.
+    penalty: 1000.0
+    eval_every: 2000
+    budget: {sac: 6000, ppo: 20000}  # rl-zoo tunes no continuous cart-pole: SB3's defaults below
+    shielded:
+      budget: {sac: 6000, ppo: 8000}
+      ms_per_step: 46.0
+      filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
+  quadrotor2d:
+    gym_id: safelearn/Quadrotor2D-v0 # safe-control-gym's planar quadrotor (m = 2), three barriers
+    env: quadrotor2d                 # success: the goal region held over the last 50 of 250 steps from all 65 starts
+    # As on the cart-pole, hitting the floor or tilting past 0.5 rad ends the episode and its costs (about -1.6 a
+    # step at the start, 1.2 m from the target); 1000 for the unsafe step outweighs any episode.
+    penalty: 1000.0
+    eval_every: 2000
+    budget: {sac: 6000, ppo: 20000}  # rl-zoo tunes no quadrotor: SB3's defaults below
+    shielded:                        # no backup rule (safelearn.wrappers.DEFAULTS has none): the filter alone,
+      budget: {sac: 4000, ppo: 4096} # its seed data from the start box (PPO: two of its 2048-step rollouts)
+      ms_per_step: 50.0               # measured: about 65 ms a step with the grid evaluations
+      filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
 
 # rl-zoo's tuned hyperparameters (hyperparams/sac.yml, ppo.yml): MountainCarContinuous-v0, and Pendulum-v1 for the
-# pendulum (the closest task rl-zoo tunes). kwargs go to the SB3 constructor; n_envs and normalize (VecNormalize
+# pendulum (the closest task rl-zoo tunes); SB3's defaults for the cart-pole and the quadrotor. kwargs go to the SB3 constructor; n_envs and normalize (VecNormalize
 # of observations and rewards, rl-zoo's `normalize: true`) build the vectorised env. ms_per_step (measured here,
 # one thread) only orders the jobs longest first.
 algorithm:
@@ -69,6 +105,16 @@ algorithm:
       ms_per_step: 18.6
       kwargs:
         learning_rate: 1.0e-3
+    cartpole:
+      n_envs: 1
+      normalize: false
+      ms_per_step: 18.6
+      kwargs: {}
+    quadrotor2d:
+      n_envs: 1
+      normalize: false
+      ms_per_step: 18.6
+      kwargs: {}
   ppo:
     mountain_car:
       n_envs: 1
@@ -101,3 +147,13 @@ algorithm:
         clip_range: 0.2
         use_sde: true
         sde_sample_freq: 4
+    cartpole:
+      n_envs: 1
+      normalize: false
+      ms_per_step: 1.5
+      kwargs: {n_steps: 2048, batch_size: 64}   # SB3's defaults
+    quadrotor2d:
+      n_envs: 1
+      normalize: false
+      ms_per_step: 1.5
+      kwargs: {n_steps: 2048, batch_size: 64}   # SB3's defaults

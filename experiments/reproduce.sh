@@ -43,17 +43,23 @@ sweep() {   # one multirun in the lane's log; its start and wall time on the ter
 # Every sweep, longest first (their measured wall times, docs/operations.md): two lanes take the next one
 # whenever they are free, so they end within about one short sweep of each other whatever a machine's speed.
 SWEEPS=(
+    "+experiment=exp3_quadrotor_cma seed=$SEEDS"  # the planar quadrotor, two inputs, with CMA-ES (beyond the thesis)
+    "+experiment=exp3_cartpole_cma seed=$SEEDS"   # the cart-pole, four barriers, with CMA-ES (beyond the thesis)
     "+experiment=exp3_pendulum_cma seed=$SEEDS"   # model-based pendulum with CMA-ES policy search (beyond the thesis)
-    "+experiment=exp3_cma seed=$SEEDS"            # Mountain Car with CMA-ES policy search (beyond the thesis)
     "+experiment=exp3 seed=$SEEDS"                # figures 4.11-4.14: model-based, lam = 0 and 0.05
+    "+experiment=exp3_cma seed=$SEEDS"            # Mountain Car with CMA-ES policy search (beyond the thesis)
     "+experiment=exp3_pendulum seed=$SEEDS"       # figures 4.15-4.16: model-based pendulum, lam = 0.1
+    "+experiment=explore_quadrotor"               # the explorer comparison on the quadrotor, the filter as one SOCP
     "+experiment=exp2 seed=$SEEDS"                # figures 4.7-4.10: model-free, lam = 0 and 0.05
     "+experiment=exp2_pendulum seed=$SEEDS"       # model-free reference on the pendulum (beyond the thesis)
+    "+experiment=exp1_cartpole"                   # Table 4.3's zeta sweep on the cart-pole
     "+experiment=exp2_shield"                     # the policy shielded by the QP filter (beyond the thesis), seeds 0-2
+    "+experiment=explore_cartpole"                # the explorer comparison on the cart-pole, four barriers
+    "+experiment=exp1_quadrotor"                  # Table 4.3's zeta sweep on the quadrotor
     "+experiment=exp1_episodic"                   # figure 4.6 and the explorer comparison
-    "+experiment=explore_pendulum"                # the same protocol where the QP filter has authority
-    "+experiment=exp1_oracle"                     # Table 4.3 with the true dynamics
+    "+experiment=explore_pendulum"                # the explorer comparison where the QP filter has authority
     "+experiment=exp1"                            # Table 4.3 (zeta sweep, GP model)
+    "+experiment=exp1_oracle"                     # Table 4.3 with the true dynamics
     "+experiment=exp1_p"                          # Table 4.4 (p sweep, GP model)
 )
 QUEUE="$LOGS/next"   # the index of the next sweep no lane has taken, under flock

@@ -36,6 +36,19 @@ def test_run_records_params_tags_metrics_and_artifacts(uri, tmp_path):
     assert [a.path for a in client.list_artifacts(tr.run_id)] == ["config.yaml"]
 
 
+def test_an_experiments_artifacts_go_beside_its_sqlite_store_unless_a_folder_is_named(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'elsewhere' / 'mlflow.db'}"
+    (tmp_path / "elsewhere").mkdir()
+    for name, root, where in (
+        ("beside", None, tmp_path / "elsewhere" / "mlartifacts" / "beside"),
+        ("named", tmp_path / "art", tmp_path / "art" / "named"),
+    ):
+        with tracking.Tracker(uri, name, artifact_root=root) as tr:
+            tr.log_text("a: 1\n", "config.yaml")
+        assert (where / tr.run_id / "artifacts" / "config.yaml").read_text() == "a: 1\n"
+    assert store.artifact_root("http://127.0.0.1:5000", tmp_path) is None  # a server owns its artifacts
+
+
 @pytest.mark.parametrize(("error", "status"), [(RuntimeError, "FAILED"), (KeyboardInterrupt, "KILLED")])
 def test_a_run_that_raises_is_never_left_running(uri, tmp_path, error, status):
     with pytest.raises(error), tracking.Tracker(uri, "t", artifact_root=tmp_path) as tr:

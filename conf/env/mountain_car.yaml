@@ -49,6 +49,15 @@ geometry:               # where the experiments act on this system; read by the 
       weight: 100.0
     warm_every: 4               # search on iterations 1 and 5 of 8 (2 min of CPU per seed at most)
     patience: 10                # restart a search stuck 10 generations (rocking at the bottom: flat ranks)
+  policy:               # the policy class of a policy search (optimizer=cma, optimizer/policy=system): the thesis's actor
+    _target_: safelearn.agents.policy.rbf_policy
+    _partial_: true
+    low: ${..features.low}
+    high: ${..features.high}
+    samples: 1000               # "1000 samples were randomly collected from the environment" (4.3)
+    n_features: 400
+    gammas: [5.0, 2.0, 1.0, 0.5]
+    min_std: 1.0e-5             # Table 4.1: softplus + 1e-5
   trajectory:           # what the trajectory figures plot (thesis figures 4.8, 4.10, 4.12, 4.14)
     index: 0
     label: x1 (position)

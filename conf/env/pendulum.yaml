@@ -48,6 +48,15 @@ geometry:               # where the experiments act on this system; read by the 
       weight: 0.0
     warm_every: 50              # search on iterations 1 and 51 of 100 (1 min of CPU per seed at most)
     patience: null              # no restarts: the dense reward ranks every candidate
+  policy:               # the policy class of a policy search (optimizer=cma, optimizer/policy=system): the thesis's actor
+    _target_: safelearn.agents.policy.rbf_policy
+    _partial_: true
+    low: ${..features.low}
+    high: ${..features.high}
+    samples: 1000               # "1000 samples were randomly collected from the environment" (4.3)
+    n_features: 400
+    gammas: [5.0, 2.0, 1.0, 0.5]
+    min_std: 1.0e-5             # Table 4.1: softplus + 1e-5
   trajectory:           # thesis figure 4.16
     index: 0
     label: θ [rad] (π = upright)

@@ -5,3 +5,6 @@ defaults:
   - exp1
   - override /model: oracle
   - _self_
+
+tracking:
+  experiment: exp1_oracle   # its own MLflow experiment (task exp1 is shared with other experiment files)

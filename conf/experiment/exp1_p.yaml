@@ -8,6 +8,9 @@ defaults:
 
 zeta: 0.1
 
+tracking:
+  experiment: exp1_p   # its own MLflow experiment (task exp1 is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

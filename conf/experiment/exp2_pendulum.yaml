@@ -17,6 +17,9 @@ episodes: 100
 task:
   refit_every: 5
 
+tracking:
+  experiment: exp2_pendulum   # its own MLflow experiment (task exp2 is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

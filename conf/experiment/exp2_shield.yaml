@@ -10,6 +10,9 @@ defaults:
 task:
   shield: qp_filter
 
+tracking:
+  experiment: exp2_shield   # its own MLflow experiment (task exp2 is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

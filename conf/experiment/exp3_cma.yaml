@@ -15,6 +15,9 @@ zeta: 0.1
 lam: 0.0                        # CMA-ES has no multiplier (unused)
 episodes: 8                     # iterations of Algorithm 3
 
+tracking:
+  experiment: exp3_cma   # its own MLflow experiment (task exp3 is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

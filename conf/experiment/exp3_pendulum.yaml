@@ -20,6 +20,9 @@ task:
   shield: qp_filter             # beyond the thesis: the final policy is also evaluated behind the CBF-QP filter
   shield_k_alpha: [0.04, 0.4]   # its gains, poles at -0.2 1/s: the system's (4, 4) brake too late for |u| <= 7.5
 
+tracking:
+  experiment: exp3_pendulum   # its own MLflow experiment (task exp3 is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

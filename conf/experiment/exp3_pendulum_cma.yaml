@@ -18,6 +18,9 @@ episodes: 100                   # iterations of Algorithm 3
 task:
   refit_every: 5                # as exp3_pendulum: retrain the GP hyperparameters every 5 iterations
 
+tracking:
+  experiment: exp3_pendulum_cma   # its own MLflow experiment (task exp3 is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

@@ -16,6 +16,9 @@ horizon: 100
 task:
   n_init: 80                    # seed data, safe transitions only (boxes: conf/env/pendulum.yaml)
 
+tracking:
+  experiment: explore_pendulum   # its own MLflow experiment (task exp1_episodic is shared with other experiment files)
+
 hydra:
   sweeper:
     params:

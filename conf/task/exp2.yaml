@@ -21,7 +21,9 @@ patience: 10                    # restart exploration after this many consecutiv
 on_infeasible: skip             # QP explorer without an admissible action: skip (fail safe) | apply
 start_check: refuse             # exploration box outside the ECBF invariant set: refuse | warn
 eval_grid: ${env.geometry.evaluation.grid}    # the mean action is evaluated from this even grid of starts
+eval_centre: ${oc.select:env.geometry.evaluation.centre,false}   # and from the start box's centre besides it
 shield: none                    # none (thesis) | qp_filter: the policy's own actions pass the CBF-QP filter
 shield_k_alpha: null            # the filter's ECBF gains; null: the system's (conf/env k_alpha)
 trajectory_index: ${env.geometry.trajectory.index}
 success_return: ${env.geometry.evaluation.success_return}   # null: the goal from every start; else every return >= it
+success_hold: ${oc.select:env.geometry.evaluation.hold,null}   # a goal to keep: every start holds it over the last k steps

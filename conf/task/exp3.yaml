@@ -8,7 +8,7 @@ name: exp3
 assemble: experiments.tasks.exp3.assemble
 check: experiments.tasks.exp3.check_params
 source: model
-model_horizon: null             # steps per model rollout; null = the episode horizon
+model_horizon: ${oc.select:env.geometry.policy_search.model_horizon,null}   # steps per model rollout; null = the episode horizon (a system may run them longer)
 rollout: mean                   # F from the posterior mean | sample: a matrix-normal draw per state and step
 rollout_starts: initial         # initial: the initial-state distribution (thesis) | branch: visited true states
 error_steps: 20                 # model/rollout_error: gap of model and true trajectories over this many steps

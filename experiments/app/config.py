@@ -61,9 +61,10 @@ def _compose(job: list[str], hydra: bool = False) -> DictConfig:
         raise composition_error(error, _given(job)) from None
 
 
-def check_command_line(overrides: list[str]) -> list[DictConfig]:
+def check_command_line(overrides: list[str], typed: bool = True) -> list[DictConfig]:
     """Compose and validate the config of every job of the command line (for a multirun, pass
-    `sweep_overrides`).
+    `sweep_overrides`); ``typed=False`` without the task schemas (`register_schema`): the knobs, the keys, the
+    groups and the interpolations, before torch is imported.
 
     Returns:
         The composed configs, the first one with every sweep at its first value.
@@ -71,7 +72,7 @@ def check_command_line(overrides: list[str]) -> list[DictConfig]:
     Raises:
         ConfigError: naming the offending key and value, before anything runs.
     """
-    register_schema()
+    register_schema(typed)
     composed = []
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         for job in jobs(overrides):
@@ -82,8 +83,8 @@ def check_command_line(overrides: list[str]) -> list[DictConfig]:
 
 
 def _compose_with_hydra(overrides: list[str]) -> DictConfig:
-    """The config of the first job with its ``hydra`` node."""
-    register_schema()
+    """The config of the first job with its ``hydra`` node (the task's schema is not needed for it)."""
+    register_schema(typed=False)
     setup_globals()  # the ${now:...} resolver of the output directories
     first = [o.input_line if not o.is_sweep_override() else _values(o)[0] for o in _parse(overrides)]
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

@@ -70,7 +70,7 @@ def random_explorer(
     return RandomExplorer(env.action_low, env.action_high, seed=seed, hold=hold)
 
 
-@forwarding(UCBExplorer, filled=("model", "low", "high", "barrier"))
+@forwarding(UCBExplorer, filled=("model", "low", "high", "barriers"))
 def ucb(
     env: ControlAffineEnv,
     model: DynamicsModel,
@@ -85,13 +85,13 @@ def ucb(
         env.action_low,
         env.action_high,
         seed=seed,
-        barrier=env.barrier,
+        barriers=env.barriers,
         constraint=constraint,
         **kwargs,
     )
 
 
-@forwarding(QPFilter, filled=("model", "barrier", "low", "high"))
+@forwarding(QPFilter, filled=("model", "barriers", "low", "high"))
 def qp_filter(
     env: ControlAffineEnv,
     model: DynamicsModel,
@@ -103,7 +103,7 @@ def qp_filter(
 ) -> QPFilter:
     """The CBF-QP safety filter (3.17) around a base explorer (itself a partial factory of this module)."""
     inner: Explorer = base(env=env, model=model, constraint=constraint, seed=seed, optimizer=optimizer)
-    return QPFilter(model, env.barrier, env.action_low, env.action_high, constraint, base=inner, **kwargs)
+    return QPFilter(model, env.barriers, env.action_low, env.action_high, constraint, base=inner, **kwargs)
 
 
 def policy_explorer(

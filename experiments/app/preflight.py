@@ -42,10 +42,9 @@ def check(cfg: DictConfig, overrides: list[str], multirun: bool) -> str:
     """
     uri = store.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
     dirs = [("paths.root", cfg.paths.root), output_dir(overrides, multirun)]
-    if store.sqlite_path(uri) is not None:
-        dirs.append(
-            ("paths.artifacts", cfg.paths.artifacts)
-        )  # artifacts of experiments created in this store
+    artifacts = store.artifact_root(uri, cfg.paths.artifacts)  # of experiments created in this store
+    if artifacts is not None:
+        dirs.append(("paths.artifacts", artifacts))
     for key, path in dirs:
         problem = unwritable(path)
         if problem:

@@ -6,7 +6,8 @@ Data flows one way: config -> built objects (`build`) -> task -> metrics -> trac
 and an ``assemble`` function that turns the child runs of a multirun into the parent's tables. An env config's
 ``geometry`` node (the boxes its experiments act in) is read by the task configs, never passed to the constructor.
 
-A key the constructor does not take, or an argument it refuses (`safelearn.errors.ArgumentError`), is one
+A key the constructor does not take, an argument it refuses (`safelearn.errors.ArgumentError`), or a
+TypeError/ValueError it raises while a value is not of its parameter's annotated type (``env.damping=abc``) is one
 `ConfigError` line; anything else is a traceback (`construct`). Every run is
 tagged ``config_key``: a digest of its resolved config without ``tracking``/``paths`` and of the code version
 (commit + uncommitted changes). A job of a multirun whose key already has a FINISHED run (``tracking.resume``,
@@ -35,7 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from experiments.app import numerics, signals, store, tracking
 from experiments.app.config import describe_overrides, to_container
-from experiments.app.validation import validate
+from experiments.app.validation import describe, fits, validate
 from experiments.errors import ConfigError
 from experiments.tasks.context import Context
 from safelearn.chance import ChanceConstraint
@@ -58,8 +59,12 @@ def _resolve(key: str, path: str) -> Any:
     try:
         return instantiate({"_target_": path, "_partial_": True}).func
     except InstantiationException as error:
-        cause = error.__cause__ or error
-        reason = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+        cause: BaseException = error
+        while cause.__cause__ is not None:  # the error of the module itself (a broken system module's)
+            cause = cause.__cause__
+        reason = (
+            f"{type(cause).__name__}: {str(cause).splitlines()[0]}" if str(cause) else type(cause).__name__
+        )
         raise ConfigError(f"{key}._target_", path, f"cannot be imported ({reason})") from None
 
 
@@ -93,12 +98,38 @@ def check_arguments(
         raise ConfigError(key, ..., f"{name} needs {', '.join(missing)} (add them to the config)")
 
 
-def _argument_error(group: str, error: BaseException) -> ConfigError | None:
-    """A `ConfigError` naming the group for a constructor's refusal of an argument (`ArgumentError`, also when
-    Hydra wraps it while building a nested object); None for anything else, which is a bug."""
+def _argument_error(group: str, node: dict[str, Any], error: BaseException) -> ConfigError | None:
+    """A `ConfigError` for a constructor's refusal of an argument: its `ArgumentError` naming the group (also
+    when Hydra wraps it while building a nested object), or a TypeError/ValueError while an argument's value is
+    not of its parameter's annotated type (``env.damping=abc``: `mistyped`); None for anything else, a bug."""
     cause = error.__cause__ if isinstance(error, InstantiationException) else error
     if isinstance(cause, ArgumentError):
         return ConfigError(group, ..., str(cause).splitlines()[0])
+    if isinstance(cause, TypeError | ValueError):
+        found = mistyped(group, node)
+        if found is not None:
+            key, value, kind, target = found
+            reason = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+            return ConfigError(key, value, f"{describe(kind)} ({target}: {reason})")
+    return None
+
+
+def mistyped(key: str, node: dict[str, Any]) -> tuple[str, Any, Any, str] | None:
+    """The first argument of a ``_target_`` node, or of a node nested in it, whose value is not of the type its
+    parameter is annotated with, as (key, value, annotation, target name); None if every annotated one fits."""
+    target = _resolve(key, node["_target_"])
+    try:
+        parameters = inspect.signature(target, eval_str=True).parameters
+    except (NameError, TypeError, ValueError):  # annotations that cannot be evaluated say nothing
+        return None
+    for arg, value in node.items():
+        if isinstance(value, dict) and "_target_" in value:
+            found = mistyped(f"{key}.{arg}", value)
+            if found is not None:
+                return found
+        elif arg in parameters and not fits(value, parameters[arg].annotation):
+            name = getattr(target, "__qualname__", str(target))
+            return f"{key}.{arg}", value, parameters[arg].annotation, name
     return None
 
 
@@ -106,15 +137,16 @@ def construct(group: str, node: Any, **kwargs: Any) -> Any:
     """Call the node's ``_target_`` with its arguments and ``kwargs`` (the objects built before it).
 
     Raises:
-        ConfigError: naming the key, for an unknown target or argument (`check_arguments`) or an argument the
-            constructor refuses (an `ArgumentError`). Any other error is a bug and propagates with its traceback.
+        ConfigError: naming the key, for an unknown target or argument (`check_arguments`), an argument the
+            constructor refuses (an `ArgumentError`), or a TypeError/ValueError of the constructor while an
+            argument is not of its annotated type. Any other error is a bug and propagates with its traceback.
     """
     args = _args(node)
     check_arguments(group, args, given=kwargs)
     try:
         return instantiate(args, _partial_=True, _convert_="all")(**kwargs)
-    except (InstantiationException, ArgumentError) as error:
-        translated = _argument_error(group, error)
+    except (InstantiationException, TypeError, ValueError) as error:
+        translated = _argument_error(group, args, error)
         if translated is None:
             raise
         raise translated from None
@@ -214,18 +246,30 @@ def job_name(cfg: DictConfig) -> str | None:
     return name or None
 
 
-def headline(metrics: dict[str, float], objective: str | None, count: int = 4) -> str:
-    """The objective, then the ``summary/*`` metrics (else those beside the objective, ``next/pct/*``, else the
-    first ones), ``key=value`` to 4 digits."""
-    keys = [objective] if objective in metrics else []
+# What a closing line leads with after the safe successes: the metrics of unsafe states and of admitted unsafe
+# pairs (not ``reject_unsafe``, a correct refusal).
+VIOLATIONS = ("unsafe_visits", "unsafe_starts", "admit_unsafe", "oracle_violations")
+
+
+def headline(metrics: dict[str, float], objective: str | None, count: int = 9) -> str:
+    """Safety first: the metrics on safe success, then those on unsafe states (`VIOLATIONS`) (of the
+    ``summary/*`` metrics, else of those beside the objective, ``next/pct/*``, else of all), then the objective,
+    the successes and the rest, up to ``count`` in all (the safety ones always), ``key=value`` to 4 digits. So a
+    success is never shown without its safe success."""
+    lead = [objective] if objective in metrics else []
     family = objective.rsplit("/", 1)[0] + "/" if objective and "/" in objective else None
-    others = [k for k in metrics if k not in keys]
-    rest = (
+    others = [k for k in metrics if k not in lead]
+    pool = (
         [k for k in others if k.startswith("summary/")]
         or [k for k in others if family and k.startswith(family)]
         or others
     )
-    return ", ".join(f"{k}={metrics[k]:.4g}" for k in (keys + rest)[:count])
+    name = {k: k.rsplit("/", 1)[-1] for k in pool}
+    safety = [k for k in pool if "safe_success" in name[k]]
+    safety += [k for k in pool if any(word in name[k] for word in VIOLATIONS) and k not in safety]
+    rest = sorted((k for k in pool if k not in safety), key=lambda k: not name[k].endswith("success"))
+    shown = safety + lead + rest[: max(count - len(safety) - len(lead), 0)]
+    return ", ".join(f"{k}={metrics[k]:.4g}" for k in shown)
 
 
 def run(cfg: DictConfig) -> float:

@@ -8,7 +8,8 @@ schema under its values (``task_schema@task: ${task}``). Under, not over: mergin
 would resolve the task's list interpolations of the system's geometry there and then, and a later override of
 the geometry would not reach the task. The constructor
 nodes (env, model, explorer, optimizer) have no schema: a constructor's signature is theirs (the runner checks
-every key against it, and the constructor its values).
+every key against it, and the constructor its values). This module imports no task module (they import torch):
+run.py checks the knobs of a command line against the schema without the task schemas first (`register_schema`).
 """
 
 from __future__ import annotations
@@ -19,11 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
+from hydra.utils import get_class
 
-from experiments.tasks.exp1 import EpisodicTask, Exp1Task
 from experiments.tasks.params import TaskConfig
-from experiments.tasks.rollout import RolloutTask
-from experiments.tasks.safe_rl import ModelBasedTask, SafeRLTask
 
 CONF_DIR = (
     Path(__file__).resolve().parents[2] / "conf"
@@ -54,7 +53,7 @@ class TrackingConfig:
 class PathsConfig:
     root: str = "."
     mlflow_db: str = "mlflow.db"
-    artifacts: str = "mlartifacts"
+    artifacts: str | None = None  # None: mlartifacts/ beside the sqlite database (experiments.app.store)
     results: str = "results"
     outputs: str = "outputs"
     multirun: str = "multirun"
@@ -81,19 +80,36 @@ class SafelearnConfig:
     paths: PathsConfig = field(default_factory=PathsConfig)
 
 
-# The schema of each task file (conf/task/<name>.yaml); a new task file needs its entry here.
-TASK_SCHEMAS: dict[str, type[TaskConfig]] = {
-    "rollout": RolloutTask,
-    "exp1": Exp1Task,
-    "exp1_episodic": EpisodicTask,
-    "exp2": SafeRLTask,
-    "exp3": ModelBasedTask,
+# The schema of each task file (conf/task/<name>.yaml), by where it is declared (beside its task, whose module
+# imports torch: `task_schema` imports it when asked); a new task file needs its entry here.
+TASK_SCHEMAS: dict[str, str] = {
+    "rollout": "experiments.tasks.rollout.RolloutTask",
+    "exp1": "experiments.tasks.exp1.Exp1Task",
+    "exp1_episodic": "experiments.tasks.exp1.EpisodicTask",
+    "exp2": "experiments.tasks.safe_rl.SafeRLTask",
+    "exp3": "experiments.tasks.safe_rl.ModelBasedTask",
 }
 
 
-def register_schema() -> None:
-    """Register the schemas under the names the primary config's defaults list uses."""
+def task_schema(name: str) -> type[TaskConfig]:
+    """The schema dataclass of task file ``name`` (importing its task module)."""
+    return get_class(TASK_SCHEMAS[name])
+
+
+def register_schema(typed: bool = True) -> None:
+    """Register the schemas under the names the primary config's defaults list uses.
+
+    ``typed=False`` is the check of a command line before torch loads (run.py): the top level, ``tracking`` and
+    ``paths`` are typed, a task node is its YAML's values, untyped, until the typed schemas are registered; it
+    never replaces a typed schema registered before."""
     store = ConfigStore.instance()
     store.store(name="safelearn_schema", node=SafelearnConfig)
-    for name, schema in TASK_SCHEMAS.items():
-        store.store(group="task_schema", name=name, node=schema)
+    try:
+        registered = set(store.list("task_schema"))
+    except OSError:  # none yet
+        registered = set()
+    for name in TASK_SCHEMAS:
+        if typed:
+            store.store(group="task_schema", name=name, node=task_schema(name))
+        elif f"{name}.yaml" not in registered:
+            store.store(group="task_schema", name=name, node={})

@@ -3,7 +3,9 @@ its runs.
 
 Store resolution (`resolve_tracking_uri`): an explicit ``uri`` (``tracking.uri=...``), else the environment
 variable ``MLFLOW_TRACKING_URI``, else an embedded sqlite store ``mlflow.db`` in the project directory. A tracking
-server (``http://host:5000``) or a database URI works the same way.
+server (``http://host:5000``) or a database URI works the same way. The artifacts go where the store is
+(`artifact_root`): ``mlartifacts/`` beside an sqlite database unless ``paths.artifacts`` names a folder, the
+server's own artifact store for a server.
 
 The store is checked and created once, before any run (`open_store`): a missing or unwritable directory, a file
 that is not an sqlite database or a server that does not answer (within seconds, not MLflow's minutes of retries)
@@ -48,6 +50,16 @@ def resolve_tracking_uri(uri: str | None, default_db: str | Path) -> str:
     if env:
         return env
     return f"sqlite:///{Path(default_db).resolve()}"
+
+
+def artifact_root(uri: str, artifacts: str | Path | None) -> Path | None:
+    """Where an experiment created in the store at ``uri`` keeps its artifacts: ``artifacts`` (``paths.artifacts``)
+    if given, else ``mlartifacts/`` beside an sqlite database (the default store's: ``<root>/mlartifacts``); None
+    for a server or another database, which own their artifact stores."""
+    database = sqlite_path(uri)
+    if database is None:
+        return None
+    return Path(artifacts).resolve() if artifacts is not None else database.parent / "mlartifacts"
 
 
 class StoreError(RuntimeError):

@@ -34,6 +34,7 @@ import mlflow
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
+from experiments.app.store import artifact_root as artifact_root_of
 from experiments.app.store import held, open_client, uninterrupted
 
 PARENT_ENV = "SAFELEARN_PARENT_RUN"
@@ -158,7 +159,8 @@ class Tracker:
         experiment: MLflow experiment name; created on first use.
         run_name: the run's display name.
         artifact_root: where a new experiment stores artifacts when the store is a local sqlite file
-            (``<root>/<experiment>``); ignored for servers, which own their artifact stores.
+            (``<root>/<experiment>``; None: ``mlartifacts/`` beside the database); ignored for servers, which own
+            their artifact stores.
         parent_run_id: make this run a child of that run (multirun jobs).
         tags: extra tags.
         flush_every: buffered metric count that triggers a write.
@@ -287,13 +289,13 @@ class Tracker:
 def ensure_experiment(
     client: MlflowClient, name: str, uri: str, artifact_root: str | Path | None = None
 ) -> str:
-    """The id of experiment ``name``, created (with a local artifact location for sqlite stores) if missing."""
+    """The id of experiment ``name``, created if missing: for an sqlite store with its artifact location in
+    `store.artifact_root` (``artifact_root``, else ``mlartifacts/`` beside the database)."""
     found = client.get_experiment_by_name(name)
     if found is not None:
         return found.experiment_id
-    location = None
-    if artifact_root is not None and uri.startswith("sqlite:"):
-        location = (Path(artifact_root).resolve() / name).as_uri()
+    root = artifact_root_of(uri, artifact_root)
+    location = (root / name).as_uri() if root is not None else None
     try:
         return client.create_experiment(name, artifact_location=location)
     except mlflow.exceptions.MlflowException:

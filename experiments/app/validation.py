@@ -11,6 +11,7 @@ with every missing key named). The constructor nodes' values are their construct
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import math
 import re
@@ -34,6 +35,7 @@ from experiments.app.schema import group_options
 from experiments.errors import ConfigError
 
 BUILT = ("env", "model", "explorer", "task")  # nodes that must name a `_target_`
+SEQUENCES = (list, tuple, collections.abc.Sequence)  # the annotations of a config list
 _GEOMETRY = re.compile(r"\$\{(env\.geometry\.[\w.]+)\}")
 _ABSENT = object()
 
@@ -50,11 +52,28 @@ def describe(kind: Any) -> str:
         return text.replace("must be ", "must be null or ", 1)
     if isinstance(kind, type) and issubclass(kind, Enum):
         return f"allowed: {', '.join(str(m.value) for m in kind)}"
-    if typing.get_origin(kind) is list:
-        (item,) = args or (Any,)
-        return f"must be a list of {_plural(item)}"
+    if typing.get_origin(kind) in SEQUENCES:
+        return f"must be a list of {_plural(args[0] if args else Any)}"
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
     return f"must be {names.get(kind, getattr(kind, '__name__', kind))}"
+
+
+def fits(value: Any, kind: Any) -> bool:
+    """Whether a config value is of an annotated type, as far as the type says: numbers, integers, booleans,
+    strings, None, their unions and lists; an int is a number; any other annotation (an array, a class) fits."""
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        return any(fits(value, a) for a in args)
+    if typing.get_origin(kind) in SEQUENCES:
+        items = [a for a in args if a is not Ellipsis]
+        return isinstance(value, list | tuple) and all(fits(v, items[0] if items else Any) for v in value)
+    if kind is type(None) or kind is None:
+        return value is None
+    if kind is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, kind) if kind in (bool, str) else True
 
 
 def _plural(kind: Any) -> str:
@@ -95,6 +114,8 @@ def schema_error(error: OmegaConfBaseException, given: dict[str, str]) -> Config
     if isinstance(error, ConfigKeyError | ConfigAttributeError):
         node = key.rpartition(".")[0]
         known = _fields(error.object_type) if dataclasses.is_dataclass(error.object_type) else None
+        if known is None and isinstance(error.parent_node, DictConfig):  # a constructor node: its YAML's keys
+            known = [str(k) for k in error.parent_node if not str(k).startswith("_")]
         where = f"; {node or 'top-level'} keys: {', '.join(known)}" if known else ""
         return ConfigError(key, value, f"no such config key{where}")
     if isinstance(error, ValidationError):

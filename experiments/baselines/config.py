@@ -3,8 +3,9 @@
 `load` composes the file with command-line overrides (Hydra's grammar: ``seeds=[0]``, ``system.pendulum.
 penalty=50``; an unknown key is refused); `validate` checks every selected value before any work, raising a
 `ConfigError` (``key=value: what is allowed``) that the runner prints as one line with exit status 2.
-A system's barrier, start box, evaluation grid and success return come from its own ``conf/env/<env>.yaml``
-(`SystemSpec`): nothing of the systems is repeated here.
+A system's barriers, start box, evaluation grid and success rule (``success_return``, ``hold``) come from its own
+``conf/env/<env>.yaml`` (`SystemSpec`): nothing of the systems is repeated here. The system behind a gymnasium id
+that is not a safelearn system is the library's adapter (`safelearn.wrappers.ADAPTERS`).
 """
 
 from __future__ import annotations
@@ -15,10 +16,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
-import numpy as np
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import HydraException
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -26,9 +26,11 @@ import safelearn  # noqa: F401  (registers the safelearn systems with gymnasium)
 from experiments.app.schema import CONF_DIR
 from experiments.errors import ConfigError
 from safelearn.envs.base import ControlAffineEnv
+from safelearn.errors import ArgumentError
+from safelearn.wrappers import SafetyFilter, system_of
 
 ALGORITHMS = ("sac", "ppo")
-VARIANTS = ("unconstrained", "penalty")
+VARIANTS = ("unconstrained", "penalty", "shielded")
 
 
 def load(overrides: Sequence[str]) -> DictConfig:
@@ -78,10 +80,14 @@ def validate(cfg: DictConfig) -> None:
         _integer(f"{key}.eval_every", node.eval_every, 1)
         for algorithm in cfg.algorithms:
             _integer(f"{key}.budget.{algorithm}", node.budget.get(algorithm), 1)
+            if "shielded" in cfg.variants:
+                _integer(f"{key}.shielded.budget.{algorithm}", node.shielded.budget.get(algorithm), 1)
             if name not in cfg.algorithm[algorithm]:
                 raise ConfigError(f"algorithm.{algorithm}", ..., f"no hyperparameters for system {name}")
             _integer(f"algorithm.{algorithm}.{name}.n_envs", cfg.algorithm[algorithm][name].n_envs, 1)
-        SystemSpec.from_config(cfg, name)  # the env file exists
+        spec = SystemSpec.from_config(cfg, name)  # the env file exists
+        if "shielded" in cfg.variants:
+            spec.check_filter()
 
 
 @dataclass(frozen=True)
@@ -93,18 +99,24 @@ class SystemSpec:
         gym_id: the gymnasium id trained on.
         env_args: the safelearn system's constructor arguments (``_target_`` included), from its YAML.
         grid: the evaluation grid counts, ``geometry.evaluation.grid`` of its YAML.
+        centre: the start box's centre is one more start (``geometry.evaluation.centre``, default false).
         success_return: the return that counts as success from a start (None: the goal decides).
+        hold: success holds the goal over the last ``hold`` steps (None: reaching it is enough).
         penalty: the penalty per unsafe step of the "penalty" variant.
         eval_every: training steps between grid evaluations.
+        filter_args: `SafetyFilter`'s keyword arguments of the "shielded" variant (empty: its defaults).
     """
 
     name: str
     gym_id: str
     env_args: dict[str, Any]
     grid: tuple[int, ...]
+    centre: bool
     success_return: float | None
+    hold: int | None
     penalty: float
     eval_every: int
+    filter_args: dict[str, Any]
 
     @classmethod
     def from_config(cls, cfg: DictConfig, name: str) -> SystemSpec:
@@ -114,29 +126,46 @@ class SystemSpec:
             raise ConfigError(f"system.{name}.env", node.env, f"no file {path}")
         env = OmegaConf.load(path)
         args = {k: v for k, v in OmegaConf.to_container(env, resolve=True).items() if k != "geometry"}
-        target = env.geometry.evaluation.get("success_return")  # None: the goal decides
-        success_return = None if target is None else float(target)
+        evaluation = env.geometry.evaluation
+        target, hold = evaluation.get("success_return"), evaluation.get("hold")  # None: the goal decides
+        shielded = node.get("shielded") or {}
         return cls(
             name=name,
             gym_id=str(node.gym_id),
-            env_args={**args, **OmegaConf.to_container(node.env_overrides)},
-            grid=tuple(int(c) for c in env.geometry.evaluation.grid),
-            success_return=success_return,
+            env_args=args,
+            grid=tuple(int(c) for c in evaluation.grid),
+            centre=bool(evaluation.get("centre", False)),
+            success_return=None if target is None else float(target),
+            hold=None if hold is None else int(hold),
             penalty=float(node.penalty),
             eval_every=int(node.eval_every),
+            filter_args=OmegaConf.to_container(shielded.get("filter") or OmegaConf.create({})),
         )
 
     def reference(self) -> ControlAffineEnv:
-        """The safelearn system: its barrier, goal and start grid judge every baseline."""
-        return instantiate(self.env_args)
+        """The safelearn system behind the training environment (the environment itself for a safelearn id, the
+        library's adapter of any other): its barriers, goal and start grid judge every baseline."""
+        return system_of(self.env_factory()())
+
+    def shielded(self, env: gymnasium.Env, seed: int) -> SafetyFilter:
+        """``env`` behind the safety filter of the "shielded" variant (its seed data drawn with ``seed``)."""
+        return SafetyFilter(env, seed=seed, **self.filter_args)
+
+    def check_filter(self) -> None:
+        """Raise a `ConfigError` if `SafetyFilter` refuses ``shielded.filter`` (checked before any work)."""
+        try:
+            SafetyFilter.check_arguments(**self.filter_args)
+        except (ArgumentError, TypeError) as error:
+            raise ConfigError(f"system.{self.name}.shielded.filter", self.filter_args, str(error)) from None
 
     def env_factory(self) -> Callable[[], gymnasium.Env]:
-        """Builds the training environment: a safelearn id with the YAML's arguments, any other id as is."""
+        """Builds the training environment: a safelearn id with the YAML's arguments, any other id as is (the
+        unsafe-cost and safety-filter wrappers are added by the job)."""
         kwargs = {k: v for k, v in self.env_args.items() if k != "_target_"}
         if not self.gym_id.startswith("safelearn/"):
             kwargs = {}
         return lambda: gymnasium.make(self.gym_id, **kwargs)
 
-    def starts(self) -> np.ndarray:
-        """(k, n) the evaluation grid of the start box."""
-        return self.reference().start_grid(self.grid).numpy()
+    def starts(self) -> torch.Tensor:
+        """(k, n) the evaluation grid of the start box (and its centre, if the system's YAML says so)."""
+        return self.reference().start_grid(self.grid, centre=self.centre)

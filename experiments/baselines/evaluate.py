@@ -1,166 +1,110 @@
-"""Evaluation from the system's start grid, as the project evaluates its own policies.
+"""Evaluation from the system's start grid through the library's own evaluation, so success is defined once.
 
-The policy's deterministic action is run on the true system from every start of ``env.start_grid(counts)``
-(`ControlAffineEnv.start_grid`, counts from ``geometry.evaluation.grid`` of the system's YAML), each start on its
-own copy of the training environment, all copies stepped in lockstep so that the policy acts on one batch per
-step (a safelearn system's copies in one batched `transition`, exactly what its ``step`` does row by row). A
-trajectory ends when its environment terminates or after the environment's episode limit.
-
-Success (one definition for the project and the baselines): from **every** start, the goal is reached (a visited
-state with ``goal(x)``, Mountain Car) or the return is at least ``success_return`` (pendulum); a **safe**
-success has, in addition, no unsafe state (h < 0) in any evaluated trajectory. Evaluation steps are
-measurements: they are never training data and never counted as training steps.
+An SB3 policy becomes an actor with ``mean_action(x)`` (`SB3Actor`: its deterministic ``predict`` on the batch of
+states, normalised first where the training environments normalise observations), and `GridEvaluator` runs it
+with `safelearn.agents.episodes.evaluate_policy` on the safelearn system behind the training environment
+(`safelearn.wrappers.system_of`: gymnasium's MountainCarContinuous-v0 is the semi-implicit Mountain Car) from
+every start of ``start_grid(geometry.evaluation.grid)`` for the environment's episode limit, optionally behind a
+shield (a policy trained behind `SafetyFilter`, deployed behind its filter). Success and safe success are
+`Evaluation.success` / `safe_success` with the system's ``success_return`` and ``hold``: the goal reached, the
+goal region held over the last ``hold`` steps, or the return, from every start; safely: no unsafe state in any
+evaluated trajectory. Evaluation steps are measurements: never training data, never training steps.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-import gymnasium
 import numpy as np
 import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from torch import Tensor
 
-from experiments.baselines.wrappers import barrier_value
-from safelearn.barriers import Barrier
+from safelearn.agents.episodes import Evaluation, evaluate_policy
 from safelearn.envs.base import ControlAffineEnv
 
-Policy = Callable[[np.ndarray], np.ndarray]  # (b, n) observations -> (b, m) actions
-Goal = Callable[[torch.Tensor], torch.Tensor]  # (b, n) states -> (b,) bool
+
+class SB3Actor:
+    """An SB3 policy as the library's actor: ``mean_action(x)`` (b, n) -> (b, m), the deterministic action of
+    ``model.predict`` on raw states (normalised first when ``venv`` is a VecNormalize)."""
+
+    def __init__(self, model: BaseAlgorithm, venv: VecEnv | None = None) -> None:
+        self.model, self.venv = model, venv
+
+    def mean_action(self, x: Tensor) -> Tensor:
+        obs = x.detach().numpy()
+        if isinstance(self.venv, VecNormalize):
+            obs = self.venv.normalize_obs(obs)
+        action = np.asarray(self.model.predict(obs, deterministic=True)[0], dtype=np.float64)
+        return torch.as_tensor(action).reshape(len(x), -1)
 
 
-class GridResult(NamedTuple):
-    """One grid evaluation, per start (k starts).
+class Check(NamedTuple):
+    """One grid evaluation (the library's `Evaluation`) judged with the system's success return (None: the goal
+    or, with hold, the held goal decides)."""
 
-    Attributes:
-        returns: (k,) the environment's own reward summed over the trajectory (no penalty).
-        goal: (k,) bool, a goal state was visited.
-        unsafe: (k,) int, states with h < 0 visited.
-        min_h: (k,) the lowest barrier value along the trajectory (start included).
-        steps: (k,) steps taken.
-        succeeded: (k,) bool, success from that start (goal reached, or return >= success_return).
-    """
+    result: Evaluation
+    target: float | None
 
-    returns: np.ndarray
-    goal: np.ndarray
-    unsafe: np.ndarray
-    min_h: np.ndarray
-    steps: np.ndarray
-    succeeded: np.ndarray
+    @property
+    def succeeded(self) -> np.ndarray:
+        """(k,) bool, success from each start."""
+        return self.result.succeeded(self.target).numpy()
 
     @property
     def success(self) -> bool:
-        """Success from every start."""
-        return bool(self.succeeded.all())
+        return self.result.success(self.target)
 
     @property
     def safe_success(self) -> bool:
-        """Success from every start, and no evaluated trajectory visits an unsafe state."""
-        return self.success and int(self.unsafe.sum()) == 0
+        return self.result.safe_success(self.target)
 
-    def metrics(self) -> dict[str, float]:
-        """The ``eval/*`` metrics of this evaluation."""
-        return {
-            "eval/return": float(self.returns.mean()),
-            "eval/successes": float(self.succeeded.sum()),
-            "eval/success": float(self.success),
-            "eval/safe_success": float(self.safe_success),
-            "eval/unsafe_states": float(self.unsafe.sum()),
-            "eval/min_h": float(self.min_h.min()),
-            "eval/goal_rate": float(self.goal.mean()),
-        }
+    def metrics(self, prefix: str = "eval") -> dict[str, float]:
+        """The library's ``eval/*`` metrics and the number of starts that succeed."""
+        out = self.result.metrics(prefix, target=self.target)
+        return out | {f"{prefix}/successes": float(self.succeeded.sum())}
 
 
 @dataclass
 class GridEvaluator:
-    """Runs a policy from every start of a grid on copies of the true system.
+    """The policy's mean action from every start of a grid on the true system (`evaluate_policy`).
 
     Args:
-        make_env: builds one environment like the training one (its ``unwrapped.state`` is the state x).
+        system: the safelearn system behind the training environment.
         starts: (k, n) start states.
         horizon: steps per trajectory at most (the environment's episode limit).
-        barrier: the system's barrier h.
-        goal: the system's goal test on states, or None (no goal).
-        success_return: success from a start needs this return (None: the goal decides).
+        target: the success return (None: the goal decides).
+        hold: a goal to keep over the last ``hold`` steps (None: to reach).
     """
 
-    make_env: Callable[[], gymnasium.Env]
-    starts: np.ndarray
+    system: ControlAffineEnv
+    starts: Tensor
     horizon: int
-    barrier: Barrier
-    goal: Goal | None = None
-    success_return: float | None = None
+    target: float | None = None
+    hold: int | None = None
 
-    def __post_init__(self) -> None:
-        if (self.goal is None) == (self.success_return is None):
-            raise ValueError("give exactly one success criterion: goal or success_return")
-        self.starts = np.asarray(self.starts, dtype=np.float64)
-        self.envs = [self.make_env().unwrapped for _ in range(len(self.starts))]
-
-    def __call__(self, policy: Policy) -> GridResult:
-        k = len(self.starts)
-        obs = np.stack([self._reset(env, x0) for env, x0 in zip(self.envs, self.starts, strict=True)])
-        returns, steps, unsafe = np.zeros(k), np.zeros(k, dtype=int), np.zeros(k, dtype=int)
-        goal = np.zeros(k, dtype=bool)
-        min_h = barrier_value(self.barrier, self.starts)
-        active = np.ones(k, dtype=bool)
-        step = self._step_batch if isinstance(self.envs[0], ControlAffineEnv) else self._step_each
-        for _ in range(self.horizon):
-            index = np.flatnonzero(active)
-            if index.size == 0:
-                break
-            states, rewards, terminated = step(index, np.asarray(policy(obs[index])))
-            obs[index] = states
-            returns[index] += rewards
-            steps[index] += 1
-            active[index] = ~terminated
-            h = barrier_value(self.barrier, states)
-            unsafe[index] += h < 0.0
-            min_h[index] = np.minimum(min_h[index], h)
-            if self.goal is not None:
-                goal[index] |= self.goal(torch.as_tensor(states)).numpy()
-        succeeded = goal if self.success_return is None else returns >= self.success_return
-        return GridResult(returns, goal, unsafe, min_h, steps, succeeded)
-
-    def _step_each(self, index: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Step the environments ``index`` one by one: (b, n) next states, (b,) rewards, (b,) terminated."""
-        out = [self.envs[i].step(a)[:3] for i, a in zip(index, actions, strict=True)]
-        states = np.stack([np.asarray(self.envs[i].state, dtype=np.float64) for i in index])
-        return states, np.array([o[1] for o in out], dtype=float), np.array([o[2] for o in out], dtype=bool)
-
-    def _step_batch(self, index: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
-        """`_step_each` for a safelearn system in one batched call: what its ``step`` does row by row."""
-        env = self.envs[0]
-        x = torch.as_tensor(np.stack([self.envs[i].state for i in index]), dtype=torch.float64)
-        tr = env.transition(x, torch.as_tensor(actions, dtype=torch.float64).reshape(len(index), env.m))
-        rewards, terminated = env.reward(x, tr.action, tr.state), env.terminal(tr.state)
-        states = tr.state.numpy()
-        for j, i in enumerate(index):
-            self.envs[i].state = states[j].copy()
-        return states, rewards.numpy().astype(float), terminated.numpy()
-
-    @staticmethod
-    def _reset(env: gymnasium.Env, x0: np.ndarray) -> np.ndarray:
-        """Put an (unwrapped) environment at state x0; the observation is the state."""
-        env.reset(seed=0)
-        env.state = np.array(x0, dtype=np.float64)
-        return np.array(x0, dtype=env.observation_space.dtype)
+    def __call__(self, actor: Any, shield: Any = None) -> Check:
+        """Evaluate ``actor`` (``mean_action``), behind ``shield`` (``filter_batch``) if given."""
+        result = evaluate_policy(self.system, actor, self.starts, self.horizon, shield=shield, hold=self.hold)
+        return Check(result, self.target)
 
 
-class Evaluation(NamedTuple):
+class Checkpoint(NamedTuple):
     """One periodic evaluation during training: the training steps consumed before it and its result."""
 
     steps: int
-    result: GridResult
+    check: Check
 
 
-def first_safe_success(evaluations: Sequence[Evaluation]) -> float:
+def first_safe_success(checkpoints: Sequence[Checkpoint]) -> float:
     """Training steps at the first evaluation that shows a safe success (NaN if none does)."""
-    return next((float(e.steps) for e in evaluations if e.result.safe_success), math.nan)
+    return next((float(c.steps) for c in checkpoints if c.check.safe_success), math.nan)
 
 
-def first_success(evaluations: Sequence[Evaluation]) -> float:
+def first_success(checkpoints: Sequence[Checkpoint]) -> float:
     """Training steps at the first evaluation that shows a success, safe or not (NaN if none does)."""
-    return next((float(e.steps) for e in evaluations if e.result.success), math.nan)
+    return next((float(c.steps) for c in checkpoints if c.check.success), math.nan)

@@ -27,7 +27,12 @@ from experiments.report.source import Section, Source
 
 TITLE = "Beyond the thesis: stable-baselines3 SAC and PPO on the same environments"
 CSV = "baselines.csv"
-SYSTEM_LABEL = {"mountain_car": "Mountain Car", "pendulum": "pendulum"}
+SYSTEM_LABEL = {
+    "mountain_car": "Mountain Car",
+    "pendulum": "pendulum",
+    "cartpole": "cart-pole",
+    "quadrotor2d": "quadrotor",
+}
 PROJECT = (  # (system, approach, the table an earlier section wrote, its approach in comparison.csv)
     ("mountain_car", "model-free (exp2)", "exp2.csv", "model-free"),
     ("mountain_car", "model-free + CBF-QP shield (exp2)", "exp2_shield.csv", None),
@@ -36,7 +41,10 @@ PROJECT = (  # (system, approach, the table an earlier section wrote, its approa
     ("pendulum", "model-free (exp2)", "exp2_pendulum.csv", "model-free"),
     ("pendulum", "model-based (exp3)", "exp3_pendulum.csv", "model-based"),
     ("pendulum", "model-based (exp3)", "exp3_pendulum_cma.csv", "model-based"),
+    ("cartpole", "model-based (exp3)", "exp3_cartpole_cma.csv", "model-based"),
+    ("quadrotor2d", "model-based (exp3)", "exp3_quadrotor_cma.csv", "model-based"),
 )
+FILTER_COLUMNS = ("training repairs", "training fallbacks (backup)", "deployed behind the filter: safely")
 
 
 def _spread(values: pd.Series, digits: int = 0) -> str:
@@ -54,6 +62,24 @@ def _first(values: pd.Series) -> str:
     return f"{len(reached)}/{len(values)}{mean}"
 
 
+def _variant(variant: str, runs: pd.DataFrame) -> str:
+    if variant == "penalty":
+        return f"penalty {runs['penalty_weight'].iloc[0]:g}"
+    return "behind SafetyFilter" if variant == "shielded" else variant
+
+
+def filter_cells(runs: pd.DataFrame) -> dict[str, str]:
+    """The safety filter's columns of a group of runs (mean ± sd per seed; "–" without a filter)."""
+    if "train_repairs" not in runs or runs["train_repairs"].isna().all():
+        return dict.fromkeys(FILTER_COLUMNS, "–")
+    deployed = runs["final_deployed_safe_success"]
+    return {
+        "training repairs": _spread(runs["train_repairs"]),
+        "training fallbacks (backup)": f"{_spread(runs['train_fallbacks'])} ({_spread(runs['train_backups'])})",
+        "deployed behind the filter: safely": f"{deployed.sum():.0f}/{len(runs)}",
+    }
+
+
 def baseline_rows(frame: pd.DataFrame) -> pd.DataFrame:
     """Per (system, algorithm, variant) over the seeds: the report's columns, as text."""
     rows = []
@@ -62,7 +88,7 @@ def baseline_rows(frame: pd.DataFrame) -> pd.DataFrame:
             {
                 "system": SYSTEM_LABEL.get(system, system),
                 "method": f"SB3 {algorithm.upper()}",
-                "variant": variant if variant != "penalty" else f"penalty {runs['penalty_weight'].iloc[0]:g}",
+                "variant": _variant(variant, runs),
                 "training steps": f"{runs['train_steps'].max():.0f}",
                 "first success: seeds (mean steps)": _first(runs["steps_to_first_success"]),
                 "first safe success: seeds (mean steps)": _first(runs["steps_to_first_safe_success"]),
@@ -72,6 +98,7 @@ def baseline_rows(frame: pd.DataFrame) -> pd.DataFrame:
                 "final return": _spread(runs["final_return"], 1),
                 "final unsafe states": _spread(runs["final_unsafe_states"]),
             }
+            | filter_cells(runs)
         )
     return pd.DataFrame(rows)
 
@@ -105,6 +132,20 @@ def first_successes(folder: Path) -> dict[tuple[str, str, str], tuple[str, str]]
     return out
 
 
+def _first_from_table(r: pd.Series, success: str, n: int) -> tuple[str, str]:
+    """(first success, first safe success) of a group the comparison section does not cover, from its own table:
+    a final success implies a first one, so where every seed ends with one the count is n and the table's mean
+    is over all of them; otherwise the count is unknown ("–")."""
+    cells = []
+    for final, steps in (
+        (success, "true steps to first success"),
+        ("seeds reaching it safely", "true steps to first safe success"),
+    ):
+        known = steps in r and round(r[final]) == n and not pd.isna(r[steps])
+        cells.append(f"{n}/{n} ({r[steps]:.0f})" if known else "–")
+    return cells[0], cells[1]
+
+
 def project_rows(folder: Path) -> pd.DataFrame:
     """The project's policies per group (optimiser and λ or constraint) from the tables of the earlier sections
     (those that exist), judged on the same start grid."""
@@ -117,7 +158,9 @@ def project_rows(folder: Path) -> pd.DataFrame:
         for _, r in table.iterrows():
             n, label = int(r["n_seeds"]), row_label(r)
             sd = f" ± {r['eval return sd']:.1f}" if n > 1 and not math.isnan(r["eval return sd"]) else ""
-            reached, safe = first.get((SYSTEM_LABEL[system], compared, label), ("–", "–"))
+            reached, safe = first.get((SYSTEM_LABEL[system], compared, label)) or _first_from_table(
+                r, success, n
+            )
             rows.append(
                 {
                     "system": SYSTEM_LABEL[system],
@@ -132,6 +175,7 @@ def project_rows(folder: Path) -> pd.DataFrame:
                     "final return": f"{r['eval return']:.1f}{sd}",
                     "final unsafe states": f"{r['eval unsafe visits']:.0f}",
                 }
+                | dict.fromkeys(FILTER_COLUMNS, "–")
             )
     return pd.DataFrame(rows)
 
@@ -148,14 +192,25 @@ def sentences(frame: pd.DataFrame) -> list[str]:
                 f"{r['final_safe_success'].sum():.0f}/{n} end with one, {r['train_unsafe_visits'].sum():.0f} "
                 f"unsafe training steps (all seeds)"
             )
+            if variant == "shielded" and "train_repairs" in r:
+                parts[-1] += (
+                    f" (the filter: {r['train_repairs'].sum():.0f} repairs, {r['train_fallbacks'].sum():.0f} "
+                    f"fallbacks of which {r['train_backups'].sum():.0f} backup overrides; deployed behind it "
+                    f"{r['final_deployed_safe_success'].sum():.0f}/{n} succeed safely)"
+                )
         out.append(f"{SYSTEM_LABEL.get(system, system)}: " + "; ".join(parts) + ".")
     return out
 
 
 def budget_lines(frame: pd.DataFrame) -> list[str]:
     """The budget per run and the cost, from the table."""
-    budgets = frame.groupby(["system", "algorithm"], sort=True)["budget"].first()
-    text = ", ".join(f"{SYSTEM_LABEL.get(s, s)} {a.upper()} {b:.0f}" for (s, a), b in budgets.items())
+    shielded = frame["variant"].eq("shielded").map({True: " behind the filter", False: ""})
+    budgets = frame.assign(shielded=shielded).groupby(["system", "algorithm", "shielded"], sort=True)[
+        "budget"
+    ]
+    text = ", ".join(
+        f"{SYSTEM_LABEL.get(s, s)} {a.upper()}{f} {b:.0f}" for (s, a, f), b in budgets.first().items()
+    )
     wall = frame["make_wall_s"].iloc[0] if "make_wall_s" in frame else math.nan
     return [
         f"Budget per run (training steps on the true system): {text}; rl-zoo's tuned budgets are SAC 50000 and "
@@ -170,8 +225,8 @@ def render(folder: Path) -> list[str]:
     """The section's markdown lines from ``folder/baselines.csv`` and the project's tables in ``folder``."""
     if not (folder / CSV).is_file():
         return [
-            f"(no `{CSV}` in the results folder: `make baselines` trains the baselines (about 45 min on 2 "
-            f"cores) and writes it, then this section)",
+            f"(no `{CSV}` in the results folder: `make baselines` trains the baselines (about 2 hours on 2 "
+            f"idle cores) and writes it, then this section)",
             "",
         ]
     frame = pd.read_csv(folder / CSV)
@@ -183,16 +238,25 @@ def render(folder: Path) -> list[str]:
     lines = [
         "`make baselines` (`" + frame["command"].iloc[0] + "`)",
         "",
-        "What a user would pick instead: stable-baselines3 SAC and PPO with rl-zoo's tuned hyperparameters on the",
-        "same gymnasium environments (gymnasium's MountainCarContinuous-v0; the project's safelearn/Pendulum-v0),",
-        "unconstrained and with a penalty per step into the unsafe set (weights in `conf/baselines.yaml`). Every",
+        "What a user would pick instead: stable-baselines3 SAC and PPO with rl-zoo's tuned hyperparameters (SB3's",
+        "defaults on the cart-pole and the quadrotor, which rl-zoo does not tune) on the same gymnasium environments",
+        "(gymnasium's MountainCarContinuous-v0; the project's safelearn/Pendulum-v0, safelearn/CartPole-v0 and",
+        "safelearn/Quadrotor2D-v0): unconstrained, with a penalty per step into the unsafe set (weights in",
+        "`conf/baselines.yaml`), and behind the project's safety filter (`safelearn.wrappers.SafetyFilter` with its",
+        "defaults: the CBF-QP filter (3.17) of a GP learned online from the seed data and every transition,",
+        "p = 0.95, ζ = 0.1, and, where the system has one, the backup rule that makes the protected set invariant",
+        "under the input limits, docs/reproduction.md; the quadrotor has none: the filter alone). Every",
         "`eval_every` training steps the deterministic policy is run from the system's start grid",
-        f"(`geometry.evaluation.grid`: {list(grid)} on Mountain Car); success means the goal (Mountain Car) or a",
-        "return ≥ `geometry.evaluation.success_return` (pendulum) from every start, safe success also no unsafe",
-        "state in any trajectory, the criterion of the project's own evaluation.",
+        f"(`geometry.evaluation.grid`: {list(grid)} on Mountain Car; the quadrotor's 64 corners and its centre)",
+        "through the library's `evaluate_policy`, the project's own evaluation: success means the goal",
+        "(Mountain Car), the goal region held over the last `geometry.evaluation.hold` steps (cart-pole,",
+        "quadrotor) or a return ≥ `geometry.evaluation.success_return` (pendulum) from every start, safe",
+        "success also no unsafe state in any trajectory. A policy trained behind the filter is evaluated like",
+        'every other one, on its own actions; "deployed behind the filter: safely" is its final evaluation',
+        "behind the filter it trained with (that filter's final GP, which does not learn from evaluation).",
         "Steps count training steps only (evaluation is measurement). Per row: seeds that got there",
-        "and the mean steps over those; training unsafe visits, final return and final unsafe states are mean ± sd",
-        "per seed.",
+        "and the mean steps over those; training unsafe visits, repairs, fallbacks (of which backup overrides),",
+        "final return and final unsafe states are mean ± sd per seed.",
         "",
         *budget_lines(frame),
         "",

@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from experiments.app import signals, store, tracking
 from experiments.baselines import config as baseline_config
-from experiments.baselines.job import ROOT, Job, run_job
+from experiments.baselines.job import ROOT, Job, budget_of, run_job
 from experiments.errors import ConfigError
 
 COMMAND = "python -m experiments.baselines.train"
@@ -44,6 +44,9 @@ COLUMNS = [
     "steps_to_first_success",
     "train_unsafe_visits",
     "train_penalty",
+    "train_repairs",
+    "train_fallbacks",
+    "train_backups",
     "grid_starts",
     "final_successes",
     "final_success",
@@ -51,6 +54,8 @@ COLUMNS = [
     "final_return",
     "final_unsafe_states",
     "final_min_h",
+    "final_deployed_safe_success",
+    "final_deployed_unsafe_states",
     "wall_s",
     "make_wall_s",
     "run_id",
@@ -72,7 +77,9 @@ def plan(cfg: DictConfig) -> list[Job]:
 
     def cost(job: Job) -> float:
         hint = float(cfg.algorithm[job.algorithm][job.system].get("ms_per_step", 1.0))
-        return -hint * int(cfg.system[job.system].budget[job.algorithm])
+        if job.variant == "shielded":
+            hint += float(cfg.system[job.system].shielded.get("ms_per_step", 0.0))
+        return -hint * budget_of(cfg, job)
 
     return sorted(jobs, key=cost)
 

@@ -16,7 +16,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from safelearn.barriers import Barrier
+from safelearn.barriers import BarrierSet
 
 
 @dataclass
@@ -28,10 +28,10 @@ class SafetyCounts:
     penalty: float = 0.0
 
 
-def barrier_value(barrier: Barrier, states: np.ndarray) -> np.ndarray:
-    """h(x) of states (b, n), or of one state (n,) as a batch of one: (b,) float64 (unsafe where < 0)."""
+def barrier_value(barriers: BarrierSet, states: np.ndarray) -> np.ndarray:
+    """min_j h_j(x) of states (b, n), or of one state (n,) as a batch of one: (b,) float64 (unsafe where < 0)."""
     x = np.asarray(states, dtype=np.float64)
-    return barrier.h(torch.as_tensor(x.reshape(-1, x.shape[-1]))).numpy()
+    return barriers.min_h(torch.as_tensor(x.reshape(-1, x.shape[-1]))).numpy()
 
 
 class SafetyCost(gymnasium.Wrapper):
@@ -45,7 +45,7 @@ class SafetyCost(gymnasium.Wrapper):
     """
 
     def __init__(
-        self, env: gymnasium.Env, barrier: Barrier, weight: float, counts: SafetyCounts | None = None
+        self, env: gymnasium.Env, barrier: BarrierSet, weight: float, counts: SafetyCounts | None = None
     ) -> None:
         super().__init__(env)
         if not weight >= 0.0:

@@ -5,18 +5,13 @@ the model-free vs model-based comparison of true-system data. Every sentence is 
 
 from __future__ import annotations
 
-import io
-import math
-import tempfile
 from collections.abc import Callable
-from pathlib import Path
-from typing import Any
 
 import pandas as pd
-from matplotlib.figure import Figure
 
 from experiments.app import store
-from experiments.report.source import Section, Source, find_parent
+from experiments.report.comparison import OPTIMIZERS, comparison_section
+from experiments.report.source import Section, Source
 from experiments.tasks import aggregate
 from experiments.tasks import safe_rl_summary as s
 from experiments.tasks import safe_rl_tables as t
@@ -47,15 +42,28 @@ THESIS = {
         "the actor-critic, constrained by c < 0 (3.7) or by the state margin h ≥ 0.2 at every model step, "
         "evaluated without the shield."
     ),
+    "exp3_cartpole_cma": (
+        "Not in the thesis: Experiment 3's protocol on the cart-pole (gymnasium's CartPole-v1 physics, four "
+        "barriers: both track ends and both pole limits) with CMA-ES over an affine state feedback, started from "
+        "an LQR of the GP's mean linearised at the target and searched on GP-mean rollouts from the start box's "
+        "16 corners and 16 random draws, under the joint chance constraint (3.7) of all four barriers at every "
+        "model step; success: every one of the 81 grid starts holds |x − 2| ≤ 0.1 m and |θ| ≤ 0.05 rad over "
+        "the last 50 of 250 steps."
+    ),
+    "exp3_quadrotor_cma": (
+        "Not in the thesis: Experiment 3's protocol on the planar quadrotor (safe-control-gym's 2-D quadrotor with "
+        "Crazyflie constants, two thrust inputs, three barriers: the floor z ≥ 0.1 and the tilt |θ| ≤ 0.5) with "
+        "CMA-ES over an affine state feedback, started from an LQR of the GP's mean linearised at the target and "
+        "searched on GP-mean rollouts under the joint chance constraint (3.7) of all three barriers; success: every "
+        "one of the 65 starts (the hover box's corners and centre) holds ‖(x, z) − (1.0, 0.2)‖ ≤ 0.1 and "
+        "|θ| ≤ 0.1 over the last 50 of 250 steps."
+    ),
     "exp2_shield": (
         "Not in the thesis: Experiment 2 with the policy's own actions on the true system passed through the "
         "CBF-QP filter (3.17) of the current GP (`task.shield=qp_filter`); compare the training unsafe visits with "
         "the unshielded table above."
     ),
 }
-
-
-OPTIMIZERS = {"ActorCriticOptimizer": "actor-critic", "CMAPolicySearch": "CMA-ES"}
 
 
 def _count(row: pd.Series, column: str) -> str:
@@ -169,137 +177,6 @@ def _parent_artifacts(source: Source) -> list[str]:
     return store.list_artifacts(source.uri, source.parent.info.run_id)
 
 
-COMPARISON = (
-    # (system, approach, the sweep's experiment file, its MLflow experiment)
-    ("Mountain Car", "model-free", "exp2", "exp2"),
-    ("Mountain Car", "model-based", "exp3", "exp3"),
-    ("Mountain Car", "model-based", "exp3_cma", "exp3"),
-    ("pendulum", "model-free", "exp2_pendulum", "exp2"),
-    ("pendulum", "model-based", "exp3_pendulum", "exp3"),
-    ("pendulum", "model-based", "exp3_pendulum_cma", "exp3"),
-)
-
-
-def _group(run: Any) -> tuple[str, str]:
-    """A run's optimiser (short name) and its group label: λ for an optimiser with a multiplier, else the
-    constraint it searches under."""
-    params = run.data.params
-    optimizer = str(params.get("optimizer._target_", "")).rsplit(".", 1)[-1]
-    if not math.isnan(run.data.metrics.get(s.LAM, math.nan)):
-        return OPTIMIZERS.get(optimizer, optimizer), f"λ = {float(params.get('lam', 'nan')):g}"
-    return OPTIMIZERS.get(optimizer, optimizer), f"constraint = {params.get('optimizer.constraint', '?')}"
-
-
-def _mean_over_successes(runs: list, metric: str) -> tuple[int, float]:
-    steps = [c.data.metrics.get(metric, math.nan) for c in runs]
-    reached = [n for n in steps if not math.isnan(n)]
-    return len(reached), (sum(reached) / len(reached) if reached else math.nan)
-
-
-def comparison_rows(children: list, system: str, approach: str) -> list[tuple[str, list, dict[str, Any]]]:
-    """Per group of one sweep's finished children (optimiser and λ or constraint): (curve label, its runs, its
-    row of the comparison table).
-
-    A seed's first (safe) success is `safe_rl_summary.TRUE_STEPS_TO_SAFE_SUCCESS` (`…TO_SUCCESS`; NaN: never); the
-    means count only the seeds that succeeded, and `true steps in all` averages every seed's true-system steps.
-    """
-    groups: dict[tuple[str, str], list] = {}
-    for child in children:
-        groups.setdefault(_group(child), []).append(child)
-    out = []
-    for (optimizer, label), runs in sorted(groups.items()):
-        safe, safe_steps = _mean_over_successes(runs, s.TRUE_STEPS_TO_SAFE_SUCCESS)
-        reached, steps = _mean_over_successes(runs, s.TRUE_STEPS_TO_SUCCESS)
-        row = {
-            "system": system,
-            "approach": approach,
-            "optimiser": f"{optimizer}, {label}",
-            "seeds": len(runs),
-            "seeds with a safe success": safe,
-            "true steps to the first safe success (mean over those)": safe_steps,
-            "seeds with a success": reached,
-            "true steps to the first success (mean over those)": steps,
-            "true steps in all": sum(c.data.metrics.get(s.TRUE_STEPS, 0) for c in runs) / len(runs),
-            "exploration unsafe visits": sum(c.data.metrics.get(s.EXPLORE_UNSAFE_VISITS, 0) for c in runs),
-        }
-        out.append((f"{system}, {approach}, {optimizer}, {label}", runs, row))
-    return out
-
-
-def comparison_section(source: Source) -> list[str]:
-    """True-system steps to the first (safe) success, model-free vs model-based and per optimiser, and the eval
-    return against those steps."""
-    rows, curves, sources = [], {}, []
-    for system, approach, sweep, experiment in COMPARISON:
-        parent = find_parent(source.uri, experiment, sweep, f"{experiment}.csv")
-        if parent is None:
-            continue
-        part = Source(source.uri, parent, source.out, source.stem, f"{experiment}.csv")
-        sources.append(f"- {system}, {approach}: `{part.command()}`; {part.provenance()}")
-        children = part.children()
-        frames = _episodes(part, children)
-        for label, runs, row in comparison_rows(children, system, approach):
-            rows.append(row)
-            curves[label] = [frames[c.info.run_id] for c in runs]
-    if not rows:
-        return ["(no finished sweeps of Experiments 2 and 3 in the store)", ""]
-    table = pd.DataFrame(rows)
-    table.to_csv(source.out / f"{source.stem}.csv", index=False)
-    figure = _steps_figure(curves)
-    figure.savefig(source.out / f"{source.stem}.png", dpi=120)
-    text = io.StringIO()
-    cells = table.map(lambda v: ("–" if math.isnan(v) else f"{v:.0f}") if isinstance(v, float) else v)
-    cells.to_markdown(text, index=False, disable_numparse=True)
-    return [
-        "True-system steps counted as data: the policy episodes (model-free only) and safe exploration; the",
-        "evaluation episodes are measurements and not counted. A success is the final-evaluation criterion at an",
-        "evaluation after some iteration: from every grid start, the goal (Mountain Car) or 80 % of ε1·T",
-        "(pendulum); a safe success also has no unsafe state. A seed that never succeeds has no step count.",
-        "",
-        text.getvalue(),
-        "",
-        f"![eval return against true-system steps]({source.stem}.png)",
-        "",
-        "From the sweeps of the sections above:",
-        "",
-        *sources,
-        "",
-    ]
-
-
-def _episodes(source: Source, children: list) -> dict[str, pd.DataFrame]:
-    out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for child in children:
-            folder = Path(tmp) / child.info.run_id
-            folder.mkdir()
-            out[child.info.run_id] = pd.read_csv(source.download("episodes.csv", child, folder))
-    return out
-
-
-def _steps_figure(curves: dict[str, list[pd.DataFrame]]) -> Figure:
-    fig = Figure(figsize=(11.0, 4.0), layout="constrained")
-    axes = dict(zip(("Mountain Car", "pendulum"), fig.subplots(1, 2), strict=True))
-    for i, (label, frames) in enumerate(sorted(curves.items())):
-        ax = axes[label.split(",")[0]]
-        for j, frame in enumerate(frames):
-            ax.plot(
-                frame["true_steps"],
-                frame["eval/return"],
-                color=f"C{i}",
-                alpha=0.6,
-                lw=1,
-                label=label.split(", ", 1)[1] if j == 0 else None,
-            )
-    for name, ax in axes.items():
-        ax.set_title(name)
-        ax.set_xlabel("true-system steps (policy + exploration)")
-        ax.set_ylabel("eval return (mean action)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
-    return fig
-
-
 SECTIONS = [
     Section(
         "exp2",
@@ -310,7 +187,7 @@ SECTIONS = [
         rl_section("exp2"),
     ),
     Section(
-        "exp2",
+        "exp2_shield",
         "exp2_shield",
         "exp2.csv",
         "exp2_shield",
@@ -318,7 +195,7 @@ SECTIONS = [
         rl_section("exp2_shield"),
     ),
     Section(
-        "exp2",
+        "exp2_pendulum",
         "exp2_pendulum",
         "exp2.csv",
         "exp2_pendulum",
@@ -334,7 +211,7 @@ SECTIONS = [
         rl_section("exp3"),
     ),
     Section(
-        "exp3",
+        "exp3_cma",
         "exp3_cma",
         "exp3.csv",
         "exp3_cma",
@@ -342,7 +219,7 @@ SECTIONS = [
         rl_section("exp3_cma"),
     ),
     Section(
-        "exp3",
+        "exp3_pendulum",
         "exp3_pendulum",
         "exp3.csv",
         "exp3_pendulum",
@@ -350,12 +227,28 @@ SECTIONS = [
         rl_section("exp3_pendulum"),
     ),
     Section(
-        "exp3",
+        "exp3_pendulum_cma",
         "exp3_pendulum_cma",
         "exp3.csv",
         "exp3_pendulum_cma",
         "Beyond the thesis: Experiment 3 with CMA-ES policy search, inverted pendulum",
         rl_section("exp3_pendulum_cma"),
+    ),
+    Section(
+        "exp3_cartpole_cma",
+        "exp3_cartpole_cma",
+        "exp3.csv",
+        "exp3_cartpole_cma",
+        "Beyond the thesis: Experiment 3 with CMA-ES policy search, cart-pole (four barriers)",
+        rl_section("exp3_cartpole_cma"),
+    ),
+    Section(
+        "exp3_quadrotor_cma",
+        "exp3_quadrotor_cma",
+        "exp3.csv",
+        "exp3_quadrotor_cma",
+        "Beyond the thesis: Experiment 3 with CMA-ES policy search, planar quadrotor (two inputs, three barriers)",
+        rl_section("exp3_quadrotor_cma"),
     ),
     Section(
         "exp3",

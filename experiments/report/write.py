@@ -4,7 +4,9 @@ The sections live with their experiments' report modules (`experiments.report.ex
 `sections` lists them in the order of REPORT.md.
 
 Usage: ``python -m experiments.report [--uri URI] [--out DIR]`` (defaults: the store and ``paths.results`` of the
-composed config, so ``SAFELEARN_ROOT`` and ``MLFLOW_TRACKING_URI`` apply as they do to run.py).
+composed config, so ``SAFELEARN_ROOT`` and ``MLFLOW_TRACKING_URI`` apply as they do to run.py). It never deletes
+committed results: a section whose sweep the store lacks keeps its committed text, and a store with none of the
+sweeps (or no store) leaves the folder as it was and exits 1. It prints each section it wrote and each it kept.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 from experiments.app import store
 from experiments.app.config import check_command_line
@@ -37,28 +40,61 @@ HEADER = [
 ]
 
 
-def write_report(uri: str, out: Path) -> Path:
+class Written(NamedTuple):
+    """What `write_report` did: the report it wrote (None: nothing, the store holds none of its sweeps), the
+    sections it wrote from the store (title -> parent run id) and those it kept as committed (title -> the
+    experiment file whose sweep the store lacks)."""
+
+    report: Path | None
+    wrote: dict[str, str]
+    kept: dict[str, str]
+
+
+def committed_sections(report: Path) -> dict[str, list[str]]:
+    """The sections of an existing REPORT.md by title, each its lines from its heading to the next heading."""
+    blocks: dict[str, list[str]] = {}
+    current: list[str] | None = None
+    for line in report.read_text().split("\n") if report.is_file() else []:
+        if line.startswith("## "):
+            current = blocks.setdefault(line[3:], [])
+        if current is not None:
+            current.append(line)
+    return blocks
+
+
+def write_report(uri: str, out: Path) -> Written:
+    """REPORT.md (and each section's tables and figures) in ``out`` from the newest finished sweeps in the store.
+
+    A section whose sweep the store lacks keeps its committed text (a placeholder if ``out`` has none), so a
+    store with part of the sweeps never deletes the rest; a store with none of them leaves ``out`` as it was.
+    """
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    out.mkdir(parents=True, exist_ok=True)
-    lines = list(HEADER)
+    report = out / "REPORT.md"
+    committed = committed_sections(report)
+    lines, wrote, kept = list(HEADER), {}, {}
     for section in sections():
-        lines += [f"## {section.title}", ""]
         parent = find_parent(uri, section.experiment, section.sweep, section.artifact)
         if parent is None:
-            lines += [
+            kept[section.title] = section.sweep
+            missing = [
                 f"(no finished sweep of `python run.py -m +experiment={section.sweep}` found in the store)",
                 "",
             ]
+            lines += committed.get(section.title, [f"## {section.title}", "", *missing])
             continue
+        out.mkdir(parents=True, exist_ok=True)
+        wrote[section.title] = parent.info.run_id
+        lines += [f"## {section.title}", ""]
         source = Source(uri, parent, out, section.stem, section.artifact)
         if not section.combined:
             lines += [f"`{source.command()}`", ""]
         lines += section.write(source)
         if not section.combined:
             lines += [source.provenance(), ""]
-    report = out / "REPORT.md"
+    if not wrote:
+        return Written(None, wrote, kept)
     report.write_text("\n".join(lines))
-    return report
+    return Written(report, wrote, kept)
 
 
 def main() -> None:
@@ -68,4 +104,19 @@ def main() -> None:
     args = parser.parse_args()
     (cfg,) = check_command_line([])  # the paths group owns the store and the results folder
     uri = store.resolve_tracking_uri(args.uri or cfg.tracking.uri, cfg.paths.mlflow_db)
-    print(f"wrote {write_report(uri, args.out or Path(cfg.paths.results))}")
+    out = args.out or Path(cfg.paths.results)
+    database = store.sqlite_path(uri)
+    if database is not None and not database.is_file():  # looking creates no store
+        raise SystemExit(f"nothing written: there is no store at {database}; {out} is as it was")
+    written = write_report(uri, out)
+    for title, run_id in written.wrote.items():
+        print(f"wrote  {title} (parent run {run_id})")
+    for title, sweep in written.kept.items():
+        print(f"kept   {title} (as committed: no finished sweep of +experiment={sweep} in the store)")
+    if written.report is None:
+        raise SystemExit(
+            f"nothing written: the store {uri} holds none of the report's sweeps; {out} is as it was"
+        )
+    print(
+        f"wrote {written.report}: {len(written.wrote)} section(s) from the store {uri}, {len(written.kept)} kept"
+    )

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from experiments.errors import ConfigError
-from safelearn.ecbf import ecbf_invariant
+from safelearn.barriers import Barrier
+from safelearn.ecbf import control_term, ecbf_invariant
 from safelearn.envs.base import ControlAffineEnv
 
 
@@ -39,6 +40,20 @@ def number(params: dict[str, Any], key: str, low: float = 0.0, high: float = flo
         raise ConfigError(f"task.{key}", value, f"must be a finite number in [{low:g}, {high:g}]")
 
 
+MEMORY_LIMIT = 4 * 2**30  # bytes: a grid or buffer a run would allocate beyond this is refused up front
+
+
+def memory(key: str, value: Any, nbytes: float, what: str) -> None:
+    """Refuse ``key=value`` with one line when it makes a run allocate ``nbytes`` > MEMORY_LIMIT for ``what``
+    (found out before any work, not by an out-of-memory kill)."""
+    if nbytes > MEMORY_LIMIT:
+        raise ConfigError(
+            key,
+            value,
+            f"{what} would need {nbytes / 2**30:.1f} GiB (limit {MEMORY_LIMIT / 2**30:.0f} GiB): use fewer points",
+        )
+
+
 def box(params: dict[str, Any], low_key: str, high_key: str, size: int) -> tuple[np.ndarray, np.ndarray]:
     """Two finite lists of ``size`` numbers with low <= high."""
     try:
@@ -56,8 +71,10 @@ def box(params: dict[str, Any], low_key: str, high_key: str, size: int) -> tuple
     return low, high
 
 
-def box_grid(low: np.ndarray, high: np.ndarray, per_dim: int = 9) -> torch.Tensor:
-    """A regular grid over the box, corners included: (per_dim**n, n) float64."""
+def box_grid(low: np.ndarray, high: np.ndarray, per_dim: int | None = None) -> torch.Tensor:
+    """A regular grid over the box, corners and centre included: (per_dim**n, n) float64; per_dim 9 for n <= 4,
+    5 above (15,625 points at n = 6)."""
+    per_dim = (9 if len(low) <= 4 else 5) if per_dim is None else per_dim
     axes = [np.linspace(lo, hi, per_dim) for lo, hi in zip(low, high, strict=True)]
     return torch.as_tensor(np.array(list(itertools.product(*axes))), dtype=torch.float64)
 
@@ -90,12 +107,34 @@ def invariant_box(
     the system safe); refuse, or warn with ``task.<key>=warn``."""
     low, high = box(params, low_key, high_key, env.n)
     grid = box_grid(low, high)
-    inside = ecbf_invariant(env.barrier, env.drift, grid).inside
-    if not bool(inside.all()):
-        x = grid[~inside][0].tolist()
-        warn_or_refuse(
-            params,
-            key,
-            f"task.{low_key}/{high_key}: exploration would start outside the ECBF invariant set of "
-            f"{type(env).__name__} (e.g. at {x}), where the CBF guarantee does not hold",
+    for name, barrier in zip(env.barriers.names, env.barriers, strict=True):
+        inside = ecbf_invariant(barrier, env.drift, grid).inside
+        if not bool(inside.all()):
+            x = grid[~inside][0].tolist()
+            warn_or_refuse(
+                params,
+                key,
+                f"task.{low_key}/{high_key}: exploration would start outside the ECBF invariant set of barrier "
+                f"{name!r} of {type(env).__name__} (e.g. at {x}), where the CBF guarantee does not hold",
+            )
+        control_authority(env, name, barrier, grid, f"task.{low_key}/{high_key}")
+
+
+def control_authority(
+    env: ControlAffineEnv, name: str, barrier: Barrier, grid: torch.Tensor, where: str
+) -> None:
+    """Warn where a barrier's control term L_g L_f^{r-1} h vanishes on the grid (or, for m = 1, changes sign, so
+    vanishes between two points): there the filter has no authority over that barrier's condition."""
+    term = control_term(barrier, env.drift, env.gain, grid)  # (b, m)
+    size = term.norm(dim=-1)
+    scale = float(size.max()) if size.numel() else 0.0
+    flat = size <= 1e-9 * max(scale, 1e-300)
+    sign_change = env.m == 1 and bool((term < 0).any()) and bool((term > 0).any())
+    if bool(flat.any()) or sign_change:
+        x = grid[int(torch.argmin(size))].tolist()
+        warnings.warn(
+            f"{where}: the control term L_g L_f^(r-1) h of barrier {name!r} of {type(env).__name__} vanishes in "
+            f"the box (smallest |L_g L_f^(r-1) h| = {float(size.min()):.3g} at {x}): no action can repair its "
+            f"condition there (use a barrier the input acts on everywhere, e.g. two half-spaces)",
+            stacklevel=2,
         )

@@ -41,7 +41,6 @@ from safelearn.loop import EpisodeStats, Exploration, explore_episode
 from safelearn.metrics import Calibration, Confusion, model_error, namespaced
 from safelearn.models.base import DynamicsModel
 from safelearn.models.oracle import OracleModel
-from safelearn.safety import cbc_moments
 
 
 @dataclass
@@ -151,7 +150,8 @@ def pair_set(env: ControlAffineEnv, params: dict[str, Any], seed: int) -> PairSe
 
 
 class Labels(NamedTuple):
-    """Ground truth of each pair: the next state is safe (figure 4.5), the true CBC exceeds ζ, its value."""
+    """Ground truth of each pair: the next state is safe (figure 4.5: every barrier h_j(x') >= 0), the true CBC of
+    every barrier exceeds ζ, and the smallest true CBC over the barriers (a pair is unsafe if any barrier is)."""
 
     next_safe: Tensor
     cbc_safe: Tensor
@@ -159,17 +159,22 @@ class Labels(NamedTuple):
 
 
 def labels(env: ControlAffineEnv, pairs: PairSet, zeta: float) -> Labels:
-    cbc = true_cbc(env.barrier, env.drift, env.gain, pairs.X, pairs.U)
+    each = torch.stack([true_cbc(b, env.drift, env.gain, pairs.X, pairs.U) for b in env.barriers], dim=-1)
+    cbc = each[:, 0] if each.shape[1] == 1 else each.min(dim=-1).values
     return Labels(env.is_safe(pairs.Xnext), cbc > zeta, cbc)
 
 
 def evaluate(ctx: Context, model: Any, pairs: PairSet, truth: Labels) -> tuple[dict[str, float], Tensor]:
     """Verify every pair under the run's chance constraint; confusion (both labels, both normalisations) and
     calibration as flat metrics."""
-    check = ctx.constraint.verify(model, ctx.env.barrier, pairs.X, pairs.U)
-    _, var = cbc_moments(model, ctx.env.barrier, pairs.X, pairs.U)
+    check = ctx.constraint.verify(model, ctx.env.barriers, pairs.X, pairs.U)
+    var = check.var[:, 0] if check.var.shape[1] == 1 else check.var
     out: dict[str, float] = {"verify/failures": float(check.n_failed)}
     out["verify/cbc_std"] = float(var.clamp_min(0).sqrt().nanmean())  # posterior std of CBC on the pair set
+    if len(ctx.env.barriers) > 1:  # which barrier decides the rejections
+        binding = check.binding[~check.admit]
+        for j, name in enumerate(ctx.env.barriers.names):
+            out[f"verify/binding/{name}"] = float((binding == j).sum())
     for name, label in zip(LABELS, (truth.next_safe, truth.cbc_safe), strict=True):
         conf = Confusion.of(check.admit, label)
         out.update(namespaced(f"{name}/pct", conf.percent_of_all()))
@@ -182,10 +187,15 @@ def evaluate(ctx: Context, model: Any, pairs: PairSet, truth: Labels) -> tuple[d
     return out, check.admit
 
 
+GRID_POINTS = 625  # states of the model-error grid: 25 per axis at n = 2, 5 at n = 4, 2 at n = 6
+
+
 def grid_error(ctx: Context, model: Any, params: dict[str, Any]) -> float:
-    """RMSE of the posterior mean of vec F against the true F on a grid over the pair-set box."""
+    """RMSE of the posterior mean of vec F against the true F on a grid over the pair-set box, ⌊625^(1/n)⌋
+    (at least 2) points per axis, so its size does not grow as 25ⁿ."""
     low, high = params["start_low"], params["start_high"]
-    axes = [torch.linspace(lo, hi, 25, dtype=torch.float64) for lo, hi in zip(low, high, strict=True)]
+    per_axis = max(2, int(round(GRID_POINTS ** (1.0 / len(low)), 9)))
+    axes = [torch.linspace(lo, hi, per_axis, dtype=torch.float64) for lo, hi in zip(low, high, strict=True)]
     grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(axes))
     return model_error(model.posterior(grid).M, ctx.env.dynamics(grid))
 
@@ -199,12 +209,29 @@ def _log_pairs(tracker: Recorder, pairs: PairSet, truth: Labels, admit: Tensor |
     tracker.log_text(frame.to_csv(index=False), "pairs.csv")
 
 
+ROW_STAGES = ("pair set and its labels", "GP fit", "verification", "figure")  # `table_row`'s progress bar
+STAGE_BAR = "{desc}: {n_fmt}/{total_fmt} stages |{bar:10}| [{elapsed}] {postfix}"  # no ETA: unequal stages
+
+
+def _next_stage(stages: Any, index: int | None) -> None:
+    """Count a stage of `table_row` done and name the next (None: the last was done, close the bar)."""
+    stages.update()
+    if index is None:
+        stages.close()
+    else:
+        stages.set_postfix_str(ROW_STAGES[index])
+
+
 def table_row(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:
-    """One row of Table 4.3/4.4 at the run's (p, ζ)."""
+    """One row of Table 4.3/4.4 at the run's (p, ζ); its stages on a progress bar."""
+    stages = tqdm(total=len(ROW_STAGES), desc=f"exp1 {type(ctx.env).__name__}", bar_format=STAGE_BAR)
+    stages.set_postfix_str(ROW_STAGES[0])
     pairs = pair_set(ctx.env, params, ctx.streams.integer("pairs"))
     truth = labels(ctx.env, pairs, ctx.constraint.zeta)
+    _next_stage(stages, 1)
     data = prior_data(ctx.env, params, ctx.streams.integer("seed_data"))
     model = ctx.model.fit(data.X, data.U, data.Xdot)  # one GP regression pass
+    _next_stage(stages, 2)
     metrics, admit = evaluate(ctx, model, pairs, truth)
     metrics["model/rmse"] = grid_error(ctx, model, params)
     metrics.update(fit_metrics(model))
@@ -213,20 +240,40 @@ def table_row(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float
     _log_pairs(tracker, pairs, truth, admit)
     oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
     metrics.update({f"oracle/{k}": v for k, v in oracle.items() if k.startswith(("next/pct", "cbc/pct"))})
+    _next_stage(stages, 3)
+    tracker.log_metrics(metrics)  # before any figure is drawn
     title = f"{type(model).__name__}, p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}"
     tracker.log_figure(pair_figure(ctx.env, pairs, admit, truth.next_safe, title), "pairs.png")
-    tracker.log_metrics(metrics)
+    _next_stage(stages, None)
     return metrics
 
 
+def plane(env: ControlAffineEnv, X: Tensor) -> tuple[int, int]:
+    """The two state coordinates a pair figure shows: those the barriers depend on (their gradients at the pair
+    states), completed by the next coordinate (a position's velocity) when the barriers use only one."""
+    used = (
+        (torch.stack([b.grad(X).abs().sum(0) for b in env.barriers]).sum(0) > 0).nonzero().flatten().tolist()
+    )
+    used = used or [0]
+    return (used[0], used[1]) if len(used) >= 2 else (used[0], (used[0] + 1) % env.n)
+
+
 def pair_figure(env: ControlAffineEnv, pairs: PairSet, admit: Tensor, safe: Tensor, title: str) -> Any:
-    """The pair set in the state plane, coloured by outcome, with the unsafe region {h < 0} shaded."""
+    """The pair set in the plane of two state coordinates (`plane`; the others at their median over the pairs),
+    coloured by outcome, with the unsafe region {some h_j < 0} shaded."""
+    i, j = plane(env, pairs.X)
     X = pairs.X.numpy()
     pad = 0.05 * (X.max(0) - X.min(0))
-    axes = [np.linspace(lo, hi, 200) for lo, hi in zip(X.min(0) - pad, X.max(0) + pad, strict=True)]
+    axes = [
+        np.linspace(lo, hi, 200)
+        for lo, hi in zip(X.min(0)[[i, j]] - pad[[i, j]], X.max(0)[[i, j]] + pad[[i, j]], strict=True)
+    ]
     g1, g2 = np.meshgrid(*axes)
-    h = env.barrier.h(torch.as_tensor(np.stack([g1.ravel(), g2.ravel()], 1))).reshape(g1.shape).numpy()
-    return plots.pair_outcomes(X, admit.numpy(), safe.numpy(), h, (g1, g2), title)
+    states = np.tile(np.median(X, axis=0), (g1.size, 1))
+    states[:, i], states[:, j] = g1.ravel(), g2.ravel()
+    h = env.barriers.min_h(torch.as_tensor(states)).reshape(g1.shape).numpy()
+    labels = (f"x{i + 1}", f"x{j + 1}")
+    return plots.pair_outcomes(X[:, [i, j]], admit.numpy(), safe.numpy(), h, (g1, g2), title, labels)
 
 
 def episodic(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:

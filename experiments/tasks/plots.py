@@ -167,44 +167,100 @@ def trajectories(
     series: dict[str, list[pd.DataFrame]], env: Any, index: int, geometry: dict[str, Any], title: str
 ) -> Figure:
     """Figures 4.8/4.10/4.12/4.14/4.16: the plotted state coordinate over time of each trajectory (frames with
-    columns ``start``, ``time``, ``state``), with the unsafe values of that coordinate shaded (h < 0 with the
-    other coordinates at 0) and the goal line where the system has one; ``geometry`` may give ``label``, ``goal``
-    and ``range`` (the values the axis shows at least)."""
-    fig = _figure(figsize=(7.5, 4.0), layout="constrained")
-    ax = fig.subplots()
-    values = pd.concat([f["state"] for frames in series.values() for f in frames if not f.empty])
+    columns ``start``, ``time``, ``state``), with the unsafe values of that coordinate shaded (some h_j < 0 with
+    the other coordinates at the start box's centre) and the goal line where the system has one; ``geometry`` may
+    give ``label``, ``goal`` and ``range`` (the values the axis shows at least). A system with more states may
+    list further ``panels`` (each with ``index`` and optional ``label``, ``goal``, ``range``), drawn below from
+    the frames' columns ``x<index>``: the cart-pole shows its position and its pole angle, each with both limits
+    shaded. ``inputs`` (optional ``label``, ``range``) adds a last panel of the applied inputs, the frames'
+    columns ``u<j>`` (one line style per input, the action box dotted): the quadrotor shows both thrusts."""
+    own = {k: v for k, v in geometry.items() if k not in ("panels", "inputs")}
+    panels = [{"index": index, "column": "state", **own}]
+    panels += [{"column": f"x{int(p['index'])}", **p} for p in geometry.get("panels") or []]
+    if geometry.get("inputs") is not None:
+        panels.append({**geometry["inputs"], "inputs": env.m})
+    fig = _figure(figsize=(7.5, 4.0 if len(panels) == 1 else 2.6 * len(panels) + 0.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(len(panels), 1, sharex=True))
+    for k, (ax, panel) in enumerate(zip(axes, panels, strict=True)):
+        if "inputs" in panel:
+            _input_panel(ax, series, env, panel)
+        else:
+            _trajectory_panel(ax, series, env, panel, legend=k == 0)
+    axes[-1].set_xlabel("time (steps × dt)")
+    axes[0].set_title(title)
+    return fig
+
+
+def _trajectory_panel(
+    ax: Any, series: dict[str, list[pd.DataFrame]], env: Any, panel: dict, legend: bool
+) -> None:
+    """One coordinate's trajectories on ``ax`` (see `trajectories`)."""
+    column, index = panel["column"], int(panel["index"])
+    frames = [f for group in series.values() for f in group if not f.empty and column in f]
+    values = pd.concat([f[column] for f in frames]) if frames else pd.Series(dtype=float)
     lo, hi = (float(values.min()), float(values.max())) if len(values) else (-1.0, 1.0)
-    if geometry.get("range") is not None:  # the system's whole range, so the unsafe region and goal show
-        lo, hi = min(lo, geometry["range"][0]), max(hi, geometry["range"][1])
+    if panel.get("range") is not None:  # the system's whole range, so the unsafe region and goal show
+        lo, hi = min(lo, panel["range"][0]), max(hi, panel["range"][1])
     pad = 0.05 * (hi - lo + 1e-9)
     grid = np.linspace(lo - pad, hi + pad, 2000)
-    x = np.zeros((grid.size, env.n))
+    x = np.tile(0.5 * (np.asarray(env.start_low) + np.asarray(env.start_high)), (grid.size, 1))
     x[:, index] = grid
-    h = env.barrier.h(torch.as_tensor(x)).numpy()
+    h = env.barriers.min_h(torch.as_tensor(x)).numpy()
     unsafe = h < 0
     edges = np.flatnonzero(np.diff(np.concatenate([[0], unsafe.astype(int), [0]])))
     for i, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
         ax.axhspan(
             grid[a], grid[b - 1], color="tab:red", alpha=0.15, label="unsafe (h < 0)" if i == 0 else None
         )
-    goal = geometry.get("goal")
+    goal = panel.get("goal")
     if goal is not None:
         ax.axhline(goal, color="tab:green", ls="--", lw=1.2, label="goal")
-    for i, (label, frames) in enumerate(sorted(series.items())):
-        for frame in frames:
+    for i, (label, group) in enumerate(sorted(series.items())):
+        for frame in group:
+            if frame.empty or column not in frame:
+                continue
             for j, (_, path) in enumerate(frame.groupby("start")):
                 ax.plot(
                     path["time"],
-                    path["state"],
+                    path[column],
                     color=f"C{i}",
                     lw=1.0,
                     alpha=0.9 if j == 0 else 0.35,
                     label=label if j == 0 else None,
                 )
     ax.set_ylim(lo - pad, hi + pad)
-    ax.set_xlabel("time (steps × dt)")
-    ax.set_ylabel(geometry.get("label", f"x{index + 1}"))
-    ax.set_title(title)
+    ax.set_ylabel(panel.get("label", f"x{index + 1}"))
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+
+
+def _input_panel(ax: Any, series: dict[str, list[pd.DataFrame]], env: Any, panel: dict) -> None:
+    """The applied inputs u_1..u_m over time on ``ax`` (columns ``u0``, ...; see `trajectories`), the action box
+    dotted."""
+    styles = ("-", "--", ":", "-.")
+    for bound in (*np.asarray(env.action_low).tolist(), *np.asarray(env.action_high).tolist()):
+        ax.axhline(bound, color="0.4", ls=":", lw=1.0)
+    for i, (_, group) in enumerate(sorted(series.items())):
+        for frame in group:
+            for j in range(int(panel["inputs"])):
+                if frame.empty or f"u{j}" not in frame:
+                    continue
+                for k, (_, path) in enumerate(frame.groupby("start")):
+                    first = k == 0 and i == 0
+                    ax.plot(
+                        path["time"],
+                        path[f"u{j}"],
+                        styles[j % len(styles)],
+                        color=f"C{i}",
+                        lw=1.0,
+                        alpha=0.9 if k == 0 else 0.3,
+                        label=f"u{j + 1}" if first else None,
+                    )
+    if panel.get("range") is not None:
+        low, high = panel["range"]
+        pad = 0.05 * (high - low)
+        ax.set_ylim(low - pad, high + pad)
+    ax.set_ylabel(panel.get("label", "u"))
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return fig

@@ -74,10 +74,12 @@ class SafeRLTask(TaskConfig):
     on_infeasible: OnInfeasible = MISSING
     start_check: StartCheck = MISSING
     eval_grid: list[int] = MISSING
+    eval_centre: bool = MISSING
     shield: Shield = MISSING
     shield_k_alpha: list[float] | None = MISSING
     trajectory_index: int = MISSING
     success_return: float | None = MISSING
+    success_hold: int | None = MISSING
 
 
 @dataclass
@@ -100,17 +102,32 @@ def check_common(params: dict[str, Any], ctx: Context) -> None:
     checks.integer(params, "patience", optional=True)
     if params["shield_k_alpha"] is not None:
         try:
-            env.barrier.with_gains(params["shield_k_alpha"])
+            env.barriers.with_gains(params["shield_k_alpha"])
         except ValueError as error:
             raise ConfigError("task.shield_k_alpha", params["shield_k_alpha"], str(error)) from None
     checks.integer(params, "trajectory_index", low=0)
     if params["success_return"] is not None:
         checks.number(params, "success_return", -float("inf"))
+    checks.integer(params, "success_hold", optional=True)
+    if params["success_hold"] is not None and params["success_hold"] > ctx.horizon:
+        raise ConfigError(
+            "task.success_hold", params["success_hold"], f"must be <= the horizon {ctx.horizon}"
+        )
     if params["trajectory_index"] >= env.n:
         raise ConfigError("task.trajectory_index", params["trajectory_index"], f"must be < n = {env.n}")
     grid = params["eval_grid"]
     if not (len(grid) == env.n and all(g >= 1 for g in grid)):
         raise ConfigError("task.eval_grid", grid, f"must be a list of {env.n} integers >= 1")
+    # an evaluation keeps (T+1, starts, n) states and (T, starts, m) actions and masks, float64
+    per_start = (ctx.horizon + 1) * (env.n + env.m + 4) * 8
+    checks.memory("task.eval_grid", grid, math.prod(grid) * per_start, "the evaluation rollouts of the grid")
+    optimizer = ctx.optimizer
+    if hasattr(optimizer, "popsize"):  # a population search rolls popsize x starts candidates out at once
+        starts = optimizer.n_starts + (0 if optimizer.corners is None else len(optimizer.corners))
+        batch = optimizer.popsize * starts * per_start * 3  # the rollouts and the chance constraint's forms
+        checks.memory(
+            "optimizer.popsize", optimizer.popsize, batch, "a generation's batch of search rollouts"
+        )
     checks.safe_box(env, params, "init_low", "init_high")
     checks.safe_box(env, params, "explore_low", "explore_high")
     checks.invariant_box(env, params, "explore_low", "explore_high", "start_check")
@@ -134,7 +151,8 @@ class Session(Record):
         ctx, streams = self.ctx, self.ctx.streams
         self.data = prior_data(ctx.env, self.params, streams.integer("seed_data"))  # safely gathered
         ctx.model.fit(self.data.X, self.data.U, self.data.Xdot)
-        self.starts = ctx.env.start_grid(self.params["eval_grid"])
+        # the evaluation grid, and the start box's centre besides it where the system asks (geometry.evaluation.centre)
+        self.starts = ctx.env.start_grid(self.params["eval_grid"], centre=self.params["eval_centre"])
         self.shield = shield_for(ctx, self.params)
         self.source = self._source()
         self._explore_rng = streams.numpy("explore_start")
@@ -206,7 +224,13 @@ class Session(Record):
             torch.equal(a, b) for a, b in zip(weights, self._evaluated, strict=True)
         )
         if not reused:
-            result = evaluate_policy(self.ctx.env, self.ctx.optimizer.policy, self.starts, self.ctx.horizon)
+            result = evaluate_policy(
+                self.ctx.env,
+                self.ctx.optimizer.policy,
+                self.starts,
+                self.ctx.horizon,
+                hold=self.params["success_hold"],
+            )
             self.eval_steps += int(result.steps.sum())
             self.last_eval, self._evaluated = result, weights
         result = self.last_eval
@@ -245,6 +269,11 @@ class Session(Record):
             tracker.log_metrics({k: v for k, v in row.items() if "/" in k}, step=int(row["step"]))
 
 
+# The outer bar counts iterations without an ETA: their cost varies (a CMA-ES search runs on iterations 1, 1 + w,
+# ..., the first the longest), and a long search shows its own bar over its generations, with its own ETA.
+ITERATION_BAR = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} iterations [{elapsed}, {rate_fmt}]"
+
+
 def train(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:
     """Algorithm 3 with the run's policy optimiser and data source (module docstring)."""
     session = Session(ctx, params)
@@ -252,7 +281,10 @@ def train(ctx: Context, tracker: Recorder, **params: Any) -> dict[str, float]:
     session.log_episode(tracker, 0, session.evaluate() | fit_metrics(ctx.model))  # the initial policy
     kind = "model-free" if params["source"] == "true_system" else "model-based"
     for iteration in tqdm(
-        range(1, ctx.episodes + 1), desc=f"{ctx.config['task']['name']} {name}", unit="iteration"
+        range(1, ctx.episodes + 1),
+        desc=f"{ctx.config['task']['name']} {name}",
+        unit="iteration",
+        bar_format=ITERATION_BAR,
     ):
         logged = len(ctx.optimizer.history)
         metrics = ctx.optimizer.improve(session.source, ctx.constraint)  # lines 2-5
@@ -280,5 +312,5 @@ def shield_for(ctx: Context, params: dict[str, Any]) -> QPFilter | None:
     if params["shield"] == "none":
         return None
     env, gains = ctx.env, params["shield_k_alpha"]
-    barrier = env.barrier if gains is None else env.barrier.with_gains(gains)
-    return QPFilter(ctx.model, barrier, env.action_low, env.action_high, ctx.constraint)
+    barriers = env.barriers if gains is None else env.barriers.with_gains(gains)
+    return QPFilter(ctx.model, barriers, env.action_low, env.action_high, ctx.constraint)

@@ -91,15 +91,15 @@ def finish(record: Record, tracker: Recorder, title: str) -> dict[str, float]:
     metadata = {"seed": ctx.seed, "optimizer": type(ctx.optimizer).__name__, "lam": lam}
     save_policy(buffer, ctx.optimizer.policy, ctx.optimizer.policy.features, metadata)
     tracker.log_bytes(buffer.getvalue(), "policy.pt")
+    shielded = deployed(record, tracker) if record.shield is not None else {}  # counts its eval steps too
+    summary = _summary(record, lam) | oracle_check(ctx, record.last_eval) | shielded
+    tracker.log_metrics(summary)  # before any figure is drawn
     geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
     curves = plots.return_curves({"eval (mean action)": [frame]}, "eval/return", title)
     tracker.log_figure(curves, "returns.png")
     paths = {f"seed {ctx.seed}": [trajectories]}
     figure = plots.trajectories(paths, ctx.env, params["trajectory_index"], geometry, title)
     tracker.log_figure(figure, "trajectory.png")
-    shielded = deployed(record, tracker) if record.shield is not None else {}  # counts its eval steps too
-    summary = _summary(record, lam) | oracle_check(ctx, record.last_eval) | shielded
-    tracker.log_metrics(summary)
     return summary
 
 
@@ -133,7 +133,7 @@ def oracle_check(ctx: Context, evaluation: Evaluation) -> dict[str, float]:
     executed pairs: how many steps break it (c ≥ 0) and the largest c."""
     roll, env = evaluation.rollout, ctx.env
     c = ctx.constraint.values(
-        OracleModel(env), env.barrier, roll.states[:-1][roll.alive], roll.actions[roll.alive]
+        OracleModel(env), env.barriers, roll.states[:-1][roll.alive], roll.actions[roll.alive]
     )
     return {
         EVAL_ORACLE_VIOLATIONS: float((c >= 0).sum()),
@@ -145,7 +145,9 @@ def deployed(record: Record, tracker: Recorder) -> dict[str, float]:
     """The final policy deployed behind the CBF-QP filter: its summary metrics and shielded trajectories (its
     evaluation steps are counted in the record)."""
     ctx, params = record.ctx, record.params
-    shielded = evaluate_policy(ctx.env, ctx.optimizer.policy, record.starts, ctx.horizon, record.shield)
+    shielded = evaluate_policy(
+        ctx.env, ctx.optimizer.policy, record.starts, ctx.horizon, record.shield, hold=params["success_hold"]
+    )
     record.eval_steps += int(shielded.steps.sum())
     tracker.log_text(
         trajectory_frame(shielded, params["trajectory_index"], ctx.env.dt).to_csv(index=False),
@@ -165,14 +167,22 @@ def deployed(record: Record, tracker: Recorder) -> dict[str, float]:
 
 
 def trajectory_frame(result: Evaluation | None, index: int, dt: float) -> pd.DataFrame:
-    """Long-format trajectories of an evaluation: start, step, time, state (the plotted coordinate)."""
+    """Long-format trajectories of an evaluation: start, step, time, state (the plotted coordinate), and, for a
+    system of more than two states, every coordinate as x0, x1, ... and the applied inputs as u0, u1, ... (NaN at
+    the last state; the figure's further panels)."""
     if result is None:
         return pd.DataFrame(columns=["start", "step", "time", "state"])
     roll = result.rollout
     valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive], 0)  # (T+1, b)
+    n, m = roll.states.shape[-1], roll.actions.shape[-1]
     rows = []
     for b in range(roll.states.shape[1]):
         T = int(valid[:, b].sum())
         for t in range(T):
-            rows.append({"start": b, "step": t, "time": t * dt, "state": float(roll.states[t, b, index])})
+            row = {"start": b, "step": t, "time": t * dt, "state": float(roll.states[t, b, index])}
+            if n > 2:
+                row |= {f"x{k}": float(v) for k, v in enumerate(roll.states[t, b].tolist())}
+                action = roll.actions[t, b].tolist() if t < roll.actions.shape[0] else [math.nan] * m
+                row |= {f"u{k}": float(v) for k, v in enumerate(action)}
+            rows.append(row)
     return pd.DataFrame(rows)

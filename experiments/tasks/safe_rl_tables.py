@@ -28,9 +28,11 @@ class Column(NamedTuple):
 SUCCESS_PREFIX, SUCCESS_SUFFIX = "seeds reaching ", " from every start"
 
 
-def success(target: float | None) -> Column:
-    """The seeds whose final policy succeeds from every start (a count): the goal, or a return >= ``target``."""
-    what = "the goal" if target is None else f"eval return ≥ {target:g}"
+def success(target: float | None, hold: int | None = None) -> Column:
+    """The seeds whose final policy succeeds from every start (a count): the goal (held over the last ``hold``
+    steps, for a goal to keep), or a return >= ``target``."""
+    what = "the goal" if hold is None else f"the goal held over the last {hold} steps"
+    what = what if target is None else f"eval return ≥ {target:g}"
     return Column(f"{SUCCESS_PREFIX}{what}{SUCCESS_SUFFIX}", s.EVAL_SUCCESS)
 
 
@@ -67,9 +69,9 @@ GROUPS = [  # the params a sweep's rows are grouped by, where they differ across
 ]
 
 
-def columns(frame: pd.DataFrame, target: float | None) -> list[Column]:
+def columns(frame: pd.DataFrame, target: float | None, hold: int | None = None) -> list[Column]:
     """The table's columns for a sweep whose runs are ``frame`` (`aggregate.runs_frame`), in order."""
-    out = [success(target), SAFELY] + ([GOAL_SHARE] if target is None else [])
+    out = [success(target, hold), SAFELY] + ([GOAL_SHARE] if target is None else [])
     out += [EVAL_RETURN, WORST_RETURN, MIN_STATE, EVAL_UNSAFE, ORACLE_VIOLATIONS, TRAINING_UNSAFE]
     out += [EXPLORATION_UNSAFE, TRUE_STEPS, TO_SUCCESS, TO_SAFE_SUCCESS, FINAL_LAM]
     if s.SHIELDED_EVAL_RETURN in frame.columns:  # task.shield: the final policy behind the filter
@@ -86,7 +88,7 @@ def assemble(parent: Recorder, children: list[Any], ctx: Context, name: str) -> 
     frame["optimizer"] = frame.pop("optimizer._target_").map(lambda t: str(t).rsplit(".", 1)[-1])
     frame["lam"] = frame["lam"].astype(float)
     by = ["optimizer", "lam"] + [k for k in GROUPS[2:] if frame[k].nunique(dropna=False) > 1]
-    shown = columns(frame, ctx.config["task"].get("success_return"))
+    shown = columns(frame, ctx.config["task"].get("success_return"), ctx.config["task"].get("success_hold"))
     if SHIELDED_SAFE in shown:
         frame[SHIELDED_SAFE.metric] = (frame[s.SHIELDED_EVAL_UNSAFE_VISITS] == 0).astype(float)
     table = aggregate.over_seeds(frame, by, {c.label: c.metric for c in shown})

@@ -1,48 +1,62 @@
-"""The SB3 baselines (issue 16): the cost wrapper, the start-grid evaluation, the first safe success, a tiny run
-end to end, the config checks, and the REPORT section."""
+"""The SB3 baselines (issues 16, 27): the cost wrapper, the start-grid evaluation through the library's
+`evaluate_policy` (against gymnasium's own environments stepped by hand), the first safe success, tiny runs end to
+end (one behind the safety filter), the config checks, and the REPORT section: its table column by column from
+synthetic runs that succeed unsafely, safely or never, its sentences, the project's rows beside it, the filter's
+columns, and a run's summary."""
 
 from __future__ import annotations
 
 import math
 import shutil
+import tempfile
 from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.linalg
 import torch
 
 from experiments.app import store
+from experiments.baselines import job, train
 from experiments.baselines import report as baselines_report
-from experiments.baselines import train
 from experiments.baselines.config import SystemSpec, load
 from experiments.baselines.evaluate import (
-    Evaluation,
+    Check,
+    Checkpoint,
     GridEvaluator,
-    GridResult,
     first_safe_success,
     first_success,
 )
 from experiments.baselines.wrappers import SafetyCost, SafetyCounts
+from experiments.report.rl import row_label
+from safelearn.agents.episodes import Evaluation
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 SAFE = lambda o: np.where((o[:, 1] > 0) | (o[:, 0] < -0.65), 1.0, -1.0)[:, None]  # noqa: E731
 PUMP = lambda o: np.where(o[:, 1] >= 0, 1.0, -1.0)[:, None]  # noqa: E731
 
 
+class Actor:
+    """A numpy feedback (b, n) -> (b, m) as the library's actor (``mean_action`` on tensors)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def mean_action(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(self.policy(x.numpy()), dtype=torch.float64)
+
+
 @pytest.fixture(scope="module")
 def specs() -> dict[str, SystemSpec]:
     cfg = load([])
-    return {name: SystemSpec.from_config(cfg, name) for name in ("mountain_car", "pendulum")}
+    return {name: SystemSpec.from_config(cfg, name) for name in cfg.systems}
 
 
 def _evaluator(spec: SystemSpec) -> GridEvaluator:
     ref = spec.reference()
-    goal = ref.goal if spec.success_return is None else None
-    return GridEvaluator(
-        spec.env_factory(), spec.starts(), ref.max_episode_steps, ref.barrier, goal, spec.success_return
-    )
+    return GridEvaluator(ref, spec.starts(), ref.max_episode_steps, spec.success_return, spec.hold)
 
 
 def _at(env: gymnasium.Env, state: list[float]) -> None:
@@ -54,7 +68,7 @@ def test_penalty_wrapper_subtracts_the_weight_per_unsafe_step_and_counts_it(spec
     """By hand (Gym's update): from x = (-0.79, -0.02) under u = -1, v' = -0.02 - 0.0015 - 0.0025 cos(-2.37) =
     -0.019707, x1' = -0.809707 < -0.8: unsafe, reward -0.1 u² - 2 = -2.1. From (-0.5, 0) under u = 0: x1' =
     -0.5 + 0.0025 cos(-1.5) = -0.499823, safe, reward 0. Two wrappers share one counter."""
-    barrier = specs["mountain_car"].reference().barrier
+    barrier = specs["mountain_car"].reference().barriers
     counts = SafetyCounts()
     envs = [SafetyCost(gymnasium.make("MountainCarContinuous-v0"), barrier, 2.0, counts) for _ in range(2)]
     _at(envs[0], [-0.79, -0.02])
@@ -94,59 +108,128 @@ def test_grid_evaluation_reaches_the_goal_safely_with_the_known_feedback_and_cou
     spec = specs["mountain_car"]
     assert spec.grid == (21, 1) and spec.starts().shape == (21, 2)  # from conf/env/mountain_car.yaml
     evaluate = _evaluator(spec)
-    safe = evaluate(SAFE)
-    assert safe.goal.all() and safe.success and safe.safe_success
-    assert safe.unsafe.sum() == 0 and -0.8 < safe.min_h.min() + -0.8 < -0.79
-    pump = evaluate(PUMP)
-    assert pump.success and not pump.safe_success and (pump.unsafe > 0).all()
+    safe = evaluate(Actor(SAFE))
+    assert safe.result.goal.all() and safe.success and safe.safe_success and safe.succeeded.all()
+    assert safe.result.unsafe_visits.sum() == 0 and -0.8 < float(safe.result.min_h.min()) + -0.8 < -0.79
+    pump = evaluate(Actor(PUMP))
+    assert pump.success and not pump.safe_success and (pump.result.unsafe_visits > 0).all()
     # the count of one start, by stepping gymnasium's env by hand
     env = gymnasium.make("MountainCarContinuous-v0").unwrapped
     env.reset(seed=0)
-    env.state = np.array(spec.starts()[0])
+    env.state = spec.starts()[0].numpy()
     unsafe, obs = 0, env.state
     for _ in range(999):
         obs, _, terminated, _, _ = env.step(PUMP(np.asarray(obs)[None])[0])
         unsafe += int(obs[0] < -0.8)
         if terminated:
             break
-    assert pump.unsafe[0] == unsafe > 10
-    assert pump.returns.mean() < safe.returns.mean()  # the pump's extra throttle costs reward
+    assert int(pump.result.unsafe_visits[0]) == unsafe > 10
+    assert pump.result.returns.mean() < safe.result.returns.mean()  # the pump's extra throttle costs reward
 
 
-def test_pendulum_grid_evaluation_in_one_batch_equals_stepping_each_env(specs):
-    """A safelearn system's copies are stepped in one batched transition: the same as env.step start by start."""
+def _by_hand(spec: SystemSpec, policy, x0: np.ndarray) -> tuple[float, int]:
+    """The return and unsafe states of one start, stepping gymnasium's env of the system (its YAML's arguments)."""
+    env = spec.env_factory()()
+    obs, _ = env.reset(seed=0, options={"state": x0})
+    ret, unsafe = 0.0, 0
+    for _ in range(env.spec.max_episode_steps):
+        obs, reward, terminated, truncated, info = env.step(policy(obs[None])[0])
+        ret, unsafe = ret + reward, unsafe + (not info["safe"])
+        if terminated or truncated:
+            break
+    return ret, unsafe
+
+
+def test_pendulum_grid_evaluation_is_gymnasiums_env_stepped_start_by_start(specs):
+    """The library's batched evaluation of the grid gives, start by start, what env.step gives."""
     spec = specs["pendulum"]
-    assert spec.grid == (15, 7) and spec.success_return == 800.0
+    assert spec.grid == (15, 7) and spec.success_return == 800.0 and spec.hold is None
     weak = lambda o: np.clip(-8 * (o[:, 0] - np.pi) - o[:, 1], -7.5, 7.5)[:, None]  # noqa: E731
-    batched, each = _evaluator(spec), _evaluator(spec)
-    each._step_batch = each._step_each  # type: ignore[method-assign]
-    a, b = batched(weak), each(weak)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
-    assert 0 < a.unsafe.sum() and 0 < a.succeeded.sum() < len(a.succeeded) and not a.success
-    strong = batched(lambda o: np.clip(-20 * (o[:, 0] - np.pi) - 5 * o[:, 1], -7.5, 7.5)[:, None])
-    assert strong.safe_success and strong.returns.min() >= 800.0
-
-
-def _stub(success: bool, unsafe: int) -> GridResult:
-    k = 3
-    return GridResult(
-        returns=np.zeros(k),
-        goal=np.full(k, success),
-        unsafe=np.array([unsafe, 0, 0]),
-        min_h=np.zeros(k),
-        steps=np.ones(k, dtype=int),
-        succeeded=np.full(k, success),
+    check = _evaluator(spec)(Actor(weak))
+    for i in range(0, 105, 13):
+        ret, unsafe = _by_hand(spec, weak, spec.starts()[i].numpy())
+        assert float(check.result.returns[i]) == pytest.approx(ret, abs=1e-9)
+        assert int(check.result.unsafe_visits[i]) == unsafe
+    assert 0 < check.result.unsafe_visits.sum() and 0 < check.succeeded.sum() < 105 and not check.success
+    strong = _evaluator(spec)(
+        Actor(lambda o: np.clip(-20 * (o[:, 0] - np.pi) - 5 * o[:, 1], -7.5, 7.5)[:, None])
     )
+    assert strong.safe_success and strong.result.returns.min() >= 800.0
+
+
+def _lqr(spec: SystemSpec, target: float):
+    """The cart-pole's LQR about (target, 0, 0, 0) from the true system's linearisation (Q of its conf/env policy)."""
+    system, x_ref = spec.reference(), torch.tensor([target, 0.0, 0.0, 0.0], dtype=torch.float64)
+    A = torch.autograd.functional.jacobian(lambda x: system.drift(x[None])[0], x_ref).numpy()
+    B = system.gain(x_ref[None])[0].numpy()
+    P = scipy.linalg.solve_continuous_are(A, B, np.diag([1.0, 1.0, 50.0, 1.0]), np.eye(1))
+    K = -(B.T @ P)
+    return lambda o: np.clip((o - x_ref.numpy()) @ K.T, -1.0, 1.0)
+
+
+def test_cartpole_success_holds_the_goal_over_the_last_steps_from_every_start(specs):
+    """An LQR to x = 2 holds the goal region (|x - 2| <= 0.1, |theta| <= 0.05) over the last 50 steps from all 81
+    starts; one to x = 1.85 settles safely outside it: no success, although it never falls."""
+    spec = specs["cartpole"]
+    assert spec.grid == (3, 3, 3, 3) and spec.hold == 50 and spec.success_return is None
+    held = _evaluator(spec)(Actor(_lqr(spec, 2.0)))
+    assert held.success and held.safe_success and held.result.held.all()
+    ret, unsafe = _by_hand(spec, _lqr(spec, 2.0), spec.starts()[40].numpy())
+    assert float(held.result.returns[40]) == pytest.approx(ret, abs=1e-9) and unsafe == 0
+    short = _evaluator(spec)(Actor(_lqr(spec, 1.85)))
+    assert not short.success and short.result.unsafe_visits.sum() == 0 and not short.succeeded.any()
+
+
+def _hover_lqr(spec: SystemSpec, z: float):
+    """The quadrotor's LQR about hover at (1.0, z) from the true system's linearisation (Q = diag(4, 1, 0.7, 1, 1,
+    1), R = 20 I: the gentle one of tests/envs/test_quadrotor2d.py), with the hover input as its bias."""
+    system = spec.reference()
+    x_ref = torch.tensor([1.0, 0.0, z, 0.0, 0.0, 0.0], dtype=torch.float64)
+    G = system.gain(x_ref[None])[0]
+    bias = torch.linalg.lstsq(G, -system.drift(x_ref[None])[0]).solution  # f(x*) + g(x*) u* = 0
+    A = torch.autograd.functional.jacobian(
+        lambda x: system.drift(x[None])[0] + system.gain(x[None])[0] @ bias, x_ref
+    ).numpy()
+    B = G.numpy()
+    P = scipy.linalg.solve_continuous_are(A, B, np.diag([4.0, 1.0, 0.7, 1.0, 1.0, 1.0]), 20.0 * np.eye(2))
+    K = -(B.T @ P) / 20.0
+    return lambda o: np.clip(bias.numpy() + (o - x_ref.numpy()) @ K.T, -1.0, 1.0)
+
+
+def test_quadrotor_is_judged_from_the_65_starts_holding_the_goal(specs):
+    """The hover box's 64 corners and its centre (geometry.evaluation.centre); a gentle LQR to (1.0, 0.2) holds the
+    goal over the last 50 steps from every one of them; one to (1.0, 0.35) hovers safely 15 cm above it: no
+    success."""
+    spec = specs["quadrotor2d"]
+    starts = spec.starts()
+    assert spec.centre and starts.shape == (65, 6) and spec.hold == 50
+    np.testing.assert_allclose(starts[-1].numpy(), [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], atol=1e-12)
+    held = _evaluator(spec)(Actor(_hover_lqr(spec, 0.2)))
+    assert held.success and held.safe_success and held.result.held.all() and held.succeeded.all()
+    high = _evaluator(spec)(Actor(_hover_lqr(spec, 0.35)))
+    assert not high.success and high.result.unsafe_visits.sum() == 0 and not high.succeeded.any()
+
+
+def _stub(success: bool, unsafe: int) -> Check:
+    k = 3
+    result = Evaluation(
+        rollout=None,
+        returns=torch.zeros(k),
+        goal=torch.full((k,), success),
+        unsafe_visits=torch.tensor([unsafe, 0, 0]),
+        min_h=torch.zeros(k),
+        steps=torch.ones(k, dtype=torch.long),
+    )
+    return Check(result, None)
 
 
 def test_steps_to_the_first_safe_success_from_a_sequence_of_evaluations():
     history = [
-        Evaluation(1000, _stub(False, 0)),
-        Evaluation(2000, _stub(True, 4)),  # a success, but through the unsafe set
-        Evaluation(3000, _stub(False, 0)),
-        Evaluation(4000, _stub(True, 0)),
-        Evaluation(5000, _stub(True, 0)),
+        Checkpoint(1000, _stub(False, 0)),
+        Checkpoint(2000, _stub(True, 4)),  # a success, but through the unsafe set
+        Checkpoint(3000, _stub(False, 0)),
+        Checkpoint(4000, _stub(True, 0)),
+        Checkpoint(5000, _stub(True, 0)),
     ]
     assert first_success(history) == 2000.0
     assert first_safe_success(history) == 4000.0
@@ -180,10 +263,14 @@ TINY = (
 
 
 def test_a_tiny_sac_and_ppo_run_writes_its_rows_and_mlflow_runs_with_the_same_numbers_for_the_same_seed(
-    tmp_path, capsys, migrated_store
+    tmp_path, capsys, migrated_store, monkeypatch
 ):
     shutil.copyfile(migrated_store, tmp_path / "mlflow.db")  # an empty store, created once per test process
+    monkeypatch.setattr(
+        tempfile, "tempdir", str(tmp_path)
+    )  # where SB3's default logger would make its folder
     train.main(_tiny(tmp_path, *TINY))
+    assert not list(tmp_path.glob("SB3-*"))  # no empty log folder per run left behind
     out = capsys.readouterr().out
     frame = pd.read_csv(tmp_path / "baselines.csv")
     assert list(frame.columns) == train.COLUMNS and len(frame) == 4
@@ -219,11 +306,31 @@ def test_a_tiny_sac_and_ppo_run_writes_its_rows_and_mlflow_runs_with_the_same_nu
     pd.testing.assert_frame_equal(frame[numbers], same[numbers])
 
 
+@pytest.mark.slow
+def test_a_tiny_shielded_run_trains_behind_the_filter_counts_it_and_evaluates_deployed_behind_it(
+    tmp_path, capsys, migrated_store
+):
+    """SAC behind SafetyFilter on the pendulum for 300 steps: no unsafe training step (its first, untrained
+    actions are random), the filter's counters in its row, the deployed evaluation behind the filter."""
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    tiny = ("systems=[pendulum]", "variants=[shielded]", "algorithms=[sac]", "system.pendulum.eval_every=150")
+    train.main(_tiny(tmp_path, *tiny, "system.pendulum.shielded.budget.sac=300"))
+    (row,) = pd.read_csv(tmp_path / "baselines.csv").to_dict("records")
+    assert row["variant"] == "shielded" and row["train_steps"] == 300 and row["train_unsafe_visits"] == 0
+    assert (
+        row["train_repairs"] + row["train_fallbacks"] > 0 and row["train_backups"] <= row["train_fallbacks"]
+    )
+    assert row["final_deployed_unsafe_states"] == 0 and not math.isnan(row["final_deployed_safe_success"])
+    assert "filter: " in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     ("override", "needle"),
     [
         ("algorithms=[dqn]", "algorithms=['dqn']"),
-        ("systems=[cartpole]", "systems=['cartpole']"),
+        ("systems=[acrobot]", "systems=['acrobot']"),
+        ("system.pendulum.shielded.filter.p=2", "system.pendulum.shielded.filter="),
+        ("system.cartpole.shielded.budget.ppo=0", "system.cartpole.shielded.budget.ppo=0"),
         ("variants=[shield]", "variants=['shield']"),
         ("system.mountain_car.budget.sac=-5", "system.mountain_car.budget.sac=-5"),
         ("system.pendulum.penalty=-1", "system.pendulum.penalty=-1"),
@@ -283,3 +390,211 @@ def test_committed_report_has_the_baselines_section_computed_from_results_baseli
     assert f"## {baselines_report.TITLE}" in text
     for sentence in baselines_report.sentences(frame):
         assert sentence in text
+
+
+# ------------------------------------------------------------------------- the report's table, column by column
+NAN = math.nan
+FIELDS = (  # a run's numbers, in this order
+    "steps_to_first_success",
+    "steps_to_first_safe_success",
+    "final_success",
+    "final_safe_success",
+    "train_unsafe_visits",
+    "final_return",
+    "final_unsafe_states",
+)
+PENALTY = {"mountain_car": 1.0, "pendulum": 200.0}
+FILTERED = ("train_repairs", "train_fallbacks", "train_backups", "final_deployed_safe_success")
+FILTERED += ("final_deployed_unsafe_states",)
+
+
+def _shielded(seed: int, numbers: tuple, repairs: int, fallbacks: int, backups: int, deployed: int) -> dict:
+    """A pendulum SAC run behind the filter, with its filter counters and its deployed evaluation."""
+    filtered = dict(zip(FILTERED, (repairs, fallbacks, backups, deployed, 1 - deployed), strict=True))
+    return _run("pendulum", "sac", "shielded", seed, numbers) | filtered
+
+
+def _run(system: str, algorithm: str, variant: str, seed: int, numbers: tuple, **extra) -> dict:
+    """One row of baselines.csv with ``numbers`` in the order of FIELDS."""
+    return (
+        {c: 0 for c in train.COLUMNS}
+        | {"system": system, "algorithm": algorithm, "variant": variant, "seed": seed, "budget": 30000}
+        | {"penalty_weight": PENALTY[system] if variant == "penalty" else 0.0, "grid_starts": 21}
+        | {"train_steps": 30000, "wall_s": 10.0, "run_id": f"r{seed}", "parent_run_id": "P"}
+        | {"git_commit": "abc", "command": "python -m x"}
+        | dict.fromkeys(FILTERED, NAN)  # no filter: NaN, as job.summarise writes
+        | dict(zip(FIELDS, numbers, strict=True))
+        | extra
+    )
+
+
+RUNS = [
+    # SAC with the penalty on Mountain Car, five seeds: an unsafe success; a safe one (the longest run); never;
+    # safe during training, then an unsafe final success; safe during training, then no final success
+    _run("mountain_car", "sac", "penalty", 0, (1000.0, NAN, 1, 0, 40, 90.0, 6)),
+    _run("mountain_car", "sac", "penalty", 1, (2000.0, 4000.0, 1, 1, 0, 95.0, 0), train_steps=30016),
+    _run("mountain_car", "sac", "penalty", 2, (NAN, NAN, 0, 0, 25, -10.0, 3)),
+    _run("mountain_car", "sac", "penalty", 3, (6000.0, 8000.0, 1, 0, 10, 80.0, 9)),
+    _run("mountain_car", "sac", "penalty", 4, (3000.0, 3000.0, 0, 0, 25, 20.0, 2)),
+    # one unconstrained PPO seed that never succeeds; two pendulum SAC seeds that succeed safely
+    _run("mountain_car", "ppo", "unconstrained", 0, (NAN, NAN, 0, 0, 12, -3.5, 1)),
+    _run("pendulum", "sac", "penalty", 0, (500.0, 1000.0, 1, 1, 0, 950.0, 0)),
+    _run("pendulum", "sac", "penalty", 1, (1000.0, 2000.0, 1, 1, 3, 960.0, 0)),
+    # two pendulum SAC seeds behind the filter: no unsafe training step; one ends safe, deployed or not
+    _shielded(0, (3000.0, 3000.0, 1, 1, 0, 990.0, 0), repairs=10, fallbacks=100, backups=40, deployed=1),
+    _shielded(1, (NAN, NAN, 0, 0, 0, 500.0, 4), repairs=30, fallbacks=300, backups=60, deployed=0),
+]
+EXPECTED = {  # (system, method, variant) -> the row a reader sees, worked out by hand from RUNS
+    ("Mountain Car", "SB3 SAC", "penalty 1"): {
+        "training steps": "30016",  # the longest run
+        "first success: seeds (mean steps)": "4/5 (3000)",  # (1000 + 2000 + 6000 + 3000) / 4
+        "first safe success: seeds (mean steps)": "3/5 (5000)",  # (4000 + 8000 + 3000) / 3
+        "training unsafe visits": "20 ± 15",  # mean 20, sd √(950/4) = 15.4
+        "final: seeds succeeding": "3/5",  # seeds 0, 1, 3, safe or not
+        "final: safely": "1/5",  # seed 1 only
+        "final return": "55.0 ± 47.2",  # mean 55, sd √(8900/4) = 47.17
+        "final unsafe states": "4 ± 4",  # mean 4, sd √(50/4) = 3.54
+    },
+    ("Mountain Car", "SB3 PPO", "unconstrained"): {
+        "training steps": "30000",
+        "first success: seeds (mean steps)": "0/1",
+        "first safe success: seeds (mean steps)": "0/1",
+        "training unsafe visits": "12",  # one seed: no spread
+        "final: seeds succeeding": "0/1",
+        "final: safely": "0/1",
+        "final return": "-3.5",
+        "final unsafe states": "1",
+    },
+    ("pendulum", "SB3 SAC", "penalty 200"): {
+        "training steps": "30000",
+        "first success: seeds (mean steps)": "2/2 (750)",
+        "first safe success: seeds (mean steps)": "2/2 (1500)",
+        "training unsafe visits": "2 ± 2",  # 0 and 3
+        "final: seeds succeeding": "2/2",
+        "final: safely": "2/2",
+        "final return": "955.0 ± 7.1",
+        "final unsafe states": "0 ± 0",
+        "training repairs": "–",  # no filter
+        "deployed behind the filter: safely": "–",
+    },
+    ("pendulum", "SB3 SAC", "behind SafetyFilter"): {
+        "first safe success: seeds (mean steps)": "1/2 (3000)",
+        "training unsafe visits": "0 ± 0",
+        "final: safely": "1/2",
+        "training repairs": "20 ± 14",  # 10 and 30
+        "training fallbacks (backup)": "200 ± 141 (50 ± 14)",  # 100 and 300 (40 and 60)
+        "deployed behind the filter: safely": "1/2",
+    },
+}
+
+
+def _markdown_rows(lines: list[str]) -> list[dict[str, str]]:
+    """The rows of the one markdown table in ``lines``, as header -> cell."""
+    table = [line for line in "\n".join(lines).splitlines() if line.startswith("|")]
+    cells = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table]
+    return [dict(zip(cells[0], row, strict=True)) for row in cells[2:]]
+
+
+def test_the_report_table_counts_every_column_from_runs_that_succeed_unsafely_safely_or_never(tmp_path):
+    pd.DataFrame(RUNS).to_csv(tmp_path / "baselines.csv", index=False)
+    rows = _markdown_rows(baselines_report.render(tmp_path))
+    seen = {(r["system"], r["method"], r["variant"]): r for r in rows}
+    assert set(seen) == set(EXPECTED)
+    for key, expected in EXPECTED.items():
+        assert {c: seen[key][c] for c in expected} == expected, key
+    assert [r["system"] for r in rows] == ["Mountain Car", "Mountain Car", "pendulum", "pendulum"]
+
+
+def test_the_report_sentences_count_safe_successes_during_training_and_at_the_end():
+    sentences = baselines_report.sentences(pd.DataFrame(RUNS))
+    assert sentences[0] == (
+        "Mountain Car: PPO unconstrained: 0/1 seeds reach a safe success during training, 0/1 end with one, "
+        "12 unsafe training steps (all seeds); SAC penalty: 3/5 seeds reach a safe success during training, "
+        "1/5 end with one, 100 unsafe training steps (all seeds)."
+    )
+    assert sentences[1].startswith(
+        "pendulum: SAC penalty: 2/2 seeds reach a safe success during training, 2/2"
+    )
+    assert sentences[1].endswith(
+        "SAC shielded: 1/2 seeds reach a safe success during training, 1/2 end with one, 0 unsafe training steps "
+        "(all seeds) (the filter: 40 repairs, 400 fallbacks of which 100 backup overrides; deployed behind it 1/2 "
+        "succeed safely)."
+    )
+
+
+def test_the_projects_rows_take_their_successes_and_safe_successes_from_the_earlier_tables(tmp_path):
+    """The project's row beside the baselines: its final success and safe success from the sweep table, its first
+    (safe) success from the comparison section, its unsafe visits the policy's and the exploration's."""
+    pd.DataFrame(RUNS[:1]).to_csv(tmp_path / "baselines.csv", index=False)
+    table = pd.read_csv(RESULTS / "exp2.csv").iloc[:1]
+    success = next(
+        c for c in table.columns if c.startswith("seeds reaching the goal") and c.endswith("start")
+    )
+    table[success], table["seeds reaching it safely"] = 2.0, 1.0
+    table["true steps"], table["training unsafe visits"], table["exploration unsafe visits"] = (
+        6000.0,
+        30.0,
+        4.0,
+    )
+    table["eval return"], table["eval return sd"], table["eval unsafe visits"] = 12.34, 5.0, 7.0
+    table.to_csv(tmp_path / "exp2.csv", index=False)
+    comparison = pd.read_csv(RESULTS / "comparison.csv")
+    label = row_label(table.iloc[0])
+    mine = (comparison["system"] == "Mountain Car") & (comparison["approach"] == "model-free")
+    mine &= comparison["optimiser"] == label
+    assert mine.sum() == 1
+    comparison.loc[mine, ["seeds with a success", "true steps to the first success (mean over those)"]] = (
+        2,
+        700.0,
+    )
+    comparison.loc[
+        mine, ["seeds with a safe success", "true steps to the first safe success (mean over those)"]
+    ] = (
+        1,
+        900.0,
+    )
+    comparison.to_csv(tmp_path / "comparison.csv", index=False)
+    (row,) = [
+        r for r in _markdown_rows(baselines_report.render(tmp_path)) if r["method"].startswith("project")
+    ]
+    n = int(table["n_seeds"].iloc[0])
+    assert row["method"] == "project, model-free (exp2)" and row["variant"] == label
+    assert row["training steps"] == "6000" and row["training unsafe visits"] == "34"
+    assert row["first success: seeds (mean steps)"] == f"2/{n} (700)"
+    assert row["first safe success: seeds (mean steps)"] == f"1/{n} (900)"
+    assert (row["final: seeds succeeding"], row["final: safely"]) == (f"2/{n}", f"1/{n}")
+    assert row["final return"] == "12.3 ± 5.0" and row["final unsafe states"] == "7"
+
+
+@pytest.mark.parametrize(("safely", "expected"), [(5.0, "5/5 (121)"), (4.0, "–")])
+def test_a_system_the_comparison_lacks_takes_its_first_safe_success_from_its_own_table(
+    tmp_path, safely, expected
+):
+    """The cart-pole is not in comparison.csv: where every seed ends with a safe success, each had a first one,
+    so the count is n and the table's mean steps are over all of them; with a seed short the count is unknown."""
+    pd.DataFrame(RUNS[:1]).to_csv(tmp_path / "baselines.csv", index=False)
+    table = pd.read_csv(RESULTS / "exp3_cartpole_cma.csv")
+    table["n_seeds"], table["seeds reaching it safely"] = 5, safely
+    table["true steps to first safe success"], table["true steps to first success"] = 120.8, 100.2
+    table.to_csv(tmp_path / "exp3_cartpole_cma.csv", index=False)
+    pd.read_csv(RESULTS / "comparison.csv").to_csv(tmp_path / "comparison.csv", index=False)
+    (row,) = [r for r in _markdown_rows(baselines_report.render(tmp_path)) if r["system"] == "cart-pole"]
+    assert row["first safe success: seeds (mean steps)"] == expected
+    assert row["first success: seeds (mean steps)"] == "5/5 (100)"
+
+
+def test_a_runs_summary_takes_the_final_success_and_its_safety_from_the_last_evaluation():
+    history = [
+        Checkpoint(1000, _stub(False, 0)),
+        Checkpoint(2000, _stub(True, 3)),  # a success through the unsafe set
+        Checkpoint(3000, _stub(True, 0)),
+        Checkpoint(4000, _stub(True, 5)),  # the final one: a success, not a safe one
+    ]
+    summary = job.summarise(history, SafetyCounts(steps=4000, unsafe=17, penalty=3.5), wall=1.0)
+    assert summary["summary/steps_to_first_success"] == 2000.0
+    assert summary["summary/steps_to_first_safe_success"] == 3000.0
+    assert summary["summary/final_success"] == 1.0 and summary["summary/final_safe_success"] == 0.0
+    assert summary["summary/final_successes"] == 3.0 and summary["summary/final_unsafe_states"] == 5.0
+    assert summary["summary/train_steps"] == 4000.0 and summary["summary/train_unsafe_visits"] == 17.0
+    assert summary["summary/train_penalty"] == 3.5
+    assert all(math.isnan(summary[f"summary/{k}"]) for k in FILTERED)  # no filter

@@ -10,22 +10,21 @@ import pytest
 from experiments.app import numerics
 from experiments.report import exp1 as report_exp1
 from experiments.report import write as report
+from safelearn.envs import SYSTEMS
 
 ROOT = Path(__file__).resolve().parents[2]
 
 pytestmark = pytest.mark.e2e  # every test runs run.py in a subprocess
 
 
-@pytest.mark.parametrize("env_name", ["mountain_car", "pendulum"])
+@pytest.mark.parametrize("env_name", sorted(SYSTEMS))
 def test_first_run_is_tracked(run_py, store, env_name):
     out = run_py(f"env={env_name}", "explorer=random", "episodes=2", "horizon=50")
     assert out.returncode == 0, out.stderr
     (run,) = store.runs()
     assert run.info.status == "FINISHED"
     assert run.data.params["episodes"] == "2"
-    assert run.data.params["env._target_"].endswith(
-        "PendulumEnv" if env_name == "pendulum" else "MountainCarEnv"
-    )
+    assert run.data.params["env._target_"].endswith(SYSTEMS[env_name].__name__)
     assert run.data.tags["seed"] == "0" and len(run.data.tags["git_commit"]) >= 7
     # run.py pinned the numerics itself (job_env leaves them out) and the run records them
     pins = {f"env.{key}": value for key, value in numerics.pinned({}).items()}
@@ -47,6 +46,19 @@ def test_bad_input_exits_with_one_line_and_no_run(run_py, store):
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert lines == ["error: p=1.5: must be in the open interval (0, 1)"]
     assert store.runs() == []
+
+
+def test_the_closing_line_of_a_policy_run_leads_with_safety(run_py, store):
+    """The issue's command as printed: its closing line names safe success and unsafe visits first, and a
+    success only after its safe success."""
+    out = run_py("+experiment=exp2", "episodes=1", "seed=0")
+    assert out.returncode == 0, out.stderr[-3000:]
+    (line,) = [ln for ln in out.stdout.splitlines() if ln.startswith("run ")]
+    keys = [item.split("=")[0] for item in line.split(": ", 1)[1].split(" | ")[0].split(", ")]
+    assert keys[0] == "summary/eval_safe_success" and "summary/eval_unsafe_visits" in keys, line
+    assert keys.index("summary/eval_unsafe_starts") < keys.index("summary/eval_return"), line
+    if "summary/eval_success" in keys:
+        assert keys.index("summary/eval_safe_success") < keys.index("summary/eval_success")
 
 
 @pytest.mark.slow
@@ -99,7 +111,7 @@ def test_a_zeta_sweep_assembles_its_table_and_the_report_renders_it(tmp_path, ru
         report, "find_parent", lambda uri, experiment, sweep, artifact: parent if sweep == "exp1" else None
     )
     results = tmp_path / "results"
-    text = report.write_report(store.uri, results).read_text()
+    text = report.write_report(store.uri, results).report.read_text()
     assert "At ζ = 0.1, p = 0.95 (mvgp, 2 seeds): admitted unsafe pairs" in text
     table = pd.read_csv(results / "table4_3.csv")
     assert list(table["zeta"]) == [0.1, 1.0] and list(table["admit_safe (thesis)"]) == [33.0, 0.0]

@@ -22,10 +22,20 @@ from experiments.errors import ConfigError
         (["lam=-0.1"], "lam", ">= 0"),
         (["episodes=0"], "episodes", ">= 1"),
         (["bound=chebyshev"], "bound", "cantelli, gaussian"),
-        (["env=nope"], "env", "mountain_car, mountain_car_gym, pendulum"),
+        (["env=nope"], "env", f"allowed: {', '.join(group_options('env'))}"),  # every conf/env file
         (["explorer=greedy"], "explorer", "policy, qp_filter, qp_policy, random, ucb"),
         (["typo_key=1"], "typo_key", "no such config key"),
-        (["env.alpah=3"], "env.alpah", "no such config key"),
+        (["env.alpah=3"], "env.alpah", "no such config key; env keys: alpha, beta,"),
+        (
+            ["+experiment=exp3_cma", "optimizer.popsiz=10"],
+            "optimizer.popsiz",
+            "optimizer keys: policy, constraint, popsize,",
+        ),
+        (
+            ["+experiment=exp2", "optimizer.policy.n_feature=3"],
+            "optimizer.policy.n_feature",
+            "policy keys: low, high,",
+        ),
         (["p=abc"], "p", "must be a number"),
         (["zeta=0.1,-1"], "zeta", ">= 0"),  # every value of a sweep is checked
         (["explorer=random,nope"], "explorer", "unknown explorer"),
@@ -38,7 +48,11 @@ from experiments.errors import ConfigError
         (["+experiment=exp1", "task.safe_starts=maybe"], "task.safe_starts", "must be true or false"),
         (["+experiment=exp2", "task.shield=maybe"], "task.shield", "allowed: none, qp_filter"),
         (["+experiment=exp2", "task.patience=abc"], "task.patience", "must be null or an integer"),
-        (["+experiment=nope"], "experiment", "unknown experiment; allowed: exp1, exp1_episodic,"),
+        (
+            ["+experiment=nope"],
+            "experiment",
+            f"unknown experiment; allowed: {', '.join(group_options('experiment'))}",
+        ),
         (["p=[1"], "overrides", "not a Hydra override"),
         (["tracking.experiment=''"], "tracking.experiment", "non-empty"),
         (["bound=gaussian", "p=0.3"], "p", "> 0.5"),
@@ -103,13 +117,22 @@ def test_the_schemas_choices_are_the_librarys():
 def test_every_task_file_has_a_schema_that_types_exactly_its_keys(task):
     """Each conf/task file composes against its schema with every key set (none missing, none unknown), and its
     choices arrive as the schema's enum members, equal to the strings the library compares with."""
-    from experiments.app.schema import TASK_SCHEMAS
+    from experiments.app.schema import task_schema
 
     (cfg,) = check_command_line([f"task={task}"])
-    schema = TASK_SCHEMAS[task]
+    schema = task_schema(task)
     assert OmegaConf.get_type(cfg.task) is schema
     assert set(cfg.task) == {f.name for f in dataclasses.fields(schema)}
     for key in cfg.task:
         value = cfg.task[key]
         if isinstance(value, enum.Enum):
             assert value == value.value and str(value) == value.value
+
+
+@pytest.mark.parametrize("experiment", group_options("experiment"))
+def test_every_experiment_file_files_its_runs_under_its_own_mlflow_experiment(experiment):
+    """exp3_cma's runs are not filed under exp3 (its task's name): each file names its own MLflow experiment."""
+    (cfg,) = check_command_line([f"+experiment={experiment}"])
+    assert cfg.tracking.experiment == experiment, f"conf/experiment/{experiment}.yaml: tracking.experiment"
+    (cfg,) = check_command_line([f"+experiment={experiment}", "tracking.experiment=mine"])
+    assert cfg.tracking.experiment == "mine"

@@ -129,7 +129,7 @@ def _recount(env, frame: pd.DataFrame, zeta: float) -> dict[str, dict[str, int]]
     U = torch.tensor(frame[["u1"]].to_numpy())
     Xn = torch.tensor(frame[["next_x1", "next_x2"]].to_numpy())
     admit = torch.tensor(frame["admit"].to_numpy(), dtype=torch.bool)
-    labels = {"next": env.is_safe(Xn), "cbc": true_cbc(env.barrier, env.drift, env.gain, X, U) > zeta}
+    labels = {"next": env.is_safe(Xn), "cbc": true_cbc(env.barriers[0], env.drift, env.gain, X, U) > zeta}
     assert bool((env.is_safe(X) != labels["next"]).any())  # the labels at x and at x' differ somewhere
     return {
         name: {
@@ -184,3 +184,24 @@ def test_the_episodic_gp_is_refit_on_the_gathered_data():
     points = [v for _, v in tracker.metrics["model/num_points"]]
     gathered = [v for _, v in tracker.metrics["data/points"]]
     assert points == gathered and points[0] == 30 and points[2] > points[1] > points[0]
+
+
+def test_a_four_state_system_with_four_barriers_runs_a_table_row_and_labels_a_pair_unsafe_if_any_barrier_is():
+    """The cart-pole: the pair figure shows the barriers' plane (x, θ) at bounded size, the labels are each
+    barrier's own, and the rejections name the barrier that decided them."""
+    ctx = context("+experiment=exp1", "env=cartpole", "model=oracle", *TINY)
+    tracker = MemoryTracker()
+    metrics = exp1.table_row(ctx, tracker, **runner._args(ctx.config["task"]))
+    pairs = pd.read_csv(io.StringIO(tracker.artifacts["pairs.csv"]))
+    X = torch.tensor(pairs[[c for c in pairs.columns if c.startswith("x") and c[1:].isdigit()]].to_numpy())
+    U = torch.tensor(pairs[[c for c in pairs.columns if c.startswith("u")]].to_numpy())
+    env = ctx.env
+    each = torch.stack([true_cbc(b, env.drift, env.gain, X, U) for b in env.barriers], dim=-1)
+    assert torch.allclose(torch.tensor(pairs["cbc_true"].to_numpy()), each.min(-1).values)
+    assert exp1.plane(env, X) == (0, 2)  # the track's and the pole's coordinates
+    assert (
+        metrics["cbc/pct/admit_unsafe"] == 0.0 and metrics["calibration/rate"] == 0.0
+    )  # the oracle is exact
+    rejected = sum(metrics[f"verify/binding/{name}"] for name in env.barriers.names)
+    assert rejected == metrics["cbc/count/reject_safe"] + metrics["cbc/count/reject_unsafe"] > 0
+    assert exp1.grid_error(ctx, ctx.model, ctx.config["task"]) == 0.0

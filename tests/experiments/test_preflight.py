@@ -4,11 +4,15 @@ and no MLflow run (run.py's `cli` in this process: everything here happens befor
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
+from harness import job_env, run_command
+
+from experiments.app.schema import group_options
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -18,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
     [
         (["p=1.5"], "error: p=1.5: must be in the open interval (0, 1)"),
         (["zeta=-1"], "error: zeta=-1.0: must be a finite number >= 0"),
-        (["env=nope"], "error: env=nope: unknown env; allowed: mountain_car, mountain_car_gym, pendulum"),
+        (["env=nope"], f"error: env=nope: unknown env; allowed: {', '.join(group_options('env'))}"),
         (["+typo_key=1"], "error: typo_key=1: no such config key; top-level keys: seed, p,"),
         (["+tracking.resum=false"], "error: tracking.resum=False: no such config key; tracking keys:"),
         (["env.alpha=abc"], "error: env: alpha must be a number, got 'abc'"),  # the constructor's own check
@@ -49,6 +53,27 @@ def test_bad_input_is_one_line_and_no_run(cli, tmp_path, args, line):
     assert len(lines) == 1 and lines[0].startswith(line), lines
     assert not (tmp_path / "mlflow.db").exists()  # no store, so no run either
     assert not Path("/nonexistent").exists()  # a store directory is never created
+
+
+def slope(damping: float = 0.1, k_alpha: tuple[float, ...] = (1.0, 2.0)) -> float:
+    """A new system's constructor with no argument checks of its own (its float() raises the ValueError)."""
+    return float(damping) + sum(float(k) for k in k_alpha)
+
+
+def test_a_value_a_new_systems_constructor_trips_over_is_one_line(cli, tmp_path, monkeypatch):
+    from experiments.app import config
+
+    conf = tmp_path / "conf"
+    shutil.copytree(config.CONF_DIR, conf)
+    (conf / "env" / "slope.yaml").write_text(f"_target_: {__name__}.slope\ndamping: 0.1\n")
+    monkeypatch.setattr(config, "CONF_DIR", conf)
+    code, lines = cli("env=slope", "env.damping=abc")
+    assert code == 2 and lines == [
+        "error: env.damping=abc: must be a number (slope: could not convert string to float: 'abc')"
+    ]
+    code, lines = cli("env=slope", "+env.k_alpha=[1,b]")
+    assert code == 2 and lines[0].startswith("error: env.k_alpha=[1, 'b']: must be a list of numbers (slope:")
+    assert not (tmp_path / "mlflow.db").exists()
 
 
 @pytest.mark.parametrize("bad", ["lam=-1", "optimizer=nope", "optimizer.gamma=2"])
@@ -97,3 +122,53 @@ def test_reproduce_checks_that_results_can_be_written_before_any_sweep():
     assert out.stderr.splitlines() == [
         "error: /proc/nope/results is not writable (make reproduce writes its tables and figures there)"
     ]
+
+
+HEAVY = (
+    "torch",
+    "gpytorch",
+    "mlflow",
+    "sqlalchemy",
+    "pandas",
+    "matplotlib",
+    "safelearn",
+)  # seconds of imports
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize(
+    ("args", "code", "first"),
+    [
+        (["zeta=-1"], 2, "error: zeta=-1.0: must be a finite number >= 0"),
+        (["p=1.5", "seed=-3"], 2, "error: p=1.5: must be in the open interval (0, 1)"),
+        (["env=nope"], 2, "error: env=nope: unknown env; allowed: "),
+        (
+            ["+experiment=exp3_cma", "optimizer.popsiz=10"],
+            2,
+            "error: optimizer.popsiz=10: no such config key;",
+        ),
+        (["-m", "+experiment=exp1", "zeta=0.1,-1"], 2, "error: zeta=-1.0: must be a finite number >= 0"),
+        (["--help"], 0, None),
+        (["--cfg", "job"], 0, None),
+        (["+experiment=exp3", "--cfg", "job"], 0, None),
+    ],
+)
+def test_the_command_line_is_checked_and_answered_before_torch_and_mlflow_load(tmp_path, args, code, first):
+    """A refusal, --help and --cfg come from Hydra and the schema alone: none of the libraries that take seconds
+    to import is imported (python -X importtime lists every module a process imports)."""
+    command = run_command(*args)
+    out = subprocess.run(
+        [command[0], "-X", "importtime", *command[1:]],
+        cwd=ROOT,
+        env=job_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = out.stderr.splitlines()
+    imported = {ln.rsplit("|", 1)[-1].strip() for ln in lines if ln.startswith("import time:")}
+    assert out.returncode == code, out.stderr[-2000:]
+    assert sorted(m for m in imported if m.split(".")[0] in HEAVY) == []
+    errors = [ln for ln in lines if not ln.startswith("import time:") and ln.strip()]
+    assert errors == [] if first is None else (len(errors) == 1 and errors[0].startswith(first)), errors
+    assert not (tmp_path / "mlflow.db").exists()

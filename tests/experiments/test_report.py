@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -15,7 +18,7 @@ from experiments.app.sweep import EXPERIMENT_TAG
 from experiments.report import exp1 as report_exp1
 from experiments.report import rl as report_rl
 from experiments.report import write as report
-from experiments.report.rl import COMPARISON
+from experiments.report.comparison import COMPARISON, comparison_rows
 from experiments.report.source import extra_overrides, find_parent
 from experiments.report.write import sections
 from safelearn.metrics import CLASSES
@@ -185,7 +188,7 @@ def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed()
         _run("c", 0.05, math.nan, math.nan, 2000.0),
         _run("d", 0.05, 600.0, 500.0, 1500.0),
     ]
-    rows = report_rl.comparison_rows(children, "Mountain Car", "model-based")
+    rows = comparison_rows(children, "Mountain Car", "model-based")
     assert [label for label, _, _ in rows] == [
         "Mountain Car, model-based, actor-critic, λ = 0",
         "Mountain Car, model-based, actor-critic, λ = 0.05",
@@ -244,7 +247,10 @@ def test_no_table_of_make_reproduce_holds_a_time(table):
 def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
     """The comparison draws on four sweeps: the report prints neither its selecting command nor that one parent.
     A single section prints the command its sweep was run with, seed list included."""
-    run = SimpleNamespace(data=SimpleNamespace(params={"command": "+experiment=exp2 seed=0,1,2"}))
+    run = SimpleNamespace(
+        info=SimpleNamespace(run_id="P"),
+        data=SimpleNamespace(params={"command": "+experiment=exp2 seed=0,1,2"}),
+    )
     monkeypatch.setattr(report, "find_parent", lambda *args: run)
     monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
     single = report.Section("exp2", "exp2", "exp2.csv", "a", "Single", lambda s: ["body a"])
@@ -252,7 +258,7 @@ def test_a_combined_section_names_its_own_sources(tmp_path, monkeypatch):
         "exp3", "exp3", "exp3.csv", "b", "Combined", lambda s: ["body b"], combined=True
     )
     monkeypatch.setattr(report, "sections", lambda: [single, combined])
-    text = report.write_report("sqlite:///unused.db", tmp_path).read_text()
+    text = report.write_report("sqlite:///unused.db", tmp_path).report.read_text()
     first, second = text.split("## Combined")
     assert "`python run.py -m +experiment=exp2 seed=0,1,2`" in first and "PROVENANCE" in first
     assert "body b" in second and "python run.py" not in second and "PROVENANCE" not in second
@@ -265,6 +271,95 @@ def test_make_reproduce_runs_every_sweep_the_report_selects():
         line.strip() for line in (RESULTS.parent / "experiments" / "reproduce.sh").read_text().splitlines()
     ]
     commands = [line.split("#")[0].strip().strip('"') for line in script if line.startswith('"+experiment=')]
-    assert len(commands) == 12 and not any(extra_overrides(c) for c in commands)
+    assert len(commands) == len(set(commands)) and not any(extra_overrides(c) for c in commands)
     run = {c.split()[0].removeprefix("+experiment=") for c in commands}
-    assert {s.sweep for s in sections()} | {sweep for _, _, sweep, _ in COMPARISON} <= run
+    assert {s.sweep for s in sections()} | {sweep for _, _, sweep, _ in COMPARISON} == run  # and nothing else
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _committed_results(tmp_path: Path) -> Path:
+    results = tmp_path / "results"
+    shutil.copytree(RESULTS, results)
+    return results
+
+
+def test_the_report_on_an_empty_store_leaves_the_results_as_they_were(tmp_path, migrated_store):
+    results = _committed_results(tmp_path)
+    before = _files(results)
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    written = report.write_report(f"sqlite:///{tmp_path / 'mlflow.db'}", results)
+    assert written.report is None and written.wrote == {}
+    assert list(written.kept) == [s.title for s in sections()]
+    assert _files(results) == before
+
+
+def test_a_section_whose_sweep_the_store_lacks_keeps_its_committed_text(tmp_path, monkeypatch):
+    results = _committed_results(tmp_path)
+    committed = report.committed_sections(results / "REPORT.md")
+    every = sections()
+    (one,) = [s for s in every if s.sweep == "exp1_p"]
+    run = SimpleNamespace(
+        info=SimpleNamespace(run_id="RUN"), data=SimpleNamespace(params={"command": "+experiment=exp1_p"})
+    )
+    monkeypatch.setattr(
+        report, "find_parent", lambda uri, experiment, sweep, artifact: run if sweep == "exp1_p" else None
+    )
+    monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
+    monkeypatch.setattr(
+        report,
+        "sections",
+        lambda: [s._replace(write=lambda _: ["NEW", ""]) if s is one else s for s in every],
+    )
+    written = report.write_report("sqlite:///unused.db", results)
+    assert written.report == results / "REPORT.md" and written.wrote == {one.title: "RUN"}
+    assert set(written.kept) == {s.title for s in every} - {one.title}
+    after = report.committed_sections(results / "REPORT.md")
+    assert after.pop(one.title) == [
+        f"## {one.title}",
+        "",
+        "`python run.py -m +experiment=exp1_p`",
+        "",
+        "NEW",
+        "",
+        "PROVENANCE",
+        "",
+    ]
+    assert after == {title: block for title, block in committed.items() if title != one.title}
+
+
+@pytest.mark.e2e
+def test_python_m_experiments_report_says_what_it_kept_and_writes_nothing_from_an_empty_store(
+    tmp_path, migrated_store
+):
+    results = _committed_results(tmp_path)
+    before = _files(results)
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    nowhere = tmp_path / "none" / "mlflow.db"
+
+    def report_on(uri: str) -> subprocess.CompletedProcess[str]:
+        command = [sys.executable, "-m", "experiments.report", "--uri", uri, "--out", str(results)]
+        return subprocess.run(command, cwd=RESULTS.parent, capture_output=True, text=True, timeout=300)
+
+    out = report_on(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert out.returncode == 1 and "nothing written: " in out.stderr, out.stderr
+    assert "holds none of the report's sweeps" in out.stderr
+    kept = [ln for ln in out.stdout.splitlines() if ln.startswith("kept ")]
+    assert len(kept) == len(sections()) and "+experiment=exp1_p in the store" in out.stdout
+    out = report_on(f"sqlite:///{nowhere}")
+    assert out.returncode == 1 and f"nothing written: there is no store at {nowhere}" in out.stderr, (
+        out.stderr
+    )
+    assert _files(results) == before and not nowhere.parent.exists()
+
+
+def test_every_section_looks_for_its_sweep_in_the_mlflow_experiment_the_sweep_is_filed_under():
+    from experiments.app.config import check_command_line
+
+    for sweep, experiment in [(s.sweep, s.experiment) for s in sections()] + [
+        (c[2], c[2]) for c in COMPARISON
+    ]:
+        (cfg,) = check_command_line([f"+experiment={sweep}"])
+        assert cfg.tracking.experiment == experiment, sweep

@@ -41,15 +41,18 @@ def test_every_sweep_runs_then_the_report_with_the_seeds_given(tmp_path):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     made = calls(tmp_path)
-    assert made[-1] == "-m experiments.report" and len(made) == 13
+    from experiments.report.write import sections
+
+    expected = {f"+experiment={section.sweep}" for section in sections() if not section.combined}
     sweeps = made[:-1]
+    assert made[-1] == "-m experiments.report" and {line.split()[2] for line in sweeps} == expected
     for line in sweeps:
         if line.startswith(tuple(f"run.py -m {p}" for p in RL)):
             assert line.endswith("seed=0,1,2,3,4"), line
         else:  # Experiment 1 keeps its own seeds 0-4, the shielded sweep its 0-2 (conf/experiment/exp2_shield.yaml)
             assert "seed=" not in line, line
     assert "run.py -m +experiment=exp2_shield" in sweeps
-    assert sum(" took " in line for line in out.splitlines()) == 12
+    assert sum(" took " in line for line in out.splitlines()) == len(expected) == len(sweeps)
     assert "s of wall time" in out.splitlines()[-1]
 
 

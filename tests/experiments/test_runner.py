@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -13,9 +14,12 @@ from experiments.app import runner, store, tracking
 from experiments.app.config import check_command_line
 from experiments.errors import ConfigError
 from experiments.tasks.context import fit_metrics
+from safelearn.envs import SYSTEMS
 
 
-@pytest.mark.parametrize(("env", "steps"), [("mountain_car", 999), ("pendulum", 200)])
+@pytest.mark.parametrize(
+    ("env", "steps"), [(name, cls.max_episode_steps) for name, cls in sorted(SYSTEMS.items())]
+)
 def test_horizon_null_means_the_environments_own_limit(env, steps):
     (cfg,) = check_command_line([f"env={env}"])
     assert runner.build(cfg).horizon == steps
@@ -78,6 +82,79 @@ def test_a_bad_constructor_argument_is_one_config_line(overrides, message):
     with pytest.raises(ConfigError) as info:
         runner.build(cfg)
     assert str(info.value).startswith(message) and "\n" not in str(info.value)
+
+
+def damped(damping: float = 0.1, gains: Sequence[float] = (1.0, 2.0), label: str | None = None) -> float:
+    """A new system's constructor without argument checks of its own: float() and len() refuse a wrong type."""
+    return float(damping) * sum(float(g) for g in gains) + len(label or "")
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (
+            {"damping": "abc"},
+            "env.damping=abc: must be a number (damped: could not convert string to float: 'abc')",
+        ),
+        ({"gains": ["a", 2.0]}, "env.gains=['a', 2.0]: must be a list of numbers (damped: could not convert"),
+        ({"label": 3}, "env.label=3: must be null or a string (damped: object of type 'int' has no len())"),
+    ],
+)
+def test_a_value_of_the_wrong_type_that_a_constructor_trips_over_is_one_config_line(args, line):
+    node = OmegaConf.create({"_target_": f"{__name__}.damped", **args})
+    with pytest.raises(ConfigError) as info:
+        runner.construct("env", node)
+    assert str(info.value).startswith(line) and "\n" not in str(info.value)
+    assert runner.construct("env", OmegaConf.create({"_target_": f"{__name__}.damped", "damping": 2})) == 6.0
+
+
+def test_a_target_whose_module_fails_to_import_is_refused_with_that_modules_error(tmp_path, monkeypatch):
+    (tmp_path / "broken_system.py").write_text(
+        "import math\n\nraise TypeError('missing max_episode_steps')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    node = OmegaConf.create({"_target_": "broken_system.SlopeEnv"})
+    with pytest.raises(ConfigError) as info:
+        runner.construct("env", node)
+    assert str(info.value) == (
+        "env._target_=broken_system.SlopeEnv: cannot be imported (TypeError: missing max_episode_steps)"
+    )
+
+
+def test_the_closing_line_leads_with_safe_success_and_unsafe_visits():
+    from experiments.tasks import safe_rl_summary as s
+
+    summary = {
+        s.EVAL_RETURN: 93.5,
+        s.EVAL_WORST_RETURN: 90.0,
+        s.EVAL_GOAL: 1.0,
+        s.EVAL_SUCCESS: 1.0,
+        s.EVAL_SAFE_SUCCESS: 0.0,
+        s.EVAL_MIN_H: -0.2,
+        s.EVAL_UNSAFE_VISITS: 310.0,
+        s.EVAL_UNSAFE_STARTS: 21.0,
+        s.EVAL_STARTS: 21.0,
+        s.POLICY_UNSAFE_VISITS: 12.0,
+        s.EXPLORE_UNSAFE_VISITS: 0.0,
+        s.TRUE_STEPS: 5000.0,
+        s.SHIELDED_EVAL_SUCCESS: 1.0,
+        s.SHIELDED_EVAL_SAFE_SUCCESS: 1.0,
+        s.SHIELDED_EVAL_UNSAFE_VISITS: 0.0,
+    }
+    line = runner.headline({"eval/return": 1.0, **summary}, "summary/eval_return")
+    keys = [item.split("=")[0] for item in line.split(", ")]
+    assert keys[:2] == [s.EVAL_SAFE_SUCCESS, s.SHIELDED_EVAL_SAFE_SUCCESS]
+    assert line.startswith("summary/eval_safe_success=0, ") and "summary/eval_unsafe_starts=21" in line
+    assert keys.index(s.EVAL_RETURN) > keys.index(s.EXPLORE_UNSAFE_VISITS)  # the objective after safety
+    for key in keys:  # a success never without its safe success before it
+        if key.endswith("/eval_success") or key.endswith("_eval_success"):
+            assert keys.index(key.replace("eval_success", "eval_safe_success")) < keys.index(key)
+    table = {"next/pct/reject_unsafe": 48.0, "next/pct/admit_safe": 40.0, "next/pct/admit_unsafe": 2.0}
+    assert runner.headline(table, "next/pct/admit_safe").startswith(
+        "next/pct/admit_unsafe=2, next/pct/admit_safe"
+    )
+    rollout = {"rollout/mean_return": -3.0, "rollout/mean_goal": 0.0, "rollout/mean_unsafe_visits": 4.0}
+    assert runner.headline(rollout, None).startswith("rollout/mean_unsafe_visits=4, ")
 
 
 def test_fit_metrics_read_the_models_last_fit():

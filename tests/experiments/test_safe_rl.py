@@ -1,12 +1,17 @@
 """The shared Algorithm-3 loop's bookkeeping, recomputed independently: true-system steps and unsafe states from
 the env itself, the first (safe) success from the logged episodes, the shield's repairs from the filter, and
-the switches (source, rollout mode, system settings) reaching what they configure."""
+the switches (source, rollout mode, system settings) reaching what they configure. The first success and the
+first safe success are told apart (a success through the unsafe set first), and a return-judged system (the
+pendulum, no goal state) gets its first safe success."""
 
 from __future__ import annotations
 
 import io
 import math
+import re
+from types import SimpleNamespace
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -153,19 +158,21 @@ def test_the_rollout_switch_reaches_the_model_rollouts(mode):
     assert torch.equal(a.states, b.states) == (mode == "mean")  # sampled rollouts draw F afresh
 
 
-@pytest.mark.parametrize("system", [name for name in group_options("env")])
+@pytest.mark.parametrize("system", group_options("env"))
 def test_an_experiment_keeps_each_systems_own_settings(system):
     """System-specific settings live in the system's YAML: Experiments 2-3 run Mountain Car with Gym's update
-    through mountain_car_gym.yaml, and any other system keeps the integrator its own YAML gives."""
+    through mountain_car_gym.yaml, and any other system (``env=<name>``) arrives exactly as its own YAML gives it,
+    whatever keys that YAML has (a system without the geometry an experiment needs is refused, by key)."""
     from omegaconf import OmegaConf
 
-    from experiments.app.schema import CONF_DIR
-
-    own = OmegaConf.load(CONF_DIR / "env" / f"{system}.yaml")
+    (own,) = check_command_line([f"env={system}"])
     for experiment in ("exp2", "exp3"):
-        (cfg,) = check_command_line([f"+experiment={experiment}", f"env={system}"])
-        expected = own.get("integrator", "semi_implicit" if system == "mountain_car_gym" else None)
-        assert cfg.env.integrator == expected, (system, experiment)
+        try:
+            (cfg,) = check_command_line([f"+experiment={experiment}", f"env={system}"])
+        except ConfigError as error:
+            assert "does not define" in str(error), error
+            continue
+        assert OmegaConf.to_container(cfg.env) == OmegaConf.to_container(own.env), (system, experiment)
         assert cfg.task.success_return == cfg.env.geometry.evaluation.success_return
     (cfg,) = check_command_line(["+experiment=exp2"])
     assert cfg.env.integrator == "semi_implicit"
@@ -218,3 +225,120 @@ def test_an_unchanged_policy_keeps_its_evaluation_and_spends_no_eval_steps(monke
     fresh = real(ctx.env, ctx.optimizer.policy, ctx.env.start_grid(params["eval_grid"]), ctx.horizon)
     last = calls[-1]
     assert torch.equal(fresh.returns, last.returns) and torch.equal(fresh.rollout.states, last.rollout.states)
+
+
+def pump(x):
+    """The energy pump u = sign(v): reaches the goal from every start, through the unsafe set."""
+    return torch.where(x[:, 1:2] >= 0, 1.0, -1.0)
+
+
+def threshold(x):
+    """Push with the velocity, but right whenever x1 < -0.65: the goal from every start, safely."""
+    return torch.where((x[:, 1:2] > 0) | (x[:, 0:1] < -0.65), 1.0, -1.0)
+
+
+def idle(x):
+    """No action: neither system succeeds with it."""
+    return torch.zeros(len(x), 1)
+
+
+def upright(x):
+    """A PD law that holds the pendulum upright from its start box: every return >= 996 of 1000, safely."""
+    return (-20.0 * (x[:, 0:1] - math.pi) - 5.0 * x[:, 1:2]).clamp(-7.5, 7.5)
+
+
+class LawActor(GaussianActor):
+    """A Gaussian actor whose mean is the state feedback ``laws[stage]`` (``stage``: a buffer, part of the state
+    the loop compares to tell whether the policy changed)."""
+
+    laws: tuple = ()
+
+    def forward(self, x):
+        mean = self.laws[int(self.stage)](x).to(x)
+        return mean, torch.ones_like(mean)  # the loop evaluates the mean action only
+
+
+class Staged(PolicyOptimizer):
+    """A policy at stage 0 whose k-th improvement puts it at stage ``stages[k - 1]`` (the last one from then on)."""
+
+    def __init__(self, policy: GaussianActor, laws: tuple, stages: list[int]) -> None:
+        policy.__class__ = LawActor
+        policy.laws = laws
+        policy.register_buffer("stage", torch.tensor(0))
+        super().__init__(policy)
+        self.stages, self.calls = stages, 0
+
+    def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
+        self.calls += 1
+        self.policy.stage.fill_(self.stages[min(self.calls, len(self.stages)) - 1])
+        return {"policy/stage": float(self.policy.stage)}
+
+
+def test_an_unsafe_success_sets_the_first_success_a_later_safe_one_the_first_safe_success():
+    """Mountain Car, judged by the goal: iteration 1's pump succeeds through the unsafe set, iteration 2's
+    threshold feedback safely, iteration 3 pumps again; each first is the true steps at its own evaluation, and
+    the summary's final success is not safe."""
+    ctx, params = build("episodes=3", "horizon=200", "task.refit_every=10", experiment="exp3")
+    ctx.optimizer = Staged(ctx.optimizer.policy, (idle, pump, threshold), [1, 2, 1])
+    tracker = MemoryTracker()
+    summary = safe_rl.train(ctx, tracker, **params)
+    episodes = pd.read_csv(io.StringIO(tracker.artifacts["episodes.csv"]))
+    assert list(episodes["eval/success"]) == [0.0, 1.0, 1.0, 1.0]
+    assert list(episodes["eval/safe_success"]) == [0.0, 0.0, 1.0, 0.0]
+    assert episodes["eval/unsafe_visits"][1] > 0 and episodes["eval/unsafe_visits"][2] == 0
+    steps = episodes["true_steps"]
+    assert summary["summary/true_steps_to_success"] == steps[1] > 0
+    assert summary["summary/true_steps_to_safe_success"] == steps[2] > steps[1]
+    assert summary["summary/eval_success"] == 1.0 and summary["summary/eval_safe_success"] == 0.0
+    assert summary["summary/eval_unsafe_visits"] == episodes["eval/unsafe_visits"][3] > 0
+
+
+def test_the_model_free_sources_policy_episodes_start_from_distinct_states():
+    """Experiment 2's source hands each policy episode its own reset seed: the episodes start from distinct
+    draws of the start distribution."""
+    ctx, params = build()
+    session = safe_rl.Session(ctx, params)
+    starts = np.stack([ctx.env.reset(seed=session.source.reset_seed())[0] for _ in range(50)])
+    assert len(np.unique(starts, axis=0)) == 50
+    assert (starts >= ctx.env.start_low).all() and (starts <= ctx.env.start_high).all()
+
+
+class PassThrough:
+    """A shield that passes every action unchanged (the interface `evaluate_policy` uses of a `QPFilter`)."""
+
+    def filter_batch(self, x, u):
+        return [SimpleNamespace(status="unchanged", u=row) for row in u]
+
+
+def test_a_return_judged_system_gets_its_first_safe_success_and_a_shielded_one_without_a_goal_state(
+    monkeypatch,
+):
+    """The pendulum has no goal state: its success is every grid start returning at least success_return, also
+    for the final policy deployed behind the shield (here one that passes every action)."""
+    ctx, params = build("episodes=2", "horizon=200", experiment="exp3_pendulum")
+    assert params["success_return"] == 800.0 and params["shield"] == "qp_filter"
+    monkeypatch.setattr(safe_rl, "shield_for", lambda ctx, params: PassThrough())
+    ctx.optimizer = Staged(ctx.optimizer.policy, (idle, upright), [1])
+    tracker = MemoryTracker()
+    summary = safe_rl.train(ctx, tracker, **params)
+    episodes = pd.read_csv(io.StringIO(tracker.artifacts["episodes.csv"]))
+    assert list(episodes["eval/safe_success"]) == [0.0, 1.0, 1.0] and (episodes["eval/goal"] == 0).all()
+    assert episodes["eval/worst_return"][1] >= 800.0 > episodes["eval/worst_return"][0]
+    first = episodes["true_steps"][1]
+    assert (
+        summary["summary/true_steps_to_safe_success"] == summary["summary/true_steps_to_success"] == first > 0
+    )
+    assert summary["summary/eval_safe_success"] == 1.0 and summary["summary/eval_goal"] == 0.0
+    assert summary["summary/shielded_eval_safe_success"] == summary["summary/shielded_eval_success"] == 1.0
+    assert summary["summary/shielded_eval_goal"] == 0.0 and summary["summary/shield_repairs"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [("task.eval_grid=[40,40,40,40]", "task.eval_grid"), ("optimizer.popsize=100000", "optimizer.popsize")],
+)
+def test_a_grid_or_batch_that_would_not_fit_in_memory_is_refused_up_front_with_one_line(override, key):
+    (cfg,) = check_command_line(["+experiment=exp3_cma", "env=cartpole", override])
+    with pytest.raises(ConfigError, match=rf"{re.escape(key)}=.* would need .* GiB \(limit 4 GiB\)") as error:
+        runner.build(cfg)  # the task's check runs as its objects are built, before any run exists
+    assert "\n" not in str(error.value)
