@@ -150,27 +150,38 @@ class Backups:
             return
         jet = self.model.jet(self.references)
         for j in range(self.count):
-            A, M = jet.J[j].numpy(), jet.M[j].numpy()
+            M = jet.M[j].numpy()
             f, B = M[:, 0], M[:, 1:]
-            try:
-                P = scipy.linalg.solve_continuous_are(
-                    A, B, np.diag(self.rule.lqr_q), self.rule.lqr_r * np.eye(self.system.m)
-                )
-            except (np.linalg.LinAlgError, ValueError):
-                P = None
-            u_eq = np.linalg.lstsq(B, -f, rcond=None)[0] if np.isfinite(M).all() else None
-            if P is None or u_eq is None or not np.isfinite(P).all():
-                self.gain[j], self.level[j] = (
-                    0.0,
-                    0.0,
-                )  # no stabilising gain: the centre of the box, no ellipsoid
+            P = u_eq = None
+            if np.isfinite(M).all():
+                low, high = (self.centre - self.half).numpy(), (self.centre + self.half).numpy()
+                u_eq = np.clip(np.linalg.lstsq(B, -f, rcond=None)[0], low, high)
+                A = jet.J[j].numpy() + self._input_jacobian(self.references[j], torch.as_tensor(u_eq))
+                try:
+                    P = scipy.linalg.solve_continuous_are(
+                        A, B, np.diag(self.rule.lqr_q), self.rule.lqr_r * np.eye(self.system.m)
+                    )
+                except (np.linalg.LinAlgError, ValueError):
+                    P = None
+            if P is None or not np.isfinite(P).all():  # no stabilising gain: the box's centre, no ellipsoid
+                self.gain[j], self.u_eq[j], self.level[j] = 0.0, self.centre, 0.0
                 continue
             self.gain[j] = torch.as_tensor(-(B.T @ P) / self.rule.lqr_r)
-            self.u_eq[j] = torch.clamp(
-                torch.as_tensor(u_eq), self.centre - self.half, self.centre + self.half
-            )
+            self.u_eq[j] = torch.as_tensor(u_eq)
             self.P[j] = torch.as_tensor(P)
             self.level[j] = self._level(j)
+
+    def _input_jacobian(self, r: Tensor, u_eq: Tensor) -> np.ndarray:
+        """∂(G(x)u_eq)/∂x at the reference r, (n, n), G the mean's input columns: with the drift's Jacobian the
+        linearisation at the equilibrium input (the thrust that tilts with the quadrotor is half of it; zero at
+        u_eq = 0), by central differences of the model's mean (the oracle's mean carries no autograd graph)."""
+        n = self.system.n
+        if not bool(u_eq.any()):
+            return np.zeros((n, n))
+        step = 1e-6 * torch.clamp(r.abs(), min=1.0)  # (n,)
+        probes = torch.cat([r + torch.diag(step), r - torch.diag(step)])  # (2n, n)
+        xdot = self.model.mean(probes)[:, :, 1:] @ u_eq.to(r)  # (2n, n)
+        return ((xdot[:n] - xdot[n:]) / (2 * step[:, None])).T.numpy()
 
     def _level(self, j: int) -> float:
         """c_j: the ellipsoid (x − r)ᵀP(x − r) ≤ c inside the barriers linearised at r (half their distance) and

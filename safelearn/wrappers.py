@@ -78,7 +78,9 @@ class SystemDefaults(NamedTuple):
 # geometry.pairs; tests/test_wrappers.py checks they agree), and the backup rule (docs/reproduction.md):
 # full torque (either way) checked 40 steps = 2 s ahead on the pendulum (25 steps are too few: a random agent then
 # falls into the sector), full throttle either way 40 steps ahead on Mountain Car (or to its turning point), and on the
-# cart-pole an LQR about three rest states of the track (Q of its conf/env policy) 60 steps = 1.2 s ahead.
+# cart-pole an LQR about three rest states of the track (Q of its conf/env policy) 60 steps = 1.2 s ahead, on the
+# quadrotor an LQR to hover at the start (0, 1) or above the target (1, 0.6), R = 20 (R = 1 saturates into bang-bang
+# differential thrust that lets it sink to the floor), 60 steps = 1.2 s ahead.
 DEFAULTS: dict[str, SystemDefaults] = {
     "pendulum": SystemDefaults(SeedBox(80, (1.6, -0.5), (3.6, 0.5), 15, 3), BackupRule("extremes", 40)),
     "mountain_car": SystemDefaults(
@@ -91,6 +93,16 @@ DEFAULTS: dict[str, SystemDefaults] = {
             60,
             references=((-1.6, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), (1.6, 0.0, 0.0, 0.0)),
             lqr_q=(1.0, 1.0, 50.0, 1.0),
+        ),
+    ),
+    "quadrotor2d": SystemDefaults(
+        SeedBox(200, (-0.2, -1.0, 0.15, -1.0, -0.45, -3.0), (1.2, 1.0, 1.2, 1.0, 0.45, 3.0), 10, 2),
+        BackupRule(
+            "lqr",
+            60,
+            references=((0.0, 0.0, 1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.6, 0.0, 0.0, 0.0)),
+            lqr_q=(1.0, 1.0, 10.0, 1.0, 10.0, 1.0),
+            lqr_r=20.0,
         ),
     ),
 }

@@ -15,6 +15,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import scipy.linalg
 import torch
 import yaml
 
@@ -22,6 +23,7 @@ import safelearn  # noqa: F401  (registers the systems)
 from safelearn.backup import BackupRule, Backups
 from safelearn.envs.mountain_car import MountainCarEnv
 from safelearn.envs.pendulum import PendulumEnv
+from safelearn.envs.registry import SYSTEMS
 from safelearn.errors import ArgumentError
 from safelearn.models.oracle import OracleModel
 from safelearn.wrappers import ADAPTERS, DEFAULTS, STATUSES, SafetyFilter, SeedBox, system_of
@@ -150,6 +152,40 @@ def test_the_turn_rule_on_mountain_car_agrees_with_a_long_simulation_of_each_bac
     check = backups.check(grid)
     assert torch.equal(check.viable.any(1), truth)
     assert 0 < int(truth.sum()) < len(grid)  # both kinds of state on the grid
+
+
+LQR_BACKUPS = sorted(n for n, d in DEFAULTS.items() if d.backup is not None and d.backup.kind == "lqr")
+
+
+@pytest.mark.parametrize("name", LQR_BACKUPS)
+def test_an_lqr_backup_is_the_riccati_gain_of_the_true_linearisation_and_its_ellipsoid_holds(name):
+    """Under the true model each LQR backup's equilibrium input holds its reference still, its gain is
+    −R⁻¹BᵀP of the Riccati equation on the true dynamics linearised by autograd at (r, u_eq) (the input columns'
+    derivative included: the quadrotor's tilted thrust), and 500 true steps from 100 points on its certified
+    ellipsoid's boundary under it (the whole box) stay safe and settle at the reference."""
+    system = SYSTEMS[name]()
+    rule = DEFAULTS[name].backup
+    backups = Backups(system, OracleModel(system), rule)
+    rng = np.random.default_rng(0)
+
+    def xdot(x, u):
+        return system.xdot(x[None], u[None])[0]
+
+    for j, r in enumerate(backups.references):
+        u_eq = backups.u_eq[j]
+        assert float(system.xdot(r[None], u_eq[None]).abs().max()) < 1e-9
+        A, B = (j.numpy() for j in torch.func.jacrev(xdot, argnums=(0, 1))(r, u_eq))
+        P = scipy.linalg.solve_continuous_are(A, B, np.diag(rule.lqr_q), rule.lqr_r * np.eye(system.m))
+        np.testing.assert_allclose(backups.gain[j].numpy(), -(B.T @ P) / rule.lqr_r, rtol=1e-6, atol=1e-8)
+        level = float(backups.level[j])
+        assert level > 0
+        v = torch.as_tensor(rng.standard_normal((100, system.n)))
+        x = r + v * torch.sqrt(level / torch.einsum("bn,nk,bk->b", v, backups.P[j], v))[:, None]
+        lowest = math.inf
+        for _ in range(500):
+            x = system.next_state(x, backups._act(x, torch.full((len(x),), j), 1.0))
+            lowest = min(lowest, float(system.barriers.min_h(x).min()))
+        assert lowest > 0 and float((x - r).abs().max()) < 1e-3
 
 
 def test_the_backup_check_is_cheap_where_a_backup_ends_the_episode_safely():
