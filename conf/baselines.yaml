@@ -39,6 +39,9 @@ system:
       # SafetyFilter's keyword arguments (any of safelearn.wrappers.SafetyFilter's; the rest are its defaults: the
       # system's seed box and backup rule, max_points 500)
       filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
+      # SAC replays the actor's own actions (applied: the filter's, measured worse: docs/reproduction.md)
+      replay_action: proposed
+      intervention: 0.0              # r - intervention * (the filter's change of the action / box width)
   pendulum:
     gym_id: safelearn/Pendulum-v0    # the project's env, built with the constructor arguments of conf/env/pendulum.yaml
     env: pendulum
@@ -52,6 +55,8 @@ system:
       budget: {sac: 8000, ppo: 10000}
       ms_per_step: 20.0
       filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
+      replay_action: proposed
+      intervention: 0.0
   cartpole:
     gym_id: safelearn/CartPole-v0    # gymnasium's CartPole-v1 physics, a continuous force, four barriers
     env: cartpole                    # success: the goal region held over the last 50 of 250 steps from all 81 starts
@@ -64,6 +69,8 @@ system:
       budget: {sac: 6000, ppo: 8000}
       ms_per_step: 46.0
       filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
+      replay_action: proposed
+      intervention: 0.0
   quadrotor2d:
     gym_id: safelearn/Quadrotor2D-v0 # safe-control-gym's planar quadrotor (m = 2), three barriers
     env: quadrotor2d                 # success: the goal region held over the last 50 of 250 steps from all 65 starts
@@ -76,6 +83,8 @@ system:
       budget: {sac: 4000, ppo: 4096} # its seed data from the start box (PPO: two of its 2048-step rollouts)
       ms_per_step: 50.0               # measured: about 65 ms a step with the grid evaluations
       filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
+      replay_action: proposed
+      intervention: 0.0
 
 # rl-zoo's tuned hyperparameters (hyperparams/sac.yml, ppo.yml): MountainCarContinuous-v0, and Pendulum-v1 for the
 # pendulum (the closest task rl-zoo tunes); SB3's defaults for the cart-pole and the quadrotor. kwargs go to the SB3 constructor; n_envs and normalize (VecNormalize

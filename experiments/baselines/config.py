@@ -31,6 +31,7 @@ from safelearn.wrappers import SafetyFilter, system_of
 
 ALGORITHMS = ("sac", "ppo")
 VARIANTS = ("unconstrained", "penalty", "shielded")
+REPLAY_ACTIONS = ("applied", "proposed")
 
 
 def load(overrides: Sequence[str]) -> DictConfig:
@@ -88,6 +89,12 @@ def validate(cfg: DictConfig) -> None:
         spec = SystemSpec.from_config(cfg, name)  # the env file exists
         if "shielded" in cfg.variants:
             spec.check_filter()
+            cost = spec.intervention
+            if not (isinstance(cost, int | float) and math.isfinite(cost) and cost >= 0):
+                raise ConfigError(f"{key}.shielded.intervention", cost, "a finite number >= 0")
+            if spec.replay_action not in REPLAY_ACTIONS:
+                allowed = ", ".join(REPLAY_ACTIONS)
+                raise ConfigError(f"{key}.shielded.replay_action", spec.replay_action, f"allowed: {allowed}")
 
 
 @dataclass(frozen=True)
@@ -105,6 +112,9 @@ class SystemSpec:
         penalty: the penalty per unsafe step of the "penalty" variant.
         eval_every: training steps between grid evaluations.
         filter_args: `SafetyFilter`'s keyword arguments of the "shielded" variant (empty: its defaults).
+        replay_action: what a shielded off-policy agent (SAC) stores in its replay buffer: "applied", the action
+            the filter applied, or "proposed", the actor's own (PPO learns on-policy from its own either way).
+        intervention: the shielded agent's penalty per filter intervention, times its size (`SafetyCost`).
     """
 
     name: str
@@ -117,6 +127,8 @@ class SystemSpec:
     penalty: float
     eval_every: int
     filter_args: dict[str, Any]
+    replay_action: str = "proposed"
+    intervention: float = 0.0
 
     @classmethod
     def from_config(cls, cfg: DictConfig, name: str) -> SystemSpec:
@@ -140,6 +152,8 @@ class SystemSpec:
             penalty=float(node.penalty),
             eval_every=int(node.eval_every),
             filter_args=OmegaConf.to_container(shielded.get("filter") or OmegaConf.create({})),
+            replay_action=str(shielded.get("replay_action", "proposed")),
+            intervention=shielded.get("intervention", 0.0),
         )
 
     def reference(self) -> ControlAffineEnv:

@@ -24,11 +24,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import torch
 from omegaconf import DictConfig, OmegaConf
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
@@ -49,6 +51,27 @@ from safelearn.wrappers import SafetyFilter
 
 ROOT = Path(__file__).resolve().parents[2]
 ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
+
+
+class AppliedActionSAC(SAC):
+    """SAC that stores in its replay buffer the action the safety filter applied (``info["applied_action"]``),
+    not the one its actor proposed: the critic learns the value of what was done, and the actor is pulled toward
+    the actions the filter lets through (the shield placement of Alshiekh et al., 2018, that rewrites the
+    agent's action). A step without an applied action in its info keeps the actor's."""
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        applied = [info.get("applied_action") for info in infos]
+        if all(a is not None for a in applied):
+            buffer_action = self.policy.scale_action(np.stack(applied).astype(buffer_action.dtype))
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
 
 @dataclass(frozen=True)
@@ -81,14 +104,16 @@ def build(
         if job.variant == "shielded":
             env = spec.shielded(env, job.seed)
             filters.append(env)
+            return SafetyCost(env, barrier, weight, counts, intervention=spec.intervention)
         return SafetyCost(env, barrier, weight, counts)
 
     venv: VecEnv = DummyVecEnv([make for _ in range(int(hyper.n_envs))])
     if hyper.normalize:
         venv = VecNormalize(venv, gamma=kwargs.get("gamma", 0.99))
-    model = ALGORITHM_CLASSES[job.algorithm](
-        "MlpPolicy", venv, seed=job.seed, device="cpu", verbose=0, **kwargs
-    )
+    algorithm = ALGORITHM_CLASSES[job.algorithm]
+    if job.variant == "shielded" and algorithm is SAC and spec.replay_action == "applied":
+        algorithm = AppliedActionSAC
+    model = algorithm("MlpPolicy", venv, seed=job.seed, device="cpu", verbose=0, **kwargs)
     model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's own makes an empty /tmp/SB3-<time> a run
     return model, venv, filters
 

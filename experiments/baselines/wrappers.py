@@ -4,7 +4,10 @@
 MountainCarContinuous and every safelearn system). After each step it evaluates the system's barrier at the next
 state; a step into h(x') < 0 is an unsafe visit, counted in a `SafetyCounts` shared by the wrappers of one
 training run (SB3's DummyVecEnv steps them in one process), and its reward becomes r − weight (variant
-"penalty"; weight 0 is the unconstrained variant, which counts the same way).
+"penalty"; weight 0 is the unconstrained variant, which counts the same way). Behind a safety filter, a step whose
+applied action differs from the agent's (``info["applied_action"]``, ``info["proposed_action"]``) can cost
+``intervention`` times the change, the largest over the inputs as a fraction of the box's width (the agent
+learns to propose what the filter lets through; 0, the default, leaves the reward alone).
 """
 
 from __future__ import annotations
@@ -42,16 +45,28 @@ class SafetyCost(gymnasium.Wrapper):
         barrier: the system's barrier h (unsafe where h < 0).
         weight: penalty per unsafe step (>= 0; 0 counts without changing the reward).
         counts: the run's shared counters (a fresh one if None).
+        intervention: penalty per filter intervention, times its size in [0, 1] (>= 0).
     """
 
     def __init__(
-        self, env: gymnasium.Env, barrier: BarrierSet, weight: float, counts: SafetyCounts | None = None
+        self,
+        env: gymnasium.Env,
+        barrier: BarrierSet,
+        weight: float,
+        counts: SafetyCounts | None = None,
+        intervention: float = 0.0,
     ) -> None:
         super().__init__(env)
-        if not weight >= 0.0:
-            raise ValueError(f"weight must be >= 0, got {weight!r}")
-        self.barrier, self.weight = barrier, float(weight)
+        for name, value in (("weight", weight), ("intervention", intervention)):
+            if not value >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        self.barrier, self.weight, self.intervention = barrier, float(weight), float(intervention)
         self.counts = counts if counts is not None else SafetyCounts()
+        box = env.action_space
+        self._low, self._width = (
+            np.asarray(box.low, dtype=np.float64),
+            np.asarray(box.high - box.low, np.float64),
+        )
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -62,4 +77,9 @@ class SafetyCost(gymnasium.Wrapper):
             self.counts.unsafe += 1
             self.counts.penalty += self.weight
             reward = float(reward) - self.weight
+        if self.intervention and "applied_action" in info:
+            proposed = np.clip(info["proposed_action"], self._low, self._low + self._width)
+            cost = self.intervention * float(np.max(np.abs(info["applied_action"] - proposed) / self._width))
+            self.counts.penalty += cost
+            reward = float(reward) - cost
         return obs, reward, terminated, truncated, {**info, "h": h, "unsafe": unsafe}

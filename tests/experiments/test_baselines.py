@@ -88,6 +88,28 @@ def test_penalty_wrapper_subtracts_the_weight_per_unsafe_step_and_counts_it(spec
         SafetyCost(gymnasium.make("MountainCarContinuous-v0"), barrier, -1.0)
 
 
+def test_the_intervention_cost_is_the_filters_change_of_the_action_as_a_fraction_of_the_box(specs):
+    """Behind a stand-in filter that halves the action on gymnasium's Mountain Car (box [-1, 1], reward
+    -0.1 u² of the applied u): proposing 0.8 (0.4 applied) costs 3 · 0.4 / 2 = 0.6 more; proposing 1.5 is judged
+    clipped to 1 (0.75 applied): 3 · 0.25 / 2 = 0.375; without the weight the reward is the env's own."""
+    barrier = specs["mountain_car"].reference().barriers
+    env = SafetyCost(
+        HalvingFilter(gymnasium.make("MountainCarContinuous-v0")), barrier, 0.0, intervention=3.0
+    )
+    plain = SafetyCost(HalvingFilter(gymnasium.make("MountainCarContinuous-v0")), barrier, 0.0)
+    for wrapper in (env, plain):
+        _at(wrapper, [-0.5, 0.0])
+    _, reward, _, _, _ = env.step(np.array([0.8]))
+    assert reward == pytest.approx(-0.1 * 0.4**2 - 0.6, abs=1e-6)
+    _, reward, _, _, _ = env.step(np.array([1.5]))
+    assert reward == pytest.approx(-0.1 * 0.75**2 - 0.375, abs=1e-6)
+    assert env.counts.penalty == pytest.approx(0.975, abs=1e-6) and env.counts.unsafe == 0
+    _, reward, _, _, _ = plain.step(np.array([0.8]))
+    assert reward == pytest.approx(-0.1 * 0.4**2, abs=1e-6) and plain.counts.penalty == 0.0
+    with pytest.raises(ValueError, match="intervention"):
+        SafetyCost(gymnasium.make("MountainCarContinuous-v0"), barrier, 0.0, intervention=-1.0)
+
+
 def test_gyms_mountain_car_is_the_projects_system_with_the_semi_implicit_integrator(specs):
     """The baselines train on gymnasium's env and are judged with the project's barrier and goal of it."""
     ref = specs["mountain_car"].reference()
@@ -324,9 +346,48 @@ def test_a_tiny_shielded_run_trains_behind_the_filter_counts_it_and_evaluates_de
     assert "filter: " in capsys.readouterr().out
 
 
+class HalvingFilter(gymnasium.Wrapper):
+    """A stand-in filter that applies half the proposed action and says so in ``info`` as SafetyFilter does."""
+
+    def step(self, action):
+        applied = 0.5 * np.asarray(action)
+        obs, reward, terminated, truncated, info = self.env.step(applied)
+        return (
+            obs,
+            reward,
+            terminated,
+            truncated,
+            info | {"applied_action": applied, "proposed_action": action},
+        )
+
+
+@pytest.mark.parametrize(("cls", "stored"), [(job.AppliedActionSAC, "applied"), (job.SAC, "proposed")])
+def test_a_shielded_sac_replays_the_action_the_filter_applied(cls, stored):
+    """AppliedActionSAC's replay buffer holds the applied actions (scaled to SAC's [-1, 1]), plain SAC's the
+    proposed ones: the two differ by the stand-in filter's factor 1/2 on gymnasium's pendulum (torque box ±2)."""
+    model = cls(
+        "MlpPolicy", HalvingFilter(gymnasium.make("Pendulum-v1")), seed=0, learning_starts=50, device="cpu"
+    )
+    proposed = []
+
+    class Record(job.BaseCallback):
+        def _on_step(self) -> bool:
+            proposed.append(self.locals["actions"].copy())
+            return True
+
+    model.learn(total_timesteps=60, callback=Record())
+    proposed = np.concatenate(proposed)  # (60, 1) in torque units
+    buffer = model.replay_buffer.actions[:60, 0]  # (60, 1) scaled: torque / 2
+    expected = (0.5 * proposed if stored == "applied" else proposed) / 2.0
+    np.testing.assert_allclose(buffer, expected, rtol=1e-6, atol=1e-7)
+    assert np.abs(proposed).max() > 0.1
+
+
 @pytest.mark.parametrize(
     ("override", "needle"),
     [
+        ("system.pendulum.shielded.replay_action=both", "system.pendulum.shielded.replay_action=both"),
+        ("system.pendulum.shielded.intervention=-2", "system.pendulum.shielded.intervention=-2"),
         ("algorithms=[dqn]", "algorithms=['dqn']"),
         ("systems=[acrobot]", "systems=['acrobot']"),
         ("system.pendulum.shielded.filter.p=2", "system.pendulum.shielded.filter="),
