@@ -56,7 +56,8 @@ system:
       ms_per_step: 20.0
       filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
       replay_action: proposed
-      intervention: 0.0
+      intervention: 5.0              # a whole override costs one step's best reward (eps1 = 5): SAC then learns to
+                                     # propose what the filter lets through (0: 1/3 seeds safe; docs/reproduction.md)
   cartpole:
     gym_id: safelearn/CartPole-v0    # gymnasium's CartPole-v1 physics, a continuous force, four barriers
     env: cartpole                    # success: the goal region held over the last 50 of 250 steps from all 81 starts

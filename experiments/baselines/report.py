@@ -211,14 +211,31 @@ def budget_lines(frame: pd.DataFrame) -> list[str]:
     text = ", ".join(
         f"{SYSTEM_LABEL.get(s, s)} {a.upper()}{f} {b:.0f}" for (s, a, f), b in budgets.first().items()
     )
-    wall = frame["make_wall_s"].iloc[0] if "make_wall_s" in frame else math.nan
+    walls = (
+        frame.groupby("parent_run_id", sort=False)["make_wall_s"].first() if "make_wall_s" in frame else []
+    )
+    wall = ", ".join(f"{w:.0f} s" for w in walls if not math.isnan(w))
+    commands = "the whole command" if len(walls) == 1 else "the commands"
     return [
         f"Budget per run (training steps on the true system): {text}; rl-zoo's tuned budgets are SAC 50000 and "
         "PPO 20000 on MountainCarContinuous-v0, SAC 20000 and PPO 100000 on Pendulum-v1 (`conf/baselines.yaml`).",
         f"The {len(frame)} runs took {frame['wall_s'].sum():.0f} s of jobs"
-        + ("" if math.isnan(wall) else f", {wall:.0f} s wall for the whole command")
+        + (f", {wall} wall for {commands}" if wall else "")
         + ".",
     ]
+
+
+def provenance(frame: pd.DataFrame) -> list[str]:
+    """Where the rows come from: per command (an MLflow parent run), its runs and their commits."""
+    lines = []
+    for parent, runs in frame.groupby("parent_run_id", sort=False):
+        commits = ", ".join(f"`{c}`" for c in sorted(runs["git_commit"].astype(str).unique()))
+        seeds = ", ".join(map(str, sorted(runs["seed"].unique())))
+        lines.append(
+            f"MLflow parent run `{parent}` (`{runs['command'].iloc[0]}`), experiment `baselines`, commit {commits}, "
+            f"{len(runs)} run{'s' * (len(runs) != 1)}, seeds {seeds}."
+        )
+    return lines
 
 
 def render(folder: Path) -> list[str]:
@@ -234,7 +251,6 @@ def render(folder: Path) -> list[str]:
     text = io.StringIO()
     table = pd.concat([baseline_rows(frame), project_rows(folder)], ignore_index=True)
     table.sort_values(["system"], kind="stable").to_markdown(text, index=False, disable_numparse=True)
-    commits = ", ".join(f"`{c}`" for c in sorted(frame["git_commit"].astype(str).unique()))
     lines = [
         "`make baselines` (`" + frame["command"].iloc[0] + "`)",
         "",
@@ -245,7 +261,7 @@ def render(folder: Path) -> list[str]:
         "`conf/baselines.yaml`), and behind the project's safety filter (`safelearn.wrappers.SafetyFilter` with its",
         "defaults: the CBF-QP filter (3.17) of a GP learned online from the seed data and every transition,",
         "p = 0.95, ζ = 0.1, and, where the system has one, the backup rule that makes the protected set invariant",
-        "under the input limits, docs/reproduction.md; the quadrotor has none: the filter alone). Every",
+        "under the input limits, docs/reproduction.md). Every",
         "`eval_every` training steps the deterministic policy is run from the system's start grid",
         f"(`geometry.evaluation.grid`: {list(grid)} on Mountain Car; the quadrotor's 64 corners and its centre)",
         "through the library's `evaluate_policy`, the project's own evaluation: success means the goal",
@@ -270,12 +286,16 @@ def render(folder: Path) -> list[str]:
     ]
     if (folder / "baselines.png").is_file():
         lines += ["![grid evaluation return against training steps](baselines.png)", ""]
-    lines += [
-        f"MLflow parent run `{frame['parent_run_id'].iloc[0]}`, experiment `baselines`, commit {commits}, "
-        f"{len(frame)} runs, seeds {', '.join(map(str, sorted(frame['seed'].unique())))}.",
-        "",
-    ]
-    return lines
+        if (
+            frame["parent_run_id"].nunique() > 1
+        ):  # a later command replaced some rows, not the figure's curves
+            first = frame["parent_run_id"].iloc[0]
+            lines += [
+                f"The figure is drawn by the command of parent run `{first}`: its curves of the rows a",
+                "later command replaced are the earlier runs'.",
+                "",
+            ]
+    return [*lines, *provenance(frame), ""]
 
 
 def write(source: Source) -> list[str]:

@@ -489,6 +489,29 @@ def _run(system: str, algorithm: str, variant: str, seed: int, numbers: tuple, *
     )
 
 
+def test_rows_of_a_later_command_are_credited_to_it_in_the_provenance_and_the_wall_times():
+    """A table whose quadrotor rows were replaced by a second command: one provenance line per parent run with
+    its own command, commits, run count and seeds, both commands' wall times, in the table's order."""
+    first = [_run("pendulum", "sac", "shielded", s, (NAN,) * 7, make_wall_s=100.0) for s in range(3)]
+    later = {"parent_run_id": "Q", "command": "python -m x systems=[quadrotor2d]", "git_commit": "def"}
+    later |= {"make_wall_s": 30.0}
+    frame = pd.DataFrame([*first, _run("pendulum", "ppo", "shielded", 1, (NAN,) * 7) | later])
+    lines = baselines_report.provenance(frame)
+    assert lines == [
+        "MLflow parent run `P` (`python -m x`), experiment `baselines`, commit `abc`, 3 runs, seeds 0, 1, 2.",
+        "MLflow parent run `Q` (`python -m x systems=[quadrotor2d]`), experiment `baselines`, commit `def`, "
+        "1 run, seeds 1.",
+    ]
+    assert (
+        baselines_report.budget_lines(frame)[1]
+        == "The 4 runs took 40 s of jobs, 100 s, 30 s wall for the commands."
+    )
+    assert (
+        baselines_report.budget_lines(frame.iloc[:3])[1]
+        == "The 3 runs took 30 s of jobs, 100 s wall for the whole command."
+    )
+
+
 RUNS = [
     # SAC with the penalty on Mountain Car, five seeds: an unsafe success; a safe one (the longest run); never;
     # safe during training, then an unsafe final success; safe during training, then no final success
