@@ -80,9 +80,9 @@ system:
     penalty: 1000.0
     eval_every: 2000
     budget: {sac: 6000, ppo: 20000}  # rl-zoo tunes no quadrotor: SB3's defaults below
-    shielded:                        # no backup rule (safelearn.wrappers.DEFAULTS has none): the filter alone,
-      budget: {sac: 4000, ppo: 4096} # its seed data from the start box (PPO: two of its 2048-step rollouts)
-      ms_per_step: 50.0               # measured: about 65 ms a step with the grid evaluations
+    shielded:                        # the filter with its LQR backup to hover (safelearn.wrappers.DEFAULTS)
+      budget: {sac: 4000, ppo: 4096} # PPO: two of its 2048-step rollouts
+      ms_per_step: 80.0              # measured: about 80 ms a step with the backup and the grid evaluations
       filter: {p: 0.95, zeta: 0.1, condition_every: 50, refit_every: 500}
       replay_action: proposed
       intervention: 0.0
