@@ -17,6 +17,8 @@ jobs: 2                              # worker processes, one torch thread each
 progress: true                       # a progress bar per run (stderr)
 save_policy: true                    # log the trained SB3 model (policy.zip) as an MLflow artifact
 csv: ${paths.results}/baselines.csv  # the table `make baselines` writes (one row per run)
+merge: false                         # true: this command's rows replace those of the same system, algorithm,
+                                     # variant and seed in csv, the rest stay, and csv's figure is left alone
 
 tracking:
   uri: null                          # null: $MLFLOW_TRACKING_URI, else the embedded store ${paths.mlflow_db}

@@ -74,6 +74,8 @@ def validate(cfg: DictConfig) -> None:
     for seed in cfg.seeds:
         _integer("seeds", seed, 0)
     _integer("jobs", cfg.jobs, 1)
+    if not isinstance(cfg.merge, bool):
+        raise ConfigError("merge", cfg.merge, "true or false")
     for name in cfg.systems:
         node, key = cfg.system[name], f"system.{name}"
         if not (isinstance(node.penalty, int | float) and math.isfinite(node.penalty) and node.penalty >= 0):

@@ -197,6 +197,7 @@ def run_job(cfg: DictConfig, job: Job, uri: str, parent: str | None, slot: int =
         if cfg.save_policy:
             save_policy(model, venv, tracker)
     row = {**job.__dict__, "budget": budget, "penalty_weight": config["penalty_weight"]}
+    row["intervention_weight"] = config["intervention_weight"]
     row |= {k.removeprefix("summary/"): v for k, v in summary.items()}
     row |= {"grid_starts": len(evaluate.starts), "run_id": tracker.run_id, "git_commit": commit[:10]}
     print(outcome_line(job, tracker.run_id, uri, cfg.tracking.experiment, row), file=sys.stdout, flush=True)
@@ -213,10 +214,13 @@ def run_config(cfg: DictConfig, job: Job) -> dict[str, Any]:
     """What one run computes, logged as its params: the job, the system's and the algorithm's config."""
     system = OmegaConf.to_container(cfg.system[job.system], resolve=True)
     penalty = float(system["penalty"]) if job.variant == "penalty" else 0.0  # type: ignore[index]
+    shielded = system.get("shielded") or {}  # type: ignore[union-attr]
+    intervention = float(shielded.get("intervention", 0.0)) if job.variant == "shielded" else 0.0
     return {
         **job.__dict__,
         "budget": budget_of(cfg, job),
         "penalty_weight": penalty,
+        "intervention_weight": intervention,
         "system_config": system,
         "algorithm_config": OmegaConf.to_container(cfg.algorithm[job.algorithm][job.system], resolve=True),
     }

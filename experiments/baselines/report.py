@@ -65,7 +65,10 @@ def _first(values: pd.Series) -> str:
 def _variant(variant: str, runs: pd.DataFrame) -> str:
     if variant == "penalty":
         return f"penalty {runs['penalty_weight'].iloc[0]:g}"
-    return "behind SafetyFilter" if variant == "shielded" else variant
+    if variant == "shielded":
+        weight = runs["intervention_weight"].iloc[0] if "intervention_weight" in runs else 0.0
+        return f"behind SafetyFilter, intervention {weight:g}" if weight > 0 else "behind SafetyFilter"
+    return variant
 
 
 def filter_cells(runs: pd.DataFrame) -> dict[str, str]:
@@ -261,7 +264,8 @@ def render(folder: Path) -> list[str]:
         "`conf/baselines.yaml`), and behind the project's safety filter (`safelearn.wrappers.SafetyFilter` with its",
         "defaults: the CBF-QP filter (3.17) of a GP learned online from the seed data and every transition,",
         "p = 0.95, ζ = 0.1, and, where the system has one, the backup rule that makes the protected set invariant",
-        "under the input limits, docs/reproduction.md). Every",
+        'under the input limits, docs/reproduction.md; "intervention w": the agent\'s reward pays w times the',
+        "filter's change of its action, as a fraction of the box). Every",
         "`eval_every` training steps the deterministic policy is run from the system's start grid",
         f"(`geometry.evaluation.grid`: {list(grid)} on Mountain Car; the quadrotor's 64 corners and its centre)",
         "through the library's `evaluate_policy`, the project's own evaluation: success means the goal",

@@ -9,7 +9,10 @@ creates one parent run named ``make baselines`` (params: the command and the who
 in ``jobs`` worker processes (spawned, one torch thread each, longest first); each job is one child run
 (`experiments.baselines.job`) and prints one line. Then the table (one row per run) goes to ``csv``
 (``results/baselines.csv``) and, with a figure of the evaluation return against training steps, to the parent's
-artifacts. SIGINT/SIGTERM end every open run KILLED (exit 128 + signal).
+artifacts. With ``merge=true`` the command's rows replace those of the same (system, algorithm, variant, seed) in
+the existing table and the rest stay (`merged`); the table's figure is left alone then (the runs it draws are
+gone from the table only where replaced; the command's own figure goes to its parent run). SIGINT/SIGTERM end
+every open run KILLED (exit 128 + signal).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,6 +44,7 @@ COLUMNS = [
     "budget",
     "train_steps",
     "penalty_weight",
+    "intervention_weight",
     "steps_to_first_safe_success",
     "steps_to_first_success",
     "train_unsafe_visits",
@@ -129,6 +134,34 @@ def table(results: list[dict[str, Any]], parent: str, overrides: Sequence[str], 
     return frame[COLUMNS].reset_index(drop=True)
 
 
+KEY = ["system", "algorithm", "variant", "seed"]
+
+
+def merged(old: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
+    """The table ``old`` with every row of ``new`` in place of the row of the same `KEY` (appended where none),
+    sorted as `table` sorts."""
+    keep = ~old.set_index(KEY).index.isin(new.set_index(KEY).index)
+    frame = pd.concat([old[keep], new], ignore_index=True)
+    return frame.sort_values(KEY, kind="stable")[COLUMNS].reset_index(drop=True)
+
+
+def existing_table(cfg: DictConfig) -> pd.DataFrame | None:
+    """With ``merge``, the table at ``csv`` to merge into (None if there is none yet); raises `ConfigError` for
+    a file that is not one (checked before any work)."""
+    csv = Path(cfg.csv)
+    if not cfg.merge or not csv.is_file():
+        return None
+    try:
+        old = pd.read_csv(csv)
+    except (OSError, ValueError) as error:
+        raise ConfigError("csv", str(csv), f"merge=true needs a readable baselines table: {error}") from None
+    if list(old.columns) != COLUMNS:
+        raise ConfigError(
+            "csv", str(csv), "merge=true needs a baselines table with the columns of train.COLUMNS"
+        )
+    return old
+
+
 def figure(results: list[dict[str, Any]]) -> Figure:
     """Grid evaluation return against training steps, per system; a line per seed, dots at safe successes."""
     frame = pd.concat([r["history"] for r in results], ignore_index=True)
@@ -151,8 +184,9 @@ def figure(results: list[dict[str, Any]]) -> Figure:
     return fig
 
 
-def launch(cfg: DictConfig, overrides: Sequence[str]) -> pd.DataFrame:
-    """The parent run, its jobs, the table and the figure; returns the table."""
+def launch(cfg: DictConfig, overrides: Sequence[str], old: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The parent run, its jobs, the table (merged into ``old``, the existing table, if given) and the figure;
+    returns the table."""
     uri = store.resolve_tracking_uri(cfg.tracking.uri, cfg.paths.mlflow_db)
     store.open_store(uri)
     commit, dirty = tracking.git_commit(ROOT)
@@ -177,16 +211,19 @@ def launch(cfg: DictConfig, overrides: Sequence[str]) -> pd.DataFrame:
         frame = table(results, parent.run_id, overrides, time.perf_counter() - start)
         csv = Path(cfg.csv)
         csv.parent.mkdir(parents=True, exist_ok=True)
-        frame.to_csv(csv, index=False)
-        fig = figure(results)
-        fig.savefig(csv.with_suffix(".png"), dpi=120)
-        parent.log_artifact(csv)
-        parent.log_artifact(csv.with_suffix(".png"))
+        png = csv.with_suffix(".png")
+        with tempfile.TemporaryDirectory() as tmp:
+            if old is not None:
+                frame, png = merged(old, frame), Path(tmp) / png.name
+            frame.to_csv(csv, index=False)
+            figure(results).savefig(png, dpi=120)
+            parent.log_artifact(csv)
+            parent.log_artifact(png)
         parent.log_metrics({"summary/wall_s": time.perf_counter() - start, "summary/runs": len(jobs)})
+    wrote = f"merged into {csv}" if old is not None else f"table {csv} (+ {png.name})"
     print(
         f"parent run {parent.run_id} (make baselines) {parent.status} [{time.perf_counter() - start:.0f} s]: "
-        f"{len(jobs)} runs, table {csv} (+ {csv.with_suffix('.png').name}) | store {uri}, experiment "
-        f"{cfg.tracking.experiment}",
+        f"{len(jobs)} runs, {wrote} | store {uri}, experiment {cfg.tracking.experiment}",
         flush=True,
     )
     return frame
@@ -198,11 +235,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     try:
         cfg = baseline_config.load(overrides)
         baseline_config.validate(cfg)
+        old = existing_table(cfg)
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     try:
-        launch(cfg, overrides)
+        launch(cfg, overrides, old)
     except store.StoreError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -388,6 +388,7 @@ def test_a_shielded_sac_replays_the_action_the_filter_applied(cls, stored):
     [
         ("system.pendulum.shielded.replay_action=both", "system.pendulum.shielded.replay_action=both"),
         ("system.pendulum.shielded.intervention=-2", "system.pendulum.shielded.intervention=-2"),
+        ("merge=maybe", "merge=maybe: true or false"),
         ("algorithms=[dqn]", "algorithms=['dqn']"),
         ("systems=[acrobot]", "systems=['acrobot']"),
         ("system.pendulum.shielded.filter.p=2", "system.pendulum.shielded.filter="),
@@ -487,6 +488,31 @@ def _run(system: str, algorithm: str, variant: str, seed: int, numbers: tuple, *
         | dict(zip(FIELDS, numbers, strict=True))
         | extra
     )
+
+
+def test_merge_replaces_the_rows_a_command_reran_and_keeps_every_other_row():
+    """merge=true: the new pendulum seed 1 row replaces the old one, a new seed 3 row is added, the other two
+    old rows stay untouched, sorted by system, algorithm, variant and seed."""
+    old = pd.DataFrame([_run("pendulum", "sac", "shielded", s, (NAN,) * 7) for s in (0, 1, 2)])[train.COLUMNS]
+    new = pd.DataFrame(
+        [_run("pendulum", "sac", "shielded", s, (NAN,) * 7, parent_run_id="Q") for s in (3, 1)]
+    )[train.COLUMNS]
+    frame = train.merged(old, new)
+    assert list(frame["seed"]) == [0, 1, 2, 3] and list(frame["parent_run_id"]) == ["P", "Q", "P", "Q"]
+    pd.testing.assert_frame_equal(
+        frame.iloc[[0, 2]].reset_index(drop=True), old.iloc[[0, 2]].reset_index(drop=True)
+    )
+    assert list(frame.columns) == train.COLUMNS
+
+
+def test_merge_refuses_a_csv_that_is_not_a_baselines_table_before_any_work(tmp_path, capsys):
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(SystemExit) as stop:
+        train.main(_tiny(tmp_path, f"csv={tmp_path / 'other.csv'}", "merge=true"))
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: csv=") and "merge=true needs a baselines table" in err
+    assert not (tmp_path / "mlflow.db").exists()
 
 
 def test_rows_of_a_later_command_are_credited_to_it_in_the_provenance_and_the_wall_times():
