@@ -2,7 +2,8 @@
 
 Checked against what does not share the filter's code: the unsafe sector by its geometry, gymnasium's own
 Mountain Car, a brute-force grid of actions for the projection (3.17), the pendulum's energy under a constant
-torque for the backup check, the conf/env YAMLs for the seed boxes.
+torque for the backup check, the Riccati gain of the true system's autograd linearisation and long true
+simulations for the LQR backups, the conf/env YAMLs for the seed boxes.
 """
 
 from __future__ import annotations
