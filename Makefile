@@ -28,10 +28,11 @@ test-fast: $(STAMP) ## the tests without the slow and end-to-end ones
 	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup -m "not slow and not e2e"
 
 # SEEDS: the seeds of the policy-optimisation sweeps (Experiments 2-3); the default is the 5-seed protocol that
-# results/ holds (about 45 minutes on 2 cores, docs/operations.md); SEEDS=0,1,2 is a quicker look. Experiment 1 runs 0-4.
+# results/ holds (18 minutes with the install on a fast 2-core machine, docs/operations.md); SEEDS=0,1,2 is a
+# quicker look. Experiment 1 runs 0-4.
 SEEDS ?= 0,1,2,3,4
 
-reproduce: $(STAMP) ## every sweep of results/ and the report (SEEDS=0,1,2 for a quicker look; ~45 min)
+reproduce: $(STAMP) ## every sweep of results/ and the report (SEEDS=0,1,2 for a quicker look; ~20-40 min)
 	SEEDS=$(SEEDS) bash experiments/reproduce.sh
 
 # The SB3 baselines (issues 16, 27), not part of `reproduce`: SAC and PPO x unconstrained/penalty/shielded x seeds
