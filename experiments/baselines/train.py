@@ -10,9 +10,9 @@ in ``jobs`` worker processes (spawned, one torch thread each, longest first); ea
 (`experiments.baselines.job`) and prints one line. Then the table (one row per run) goes to ``csv``
 (``results/baselines.csv``) and, with a figure of the evaluation return against training steps, to the parent's
 artifacts. With ``merge=true`` the command's rows replace those of the same (system, algorithm, variant, seed) in
-the existing table and the rest stay (`merged`); the table's figure is left alone then (the runs it draws are
-gone from the table only where replaced; the command's own figure goes to its parent run). SIGINT/SIGTERM end
-every open run KILLED (exit 128 + signal).
+the existing table and the rest stay (`merged`), and the table's figure is left alone (its curves of the
+replaced rows stay the earlier runs'; the command's own figure goes to its parent run). SIGINT/SIGTERM end every
+open run KILLED (exit 128 + signal).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from experiments.baselines.job import ROOT, Job, budget_of, run_job
 from experiments.errors import ConfigError
 
 COMMAND = "python -m experiments.baselines.train"
+KEY = ["system", "algorithm", "variant", "seed"]  # one run of the protocol: the table's rows are sorted by it
 COLUMNS = [
     "system",
     "algorithm",
@@ -130,11 +131,8 @@ def table(results: list[dict[str, Any]], parent: str, overrides: Sequence[str], 
     command = " ".join([COMMAND, *overrides])
     rows = [r["row"] | {"parent_run_id": parent, "command": command, "make_wall_s": wall} for r in results]
     frame = pd.DataFrame(rows)
-    frame = frame.sort_values(["system", "algorithm", "variant", "seed"], kind="stable")
+    frame = frame.sort_values(KEY, kind="stable")
     return frame[COLUMNS].reset_index(drop=True)
-
-
-KEY = ["system", "algorithm", "variant", "seed"]
 
 
 def merged(old: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
