@@ -36,9 +36,9 @@ reproduce: $(STAMP) ## every sweep of results/ and the report (SEEDS=0,1,2 for a
 	SEEDS=$(SEEDS) bash experiments/reproduce.sh
 
 # The SB3 baselines (issues 16, 27), not part of `reproduce`: SAC and PPO x unconstrained/penalty/shielded x seeds
-# 0-2 on the four systems in two jobs (one thread each), about 2 hours on 2 cores; writes results/baselines.csv
+# 0-2 on the four systems in two jobs (one thread each), 35 min to 2 h on 2 cores; writes results/baselines.csv
 # (+ .png) and its section of results/REPORT.md. Overrides: `make baselines ARGS="seeds=[0] systems=[pendulum]"`.
-baselines: $(STAMP) ## the stable-baselines3 SAC and PPO baselines and their report section (~2 h)
+baselines: $(STAMP) ## the stable-baselines3 SAC and PPO baselines and their report section (35 min-2 h)
 	OMP_NUM_THREADS=1 $(PY) -m experiments.baselines.train $(ARGS)
 	$(PY) -m experiments.baselines.report
 

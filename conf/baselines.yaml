@@ -2,7 +2,7 @@
 # environments, unconstrained, with the unsafe set as a reward penalty, and behind the project's safety filter
 # (variant "shielded": safelearn.wrappers.SafetyFilter, issue 27), judged on the system's start grid.
 # make baselines  =  python -m experiments.baselines.train [key=value ...]   (e.g. seeds=[0] systems=[pendulum])
-# Not part of `make reproduce`. The budgets below take about 2 hours on 2 cores (two jobs, one thread
+# Not part of `make reproduce`. The budgets below take 35 minutes to 2 hours on 2 cores (two jobs, one thread
 # each; a shielded step also costs the filter's GP: ms_per_step below); results/REPORT.md says what it took.
 defaults:
   - paths: default

@@ -245,7 +245,7 @@ def render(folder: Path) -> list[str]:
     """The section's markdown lines from ``folder/baselines.csv`` and the project's tables in ``folder``."""
     if not (folder / CSV).is_file():
         return [
-            f"(no `{CSV}` in the results folder: `make baselines` trains the baselines (about 2 hours on 2 "
+            f"(no `{CSV}` in the results folder: `make baselines` trains the baselines (35 minutes to 2 hours on 2 "
             f"idle cores) and writes it, then this section)",
             "",
         ]
