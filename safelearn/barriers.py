@@ -355,3 +355,8 @@ def _per_barrier(k_alpha: object) -> bool:
         or (isinstance(g, Tensor | np.ndarray) and g.ndim >= 1)
         for g in k_alpha
     )
+
+
+def as_set(barriers: Barrier | BarrierSet) -> BarrierSet:
+    """A BarrierSet (one Barrier becomes a set of one)."""
+    return barriers if isinstance(barriers, BarrierSet) else BarrierSet(barriers)

@@ -36,7 +36,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier, BarrierSet
+from safelearn.barriers import Barrier, BarrierSet, as_set
 from safelearn.errors import ArgumentError
 from safelearn.models.base import DynamicsModel
 from safelearn.safety import (
@@ -83,11 +83,6 @@ def joint(each: Tensor) -> Tensor:
     return each[..., 0] if each.shape[-1] == 1 else each.amax(dim=-1)
 
 
-def as_set(barriers: Barrier | BarrierSet) -> BarrierSet:
-    """A BarrierSet (one Barrier becomes a set of one)."""
-    return barriers if isinstance(barriers, BarrierSet) else BarrierSet(barriers)
-
-
 @dataclass(frozen=True)
 class ChanceConstraint:
     """The chance constraint (3.7) with joint confidence p ∈ (0, 1), margin ζ >= 0 and a concentration bound.
@@ -131,8 +126,6 @@ class ChanceConstraint:
     def function(self, form: SetForm) -> Callable[[Tensor], Tensor]:
         """u (b, m) -> c = max_j c_j (b,) at the states of ``form``, differentiable in u (+inf where not
         computable)."""
-        if form.c.shape[1] == 1:
-            return constraint_fn(form.barrier(0), self.p, self.zeta, self.bound)
         each = self.function_each(form)
         return lambda u: joint(each(u))
 
@@ -168,11 +161,7 @@ class ChanceConstraint:
     def values(self, model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor, u: Tensor) -> Tensor:
         """c(x_i, u_i) = max_j c_j for many pairs (x (N, n), u (N, m)) in chunks: (N,), +inf where not
         computable."""
-        out = [
-            self.function(self.form(model, barriers, xs))(us)
-            for xs, us in zip(torch.split(x, _CHUNK), torch.split(u, _CHUNK), strict=True)
-        ]
-        return torch.cat(out) if out else x.new_zeros(0)
+        return joint(self.values_each(model, barriers, x, u))
 
 
 def constraint_fn(

@@ -64,7 +64,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier, BarrierSet
+from safelearn.barriers import Barrier, BarrierSet, as_set
 from safelearn.errors import ArgumentError
 from safelearn.models.base import DynamicsModel, Jet, Posterior
 from safelearn.moments import form_r1, form_r2, project_psd
@@ -176,7 +176,7 @@ def cbc_forms(model: DynamicsModel, barriers: Barrier | BarrierSet, x: Tensor) -
     Returns:
         SetForm with c (b, J, 1+m), Q and L (b, J, 1+m, 1+m), ok (b, J).
     """
-    barriers = barriers if isinstance(barriers, BarrierSet) else BarrierSet(barriers)
+    barriers = as_set(barriers)
     degrees = [_check_barrier(barrier)[0] for barrier in barriers]
     x = _as_states(x, model.n)
     belief = model.jet(x) if 2 in degrees else model.posterior(x)

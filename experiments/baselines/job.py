@@ -99,13 +99,14 @@ def build(
     weight = spec.penalty if job.variant == "penalty" else 0.0
     factory, filters = spec.env_factory(), []
 
+    intervention = spec.intervention if job.variant == "shielded" else 0.0
+
     def make() -> SafetyCost:
         env = factory()
         if job.variant == "shielded":
             env = spec.shielded(env, job.seed)
             filters.append(env)
-            return SafetyCost(env, barrier, weight, counts, intervention=spec.intervention)
-        return SafetyCost(env, barrier, weight, counts)
+        return SafetyCost(env, barrier, weight, counts, intervention=intervention)
 
     venv: VecEnv = DummyVecEnv([make for _ in range(int(hyper.n_envs))])
     if hyper.normalize:

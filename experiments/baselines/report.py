@@ -66,7 +66,7 @@ def _variant(variant: str, runs: pd.DataFrame) -> str:
     if variant == "penalty":
         return f"penalty {runs['penalty_weight'].iloc[0]:g}"
     if variant == "shielded":
-        weight = runs["intervention_weight"].iloc[0] if "intervention_weight" in runs else 0.0
+        weight = runs["intervention_weight"].iloc[0]
         return f"behind SafetyFilter, intervention {weight:g}" if weight > 0 else "behind SafetyFilter"
     return variant
 

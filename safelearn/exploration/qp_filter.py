@@ -44,8 +44,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier, BarrierSet
-from safelearn.chance import ChanceConstraint, as_set
+from safelearn.barriers import Barrier, BarrierSet, as_set
+from safelearn.chance import ChanceConstraint
 from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_box, as_state, increment
 from safelearn.exploration.cone import Cone1D, argmin_max, solve_intersection

@@ -6,8 +6,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from safelearn.barriers import Barrier, BarrierSet
-from safelearn.chance import ChanceConstraint, as_set
+from safelearn.barriers import Barrier, BarrierSet, as_set
+from safelearn.chance import ChanceConstraint
 from safelearn.errors import ArgumentError
 from safelearn.exploration.base import BoxLike, Explorer, Proposal, as_state, make_generator, uniform
 from safelearn.models.base import DynamicsModel
