@@ -20,6 +20,7 @@ LAYERS = {
     "experiments.app": ("safelearn", "experiments.errors", "experiments.tasks", "experiments.app"),
     "experiments.report": PACKAGES,
     "experiments.baselines": PACKAGES,  # the stable-baselines3 baselines (merged from their branch): application level
+    "experiments.filter_check": ("safelearn",),  # a command on the library alone
     "experiments": (),
 }
 
