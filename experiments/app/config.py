@@ -16,6 +16,7 @@ from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
 from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
@@ -26,6 +27,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from experiments.app.schema import CONF_DIR, register_schema
 from experiments.app.validation import composition_error, validate
+from experiments.errors import ConfigError
 
 
 def _parse(overrides: Sequence[str]) -> list[Override]:
@@ -59,6 +61,22 @@ def _compose(job: list[str], hydra: bool = False) -> DictConfig:
         return compose(config_name="config", overrides=job, return_hydra_config=hydra)
     except (HydraException, OmegaConfBaseException) as error:
         raise composition_error(error, _given(job)) from None
+    except yaml.YAMLError as error:
+        raise _yaml_error(error) from None
+
+
+def _yaml_error(error: yaml.YAMLError) -> ConfigError:
+    """A config file that is not YAML, as one line: the file, the line and column, and what the parser met."""
+    mark = getattr(error, "problem_mark", None)
+    where = (
+        f"{mark.name}, line {mark.line + 1}, column {mark.column + 1}"
+        if mark is not None
+        else "a config file"
+    )
+    problem = ": ".join(
+        str(p) for p in (getattr(error, "context", None), getattr(error, "problem", None)) if p
+    )
+    return ConfigError(where, ..., f"not valid YAML ({problem or error})")
 
 
 def check_command_line(overrides: list[str], typed: bool = True) -> list[DictConfig]:

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import shutil
 
 import pytest
 from omegaconf import OmegaConf
 
+from experiments.app import config
 from experiments.app.config import check_command_line, sweep_overrides
 from experiments.app.schema import group_options
 from experiments.errors import ConfigError
@@ -136,3 +138,18 @@ def test_every_experiment_file_files_its_runs_under_its_own_mlflow_experiment(ex
     assert cfg.tracking.experiment == experiment, f"conf/experiment/{experiment}.yaml: tracking.experiment"
     (cfg,) = check_command_line([f"+experiment={experiment}", "tracking.experiment=mine"])
     assert cfg.tracking.experiment == "mine"
+
+
+def test_a_config_file_that_is_not_yaml_is_refused_with_its_file_and_line(tmp_path, monkeypatch):
+    conf = tmp_path / "conf"
+    shutil.copytree(config.CONF_DIR, conf)
+    good = (conf / "env" / "pendulum.yaml").read_text()
+    (conf / "env" / "broken.yaml").write_text(good + "trajectory_label: {label: theta [rad]}\n")
+    monkeypatch.setattr(config, "CONF_DIR", conf)
+    lines = good.count("\n") + 1
+    with pytest.raises(
+        ConfigError, match=rf"broken\.yaml, line {lines}, column \d+: not valid YAML \("
+    ) as caught:
+        check_command_line(["env=broken"], typed=False)
+    assert "\n" not in str(caught.value)
+    check_command_line(["env=pendulum"], typed=False)  # the copied tree itself composes
