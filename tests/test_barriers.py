@@ -240,3 +240,30 @@ def test_bad_sets_are_refused_with_one_line(barriers, match):
     with pytest.raises(ValueError, match="distinct"):
         h = HalfSpaceBarrier((1.0,), 0.0, k_alpha=(1.0,), relative_degree=1)
         BarrierSet([h, h], names=["a", "a"])
+
+
+def test_a_state_on_the_boundary_h_equals_zero_is_safe_and_one_just_outside_is_not():
+    """C = {h >= 0} (2.16) is closed: the boundary belongs to the safe set, for one barrier and for a set."""
+    mc = BARRIERS["halfspace_mc"]()  # h = x_1 + 0.8
+    edge = torch.tensor([[-0.8, 0.03], [-0.8 - 1e-9, 0.03]], dtype=torch.float64)
+    assert mc.h(edge)[0] == 0.0 and mc.is_safe(edge).tolist() == [True, False]
+    barriers = _cartpole_like()
+    on_each = torch.tensor(  # left (x1 = -2.4), right (x1 = 2.4), sector (|x3 - 1| = 0.5): h_j = 0 exactly
+        [[-2.4, 0.0, 0.0, 0.0], [2.4, 0.0, 0.0, 0.0], [0.0, 0.0, 1.5, 0.0]], dtype=torch.float64
+    )
+    assert torch.equal(barriers.h(on_each).diagonal(), torch.zeros(3, dtype=torch.float64))
+    assert barriers.is_safe(on_each).all()
+    outside = on_each + torch.tensor(
+        [[-1e-9, 0, 0, 0], [1e-9, 0, 0, 0], [0, 0, -1e-9, 0]], dtype=torch.float64
+    )
+    assert not barriers.is_safe(outside).any()
+
+
+def test_min_h_of_each_single_state_is_its_smallest_barrier_value():
+    """min_h of a batch of one is the smallest h_j, whichever barrier it is (checked barrier by barrier)."""
+    barriers, x = _cartpole_like(), random_states(4, batch=40, seed=7)
+    by_barrier = [[float(b.h(x[i : i + 1])[0]) for b in barriers] for i in range(40)]
+    smallest = [int(np.argmin(values)) for values in by_barrier]
+    assert set(smallest) == {0, 1, 2}  # each barrier is the smallest at some state
+    for i in range(40):
+        assert float(barriers.min_h(x[i : i + 1])[0]) == min(by_barrier[i])

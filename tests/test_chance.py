@@ -9,10 +9,19 @@ import torch
 
 from safelearn.barriers import BarrierSet, HalfSpaceBarrier
 from safelearn.chance import ChanceConstraint, constraint_fn
+from safelearn.ecbf import true_cbc
 from safelearn.envs import MountainCarEnv, PendulumEnv
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
-from safelearn.safety import CBCForm, cbc_form, cbc_forms, chance_constraint, confidence_factor, verify
+from safelearn.safety import (
+    CBCForm,
+    cbc_form,
+    cbc_forms,
+    cbc_moments,
+    chance_constraint,
+    confidence_factor,
+    verify,
+)
 
 DT = torch.float64
 
@@ -324,3 +333,55 @@ def test_p_each_is_booles_split_and_exactly_p_for_one_barrier() -> None:
     assert constraint.kappa(4) == confidence_factor(1 - 0.05 / 4) > constraint.kappa()
     with pytest.raises(ValueError, match="J=0"):
         constraint.p_each(0)
+
+
+def _track() -> tuple[MountainCarEnv, BarrierSet]:
+    """Mountain Car with both ends of a track (relative degree 2): h_left = x_1 + 0.8, h_right = 0.5 − x_1."""
+    env = MountainCarEnv()
+    right = HalfSpaceBarrier((-1.0, 0.0), -0.5, k_alpha=(1.0, 2.0))
+    return env, BarrierSet({"left": env.barriers["left"], "right": right})
+
+
+def test_each_single_pair_is_judged_by_its_worst_barrier_which_binding_names():
+    """Under the oracle (no uncertainty) c_j = ζ − CBC_j with the exact CBC of each barrier (`true_cbc`), so the
+    joint c of one state-action pair is max_j (ζ − CBC_j) and the binding barrier is its argmax; asked pair by
+    pair (batch 1) as an exploration step does, near either end of the track."""
+    env, barriers = _track()
+    model, constraint = OracleModel(env), ChanceConstraint(0.95, 0.1)
+    x = torch.tensor([[-0.75, -0.05], [0.45, 0.05], [-0.7, 0.04], [0.4, -0.03]], dtype=DT)
+    u = torch.tensor([[-1.0], [1.0], [0.5], [-0.2]], dtype=DT)
+    exact = torch.stack([true_cbc(b, env.drift, env.gain, x, u) for b in barriers], dim=-1)  # (4, J)
+    expected = 0.1 - exact
+    binds = expected.argmax(-1)
+    assert binds.tolist() == [0, 1, 0, 1]
+    for i in range(4):
+        check = constraint.verify(model, barriers, x[i], u[i])
+        torch.testing.assert_close(check.each[0], expected[i], rtol=0, atol=1e-10)
+        torch.testing.assert_close(check.c[0], expected[i].max(), rtol=0, atol=1e-10)
+        assert int(check.binding[0]) == int(binds[i])
+        value = constraint.values(model, barriers, x[i : i + 1], u[i : i + 1])
+        torch.testing.assert_close(value[0], expected[i].max(), rtol=0, atol=1e-10)
+
+
+def test_a_pair_exactly_on_the_joint_boundary_is_rejected():
+    """Admit iff c < 0 (3.7): under the oracle with ζ equal to the smaller exact CBC_j, c = ζ − min_j CBC_j = 0 and the
+    pair is rejected (it does not satisfy CBC_j > ζ for every j); a hair below, it is admitted."""
+    env, barriers = _track()
+    model, x, u = OracleModel(env), torch.tensor([[0.3, 0.02]], dtype=DT), torch.tensor([[0.4]], dtype=DT)
+    zeta = min(float(cbc_moments(model, b, x, u)[0][0]) for b in barriers)  # E[CBC_j] = CBC_j (variance 0)
+    assert zeta > 0
+    check = ChanceConstraint(0.95, zeta).verify(model, barriers, x, u)
+    assert float(check.c[0]) == 0.0 and not bool(check.admit[0])
+    below = ChanceConstraint(0.95, float(np.nextafter(zeta, 0.0))).verify(model, barriers, x, u)
+    assert float(below.c[0]) < 0.0 and bool(below.admit[0])
+
+
+def test_n_failed_counts_the_failed_pairs_not_the_failed_barriers():
+    """A NaN state or an infinite action fails every barrier's condition of that pair: each failed pair is one
+    rejection, whatever J is."""
+    env, barriers = _track()
+    x = torch.tensor([[-0.5, 0.0], [float("nan"), 0.0], [0.0, 0.01], [0.1, 0.0]], dtype=DT)
+    u = torch.tensor([[0.1], [0.2], [float("inf")], [-0.3]], dtype=DT)
+    check = ChanceConstraint(0.95, 0.1).verify(OracleModel(env), barriers, x, u)
+    assert torch.isinf(check.each[[1, 2]]).all() and torch.isfinite(check.each[[0, 3]]).all()
+    assert check.n_failed == 2 and check.admit.tolist() == [True, False, False, True]

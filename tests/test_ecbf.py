@@ -309,3 +309,36 @@ def test_the_ecbf_check_warns_where_a_barriers_control_term_vanishes_in_the_box(
         warnings.simplefilter("error")  # the cart-pole's own half-spaces have authority everywhere in the box
         for name, barrier in zip(env.barriers.names, env.barriers, strict=True):
             checks.control_authority(env, name, barrier, grid, "task.explore_low/explore_high")
+
+
+def test_the_control_term_of_a_relative_degree_one_barrier_is_grad_h_times_g():
+    """r = 1: L_g h = ∇hᵀg. A velocity limit ω >= −1.5 of a pendulum with m = 2, l = 0.5 has ∇h = e_ω, so
+    L_g h = 1/(m l²) = 2 everywhere; it is also the slope in u of the exact CBC⁽¹⁾, which is affine in u."""
+    env = PendulumEnv(mass=2.0, length=0.5)
+    limit = HalfSpaceBarrier((0.0, 1.0), -1.5, k_alpha=(2.0,), relative_degree=1)
+    x = torch.tensor([[0.3, 0.2], [2.0, -1.0], [-1.0, 3.0]], dtype=torch.float64)
+    term = control_term(limit, env.drift, env.gain, x)
+    torch.testing.assert_close(term, torch.full((3, 1), 2.0, dtype=torch.float64), rtol=1e-14, atol=0)
+    zero, one = torch.zeros(3, 1, dtype=torch.float64), torch.ones(3, 1, dtype=torch.float64)
+    slope = true_cbc(limit, env.drift, env.gain, x, one) - true_cbc(limit, env.drift, env.gain, x, zero)
+    torch.testing.assert_close(term[:, 0], slope, rtol=1e-12, atol=1e-12)
+
+
+def test_the_authority_warning_names_the_state_where_the_control_term_vanishes():
+    """On a box from the cart's centre, x ∈ [0, 2.1], the quadratic track barrier's term −2x·g_ẋ(θ) is 0 at
+    x = 0 and negative elsewhere (no change of sign): the check warns and reports the smallest |term|, 0, at a
+    state with x = 0, not somewhere the term is large."""
+    from experiments.tasks import checks
+    from safelearn.envs.cartpole import CartPoleEnv
+
+    class Quadratic(HalfSpaceBarrier):
+        def h(self, x):
+            return 2.4**2 - x[:, 0] ** 2
+
+    env = CartPoleEnv()
+    quadratic = Quadratic((1.0, 0.0, 0.0, 0.0), 0.0, k_alpha=(1.0, 2.0))
+    grid = checks.box_grid(np.array([0.0, -0.1, -0.05, -0.1]), np.array([2.1, 0.1, 0.05, 0.1]))
+    term = control_term(quadratic, env.drift, env.gain, grid)[:, 0]
+    assert float(term.max()) == 0.0 and float(term.min()) < 0.0  # vanishes at x = 0, one sign elsewhere
+    with pytest.warns(UserWarning, match=r"smallest \|L_g L_f\^\(r-1\) h\| = 0 at \[0\.0, "):
+        checks.control_authority(env, "track", quadratic, grid, "task.explore_low/explore_high")

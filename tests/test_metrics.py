@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from safelearn.chance import ChanceConstraint
-from safelearn.metrics import Calibration, Confusion
+from safelearn.metrics import Calibration, Confusion, model_error
 
 
 def test_confusion_counts_and_normalisations():
@@ -43,3 +43,21 @@ def test_a_true_cbc_exactly_at_zeta_is_a_violation():
     # (3.4) claims CBC > zeta; a pair with CBC == zeta does not satisfy it.
     cal = Calibration.of(torch.tensor([True, True]), torch.tensor([0.1, 0.3]), ChanceConstraint(0.95, 0.1))
     assert (cal.n_admitted, cal.n_violations) == (2, 1)
+
+
+def test_each_class_share_is_over_its_own_class():
+    """Figure 4.6: each outcome over its class, checked against the class means of the boolean labels."""
+    gen = torch.Generator().manual_seed(0)
+    admit = torch.rand(200, generator=gen) < 0.6
+    safe = torch.rand(200, generator=gen) < 0.3  # unequal classes, so a share over the wrong class shows
+    ratio = Confusion.of(admit, safe).per_class()
+    assert math.isclose(ratio["admit_safe"], float(admit[safe].double().mean()))
+    assert math.isclose(ratio["reject_safe"], float((~admit[safe]).double().mean()))
+    assert math.isclose(ratio["admit_unsafe"], float(admit[~safe].double().mean()))
+    assert math.isclose(ratio["reject_unsafe"], float((~admit[~safe]).double().mean()))
+
+
+def test_model_error_is_the_root_mean_square_error():
+    mean = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
+    truth = mean + torch.tensor([[3.0, -4.0], [0.0, 0.0]], dtype=torch.float64)
+    assert math.isclose(model_error(mean, truth), math.sqrt((9.0 + 16.0) / 4))

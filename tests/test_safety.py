@@ -22,7 +22,7 @@ from safelearn.envs.quadrotor2d import Quadrotor2DEnv
 from safelearn.models.base import Jet, Posterior
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
-from safelearn.moments import form_r2
+from safelearn.moments import form_r2, project_psd
 from safelearn.safety import (
     CBCForm,
     Verification,
@@ -496,6 +496,34 @@ def test_chance_constraint_and_verify_agree_with_37(model_for: ModelFactory) -> 
     # Cantelli admits a subset of what the Gaussian factor admits.
     cant, gaus = verify(model, barrier, x, u, 0.95, 0.2), verify(model, barrier, x, u, 0.95, 0.2, "gaussian")
     assert not (cant.admit & ~gaus.admit).any() and int(gaus.admit.sum()) > int(cant.admit.sum())
+
+
+def test_the_forms_of_a_set_are_each_barriers_form_whichever_relative_degree_comes_first(
+    model_for: ModelFactory,
+) -> None:
+    """A set whose first barrier has relative degree 1 and a later one 2 (a velocity limit before the track end)
+    still gets the model's jet, and each barrier's form is its own `cbc_form`."""
+    model, (_, barrier, _, _) = model_for("car", "untrained"), SYSTEMS["car"]
+    velocity = HalfSpaceBarrier((0.0, 1.0), -0.05, k_alpha=(2.0,), relative_degree=1)
+    x = _states("car", 5, seed=112)
+    forms = cbc_forms(model, [velocity, barrier], x)
+    for j, alone in enumerate((velocity, barrier)):
+        form = cbc_form(model, alone, x)
+        torch.testing.assert_close(forms.barrier(j).c, form.c, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(forms.barrier(j).Q, form.Q, rtol=1e-10, atol=1e-14)
+
+
+def test_the_projection_clamps_negative_eigenvalues_to_the_nearest_psd_matrix() -> None:
+    """Q = R diag(2, −1) Rᵀ projects onto R diag(2, 0) Rᵀ, the nearest PSD matrix in the Frobenius norm (a
+    negative eigenvalue is dropped, not flipped: a flipped one would add variance the belief does not have)."""
+    angle = 0.3
+    R = torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]], dtype=DT)
+    Q = (R @ torch.diag(torch.tensor([2.0, -1.0], dtype=DT)) @ R.T)[None]
+    c = torch.tensor([[0.5, -0.25]], dtype=DT)
+    c_out, L, ok = project_psd(c, Q, torch.ones(1, dtype=torch.bool))
+    expected = R @ torch.diag(torch.tensor([2.0, 0.0], dtype=DT)) @ R.T
+    assert bool(ok[0]) and torch.equal(c_out, c)
+    torch.testing.assert_close((L @ L.mT)[0], expected, rtol=0, atol=1e-14)
 
 
 def test_single_state_broadcast_against_many_actions(model_for: ModelFactory) -> None:
