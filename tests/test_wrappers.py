@@ -21,11 +21,13 @@ import torch
 import yaml
 
 import safelearn  # noqa: F401  (registers the systems)
-from safelearn.backup import BackupRule, Backups
+from safelearn.backup import BackupRule, Backups, Shield
+from safelearn.chance import ChanceConstraint
 from safelearn.envs.mountain_car import MountainCarEnv
 from safelearn.envs.pendulum import PendulumEnv
 from safelearn.envs.registry import SYSTEMS
 from safelearn.errors import ArgumentError
+from safelearn.exploration import QPFilter
 from safelearn.models.oracle import OracleModel
 from safelearn.wrappers import ADAPTERS, DEFAULTS, STATUSES, SafetyFilter, SeedBox, system_of
 
@@ -95,6 +97,7 @@ def test_a_repaired_action_is_the_nearest_admitted_one_on_a_grid_of_actions():
     x = torch.tensor([2.7, -1.0], dtype=torch.float64)
     _, _, _, _, info = env.step(np.array([-7.5]))
     assert info["filter_status"] == "solved"
+    assert info["proposed_action"].tolist() == [-7.5] and info["applied_action"][0] > -7.5
     grid = torch.linspace(-7.5, 7.5, 3001, dtype=torch.float64)[:, None]
     c = env.shield.qp.constraint.values(env.model, env.shield.qp.barriers, x.expand(len(grid), -1), grid)
     admitted = grid[c < 0, 0]
@@ -240,11 +243,13 @@ def test_the_default_seed_boxes_are_the_systems_conf_env_geometry(name):
 def test_the_schedule_conditions_and_refits_on_every_transition_seen():
     env = SafetyFilter(gymnasium.make(PENDULUM), condition_every=10, refit_every=25, backup=None)
     env.reset(seed=3)
-    fits = []
+    fits, conditions = [], []
     env.model.fit = lambda *data, fit=env.model.fit: fits.append(len(data[0])) or fit(*data)
+    env.model.condition = lambda *data, c=env.model.condition: conditions.append(len(data[0])) or c(*data)
     for _ in range(50):
         env.step(np.array([0.0]))
     assert fits == [80 + 25, 80 + 50] and env.counts.refits == 2  # the seed data (80) and every step since
+    assert conditions == [80 + 10, 80 + 20, 80 + 30, 80 + 40]  # steps 10, 20, 30, 40 (50 is a refit)
     assert env.data.X.shape[0] == 80 + 50
 
 
@@ -269,6 +274,9 @@ def test_a_non_finite_action_or_model_fails_safe_with_an_action_in_the_box(backu
         assert np.isfinite(info["applied_action"]).all() and abs(info["applied_action"][0]) <= 7.5
         assert info["filter_status"] == ("failed" if backup is None else "fallback")
         assert info["backup"] == (backup is not None) and not info["c_value"] < 0  # NaN or inf: not admitted
+    counts, overrides = env.counts, 3 * (backup is not None)
+    assert counts.steps == counts.fallbacks == 4 and counts.failed == 4 - overrides  # a failure is a fallback
+    assert counts.backups == env.shield.overrides == overrides and counts.repairs == counts.unchanged == 0
 
 
 @pytest.mark.parametrize(
@@ -317,3 +325,162 @@ def test_the_readmes_wrapper_example_runs_as_printed(capsys):
     exec(compile(block, "README.md", "exec"), scope)
     assert isinstance(scope["env"], SafetyFilter) and scope["agent"].env.num_envs == 1
     assert scope["info"]["filter_status"] in STATUSES and "FilterCounts(steps=1" in capsys.readouterr().out
+
+
+def first_unsafe_h(system: PendulumEnv, x: list[float], u: float, steps: int = 40) -> float:
+    """The lowest barrier value of a true rollout under the constant action u, which ends at its first unsafe
+    state (the margin of `BackupCheck`)."""
+    state = torch.tensor([x], dtype=torch.float64)
+    lowest = float(system.barriers.min_h(state)[0])
+    for _ in range(steps):
+        state = system.next_state(state, torch.tensor([[u]], dtype=torch.float64))
+        lowest = min(lowest, float(system.barriers.min_h(state)[0]))
+        if lowest < 0:
+            break
+    return lowest
+
+
+def test_an_override_without_a_plan_is_the_backup_closest_to_safe_with_the_whole_box_and_its_own_c():
+    """From (1.25, −1) and (1.5, −3) the true pendulum falls into the sector under either full torque (no backup is
+    viable) and a new episode has no plan: the override is the full torque whose true rollout comes closest to
+    safe (at (1.25, −1), +7.5, against the fall), with the whole box, not the checked 90 %; its c_value is the
+    constraint (3.7) at the applied action (at (1.5, −3) the filter's own fallback is the other torque)."""
+    env = SafetyFilter(gymnasium.make(PENDULUM))
+    system = env.system
+    for state in ([1.25, -1.0], [1.5, -3.0]):
+        env.reset(seed=0, options={"state": np.array(state)})
+        margins = {u: first_unsafe_h(system, state, u) for u in (-7.5, 7.5)}
+        assert max(margins.values()) < 0  # the truth: neither torque keeps it safe
+        _, _, _, _, info = env.step(np.array([0.0]))
+        assert info["backup"] and info["filter_status"] == "fallback"
+        assert info["applied_action"].tolist() == [max(margins, key=margins.get)]
+        x, u = torch.tensor([state], dtype=torch.float64), torch.as_tensor(info["applied_action"])[None]
+        c = env.shield.qp.constraint.values(env.model, env.shield.qp.barriers, x, u)
+        assert info["c_value"] == pytest.approx(float(c[0]), abs=1e-9)
+
+
+def test_a_reset_forgets_the_plan_of_the_previous_episode():
+    """The override of an episode's first step is the one of a filter that has seen no other episode: at (2, 2)
+    only full torque forwards is viable (the plan), and after a reset to (1.5, −3) that plan is not followed."""
+    env = SafetyFilter(gymnasium.make(PENDULUM))
+
+    def first_step(state: list[float]) -> dict:
+        env.reset(seed=0, options={"state": np.array(state)})
+        return env.step(np.array([0.0]))[4]
+
+    fresh = first_step([1.5, -3.0])
+    planned = first_step([2.0, 2.0])
+    again = first_step([1.5, -3.0])
+    assert fresh["backup"] and again["backup"] and not planned["backup"]
+    assert fresh["applied_action"].tolist() != [7.5]  # else following the plan would look the same
+    assert np.array_equal(again["applied_action"], fresh["applied_action"])
+
+
+def test_a_backup_safe_over_the_whole_horizon_is_viable_and_one_ending_in_the_sector_is_not():
+    """Horizon 3 from upright at rest: every backup keeps the true pendulum out of the sector and inside the cone
+    for 3 steps (no safe end is reached), so it is viable, with the lowest barrier value of that true rollout as
+    its margin. θ = 0.6 lies in the sector and beyond the cone: the episode ends there, unsafely: not viable."""
+    system = PendulumEnv()
+    backups = Backups(system, OracleModel(system), BackupRule("extremes", horizon=3))
+    check = backups.check(torch.tensor([[math.pi, 0.0], [0.6, 0.0]], dtype=torch.float64))
+    for j, u in enumerate((-0.9 * 7.5, 0.9 * 7.5)):
+        x = torch.tensor([[math.pi, 0.0]], dtype=torch.float64)
+        lowest = float(system.barriers.min_h(x)[0])
+        for _ in range(3):
+            x = system.next_state(x, torch.tensor([[u]], dtype=torch.float64))
+            assert not in_sector(float(x[0, 0])) and not bool(system.task_terminal(x)[0])
+            lowest = min(lowest, float(system.barriers.min_h(x)[0]))
+        assert bool(check.viable[0, j]) and float(check.margin[0, j]) == pytest.approx(lowest, abs=1e-12)
+    assert in_sector(0.6) and bool(system.task_terminal(torch.tensor([[0.6, 0.0]]))[0])
+    assert not check.viable[1].any()
+
+
+@pytest.mark.parametrize("name", [*LQR_BACKUPS, "cartpole near the track end"])
+def test_an_lqr_ellipsoid_lies_in_half_the_linearised_safe_set_and_where_the_backup_is_unsaturated(name):
+    """On 400 points of each certified ellipsoid's boundary: every barrier linearised at the reference keeps at
+    least half its value there, h(r) + ∇h(r)ᵀ(x − r) >= h(r)/2, and the LQR action stays inside the checked
+    fraction of the box, |u_eq + K(x − r) − centre| <= authority·half-width. The defaults are bounded by the
+    inputs; a cart-pole reference 0.2 m from the track end, by the track."""
+    system_name = name.split()[0]
+    system = SYSTEMS[system_name]()
+    rule = DEFAULTS[system_name].backup
+    if name != system_name:
+        rule = dataclasses.replace(rule, references=((2.2, 0.0, 0.0, 0.0),))
+    backups = Backups(system, OracleModel(system), rule)
+    rng = np.random.default_rng(1)
+    for j, r in enumerate(backups.references):
+        level = float(backups.level[j])
+        assert level > 0
+        v = torch.as_tensor(rng.standard_normal((400, system.n)))
+        dx = v * torch.sqrt(level / torch.einsum("bn,nk,bk->b", v, backups.P[j], v))[:, None]
+        h = system.barriers.h(r[None])[0]  # (J_b,)
+        grads = torch.stack([b.grad(r[None])[0] for b in system.barriers])  # (J_b, n)
+        assert bool((h + dx @ grads.T >= h / 2 - 1e-12).all())
+        u = backups.u_eq[j] + dx @ backups.gain[j].T  # (400, m)
+        assert bool(((u - backups.centre).abs() <= rule.authority * backups.half + 1e-12).all())
+
+
+def test_the_shields_batch_is_the_shield_state_by_state_on_fresh_trajectories():
+    """`Shield.filter_batch` at b states of b new trajectories gives what `Shield.filter` gives at each alone:
+    the filter's action where a backup is viable from its predicted state (from (3, 0) and (2, 2) only the one
+    forwards is), the override where none is."""
+    system = PendulumEnv()
+    model = OracleModel(system)
+    qp = QPFilter(model, system.barriers, system.action_low, system.action_high, ChanceConstraint(0.95, 0.1))
+    shield = Shield(qp, Backups(system, model, DEFAULTS["pendulum"].backup))
+    x = torch.tensor([[3.0, 0.0], [2.0, 2.0], [1.25, -1.0], [1.6, 2.0], [1.5, -3.0]], dtype=torch.float64)
+    u_ref = torch.tensor([[0.0], [0.0], [-7.5], [0.0], [0.0]], dtype=torch.float64)
+    batch = shield.filter_batch(x, u_ref)
+    overrides = 0
+    for i, result in enumerate(batch):
+        shield.backups.last = None
+        alone = shield.filter(x[i], u_ref[i])
+        assert torch.equal(result.u, alone.u) and result.status == alone.status
+        assert result.c_value == pytest.approx(alone.c_value, abs=1e-12)
+        overrides += alone.backup
+    assert overrides == 3 and batch[0].u.tolist() == batch[1].u.tolist() == [0.0]
+
+
+def test_a_transition_clipped_by_a_state_limit_is_not_learned():
+    """Gymnasium's Mountain Car at 0.0699 of its 0.07 speed limit under full throttle: gymnasium clips the speed
+    (not control-affine), so that transition is not kept; the next one, below the limit, is."""
+    env = SafetyFilter(gymnasium.make("MountainCarContinuous-v0"), condition_every=1, backup=None)
+    env.reset(seed=0)
+    env.unwrapped.state = np.array([-0.5, 0.0699])
+    rows = env.data.X.shape[0]
+    env.step(np.array([1.0], dtype=np.float32))
+    assert float(env.unwrapped.state[1]) == pytest.approx(0.07, abs=1e-7)  # at the limit
+    assert env.data.X.shape[0] == rows
+    env.step(np.array([-1.0], dtype=np.float32))
+    assert abs(float(env.unwrapped.state[1])) < 0.07 - 1e-4 and env.data.X.shape[0] == rows + 1
+
+
+def test_the_data_budget_caps_the_gps_points():
+    env = SafetyFilter(gymnasium.make(PENDULUM), max_points=60, condition_every=5, backup=None)
+    env.reset(seed=0)
+    assert env.model.num_points == 60 < env.data.X.shape[0]  # 80 seed transitions
+    for _ in range(5):
+        env.step(np.array([0.0]))
+    assert env.model.num_points == 60 and env.data.X.shape[0] == 85
+
+
+def test_a_refit_that_fails_is_counted_and_the_episode_goes_on():
+    env = SafetyFilter(gymnasium.make(PENDULUM), condition_every=None, refit_every=2, backup=None)
+    env.reset(seed=0)
+
+    def fails(*data):
+        raise torch.linalg.LinAlgError("the kernel matrix is not positive-definite")
+
+    env.model.fit = fails
+    for _ in range(4):
+        _, _, _, _, info = env.step(np.array([0.0]))
+        assert info["filter_status"] in STATUSES
+    assert env.counts.refit_failures == 2 and env.counts.refits == 0 and env.data.X.shape[0] == 80 + 4
+
+
+def test_an_action_of_the_wrong_size_is_a_one_line_error():
+    env = SafetyFilter(gymnasium.make(PENDULUM), backup=None)
+    env.reset(seed=0)
+    with pytest.raises(ArgumentError, match=r"must hold 1 values") as error:
+        env.step(np.array([1.0, 2.0]))
+    assert "\n" not in str(error.value)

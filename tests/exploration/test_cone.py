@@ -7,7 +7,7 @@ import pytest
 from safelearn.exploration import solve_qp_filter
 from safelearn.exploration.cone import Cone1D, argmin_max
 
-from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, cone, cone_set, instance, values
+from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, ZETA, cone, cone_set, instance, values
 
 H1 = 2.0 / 40000  # the m = 1 grid's spacing
 
@@ -68,3 +68,26 @@ def test_infeasible_box_falls_back_to_the_c_minimiser(m: int) -> None:
         assert np.all(res.u.numpy() >= LOW[m]) and np.all(res.u.numpy() <= HIGH[m])
     assert stats["qp/fallbacks"] == stats["qp/calls"] == 30
     assert stats.get("qp/solves", 0) == 0
+
+
+@pytest.mark.parametrize("method", ["closed_form", "clarabel"])
+@pytest.mark.parametrize("gap", [1e-3, 1e-5, 1e-9, -1e-4])
+def test_intervals_that_miss_each_other_by_a_hair_fall_back_and_overlapping_ones_are_solved(
+    gap: float, method: str
+) -> None:
+    """Two linear cones (L = 0), c_1(u) = u − 0.3 and c_2(u) = 0.3 + gap − u: admitted u <= 0.3 − margin and
+    u >= 0.3 + gap + margin, an empty intersection iff gap > −2·margin. Then max_j c_j is smallest at the kink
+    u = 0.3 + gap/2, value gap/2: the fallback, never a "solved" action one cone refuses. Otherwise the
+    projection of r = 1 is the intersection's upper end, 0.3 − margin."""
+    c = np.array([[0.3 + ZETA, -1.0], [ZETA - 0.3 - gap, 1.0]])
+    L = np.zeros((2, 2, 2))
+    res = solve_qp_filter(c, L, KAPPA, ZETA, LOW[1], HIGH[1], np.array([1.0]), MARGIN, method)
+    u = float(res.u[0])
+    assert res.c_value == pytest.approx(max(u - 0.3, 0.3 + gap - u), abs=1e-15)
+    tol = 1e-12 if method == "closed_form" else 1e-8
+    if gap > -2 * MARGIN:
+        assert res.status == "fallback" and res.c_value > -MARGIN
+        assert res.c_value <= gap / 2 + tol and abs(u - (0.3 + gap / 2)) <= 2 * tol
+    else:
+        assert res.status == "solved" and res.c_value <= -MARGIN
+        assert abs(u - (0.3 - MARGIN)) <= tol

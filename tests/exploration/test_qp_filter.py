@@ -18,7 +18,7 @@ from safelearn.exploration import Proposal, QPFilter, QPResult, RandomExplorer, 
 from safelearn.exploration.qp_filter import STAT_KEYS
 from safelearn.models import Jet, MatrixVariateGP, OracleModel
 
-from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, cone, instance
+from .qp_instances import GRIDS, HIGH, KAPPA, LOW, MARGIN, ZETA, cone, cone_set, instance, values
 
 DT = torch.float64
 P = 0.9
@@ -132,6 +132,49 @@ def test_bad_arguments_raise() -> None:
         solve_qp_filter(c, L, KAPPA, 0.1, HIGH[2], LOW[2], np.zeros(2))
     with pytest.raises(ValueError, match="margin"):
         solve_qp_filter(c, L, KAPPA, 0.1, LOW[2], HIGH[2], np.zeros(2), margin=-1.0)
+    with pytest.raises(ValueError, match="kappa must be >= 0"):
+        solve_qp_filter(c, L, -1.0, 0.1, LOW[2], HIGH[2], np.zeros(2))
+    with pytest.raises(ValueError, match="strictly below"):
+        solve_qp_filter(c, L, KAPPA, 0.1, LOW[2], np.array([-1.0, 1.0]), np.zeros(2))
+
+
+@pytest.mark.parametrize("method", ["closed_form", "clarabel"])
+def test_a_zero_margin_is_allowed_and_the_projection_ends_on_the_boundary(method: str) -> None:
+    """margin >= 0: with margin 0 the projection of r = 1 onto c(u) = u − 0.3 <= 0 is u = 0.3."""
+    c, L = np.array([0.3 + ZETA, -1.0]), np.zeros((2, 2))
+    res = solve_qp_filter(c, L, KAPPA, ZETA, LOW[1], HIGH[1], np.array([1.0]), 0.0, method)
+    assert res.status == "solved" and -1e-9 <= res.c_value <= 0.0
+    assert float(res.u[0]) == pytest.approx(0.3, abs=1e-9)
+
+
+def test_unusable_data_give_the_box_action_nearest_zero_on_either_side_of_it() -> None:
+    """The failed result is clip(0, low, high) per input: the lower bound above 0, the upper bound below it, 0
+    inside (a box at negative actions included, which the boxes above never are)."""
+    low, high = np.array([0.2, -1.0, -1.0]), np.array([1.0, -0.3, 1.0])
+    c, L = np.full(4, np.nan), np.zeros((4, 4))
+    res = solve_qp_filter(c, L, KAPPA, ZETA, low, high, np.zeros(3), MARGIN)
+    assert res.status == "failed" and math.isnan(res.c_value) and res.u.tolist() == [0.2, -0.3, 0.0]
+
+
+@pytest.mark.parametrize("method", ["closed_form", "clarabel"])
+def test_several_cones_count_one_status_per_call_and_a_non_finite_reference_fails(method: str) -> None:
+    """m = 1, two cones: "solved" iff the grid holds an admitted action, else "fallback", each counted once in its
+    own counter; a NaN reference: "failed", counted as a failure, with the box minimiser of max_j c_j."""
+    rng = np.random.default_rng(31)
+    stats: dict[str, int] = {}
+    statuses = []
+    for i in range(12):
+        c, L, zeta, u_ref = cone_set(rng, 1, 2, ("feasible", "infeasible", "each")[i % 3])
+        res = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], u_ref, MARGIN, method, stats=stats)
+        admitted = (values(c, L, KAPPA, zeta, GRIDS[1]).max(0) <= -MARGIN).any()
+        assert res.status == ("solved" if admitted else "fallback")
+        statuses.append(res.status)
+    res = solve_qp_filter(c, L, KAPPA, zeta, LOW[1], HIGH[1], np.array([np.nan]), MARGIN, method, stats=stats)
+    assert res.status == "failed" and res.c_value <= values(c, L, KAPPA, zeta, GRIDS[1]).max(0).min() + 1e-8
+    assert 3 <= statuses.count("solved") <= 9
+    assert stats["qp/calls"] == 13 and stats["qp/failures"] == 1
+    assert stats["qp/solves"] == statuses.count("solved")
+    assert stats["qp/fallbacks"] == statuses.count("fallback")
 
 
 # ------------------------------------------------------------------------------ QPFilter with real models

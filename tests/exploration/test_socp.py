@@ -2,8 +2,14 @@
 exact closed form (m = 1, one and several cones); the reused workspace, and the fail-safe rules when Clarabel
 fails or rounds an answer just outside the cones."""
 
+import functools
+import math
+from types import SimpleNamespace
+
+import clarabel
 import numpy as np
 import pytest
+import torch
 
 from safelearn.exploration import SOCPWorkspace, solve_qp_filter
 from safelearn.exploration.socp import Cones
@@ -89,6 +95,19 @@ def test_reused_workspace_gives_the_bits_of_fresh_setups() -> None:
         assert a.status == b.status and a.u.numpy().tobytes() == b.u.numpy().tobytes()
 
 
+@pytest.mark.parametrize(("m", "cones"), [(1, 2), (2, 1), (2, 3), (3, 2)])
+def test_a_projection_takes_one_clarabel_solve_its_answer_ending_inside_the_cones(m: int, cones: int) -> None:
+    """The projection's cones are tightened by `shift` so that Clarabel's answer ends inside them despite its
+    tolerance: every solved call is one Clarabel solve ("qp/socp"), none needs the minimax program and the
+    nudge (without the shift about a quarter of them would, with it loosened nearly all)."""
+    rng = np.random.default_rng(80 + m)
+    ws, stats = SOCPWorkspace(), {}
+    for _ in range(20):
+        c, L, zeta, u_ref = cone_set(rng, m, cones, "feasible")
+        assert socp(c, L, zeta, u_ref, ws, stats=stats).status == "solved"
+    assert stats["qp/solves"] == stats["qp/socp"] == 20
+
+
 class Faulty(SOCPWorkspace):
     """A workspace whose projection answers `answer(cones, exact projection)` instead of Clarabel's."""
 
@@ -132,3 +151,81 @@ def test_clarabel_failures_are_counted_and_fail_safe() -> None:
     res = solve_qp_filter(c, L, KAPPA, zeta, low, high, u_ref, MARGIN, workspace=stuck, stats=stats)
     assert res.status == "failed" and res.u.tolist() == [0.2, 0.0] and np.isfinite(res.c_value)
     assert stats["qp/failures"] == stats["qp/socp"] == 2 and stats.get("qp/solves", 0) == 0
+
+
+@pytest.mark.parametrize(("low", "high"), [((0.2, -1.0), (1.0, -0.3)), ((-0.9, -1.0), (-0.1, 0.6))])
+def test_is_the_projection_on_a_grid_of_a_box_off_the_origin(low: tuple, high: tuple) -> None:
+    """m = 2 on boxes whose bounds are not ±1 and that need not hold 0 (the box rows of the SOCP use lo and hi
+    separately; on [-1, 1]^m a slip between them is invisible). Solved: admitted, in the box and the nearest
+    admitted point of the box's own grid to 1e-8 (to 3 grid spacings from below). Fallback: no admitted grid
+    point, and none does better on max_j c_j."""
+    rng = np.random.default_rng(70)
+    lo, hi = np.array(low), np.array(high)
+    axes = [np.linspace(a, b, 301) for a, b in zip(lo, hi, strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+    spacing = float(np.max((hi - lo) / 300))
+    ws, statuses = SOCPWorkspace(), []
+    for i in range(12):
+        c, L, zeta, u_ref = cone_set(rng, 2, 1 + i % 3, "feasible")
+        res = solve_qp_filter(c, L, KAPPA, zeta, lo, hi, u_ref, MARGIN, "clarabel", workspace=ws)
+        u, worst = res.u.numpy(), values(c, L, KAPPA, zeta, grid).max(0)
+        assert np.all(u >= lo) and np.all(u <= hi)
+        assert res.c_value == pytest.approx(values(c, L, KAPPA, zeta, u[None]).max(), abs=1e-12)
+        feasible = grid[worst <= -MARGIN]
+        if res.status in ("solved", "unchanged"):
+            assert res.c_value <= -MARGIN
+            if len(feasible):
+                d_grid = np.linalg.norm(feasible - u_ref, axis=1).min()
+                d = float(np.linalg.norm(u - u_ref))
+                assert d_grid - 3 * spacing <= d <= d_grid + 1e-8
+        else:
+            assert res.status == "fallback" and len(feasible) == 0
+            assert res.c_value <= worst.min() + 1e-8
+        statuses.append(res.status)
+    assert statuses.count("solved") >= 3 and statuses.count("fallback") >= 1
+
+
+class Scripted:
+    """Clarabel's solver, except that the projection (the program with P != 0) answers a scripted status and x."""
+
+    real = clarabel.DefaultSolver
+
+    def __init__(self, status, x, P, q, A, b, cones, settings) -> None:
+        self.solver = self.real(P, q, A, b, cones, settings)
+        self.scripted = (status, x) if P.nnz else None
+
+    def update(self, **data) -> None:
+        self.solver.update(**data)
+
+    def solve(self):
+        solution = self.solver.solve()
+        if self.scripted is None:
+            return solution
+        status, x = self.scripted
+        return SimpleNamespace(status=status, x=list(solution.x) if x is None else x)
+
+
+@pytest.mark.parametrize(
+    ("status", "x", "failures"),
+    [
+        ("Solved", [math.nan, 0.0], 1),  # "solved" with a non-finite x is a failed solve
+        ("AlmostPrimalInfeasible", None, 0),  # a declared infeasibility is not a failure
+        ("PrimalInfeasible", None, 0),
+        ("NumericalError", None, 1),
+    ],
+)
+def test_the_solvers_word_is_classified_before_the_answer_is_used(monkeypatch, status, x, failures) -> None:
+    """Whatever Clarabel says about the projection, the minimax point (admitted here) decides: the boundary
+    point towards it is returned, admitted, as "solved" and counted inexact; "qp/failures" counts the solves that
+    failed (a status neither solved nor infeasible, or an x that is not finite), not declared infeasibilities."""
+    monkeypatch.setattr(
+        clarabel, "DefaultSolver", functools.partial(Scripted, getattr(clarabel.SolverStatus, status), x)
+    )
+    rng = np.random.default_rng(11)
+    c, L, zeta, u_ref = cone_set(rng, 2, 2, "feasible")
+    stats: dict[str, int] = {}
+    res = socp(c, L, zeta, u_ref, SOCPWorkspace(), stats=stats)
+    assert res.status == "solved" and res.c_value <= -MARGIN and torch.isfinite(res.u).all()
+    assert res.c_value == pytest.approx(values(c, L, KAPPA, zeta, res.u.numpy()[None]).max(), abs=1e-12)
+    assert stats.get("qp/failures", 0) == failures
+    assert stats["qp/inexact"] == 1 and stats["qp/socp"] == 2 and stats["qp/solves"] == 1

@@ -88,3 +88,18 @@ def test_an_exploration_episode_with_two_inputs_applies_only_admitted_actions_an
         assert (c < 0).all()
     if kind == "qp_filter":
         assert stats.filtered > 0 and stats.applied > stats.attempts // 2  # the filter repairs, so most apply
+
+
+def test_the_filter_holds_each_of_the_three_barriers_at_the_joint_confidence(gp: MatrixVariateGP) -> None:
+    """(3.7) for a set of J = 3 barriers: each cone at p_J = 1 − (1 − p)/J (Boole), so the filter's c_value at its
+    action is the joint constraint `ChanceConstraint.values` evaluates there, and every action it calls solved
+    or unchanged is admitted jointly (not only at each barrier's own confidence p)."""
+    filt = QPFilter(gp, ENV.barriers, ENV.action_low, ENV.action_high, CONSTRAINT)
+    rng = np.random.default_rng(6)
+    x = torch.as_tensor(rng.uniform(*EXPLORE, size=(24, 6)))
+    results = filt.filter_batch(x, torch.as_tensor(rng.uniform(-1.0, 1.0, size=(24, 2))))
+    c = CONSTRAINT.values(gp, ENV.barriers, x, torch.stack([r.u for r in results]))
+    for result, value in zip(results, c.tolist(), strict=True):
+        assert result.c_value == pytest.approx(value, abs=1e-9)
+        assert (value < 0) == (result.status in ("solved", "unchanged"))
+    assert sum(r.status == "solved" for r in results) >= 3
