@@ -32,6 +32,7 @@ from experiments.baselines.evaluate import (
 from experiments.baselines.wrappers import SafetyCost, SafetyCounts
 from experiments.report.rl import row_label
 from safelearn.agents.episodes import Evaluation
+from safelearn.exploration.qp_filter import QPResult
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 SAFE = lambda o: np.where((o[:, 1] > 0) | (o[:, 0] < -0.65), 1.0, -1.0)[:, None]  # noqa: E731
@@ -256,6 +257,42 @@ def test_steps_to_the_first_safe_success_from_a_sequence_of_evaluations():
     assert first_success(history) == 2000.0
     assert first_safe_success(history) == 4000.0
     assert math.isnan(first_safe_success(history[:3])) and math.isnan(first_success([]))
+
+
+def test_eval_successes_counts_the_grid_starts_that_succeed():
+    """``eval/successes`` is the number of grid starts that succeed (2 of 3 here), not whether one does; with a
+    start short, neither a success nor a safe one."""
+    result = Evaluation(
+        rollout=None,
+        returns=torch.zeros(3),
+        goal=torch.tensor([True, False, True]),
+        unsafe_visits=torch.tensor([0, 0, 2]),
+        min_h=torch.zeros(3),
+        steps=torch.ones(3, dtype=torch.long),
+    )
+    metrics = Check(result, None).metrics()
+    assert metrics["eval/successes"] == 2.0 and metrics["eval/unsafe_starts"] == 1.0
+    assert metrics["eval/success"] == 0.0 and metrics["eval/safe_success"] == 0.0
+
+
+class SafeRule:
+    """A stand-in shield (``filter_batch``, as `SafetyFilter`'s QP filter and `Shield`) that replaces every
+    action with the SAFE feedback, each a repair."""
+
+    def filter_batch(self, x: torch.Tensor, u: torch.Tensor) -> list[QPResult]:
+        applied = torch.as_tensor(SAFE(x.numpy()), dtype=torch.float64)
+        return [QPResult(a, 0.0, "solved") for a in applied]
+
+
+def test_a_policy_deployed_behind_a_shield_is_evaluated_on_the_shields_actions(specs):
+    """The pump reaches the goal through the unsafe set on its own actions; deployed behind a shield that applies
+    the SAFE feedback it succeeds safely, every applied action counted as the shield's repair."""
+    evaluate = _evaluator(specs["mountain_car"])
+    alone = evaluate(Actor(PUMP))
+    deployed = evaluate(Actor(PUMP), shield=SafeRule())
+    assert alone.success and not alone.safe_success and not alone.result.shielded
+    assert deployed.safe_success and deployed.result.shielded and deployed.result.unsafe_visits.sum() == 0
+    assert deployed.result.shield_repairs == int(deployed.result.steps.sum()) > 0  # one per applied action
 
 
 def _tiny(tmp_path: Path, *extra: str) -> list[str]:
@@ -505,6 +542,57 @@ def test_merge_replaces_the_rows_a_command_reran_and_keeps_every_other_row():
     assert list(frame.columns) == train.COLUMNS
 
 
+def test_merge_replaces_only_the_rerun_variant_of_a_seed():
+    """Rerunning the penalty variant of seed 0 leaves the shielded and unconstrained runs of the same system,
+    algorithm and seed in the table: a run is its (system, algorithm, variant, seed)."""
+    old = pd.DataFrame(
+        [_run("pendulum", "sac", v, 0, (NAN,) * 7) for v in ("penalty", "shielded", "unconstrained")]
+    )[train.COLUMNS]
+    new = pd.DataFrame([_run("pendulum", "sac", "penalty", 0, (NAN,) * 7, parent_run_id="Q")])[train.COLUMNS]
+    frame = train.merged(old, new)
+    assert list(zip(frame["variant"], frame["parent_run_id"], strict=True)) == [
+        ("penalty", "Q"),
+        ("shielded", "P"),
+        ("unconstrained", "P"),
+    ]
+
+
+@pytest.mark.parametrize(("merge", "merged"), [("false", False), ("true", True)])
+def test_an_existing_table_is_merged_into_only_with_merge_true(tmp_path, merge, merged):
+    """Without merge=true a command writes its own table over ``csv``; with it, the existing rows are read to
+    be merged into."""
+    old = pd.DataFrame([_run("pendulum", "sac", "penalty", 0, (NAN,) * 7)])[train.COLUMNS]
+    old.to_csv(tmp_path / "baselines.csv", index=False)
+    found = train.existing_table(load([f"csv={tmp_path / 'baselines.csv'}", f"merge={merge}"]))
+    assert (found is not None) == merged
+    if merged:
+        assert found["run_id"].tolist() == ["r0"] and list(found.columns) == train.COLUMNS
+
+
+def test_the_table_has_a_row_per_run_sorted_with_the_commands_provenance_and_wall_time():
+    """Every row carries its command's parent run, the command line and the wall time of the whole command
+    (``make_wall_s``, not the job's ``wall_s``), sorted by system, algorithm, variant and seed."""
+    job_columns = set(train.COLUMNS) - {"parent_run_id", "command", "make_wall_s"}  # what a job returns
+    results = [
+        {
+            "row": {
+                k: v for k, v in _run(system, "sac", "penalty", seed, (NAN,) * 7).items() if k in job_columns
+            }
+        }
+        for system, seed in (("pendulum", 1), ("mountain_car", 0), ("pendulum", 0))
+    ]
+    frame = train.table(results, "PARENT", ["seeds=[0,1]", "jobs=2"], 42.0)
+    assert list(frame.columns) == train.COLUMNS
+    assert list(zip(frame["system"], frame["seed"], strict=True)) == [
+        ("mountain_car", 0),
+        ("pendulum", 0),
+        ("pendulum", 1),
+    ]
+    assert frame["make_wall_s"].tolist() == [42.0] * 3 and frame["wall_s"].tolist() == [10.0] * 3
+    assert set(frame["parent_run_id"]) == {"PARENT"}
+    assert set(frame["command"]) == {"python -m experiments.baselines.train seeds=[0,1] jobs=2"}
+
+
 def test_merge_refuses_a_csv_that_is_not_a_baselines_table_before_any_work(tmp_path, capsys):
     (tmp_path / "other.csv").write_text("a,b\n1,2\n")
     with pytest.raises(SystemExit) as stop:
@@ -550,9 +638,10 @@ RUNS = [
     _run("mountain_car", "ppo", "unconstrained", 0, (NAN, NAN, 0, 0, 12, -3.5, 1)),
     _run("pendulum", "sac", "penalty", 0, (500.0, 1000.0, 1, 1, 0, 950.0, 0)),
     _run("pendulum", "sac", "penalty", 1, (1000.0, 2000.0, 1, 1, 3, 960.0, 0)),
-    # two pendulum SAC seeds behind the filter: no unsafe training step; one ends safe, deployed or not
+    # two pendulum SAC seeds behind the filter: no unsafe training step; one ends safe on its own actions, both
+    # deployed behind the filter (which keeps seed 1 out of the unsafe set)
     _shielded(0, (3000.0, 3000.0, 1, 1, 0, 990.0, 0), repairs=10, fallbacks=100, backups=40, deployed=1),
-    _shielded(1, (NAN, NAN, 0, 0, 0, 500.0, 4), repairs=30, fallbacks=300, backups=60, deployed=0),
+    _shielded(1, (NAN, NAN, 0, 0, 0, 500.0, 4), repairs=30, fallbacks=300, backups=60, deployed=1),
 ]
 EXPECTED = {  # (system, method, variant) -> the row a reader sees, worked out by hand from RUNS
     ("Mountain Car", "SB3 SAC", "penalty 1"): {
@@ -593,7 +682,7 @@ EXPECTED = {  # (system, method, variant) -> the row a reader sees, worked out b
         "final: safely": "1/2",
         "training repairs": "20 ± 14",  # 10 and 30
         "training fallbacks (backup)": "200 ± 141 (50 ± 14)",  # 100 and 300 (40 and 60)
-        "deployed behind the filter: safely": "1/2",
+        "deployed behind the filter: safely": "2/2",  # not "final: safely": seed 1 is safe only behind it
     },
 }
 
@@ -627,7 +716,7 @@ def test_the_report_sentences_count_safe_successes_during_training_and_at_the_en
     )
     assert sentences[1].endswith(
         "SAC shielded: 1/2 seeds reach a safe success during training, 1/2 end with one, 0 unsafe training steps "
-        "(all seeds) (the filter: 40 repairs, 400 fallbacks of which 100 backup overrides; deployed behind it 1/2 "
+        "(all seeds) (the filter: 40 repairs, 400 fallbacks of which 100 backup overrides; deployed behind it 2/2 "
         "succeed safely)."
     )
 
@@ -676,21 +765,56 @@ def test_the_projects_rows_take_their_successes_and_safe_successes_from_the_earl
     assert row["final return"] == "12.3 ± 5.0" and row["final unsafe states"] == "7"
 
 
-@pytest.mark.parametrize(("safely", "expected"), [(5.0, "5/5 (121)"), (4.0, "–")])
+@pytest.mark.parametrize(
+    ("safely", "steps", "expected"), [(5.0, 120.8, "5/5 (121)"), (4.0, 120.8, "–"), (5.0, NAN, "–")]
+)
 def test_a_system_the_comparison_lacks_takes_its_first_safe_success_from_its_own_table(
-    tmp_path, safely, expected
+    tmp_path, safely, steps, expected
 ):
     """The cart-pole is not in comparison.csv: where every seed ends with a safe success, each had a first one,
-    so the count is n and the table's mean steps are over all of them; with a seed short the count is unknown."""
+    so the count is n and the table's mean steps are over all of them; with a seed short the count is unknown,
+    and so it is where the table has no mean steps (never "5/5 (nan)")."""
     pd.DataFrame(RUNS[:1]).to_csv(tmp_path / "baselines.csv", index=False)
     table = pd.read_csv(RESULTS / "exp3_cartpole_cma.csv")
     table["n_seeds"], table["seeds reaching it safely"] = 5, safely
-    table["true steps to first safe success"], table["true steps to first success"] = 120.8, 100.2
+    table["true steps to first safe success"], table["true steps to first success"] = steps, 100.2
     table.to_csv(tmp_path / "exp3_cartpole_cma.csv", index=False)
     pd.read_csv(RESULTS / "comparison.csv").to_csv(tmp_path / "comparison.csv", index=False)
     (row,) = [r for r in _markdown_rows(baselines_report.render(tmp_path)) if r["system"] == "cart-pole"]
     assert row["first safe success: seeds (mean steps)"] == expected
     assert row["first success: seeds (mean steps)"] == "5/5 (100)"
+
+
+def test_a_one_seed_project_row_shows_its_final_return_without_a_spread(tmp_path):
+    """A one-seed sweep's table has sd 0.0 (`aggregate.summarise`): the row shows the return alone, as the
+    baselines' one-seed rows do, and its first successes from the table (its one seed succeeded safely)."""
+    pd.DataFrame(RUNS[:1]).to_csv(tmp_path / "baselines.csv", index=False)
+    table = pd.read_csv(RESULTS / "exp2.csv").iloc[:1]
+    success = next(
+        c for c in table.columns if c.startswith("seeds reaching the goal") and c.endswith("start")
+    )
+    table["n_seeds"], table[success], table["seeds reaching it safely"] = 1, 1.0, 1.0
+    table["eval return"], table["eval return sd"] = 12.34, 0.0
+    table["true steps to first success"], table["true steps to first safe success"] = 400.0, 600.0
+    table.to_csv(tmp_path / "exp2.csv", index=False)  # no comparison.csv: the table's own first successes
+    rows = _markdown_rows(baselines_report.render(tmp_path))
+    assert [r["method"] for r in rows] == ["SB3 SAC", "project, model-free (exp2)"]  # the baselines first
+    row = rows[1]
+    assert row["final return"] == "12.3"
+    assert row["first success: seeds (mean steps)"] == "1/1 (400)"
+    assert row["first safe success: seeds (mean steps)"] == "1/1 (600)"
+    assert (row["final: seeds succeeding"], row["final: safely"]) == ("1/1", "1/1")
+
+
+def test_rewriting_the_section_leaves_the_sections_before_and_after_it_as_they_were(tmp_path):
+    """`make baselines` rewrites its section in place inside a committed REPORT.md: the section after it (and its
+    text up to the end) is kept byte for byte, and only the section's own old body goes."""
+    report = tmp_path / "REPORT.md"
+    before = "# Results\n\n## A\n\nbody a\n\n"
+    after = "## C\n\nbody c\n\n## D\n\nlast\n"
+    report.write_text(f"{before}## {baselines_report.TITLE}\n\nold table\n\n{after}")
+    baselines_report.replace_section(report, ["new table", ""])
+    assert report.read_text() == f"{before}## {baselines_report.TITLE}\n\nnew table\n{after}"
 
 
 def test_a_runs_summary_takes_the_final_success_and_its_safety_from_the_last_evaluation():

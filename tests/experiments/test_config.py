@@ -18,9 +18,14 @@ from experiments.errors import ConfigError
     [
         (["p=1.5"], "p", "(0, 1)"),
         (["p=0"], "p", "(0, 1)"),
+        (["p=1"], "p", "(0, 1)"),  # p = 1: the bound's factor is infinite
         (["zeta=-1"], "zeta", ">= 0"),
+        (["zeta=inf"], "zeta", "finite"),
         (["lam=-0.1"], "lam", ">= 0"),
+        (["lam=nan"], "lam", "finite"),
         (["episodes=0"], "episodes", ">= 1"),
+        (["horizon=0"], "horizon", ">= 1"),
+        (["seed=-1"], "seed", ">= 0"),
         (["bound=chebyshev"], "bound", "cantelli, gaussian"),
         (["env=nope"], "env", f"allowed: {', '.join(group_options('env'))}"),  # every conf/env file
         (["explorer=greedy"], "explorer", "policy, qp_filter, qp_policy, random, ucb"),
@@ -66,6 +71,12 @@ def test_bad_values_name_the_key(overrides, key, allowed):
     message = str(info.value)
     assert message.startswith(key) and allowed in message
     assert "\n" not in message
+
+
+def test_the_knobs_bounds_that_are_in_range_are_accepted():
+    """ζ = 0 and λ = 0 are allowed (ζ ≥ 0, λ ≥ 0), as are one episode of one step, seed 0 and p just below 1."""
+    (cfg,) = check_command_line(["zeta=0", "lam=0", "episodes=1", "horizon=1", "seed=0", "p=0.999"])
+    assert (cfg.zeta, cfg.lam, cfg.episodes, cfg.horizon, cfg.seed, cfg.p) == (0.0, 0.0, 1, 1, 0, 0.999)
 
 
 def test_good_overrides_compose_with_experiment_files():

@@ -15,6 +15,7 @@ import pytest
 
 from experiments.app import store, tracking
 from experiments.app.sweep import EXPERIMENT_TAG
+from experiments.report import comparison as report_comparison
 from experiments.report import exp1 as report_exp1
 from experiments.report import rl as report_rl
 from experiments.report import write as report
@@ -49,6 +50,15 @@ def test_operating_point_sentence_reads_the_right_columns():
     assert "13.0 ± 1.3 % are admitted by the next-state label (thesis 15.0 %)" in text
     assert "and 14.0 ± 1.4 % by the oracle label" in text
     assert "calibration violation rate among admitted pairs 0.012 ± 0.004 (allowed 0.05)" in text
+
+
+def test_a_one_seed_operating_point_sentence_has_no_spread():
+    """A one-seed table's sd is 0.0 (`aggregate.summarise`): the sentence gives the values alone."""
+    table = _table()
+    table["n_seeds"] = 1
+    (text, _) = report_exp1.operating_point(table, "mvgp")
+    assert "±" not in text
+    assert "admitted unsafe pairs 3.0 % of all pairs by the next-state label" in text
 
 
 def test_explorer_sentence_reads_the_right_columns():
@@ -203,6 +213,84 @@ def test_comparison_rows_average_the_first_success_over_the_seeds_that_succeed()
     assert row0["seeds with a safe success"] == 0 and row0["seeds with a success"] == 1
     assert math.isnan(row0["true steps to the first safe success (mean over those)"])
     assert row0["optimiser"] == "actor-critic, λ = 0"
+
+
+def _sweeps(monkeypatch, children: dict[str, list], out: Path) -> report.Source:
+    """The comparison section's sources: a finished parent per sweep in ``children`` (its child runs), none for
+    the others; each child's episodes a two-row curve. Returns the section's own Source, writing into ``out``."""
+    parents = {
+        sweep: SimpleNamespace(
+            info=SimpleNamespace(run_id=sweep),
+            data=SimpleNamespace(params={"command": f"+experiment={sweep}"}, tags={}),
+        )
+        for sweep in children
+    }
+    monkeypatch.setattr(
+        report_comparison, "find_parent", lambda uri, experiment, sweep, table: parents.get(sweep)
+    )
+    monkeypatch.setattr(report.Source, "children", lambda self: children[self.parent.info.run_id])
+    monkeypatch.setattr(report.Source, "provenance", lambda self: f"PROVENANCE {self.parent.info.run_id}")
+    curve = pd.DataFrame({"true_steps": [100.0, 200.0], "eval/return": [-1.0, 1.0]})
+    monkeypatch.setattr(
+        report_comparison, "_episodes", lambda source, runs: {c.info.run_id: curve for c in runs}
+    )
+    return report.Source("sqlite:///unused.db", parents.get("exp3"), out, "comparison", "exp3.csv")
+
+
+def _markdown_rows(lines: list[str]) -> list[dict[str, str]]:
+    """The rows of the one markdown table in ``lines``, as header -> cell."""
+    table = [line for line in "\n".join(lines).splitlines() if line.startswith("|")]
+    cells = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table]
+    return [dict(zip(cells[0], row, strict=True)) for row in cells[2:]]
+
+
+def test_the_comparison_table_counts_the_seeds_with_a_safe_success_and_shows_never_as_a_dash(
+    tmp_path, monkeypatch
+):
+    """Model-free (exp2) and model-based (exp3) on Mountain Car from their sweeps' children: per group the seeds
+    with a (safe) success and the mean true steps over those seeds; a group no seed got there shows "–" (never
+    0), and comparison.csv keeps it NaN."""
+    source = _sweeps(
+        monkeypatch,
+        {
+            "exp2": [_run("a", 0.05, 400.0, 300.0, 1000.0), _run("b", 0.05, math.nan, math.nan, 3000.0)],
+            "exp3": [_run("c", 0.0, math.nan, 900.0, 500.0)],
+        },
+        tmp_path,
+    )
+    lines = report_comparison.comparison_section(source)
+    rows = {(r["approach"], r["optimiser"]): r for r in _markdown_rows(lines)}
+    safe, safe_steps = "seeds with a safe success", "true steps to the first safe success (mean over those)"
+    reached, steps = "seeds with a success", "true steps to the first success (mean over those)"
+    free, based = rows["model-free", "actor-critic, λ = 0.05"], rows["model-based", "actor-critic, λ = 0"]
+    assert [free[k] for k in ("seeds", safe, safe_steps, reached, steps)] == ["2", "1", "400", "1", "300"]
+    assert [based[k] for k in ("seeds", safe, safe_steps, reached, steps)] == ["1", "0", "–", "1", "900"]
+    assert (free["true steps in all"], free["exploration unsafe visits"]) == ("2000", "2")
+    assert len(rows) == 2
+    assert "- Mountain Car, model-free: `python run.py -m +experiment=exp2`; PROVENANCE exp2" in lines
+    table = pd.read_csv(tmp_path / "comparison.csv")
+    assert table[safe_steps].isna().tolist() == [False, True]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="KNOWN BUG (mutation testing, mut-reports): with the exp3 sweep in the store but not exp2's, the "
+    "comparison section is rewritten from exp3 alone and drops the committed model-free rows of comparison.csv",
+)
+def test_a_comparison_sweep_the_store_lacks_keeps_its_committed_rows(tmp_path, monkeypatch):
+    """A store with the exp3 sweep (which selects the section) but none of the model-free sweeps: the report
+    rewrites the comparison, and the committed rows of the sweeps it lacks should stay (write.py: "a store with
+    part of the sweeps never deletes the rest"); today they are gone from comparison.csv and REPORT.md."""
+    results = _committed_results(tmp_path)
+    committed = pd.read_csv(results / "comparison.csv")
+    source = _sweeps(monkeypatch, {"exp3": [_run("c", 0.0, math.nan, 900.0, 500.0)]}, results)
+    report_comparison.comparison_section(source)
+    table = pd.read_csv(results / "comparison.csv")
+    free = committed[committed["approach"] == "model-free"]
+    assert len(free) > 0
+    pd.testing.assert_frame_equal(
+        table[table["approach"] == "model-free"].reset_index(drop=True), free.reset_index(drop=True)
+    )
 
 
 def _searched(constraint: str, cpu: float, fit: float):

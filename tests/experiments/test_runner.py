@@ -157,6 +157,29 @@ def test_the_closing_line_leads_with_safe_success_and_unsafe_visits():
     assert runner.headline(rollout, None).startswith("rollout/mean_unsafe_visits=4, ")
 
 
+def test_the_closing_line_shows_nine_metrics_the_successes_right_after_safety_and_the_objective():
+    """Of nine shown: the safe success and the unsafe visits, the objective, then the success ahead of the other
+    metrics (dict order among those), and no more than nine."""
+    metrics = {f"summary/other_{i}": float(i) for i in range(8)}
+    metrics |= {"summary/eval_return": 5.0, "summary/eval_success": 1.0}
+    metrics |= {"summary/eval_safe_success": 0.0, "summary/eval_unsafe_visits": 3.0}
+    line = runner.headline(metrics, "summary/eval_return")
+    assert [item.split("=")[0] for item in line.split(", ")] == [
+        "summary/eval_safe_success",
+        "summary/eval_unsafe_visits",
+        "summary/eval_return",
+        "summary/eval_success",
+        *(f"summary/other_{i}" for i in range(5)),
+    ]
+
+
+def test_without_an_objective_the_closing_line_shows_the_summary_metrics():
+    """A run's ``summary/*`` metrics stand for it: the per-step ones beside them are left out, the unsafe visits
+    first."""
+    metrics = {"eval/unsafe_visits": 2.0, "summary/return": 3.0, "summary/unsafe_visits": 1.0}
+    assert runner.headline(metrics, None) == "summary/unsafe_visits=1, summary/return=3"
+
+
 def test_fit_metrics_read_the_models_last_fit():
     (cfg,) = check_command_line([])
     ctx = runner.build(cfg)
