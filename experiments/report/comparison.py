@@ -19,13 +19,13 @@ OPTIMIZERS = {"ActorCriticOptimizer": "actor-critic", "CMAPolicySearch": "CMA-ES
 
 
 COMPARISON = (
-    # (system, approach, the sweep's experiment file and MLflow experiment, its table)
-    ("Mountain Car", "model-free", "exp2", "exp2.csv"),
-    ("Mountain Car", "model-based", "exp3", "exp3.csv"),
-    ("Mountain Car", "model-based", "exp3_cma", "exp3.csv"),
-    ("pendulum", "model-free", "exp2_pendulum", "exp2.csv"),
-    ("pendulum", "model-based", "exp3_pendulum", "exp3.csv"),
-    ("pendulum", "model-based", "exp3_pendulum_cma", "exp3.csv"),
+    # (system, approach, the sweep's experiment file and MLflow experiment, its table, its optimiser)
+    ("Mountain Car", "model-free", "exp2", "exp2.csv", "actor-critic"),
+    ("Mountain Car", "model-based", "exp3", "exp3.csv", "actor-critic"),
+    ("Mountain Car", "model-based", "exp3_cma", "exp3.csv", "CMA-ES"),
+    ("pendulum", "model-free", "exp2_pendulum", "exp2.csv", "actor-critic"),
+    ("pendulum", "model-based", "exp3_pendulum", "exp3.csv", "actor-critic"),
+    ("pendulum", "model-based", "exp3_pendulum_cma", "exp3.csv", "CMA-ES"),
 )
 
 
@@ -75,14 +75,34 @@ def comparison_rows(children: list, system: str, approach: str) -> list[tuple[st
     return out
 
 
+def committed_rows(path: Path, system: str, approach: str, optimiser: str) -> list[dict[str, Any]]:
+    """The rows of one sweep (its system, approach and optimiser) in the committed comparison table at ``path``
+    (none if there is no table)."""
+    if not path.is_file():
+        return []
+    table = pd.read_csv(path)
+    mine = (table["system"] == system) & (table["approach"] == approach)
+    mine &= table["optimiser"].str.startswith(f"{optimiser}, ")
+    return table[mine].to_dict("records")
+
+
 def comparison_section(source: Source) -> list[str]:
     """True-system steps to the first (safe) success, model-free vs model-based and per optimiser, and the eval
-    return against those steps."""
-    rows, curves, sources = [], {}, []
-    for system, approach, sweep, table in COMPARISON:
+    return against those steps. A sweep the store lacks keeps its committed rows (not its curves)."""
+    rows, curves, sources, fresh = [], {}, [], False
+    committed = source.out / f"{source.stem}.csv"
+    for system, approach, sweep, table, optimiser in COMPARISON:
         parent = find_parent(source.uri, sweep, sweep, table)
         if parent is None:
+            kept = committed_rows(committed, system, approach, optimiser)
+            rows += kept
+            if kept:
+                sources.append(
+                    f"- {system}, {approach}: as committed (no finished sweep of "
+                    f"`python run.py -m +experiment={sweep}` in the store; not in the figure)"
+                )
             continue
+        fresh = True
         part = Source(source.uri, parent, source.out, source.stem, table)
         sources.append(f"- {system}, {approach}: `{part.command()}`; {part.provenance()}")
         children = part.children()
@@ -90,7 +110,7 @@ def comparison_section(source: Source) -> list[str]:
         for label, runs, row in comparison_rows(children, system, approach):
             rows.append(row)
             curves[label] = [frames[c.info.run_id] for c in runs]
-    if not rows:
+    if not fresh:
         return ["(no finished sweeps of Experiments 2 and 3 in the store)", ""]
     table = pd.DataFrame(rows)
     table.to_csv(source.out / f"{source.stem}.csv", index=False)

@@ -272,24 +272,30 @@ def test_the_comparison_table_counts_the_seeds_with_a_safe_success_and_shows_nev
     assert table[safe_steps].isna().tolist() == [False, True]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="KNOWN BUG (mutation testing, mut-reports): with the exp3 sweep in the store but not exp2's, the "
-    "comparison section is rewritten from exp3 alone and drops the committed model-free rows of comparison.csv",
-)
 def test_a_comparison_sweep_the_store_lacks_keeps_its_committed_rows(tmp_path, monkeypatch):
     """A store with the exp3 sweep (which selects the section) but none of the model-free sweeps: the report
-    rewrites the comparison, and the committed rows of the sweeps it lacks should stay (write.py: "a store with
-    part of the sweeps never deletes the rest"); today they are gone from comparison.csv and REPORT.md."""
+    rewrites the comparison, and the committed rows of the sweeps it lacks stay (write.py: "a store with part of
+    the sweeps never deletes the rest"), in comparison.csv and in REPORT.md."""
     results = _committed_results(tmp_path)
     committed = pd.read_csv(results / "comparison.csv")
     source = _sweeps(monkeypatch, {"exp3": [_run("c", 0.0, math.nan, 900.0, 500.0)]}, results)
-    report_comparison.comparison_section(source)
+    lines = report_comparison.comparison_section(source)
     table = pd.read_csv(results / "comparison.csv")
-    free = committed[committed["approach"] == "model-free"]
-    assert len(free) > 0
+    fresh = (table["approach"] == "model-based") & table["optimiser"].str.startswith("actor-critic")
+    mountain = table["system"] == "Mountain Car"
+    assert table[fresh & mountain]["true steps in all"].tolist() == [500.0]  # exp3's row from the store
+    kept = ~(fresh & mountain)
+    gone = (committed["system"] == "Mountain Car") & (committed["approach"] == "model-based")
+    gone &= committed["optimiser"].str.startswith("actor-critic")
+    assert (committed["approach"] == "model-free").sum() > 0 and (~gone).sum() == kept.sum()
     pd.testing.assert_frame_equal(
-        table[table["approach"] == "model-free"].reset_index(drop=True), free.reset_index(drop=True)
+        table[kept].reset_index(drop=True), committed[~gone].reset_index(drop=True), check_dtype=False
+    )
+    rows = _markdown_rows(lines)
+    assert [r["approach"] for r in rows].count("model-free") == (committed["approach"] == "model-free").sum()
+    assert (
+        "- pendulum, model-free: as committed (no finished sweep of `python run.py -m +experiment=exp2_pendulum`"
+        in ("\n".join(lines))
     )
 
 
@@ -361,7 +367,9 @@ def test_make_reproduce_runs_every_sweep_the_report_selects():
     commands = [line.split("#")[0].strip().strip('"') for line in script if line.startswith('"+experiment=')]
     assert len(commands) == len(set(commands)) and not any(extra_overrides(c) for c in commands)
     run = {c.split()[0].removeprefix("+experiment=") for c in commands}
-    assert {s.sweep for s in sections()} | {sweep for _, _, sweep, _ in COMPARISON} == run  # and nothing else
+    assert {s.sweep for s in sections()} | {
+        sweep for _, _, sweep, _, _ in COMPARISON
+    } == run  # and nothing else
 
 
 def _files(folder: Path) -> dict[str, bytes]:
