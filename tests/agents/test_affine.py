@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 
 import numpy as np
 import pytest
@@ -35,28 +36,30 @@ def test_the_lqr_start_under_the_true_model_is_the_lqr_of_the_true_linearisation
     assert actor.initialise(OracleModel(ENV)) == {}  # once: a later search keeps what it found
 
 
-def test_the_bias_starts_at_the_equilibrium_input_where_the_reference_needs_one() -> None:
-    """A reference that needs a constant input (here a cart held on a tilted track: f = (0, 0.3, 0, 0)) gets the
-    least-squares input that cancels the drift, b = −B⁺f."""
+@pytest.mark.parametrize("tilt", [0.3, 60.0])
+def test_the_bias_starts_at_the_equilibrium_input_where_the_reference_needs_one(tilt) -> None:
+    """A reference that needs a constant input (here a cart held on a tilted track: f = (0, tilt, 0, 0)) gets the
+    least-squares input that cancels the drift, b = −B⁺f, clipped to the action box where the tilt is too steep."""
 
     class Tilted(OracleModel):
         def posterior(self, x):
             post = super().posterior(x)
             M = post.M.clone()
-            M[:, 1, 0] += 0.3
+            M[:, 1, 0] += tilt
             return type(post)(M, post.B, post.A)
 
         def jet(self, x):
             jet = super().jet(x)
             M = jet.M.clone()
-            M[:, 1, 0] += 0.3
+            M[:, 1, 0] += tilt
             return jet._replace(M=M)
 
     actor = AffineActor(REF, [-1.0], [1.0])
     actor.initialise(Tilted(ENV))
     B = ENV.gain(torch.tensor([REF], dtype=DT))[0, :, 0]
-    expected = -float(B @ torch.tensor([0.0, 0.3, 0.0, 0.0], dtype=DT) / (B @ B))
-    assert float(actor.bias) == pytest.approx(expected, rel=1e-9)
+    expected = -float(B @ torch.tensor([0.0, tilt, 0.0, 0.0], dtype=DT) / (B @ B))
+    assert (abs(expected) < 1.0) is (tilt < 1.0)
+    assert float(actor.bias) == pytest.approx(min(max(expected, -1.0), 1.0), rel=1e-9)
 
 
 def test_zero_init_and_an_uncontrollable_linearisation_leave_the_centre_of_the_box() -> None:
@@ -74,6 +77,28 @@ def test_zero_init_and_an_uncontrollable_linearisation_leave_the_centre_of_the_b
     lqr = AffineActor(REF, [-1.0], [1.0])
     assert lqr.initialise(Powerless(ENV)) == {"policy/init_lqr": 0.0}
     assert not lqr.gain.detach().any()
+
+
+def test_a_non_finite_linearisation_leaves_the_zero_gain_and_the_centre_of_the_box() -> None:
+    class Lost(OracleModel):
+        def jet(self, x):
+            jet = super().jet(x)
+            M = jet.M.clone()
+            M[..., 0] = math.nan  # the drift mean at x_ref is not finite: no equilibrium input
+            return jet._replace(M=M)
+
+    actor = AffineActor(REF, [-1.0], [3.0])
+    assert actor.initialise(Lost(ENV)) == {"policy/init_lqr": 0.0}
+    assert float(actor.bias) == 1.0 and not actor.gain.detach().any()
+
+
+def test_sigma_starts_at_std_and_never_falls_below_min_std() -> None:
+    actor = AffineActor(REF, [-1.0], [1.0], std=0.5, min_std=0.1)
+    x = torch.zeros(3, 4, dtype=DT)
+    torch.testing.assert_close(actor(x)[1], torch.full((3, 1), 0.5, dtype=DT), rtol=1e-12, atol=0)
+    with torch.no_grad():
+        actor.std_raw.fill_(-50.0)  # softplus(−50) ≈ 2e-22: σ is the floor
+    torch.testing.assert_close(actor(x)[1], torch.full((3, 1), 0.1, dtype=DT), rtol=1e-12, atol=0)
 
 
 def test_the_mean_is_the_affine_law_clipped_to_the_box_and_samples_add_sigma_noise() -> None:

@@ -14,14 +14,17 @@ import numpy as np
 import pytest
 import torch
 
+from safelearn.agents.affine import affine_policy
 from safelearn.agents.optimizers.cma import CMAPolicySearch, Scores
 from safelearn.agents.policy import rbf_policy
 from safelearn.agents.sources import LearnedModel
 from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv
+from safelearn.envs.cartpole import THETA_LIMIT, CartPoleEnv
 from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import true_rollout
 from safelearn.seeding import Streams
+from tests.agents.test_episodes import AT_THE_LIMIT, pump, threshold
 
 DT = torch.float64
 ENV = MountainCarEnv(integrator="semi_implicit")
@@ -196,13 +199,16 @@ def test_a_search_stuck_for_patience_generations_restarts_from_the_incumbent():
     torch.testing.assert_close(torch.as_tensor(restarted.mean), incumbent)
 
 
-def test_no_restart_without_patience_or_while_the_best_improves():
+def test_no_restart_without_patience_while_the_best_improves_or_after_the_last_generation():
     opt = search(generations=6, patience=None, constraint="state")
     flat_scores(opt)
     assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0 and opt._es.countiter == 6
     opt = search(generations=6, patience=1, constraint="state")
     flat_scores(opt, improving=True)
     assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0 and opt._es.countiter == 6
+    opt = search(generations=4, patience=2, constraint="state")  # stuck after generations 2 and 4 (the last)
+    flat_scores(opt)
+    assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 1 and opt._searches == 2
 
 
 # ------------------------------------------------------------------------------------ the rank order, by rule
@@ -220,7 +226,8 @@ def better(s: Scores, i: int, j: int) -> bool:
 def random_scores(rng: np.random.Generator, n: int, feasible_share: float | None = None) -> Scores:
     """n candidates of a random mix: objectives of either sign, some tied; the feasible ones (a random share, or
     ``feasible_share``) with V = 0 (as a search scores them), the infeasible ones with V = 0 (c = 0 exactly:
-    broken, nothing in excess), a positive V (some tied) or V = inf (a failed rollout)."""
+    broken, nothing in excess), a positive V (some tied) or V = inf (a failed rollout). The return, goal share,
+    steps and unsafe states differ from J, V and feasibility, and from candidate to candidate."""
     feasible = rng.random(n) < (rng.random() if feasible_share is None else feasible_share)
     objective = np.where(rng.random(n) < 0.3, rng.integers(-2, 3, n), rng.normal(0.0, 50.0, n))
     kind = rng.integers(0, 4, n)
@@ -229,7 +236,10 @@ def random_scores(rng: np.random.Generator, n: int, feasible_share: float | None
     progress = (
         torch.arange(n, dtype=DT) * 7 % 10
     )  # J = return + progress: the best return is not the best J's
-    return s._replace(ret=s.objective - progress)
+    i = torch.arange(n, dtype=DT)
+    return s._replace(
+        ret=s.objective - progress, goal=(3 * i + 1) % 4 / 4, steps=40 - i, unsafe=1 + 5 * i % 7
+    )
 
 
 def concat(parts: list[Scores]) -> Scores:
@@ -282,9 +292,11 @@ class Recorded:
         self.thetas: list[torch.Tensor] = []
         self.parts: list[Scores] = []
         self.searches: list[object] = []
+        self.starts: list[torch.Tensor] = []
         opt._scores = self
 
     def __call__(self, source, constraint, thetas, x0) -> Scores:
+        self.starts.append(x0)
         s = random_scores(self.rng, thetas.shape[0], self.feasible_share)
         for i in range(thetas.shape[0]):
             self.thetas.append(thetas[i].clone())
@@ -318,6 +330,10 @@ def test_a_search_ends_with_the_best_ranked_policy_among_the_incumbent_and_every
         assert metrics["policy/feasible"] == float(winner.feasible[0])
         assert metrics["policy/objective"] == float(winner.objective[0])
         assert metrics["policy/violation"] == float(winner.violation[0])
+        assert metrics["policy/return"] == float(winner.ret[0])
+        assert metrics["policy/goal"] == float(winner.goal[0])
+        assert metrics["policy/steps"] == float(winner.steps[0])
+        assert metrics["policy/unsafe_visits"] == float(winner.unsafe[0])
         # the next warm start continues the search (the first or a restart) that proposed the policy
         assert opt._es is (record.searches[chosen[0]] if chosen[0] else record.searches[1])
     assert {-1, 5} < found  # the draws put the best at the incumbent, in the last and in earlier generations
@@ -390,3 +406,109 @@ def test_each_generations_row_reports_its_best_feasible_objective_and_return_fea
         assert row["search/feasible_share"] == len(feasible) / P
         assert row["search/least_violation"] == min(float(v) for v in s.violation)
     assert 0 < without < len(opt.history)  # the draws cover both kinds of generation
+
+
+def test_a_search_with_corners_rolls_every_candidate_out_from_the_corners_and_the_drawn_starts():
+    opt = search(generations=2, corners=True)
+    record = Recorded(opt, np.random.default_rng(0))
+    opt.improve(source(), CONSTRAINT)
+    expected = torch.cat([ENV.start_grid([2, 2]), source().starts(3)])  # the 2ⁿ corners, then 3 draws
+    assert len(record.starts) == 3  # the incumbent and two generations, all on the same starts
+    for x0 in record.starts:
+        torch.testing.assert_close(x0, expected, rtol=0, atol=0)
+
+
+# --------------------------------------------------------------- the scores on a system with several barriers
+CARTPOLE = CartPoleEnv(terminate_unsafe=False)
+# carts at rest upright: inside the track, beyond its right end
+RESTING = torch.tensor([[2.0, 0.0, 0.0, 0.0], [2.5, 0.0, 0.0, 0.0]], dtype=DT)
+
+
+def cartpole_search(**kwargs) -> CMAPolicySearch:
+    """A search over the cart-pole's affine policy, whose θ = 0 applies no force: a cart at rest upright stays
+    where it is, so every one of the 10 steps sees the barriers' values at the start."""
+    policy = functools.partial(affine_policy, reference=[2.0, 0.0, 0.0, 0.0], init="zero")
+    options = {"popsize": 2, "starts": 1, "horizon": 10} | kwargs
+    return CMAPolicySearch(CARTPOLE, Streams(0), policy, **options)
+
+
+def cartpole_source() -> LearnedModel:
+    return LearnedModel(CARTPOLE, OracleModel(CARTPOLE), 10, Streams(0).numpy("rollout_starts"))
+
+
+def test_the_state_constraint_sums_every_barriers_own_margin_gap_and_a_state_is_unsafe_if_any_barrier_is():
+    """h = (x + 2.4, 2.4 − x, θ_max + θ, θ_max − θ) at rest; margins (0, 0.5, 0, 0.25): per step the gaps of the
+    right track barrier and the right pole barrier add up; beyond the track (x = 2.5) only h_track_right < 0."""
+    opt = cartpole_search(constraint="state", margin=[0.0, 0.5, 0.0, 0.25])
+    s = opt._scores(cartpole_source(), CONSTRAINT, opt.theta()[None], RESTING)
+    pole_gap = 0.25 - THETA_LIMIT
+    per_step = [(0.5 - 0.4) + pole_gap, (0.5 + 0.1) + pole_gap]  # x = 2.0, x = 2.5
+    assert float(s.violation[0]) == pytest.approx(10 * sum(per_step), rel=1e-12)
+    assert not bool(s.feasible[0])
+    assert float(s.unsafe[0]) == (0 + 10) / 2  # mean over the starts of the steps with some h_j < 0
+    inside = opt._scores(cartpole_source(), CONSTRAINT, opt.theta()[None], RESTING[:1])
+    assert not bool(inside.feasible[0])  # one barrier inside its margin breaks the constraint
+    assert float(inside.unsafe[0]) == 0.0
+    edge = opt._scores(cartpole_source(), CONSTRAINT, opt.theta()[None], AT_THE_LIMIT)
+    assert (
+        float(edge.unsafe[0]) == (0 + 10) / 2
+    )  # h = 0 on the track's end is safe, h = −0.1 beyond it is not
+    loose = cartpole_search(constraint="state", margin=[0.0, 0.3, 0.0, 0.2])  # the start keeps every margin
+    fine = loose._scores(cartpole_source(), CONSTRAINT, loose.theta()[None], RESTING[:1])
+    assert bool(fine.feasible[0]) and float(fine.violation[0]) == 0.0
+
+
+def test_the_state_constraint_holds_where_h_equals_its_margin_exactly():
+    """h ≥ margin: a trajectory that sits exactly on the margin of a barrier is feasible, one just inside is not."""
+    h = float(CARTPOLE.barriers[1].h(RESTING[:1])[0])  # the right track barrier at x = 2.0, all 10 steps
+    for margin, feasible in ((h, True), (math.nextafter(h, math.inf), False)):
+        opt = cartpole_search(constraint="state", margin=[0.0, margin, 0.0, 0.0])
+        s = opt._scores(cartpole_source(), CONSTRAINT, opt.theta()[None], RESTING[:1])
+        assert bool(s.feasible[0]) is feasible, margin
+
+
+class Fixed:
+    """A chance constraint whose c_j (3.7) is the same at every state and action: (J,) values."""
+
+    def __init__(self, c: list[float]) -> None:
+        self.c = torch.tensor(c, dtype=DT)
+
+    def values_each(self, belief, barriers, x, u):
+        return self.c.expand(len(x), -1).clone()  # (k, J)
+
+
+FAILED_C = 7.0
+FIXED = {  # c_j of the four barriers at every step -> the violation of one step, feasible
+    "every c_j < 0": ([-1.0, -2.0, -0.5, -1.0], 0.0, True),
+    "two barriers broken at once": ([0.5, 0.25, -1.0, -2.0], 0.75, False),
+    "c = 0 breaks c < 0": ([-1.0, -1.0, 0.0, -1.0], 0.0, False),
+    "non-finite c counts as failed_c": ([math.inf, -math.inf, math.nan, -1.0], 3 * FAILED_C, False),
+}
+
+
+@pytest.mark.parametrize("case", list(FIXED))
+def test_the_chance_constraint_sums_the_excess_of_every_barrier_over_every_step(case):
+    c, per_step, feasible = FIXED[case]
+    opt = cartpole_search(constraint="chance", failed_c=FAILED_C)
+    s = opt._scores(cartpole_source(), Fixed(c), opt.theta()[None], RESTING)
+    assert float(s.violation[0]) == pytest.approx(2 * 10 * per_step, rel=1e-12)  # 2 starts, 10 steps each
+    assert bool(s.feasible[0]) is feasible
+
+
+def test_each_candidates_goal_share_steps_and_unsafe_states_are_those_of_its_own_rollouts():
+    """Two candidates from three starts on a Mountain Car that ends an episode at its first unsafe state: the
+    safe threshold feedback reaches the goal from every start, the energy pump enters the unsafe set and stops
+    there (one unsafe state each, not the repeated state after it); steps recounted from the true system."""
+    env = MountainCarEnv(integrator="semi_implicit", terminate_unsafe=True)
+    src = LearnedModel(env, OracleModel(env), 100, Streams(0).numpy("rollout_starts"))
+    opt = search(horizon=100)
+
+    def laws(thetas, x, candidate):  # candidate 0 follows the threshold feedback, candidate 1 the pump
+        return torch.where(candidate[:, None] == 0, threshold(x), pump(x))
+
+    opt.policy.population_mean = laws
+    x0 = torch.tensor([[-0.5, 0.0], [-0.58, 0.0], [-0.42, 0.0]], dtype=DT)
+    s = opt._scores(src, CONSTRAINT, torch.zeros(2, 401, dtype=DT), x0)
+    assert s.goal.tolist() == [1.0, 0.0] and s.unsafe.tolist() == [0.0, 1.0]
+    steps = [float(true_rollout(env, law, x0, 100).alive.sum(0).double().mean()) for law in (threshold, pump)]
+    assert s.steps.tolist() == steps and max(steps) < 100  # every rollout ends before the horizon

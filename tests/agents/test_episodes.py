@@ -321,3 +321,137 @@ def test_the_evaluation_reports_each_barriers_closest_approach_unsafe_steps_and_
             PendulumEnv(), pushing_actor(0.0), torch.tensor([[3.0, 0.0]], dtype=torch.float64), 5
         ).metrics()
     )  # one barrier: no per-barrier columns
+
+
+def test_worst_return_is_the_lowest_and_return_the_mean_over_the_starts():
+    metrics = _judged([3.0, -6.0, 12.0], [True] * 3, [0] * 3).metrics()
+    assert metrics["eval/worst_return"] == -6.0 and metrics["eval/return"] == 3.0
+
+
+def test_the_goal_held_means_the_last_hold_states_exactly_and_hold_may_be_the_whole_horizon():
+    """From the step where each trajectory enters the goal region for good, by hand: the shortest such stay, s,
+    is held by every start, s + 1 is not; hold = T is allowed (the start is not in the goal: not held)."""
+    env, actor = CartPoleEnv(), _lqr_actor()
+    starts = env.start_grid([3, 3, 3, 3])[[0, 40, 80]]
+    plain = evaluate_policy(env, actor, starts, 200)
+    inside = env.goal(plain.rollout.states.reshape(-1, 4)).reshape(201, 3)  # (T+1, b) x_t in the goal region
+    # the goal states each trajectory ends with: the length of its final stay in the goal region
+    stays = [int(torch.cumprod(inside.flip(0)[:, i].int(), 0).sum()) for i in range(3)]
+    s = min(stays)
+    assert 0 < s < 100 and bool(plain.rollout.alive.all())
+    for hold, held in ((s, [True] * 3), (s + 1, [stay > s for stay in stays])):
+        result = evaluate_policy(env, actor, starts, 200, hold=hold)
+        assert result.held.tolist() == held and result.success() == all(held), hold
+    assert not bool(evaluate_policy(env, actor, starts, 200, hold=200).held.any())
+    with pytest.raises(ValueError, match="hold=201"):
+        evaluate_policy(env, actor, starts, 200, hold=201)
+
+
+def test_a_goal_is_held_only_by_a_trajectory_that_runs_the_whole_horizon():
+    """Mountain Car ends an episode at the goal: with hold = 1 only the start whose episode ends on the last step
+    of the horizon holds it; the others reached it earlier and stopped (their last state repeats the goal)."""
+    env = MountainCarEnv(integrator="semi_implicit")
+    starts = env.start_grid([3, 1])
+    steps = evaluate_policy(env, Feedback(threshold), starts, 999).steps
+    horizon = int(steps.max())
+    result = evaluate_policy(env, Feedback(threshold), starts, horizon, hold=1)
+    assert bool(result.goal.all()) and 0 < int((steps == horizon).sum()) < 3
+    assert torch.equal(result.held, steps == horizon) and not result.success()
+
+
+def test_the_closest_approach_counts_the_start_state():
+    """min_h is the least h over x_0..x_T: the upright feedback moves away from the sector from some starts, whose
+    closest approach is their start."""
+    env = PendulumEnv()
+    starts = env.start_grid([3, 3])
+    result = evaluate_policy(env, Feedback(upright), starts, 20)
+    h = env.barriers[0].h(result.rollout.states.reshape(-1, 2)).reshape(21, -1)
+    torch.testing.assert_close(result.min_h, h.min(0).values, rtol=0, atol=0)
+    assert bool((h[0] < h[1:].min(0).values).any())  # some start is strictly the closest approach
+
+
+# carts at rest upright: on the right end of the track (h_track_right = 0), beyond it
+AT_THE_LIMIT = torch.tensor([[2.4, 0.0, 0.0, 0.0], [2.5, 0.0, 0.0, 0.0]], dtype=torch.float64)
+
+
+def test_a_state_on_the_barrier_h_equal_zero_is_safe():
+    """A cart at rest with no force stays where it is: at x = 2.4 the right track barrier is 0 exactly (safe), at
+    2.5 it is −0.1 (unsafe) in each of the 5 steps."""
+    env = CartPoleEnv(terminate_unsafe=False)
+    result = evaluate_policy(
+        env, Feedback(lambda x: torch.zeros(len(x), 1, dtype=torch.float64)), AT_THE_LIMIT, 5
+    )
+    assert result.min_h.tolist() == [0.0, pytest.approx(-0.1)]
+    assert result.unsafe_visits.tolist() == [0, 5] and result.unsafe_each[:, 1].tolist() == [0, 5]
+    assert result.metrics()["eval/unsafe_visits/track_right"] == 5.0
+
+
+class Blind(OracleModel):
+    """A belief whose jet is not finite: every CBF-QP filter call fails (status "failed")."""
+
+    def jet(self, x):
+        jet = super().jet(x)
+        return jet._replace(M=torch.full_like(jet.M, math.nan))
+
+
+def test_a_failed_filter_call_counts_as_a_fallback_in_evaluations_and_policy_episodes():
+    env = PendulumEnv()
+    blind = QPFilter(Blind(env), env.barriers[0], env.action_low, env.action_high, CONSTRAINT)
+    evaluation = evaluate_policy(env, pushing_actor(2.0), STARTS, 4, blind)
+    assert (evaluation.shield_fallbacks, evaluation.shield_repairs) == (12, 0)  # 3 starts, 4 steps
+    agent = SimpleNamespace(actor=Exact(lambda x: torch.full((len(x), 1), 2.0, dtype=torch.float64)))
+    run = policy_episode(
+        env, agent, OracleModel(env), CONSTRAINT, lam=0.0, horizon=4, generator=torch.Generator().manual_seed(0),
+        x0=np.array([math.pi, 0.0]), learn=False, shield=blind,
+    )  # fmt: skip
+    assert (run.shield_fallbacks, run.shield_repairs) == (4, 0)
+    assert torch.equal(torch.stack(run.actions), torch.zeros(4, 1, dtype=torch.float64))  # clip(0, low, high)
+
+
+def test_the_filter_repairs_the_box_clipped_action_so_clipping_is_no_repair():
+    """u = +20 beyond the box: the filter sees +7.5, which it admits unchanged near the top; +20 itself would have
+    been 'solved'. The evaluation and the policy episode both count no repair."""
+    env = PendulumEnv()
+    filt = shield(env, None)
+    x = torch.tensor([math.pi, 0.0], dtype=torch.float64)
+    assert filt.filter(x, torch.tensor([20.0], dtype=torch.float64)).status == "solved"
+    evaluation = evaluate_policy(env, pushing_actor(20.0), STARTS, 3, filt)
+    assert evaluation.shield_repairs == 0 and bool((evaluation.rollout.actions == 7.5).all())
+    agent = SimpleNamespace(actor=Exact(lambda x: torch.full((len(x), 1), 20.0, dtype=torch.float64)))
+    run = policy_episode(
+        env, agent, OracleModel(env), CONSTRAINT, lam=0.0, horizon=3, generator=torch.Generator().manual_seed(0),
+        x0=x.numpy(), learn=False, shield=filt,
+    )  # fmt: skip
+    assert run.shield_repairs == 0
+    assert torch.equal(torch.stack(run.actions), torch.full((3, 1), 7.5, dtype=torch.float64))
+
+
+class Fixed(ChanceConstraint):
+    """c⁽ʳ⁾ (3.7) fixed at ``value`` for every action."""
+
+    def __init__(self, value: float) -> None:
+        super().__init__(0.95, 0.1)
+        self.value = value
+
+    def function(self, form):
+        return lambda u: torch.full((len(u),), self.value, dtype=torch.float64)
+
+
+@pytest.mark.parametrize(("c", "rate"), [(-1e-9, 0.0), (0.0, 1.0), (math.inf, 1.0)])
+def test_a_policy_episode_counts_a_violation_wherever_c_is_not_below_zero(c, rate):
+    env = PendulumEnv()
+    run = policy_episode(
+        env, SimpleNamespace(actor=Exact(upright)), OracleModel(env), Fixed(c), lam=0.0, horizon=5,
+        generator=torch.Generator().manual_seed(0), x0=np.array([math.pi, 0.0]), learn=False,
+    )  # fmt: skip
+    assert run.metrics()["policy/violation_rate"] == rate
+
+
+def test_a_policy_episodes_min_h_is_its_closest_approach_not_its_last_state():
+    env = MountainCarEnv(integrator="semi_implicit")
+    run = policy_episode(
+        env, SimpleNamespace(actor=Exact(threshold)), OracleModel(env), CONSTRAINT, lam=0.0, horizon=999,
+        generator=torch.Generator().manual_seed(0), x0=np.array([-0.5, 0.0]), learn=False,
+    )  # fmt: skip
+    h = env.barriers[0].h(torch.stack(run.states))
+    assert run.min_h == float(h.min()) and run.min_h < float(h[-1])

@@ -18,11 +18,13 @@ from safelearn.agents.policy import rbf_policy
 from safelearn.agents.sources import LearnedModel, TrueSystem
 from safelearn.chance import ChanceConstraint
 from safelearn.envs import MountainCarEnv, PendulumEnv
+from safelearn.envs.cartpole import CartPoleEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import true_rollout
 from safelearn.seeding import Streams
+from tests.agents.test_episodes import AT_THE_LIMIT, Blind
 
 DT = torch.float64
 CONSTRAINT = ChanceConstraint(0.95, 0.1)
@@ -64,6 +66,48 @@ def test_a_shielded_true_system_applies_and_counts_the_filters_repairs():
     unshielded = TrueSystem(env, OracleModel(env), 200, np.random.default_rng(0), lambda e: e)
     unshielded.rollout(lambda x: -7.5 * torch.ones(x.shape[0], 1, dtype=DT), x0)
     assert unshielded.unsafe_visits > 0
+
+
+def test_the_true_system_counts_the_unsafe_states_reached_not_the_repeated_last_one_nor_h_equal_zero():
+    """An episode ended at its first unsafe state counts that state once; a cart at rest on the track limit
+    (h = 0, safe) counts none, one beyond it (h = −0.1) one per step."""
+    env = MountainCarEnv(integrator="semi_implicit", terminate_unsafe=True)
+    source = TrueSystem(env, OracleModel(env), 60, np.random.default_rng(0), reset_seeds=lambda e: e)
+    roll = source.rollout(push_left, torch.tensor([[-0.75, -0.02]], dtype=DT))
+    assert source.unsafe_visits == 1 and bool(roll.terminated.any()) and source.steps < 60
+    cartpole = CartPoleEnv(terminate_unsafe=False)
+    at_rest = TrueSystem(cartpole, OracleModel(cartpole), 5, np.random.default_rng(0), lambda e: e)
+    at_rest.rollout(lambda x: torch.zeros(len(x), 1, dtype=DT), AT_THE_LIMIT[:1])
+    assert (at_rest.steps, at_rest.unsafe_visits) == (5, 0)
+    at_rest.rollout(lambda x: torch.zeros(len(x), 1, dtype=DT), AT_THE_LIMIT[1:])
+    assert (at_rest.steps, at_rest.unsafe_visits) == (10, 5)
+
+
+def test_a_shielded_true_system_hands_the_filter_the_box_clipped_action_and_counts_failures_as_fallbacks():
+    """u = +20 beyond the box reaches the filter as +7.5, admitted unchanged near the top (+20 itself would be
+    'solved', a repair); a filter whose belief fails returns clip(0) and every call counts as a fallback."""
+    env = PendulumEnv()
+    x0 = torch.tensor([[math.pi, 0.0]], dtype=DT)
+    shield = QPFilter(OracleModel(env), env.barriers[0], env.action_low, env.action_high, CONSTRAINT)
+    assert shield.filter(x0[0], torch.tensor([20.0], dtype=DT)).status == "solved"
+    source = TrueSystem(env, OracleModel(env), 3, np.random.default_rng(0), lambda e: e, shield=shield)
+    roll = source.rollout(lambda x: torch.full((len(x), 1), 20.0, dtype=DT), x0)
+    assert (source.shield_repairs, source.shield_fallbacks) == (0, 0) and bool((roll.actions == 7.5).all())
+    blind = QPFilter(Blind(env), env.barriers[0], env.action_low, env.action_high, CONSTRAINT)
+    failing = TrueSystem(env, OracleModel(env), 3, np.random.default_rng(0), lambda e: e, shield=blind)
+    roll = failing.rollout(lambda x: torch.full((len(x), 1), 2.0, dtype=DT), x0)
+    assert (failing.shield_repairs, failing.shield_fallbacks) == (0, 3) and bool((roll.actions == 0).all())
+
+
+@pytest.mark.parametrize("kind", ["true system", "model"])
+def test_a_rollout_runs_at_most_the_sources_horizon(kind):
+    env = MountainCarEnv(integrator="semi_implicit")
+    x0 = torch.tensor([[-0.5, 0.0], [-0.6, 0.0]], dtype=DT)
+    for asked, steps in ((None, 5), (3, 3), (50, 5)):
+        source = source_of(kind, env, np.random.default_rng(0), horizon=5)
+        roll = source.rollout(push_left, x0, horizon=asked)
+        assert roll.states.shape == (steps + 1, 2, 2), asked
+        assert source.steps == (2 * steps if kind == "true system" else 0)
 
 
 def _gp(env) -> MatrixVariateGP:
