@@ -79,13 +79,32 @@ def test_zero_init_and_an_uncontrollable_linearisation_leave_the_centre_of_the_b
     assert not lqr.gain.detach().any()
 
 
-def test_a_non_finite_linearisation_leaves_the_zero_gain_and_the_centre_of_the_box() -> None:
+GAIN_BUG = (
+    "BUG (reported, not fixed): a non-finite input gain B at x_ref makes np.linalg.lstsq raise LinAlgError "
+    "outside the try of AffineActor.initialise, so the search crashes instead of keeping the zero gain"
+)
+
+
+@pytest.mark.parametrize(
+    "part",
+    [
+        "drift",  # no equilibrium input
+        "jacobian",  # no Riccati solution
+        pytest.param(
+            "input gain", marks=pytest.mark.xfail(raises=np.linalg.LinAlgError, strict=True, reason=GAIN_BUG)
+        ),
+    ],
+)
+def test_a_non_finite_linearisation_leaves_the_zero_gain_and_the_centre_of_the_box(part) -> None:
     class Lost(OracleModel):
         def jet(self, x):
             jet = super().jet(x)
-            M = jet.M.clone()
-            M[..., 0] = math.nan  # the drift mean at x_ref is not finite: no equilibrium input
-            return jet._replace(M=M)
+            M, J = jet.M.clone(), jet.J.clone()
+            if part == "jacobian":
+                J[:] = math.nan
+            else:
+                M[..., slice(0, 1) if part == "drift" else slice(1, None)] = math.nan
+            return jet._replace(M=M, J=J)
 
     actor = AffineActor(REF, [-1.0], [3.0])
     assert actor.initialise(Lost(ENV)) == {"policy/init_lqr": 0.0}
