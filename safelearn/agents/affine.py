@@ -178,13 +178,13 @@ class AffineActor(nn.Module):
         jet = model.jet(x)
         A, M = jet.J[0].numpy(), jet.M[0].numpy()  # (n, n) drift Jacobian, (n, 1+m)
         f, B = M[:, 0], M[:, 1:]
-        u_eq = np.clip(np.linalg.lstsq(B, -f, rcond=None)[0], self.low.numpy(), self.high.numpy())
-        try:
+        try:  # a linearisation that cannot be solved (non-finite, uncontrollable) leaves K = 0 and the centre
+            u_eq = np.clip(np.linalg.lstsq(B, -f, rcond=None)[0], self.low.numpy(), self.high.numpy())
             P = scipy.linalg.solve_continuous_are(A, B, np.diag(self.lqr_q), self.lqr_r * np.eye(self.m))
             K = -(B.T @ P) / self.lqr_r
         except (np.linalg.LinAlgError, ValueError):
-            K = None
-        if K is None or not np.all(np.isfinite(K)) or not np.all(np.isfinite(u_eq)):
+            K = u_eq = None
+        if K is None or u_eq is None or not np.all(np.isfinite(K)) or not np.all(np.isfinite(u_eq)):
             return {"policy/init_lqr": 0.0}
         self.gain.copy_(torch.as_tensor(K))
         self.bias.copy_(torch.as_tensor(u_eq))

@@ -79,20 +79,12 @@ def test_zero_init_and_an_uncontrollable_linearisation_leave_the_centre_of_the_b
     assert not lqr.gain.detach().any()
 
 
-GAIN_BUG = (
-    "BUG (reported, not fixed): a non-finite input gain B at x_ref makes np.linalg.lstsq raise LinAlgError "
-    "outside the try of AffineActor.initialise, so the search crashes instead of keeping the zero gain"
-)
-
-
 @pytest.mark.parametrize(
     "part",
     [
         "drift",  # no equilibrium input
         "jacobian",  # no Riccati solution
-        pytest.param(
-            "input gain", marks=pytest.mark.xfail(raises=np.linalg.LinAlgError, strict=True, reason=GAIN_BUG)
-        ),
+        "input gain",  # no least-squares equilibrium (lstsq does not converge)
     ],
 )
 def test_a_non_finite_linearisation_leaves_the_zero_gain_and_the_centre_of_the_box(part) -> None:
