@@ -24,7 +24,7 @@ from safelearn.envs.cartpole import THETA_LIMIT, CartPoleEnv
 from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import true_rollout
 from safelearn.seeding import Streams
-from tests.agents.test_episodes import AT_THE_LIMIT, pump, threshold
+from tests.agents.known_cases import AT_THE_LIMIT, pump, threshold
 
 DT = torch.float64
 ENV = MountainCarEnv(integrator="semi_implicit")

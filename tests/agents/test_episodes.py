@@ -22,6 +22,7 @@ from safelearn.envs.cartpole import CartPoleEnv
 from safelearn.exploration.qp_filter import QPFilter
 from safelearn.models import OracleModel
 from safelearn.models.rollout import true_rollout
+from tests.agents.known_cases import AT_THE_LIMIT, Blind, pump, threshold
 
 CONSTRAINT = ChanceConstraint(0.95, 0.1)
 
@@ -77,17 +78,6 @@ class Feedback(torch.nn.Module):
 
     def sample(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         return self.law(x) + 5.0 * torch.randn(x.shape[0], 1, generator=generator, dtype=torch.float64)
-
-
-def threshold(x: torch.Tensor) -> torch.Tensor:
-    """Push with the velocity, but right whenever x1 < -0.65: reaches the goal without entering x1 < -0.8."""
-    right = (x[:, 1:2] > 0) | (x[:, 0:1] < -0.65)
-    return torch.where(right, 1.0, -1.0).to(torch.float64)
-
-
-def pump(x: torch.Tensor) -> torch.Tensor:
-    """The energy pump u = sign(v): reaches the goal through the unsafe set."""
-    return torch.where(x[:, 1:2] >= 0, 1.0, -1.0).to(torch.float64)
 
 
 def test_an_evaluation_that_reaches_the_goal_from_every_start_succeeds_and_safely():
@@ -371,9 +361,6 @@ def test_the_closest_approach_counts_the_start_state():
 
 
 # carts at rest upright: on the right end of the track (h_track_right = 0), beyond it
-AT_THE_LIMIT = torch.tensor([[2.4, 0.0, 0.0, 0.0], [2.5, 0.0, 0.0, 0.0]], dtype=torch.float64)
-
-
 def test_a_state_on_the_barrier_h_equal_zero_is_safe():
     """A cart at rest with no force stays where it is: at x = 2.4 the right track barrier is 0 exactly (safe), at
     2.5 it is −0.1 (unsafe) in each of the 5 steps."""
@@ -384,14 +371,6 @@ def test_a_state_on_the_barrier_h_equal_zero_is_safe():
     assert result.min_h.tolist() == [0.0, pytest.approx(-0.1)]
     assert result.unsafe_visits.tolist() == [0, 5] and result.unsafe_each[:, 1].tolist() == [0, 5]
     assert result.metrics()["eval/unsafe_visits/track_right"] == 5.0
-
-
-class Blind(OracleModel):
-    """A belief whose jet is not finite: every CBF-QP filter call fails (status "failed")."""
-
-    def jet(self, x):
-        jet = super().jet(x)
-        return jet._replace(M=torch.full_like(jet.M, math.nan))
 
 
 def test_a_failed_filter_call_counts_as_a_fallback_in_evaluations_and_policy_episodes():

@@ -24,7 +24,7 @@ from safelearn.models.mvgp import MatrixVariateGP
 from safelearn.models.oracle import OracleModel
 from safelearn.models.rollout import true_rollout
 from safelearn.seeding import Streams
-from tests.agents.test_episodes import AT_THE_LIMIT, Blind
+from tests.agents.known_cases import AT_THE_LIMIT, Blind
 
 DT = torch.float64
 CONSTRAINT = ChanceConstraint(0.95, 0.1)
