@@ -165,5 +165,6 @@ def _steps_figure(curves: dict[str, list[pd.DataFrame]]) -> Figure:
         ax.set_xlabel("true-system steps (policy + exploration)")
         ax.set_ylabel("eval return (mean action)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
+        if ax.get_legend_handles_labels()[0]:  # a system whose sweeps are all kept as committed has no curves
+            ax.legend(fontsize="small")
     return fig
