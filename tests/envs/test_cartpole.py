@@ -105,3 +105,67 @@ def test_a_clipped_lqr_solves_the_task_from_all_81_starts_and_a_sluggish_one_doe
         last = [*last[-49:], env.goal(x)]
     assert bool(safe.all())
     assert bool(torch.stack(last).all()) == held
+
+
+def reward_by_hand(x_next: np.ndarray) -> np.ndarray:
+    """The module docstring's reward at the defaults, in numpy: −[(x' − 2)² + 10 θ'² + 0.1 (ẋ'² + θ̇'²)] + 1[goal]."""
+    position, x_dot, theta, theta_dot = x_next.T
+    goal = (np.abs(position - 2.0) <= 0.1) & (np.abs(theta) <= 0.05)
+    return goal - ((position - 2.0) ** 2 + 10.0 * theta**2 + 0.1 * (x_dot**2 + theta_dot**2))
+
+
+def test_the_goal_region_bounds_the_angle_not_the_angular_velocity() -> None:
+    """|θ| <= 0.05 (not the position's 0.1, not θ̇): a fast-turning upright pole is in the goal, a still one at 0.07 rad
+    is not."""
+    env = CartPoleEnv()
+    x = torch.tensor([[2.0, 0.0, 0.0, 1.0], [2.0, 0.0, 0.07, 0.0], [2.0, 0.0, -0.049, -0.3]], dtype=DT)
+    assert env.goal(x).tolist() == [True, False, True]
+
+
+def test_the_reward_is_the_docstring_cost_of_the_next_state_plus_its_goal_bonus() -> None:
+    """Every weight on its own coordinate, and the bonus of x' (not of x): from each state the next state is the
+    other side of the goal region's boundary."""
+    env = CartPoleEnv()
+    x_next = np.array(
+        [[2.03, 0.4, 0.02, -0.7], [2.3, -0.2, 0.01, 0.5], [1.95, 0.1, -0.04, 1.5], [0.5, 1.0, 0.15, -2.0]]
+    )
+    x = x_next[[1, 0, 3, 2]]  # in the goal region exactly where x_next is not
+    reward = env.reward(torch.as_tensor(x), torch.zeros(4, 1, dtype=DT), torch.as_tensor(x_next))
+    np.testing.assert_allclose(reward.numpy(), reward_by_hand(x_next), rtol=0, atol=1e-14)
+    assert env.goal(torch.as_tensor(x_next)).tolist() == [True, False, True, False]
+
+
+def test_the_barrier_limits_and_gains_are_the_constructor_arguments() -> None:
+    """theta_limit and x_limit move the safe set; track_k_alpha and pole_k_alpha reach their own two barriers."""
+    env = CartPoleEnv(
+        x_limit=1.0, theta_limit=0.1, target=0.5, track_k_alpha=(4.0, 4.0), pole_k_alpha=(9.0, 6.0)
+    )
+    x = torch.tensor(
+        [[0.9, 0, 0.09, 0], [1.1, 0, 0, 0], [-1.1, 0, 0, 0], [0, 0, 0.11, 0], [0, 0, -0.11, 0]], dtype=DT
+    )
+    assert env.is_safe(x).tolist() == [True, False, False, False, False]
+    gains = {
+        name: tuple(b.k_alpha.tolist()) for name, b in zip(env.barriers.names, env.barriers, strict=True)
+    }
+    assert gains == dict.fromkeys(("track_left", "track_right"), (4.0, 4.0)) | dict.fromkeys(
+        ("pole_left", "pole_right"), (9.0, 6.0)
+    )
+    default = {
+        name: tuple(b.k_alpha.tolist())
+        for name, b in zip(env.barriers.names, CartPoleEnv().barriers, strict=True)
+    }
+    assert default["track_left"] == (25.0, 10.0) and default["pole_right"] == (400.0, 40.0)
+
+
+def test_each_start_range_is_its_own_coordinate() -> None:
+    env = CartPoleEnv(
+        start_x=(0.1, 0.2), start_x_dot=(0.3, 0.4), start_theta=(0.01, 0.02), start_theta_dot=(0.5, 0.6)
+    )
+    np.testing.assert_array_equal(env.start_low, [0.1, 0.3, 0.01, 0.5])
+    np.testing.assert_array_equal(env.start_high, [0.2, 0.4, 0.02, 0.6])
+
+
+@pytest.mark.parametrize("target", [2.5, -2.5])
+def test_a_target_off_the_track_is_refused(target: float) -> None:
+    with pytest.raises(ValueError, match="target"):
+        CartPoleEnv(target=target)

@@ -251,3 +251,74 @@ def test_a_system_without_positions_cannot_take_the_semi_implicit_step() -> None
     assert Plain("euler").positions == ()
     with pytest.raises(ValueError, match="declares none: use integrator 'euler'"):
         Plain("semi_implicit")
+
+
+def test_a_velocity_limit_active_in_the_semi_implicit_velocity_step_flags_the_transition() -> None:
+    """Gym's order: v' = clip(v + a), then x' = x + v'. From v = 0.069 under full thrust v + a = 0.07032 is cut to
+    max_speed 0.07 before the position step; the final state is inside the limits, yet the step is not
+    control-affine and must be flagged."""
+    env = MountainCarEnv(integrator="semi_implicit")
+    env.reset(options={"state": np.array([-0.5, 0.069])})
+    obs, _, _, _, info = env.step(np.array([1.0]))
+    assert 0.069 + 0.0015 - 0.0025 * math.cos(-1.5) > 0.07
+    np.testing.assert_allclose(obs, [-0.5 + 0.07, 0.07], rtol=0, atol=1e-15)
+    assert info["clipped"]
+
+
+def test_the_reward_is_that_of_the_applied_clipped_action() -> None:
+    """A step with u = 1.5 applies u = 1 (info["action"]) and is rewarded −ε·1², not −ε·1.5²."""
+    env = MountainCarEnv()
+    env.reset(options={"state": np.array([-0.5, 0.0])})
+    _, reward, _, _, info = env.step(np.array([1.5]))
+    assert info["action"].tolist() == [1.0] and reward == pytest.approx(-0.1)
+
+
+class Bare(MountainCarEnv):
+    """Mountain Car's dynamics on the base class alone, with the start box and action box given."""
+
+    def __init__(self, start: dict, low: float = -1.0, high: float = 1.0) -> None:
+        from safelearn.barriers import HalfSpaceBarrier
+        from safelearn.envs.base import ControlAffineEnv
+
+        barrier = HalfSpaceBarrier((1.0, 0.0), -0.8, k_alpha=(1.0, 2.0))
+        ControlAffineEnv.__init__(
+            self, n=2, m=1, dt=1.0, action_low=np.array([low]), action_high=np.array([high]), barriers=barrier,
+            integrator="euler", start=start,
+        )  # fmt: skip
+
+
+def test_the_base_refuses_a_start_box_without_a_range_per_coordinate_and_an_empty_action_box() -> None:
+    Bare({"start_x": (-0.5, -0.4), "start_v": (0.0, 0.0)})
+    with pytest.raises(ValueError, match="one \\(low, high\\) range per state coordinate"):
+        Bare({"start_x": (-0.5, -0.4)})
+    with pytest.raises(ValueError, match="one \\(low, high\\) range per state coordinate"):
+        Bare({"start_x": (-0.5, -0.4), "start_v": (0.0, 0.0), "start_w": (0.0, 0.0)})
+    with pytest.raises(ValueError, match="action bounds"):
+        Bare({"start_x": (-0.5, -0.4), "start_v": (0.0, 0.0)}, low=0.5, high=0.5)
+
+
+def test_start_grid_refuses_zero_counts_and_reset_refuses_a_non_finite_state() -> None:
+    env = MountainCarEnv()
+    with pytest.raises(ValueError, match="integers >= 1"):
+        env.start_grid([0, 1])
+    for state in ([np.nan, 0.0], [-0.5, np.inf]):
+        with pytest.raises(ValueError, match="finite array"):
+            env.reset(options={"state": np.array(state)})
+
+
+def test_reset_reports_whether_the_start_state_is_safe() -> None:
+    env = MountainCarEnv()
+    assert env.reset(options={"state": np.array([-0.79, 0.0])})[1] == {"safe": True}
+    assert env.reset(options={"state": np.array([-0.81, 0.0])})[1] == {"safe": False}
+
+
+def test_the_argument_checks_accept_zero_where_allowed_and_refuse_booleans() -> None:
+    from safelearn.envs.base import check_finite, check_nonnegative, check_positive
+
+    assert check_nonnegative("weight", 0.0) == 0.0 and check_finite("slope", -1) == -1.0
+    MountainCarEnv(reward_eps=0.0)  # no cost for the action: a nonnegative weight
+    for check in (check_finite, check_positive, check_nonnegative):
+        with pytest.raises(ValueError, match="dt must be a number, got True"):
+            check("dt", True)
+    with pytest.raises(ValueError, match="weight must be finite and >= 0"):
+        check_nonnegative("weight", -1e-12)

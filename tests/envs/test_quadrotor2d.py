@@ -201,3 +201,43 @@ def test_the_default_ecbf_gains_leave_the_systems_lqr_a_margin_on_every_barrier(
 def test_bad_arguments(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         Quadrotor2DEnv(**kwargs)
+
+
+def reward_by_hand(x_next: np.ndarray, tolerance: tuple[float, float] = (0.1, 0.1)) -> np.ndarray:
+    """The module docstring's reward at the default weights, in numpy: −[‖(x', z') − (1, 0.2)‖² + θ'² + 0.1 (ẋ'² + ż'²
+    + θ̇'²)] + 1[‖(x', z') − (1, 0.2)‖ <= tolerance[0] and |θ'| <= tolerance[1]]."""
+    position, x_dot, height, z_dot, theta, theta_dot = x_next.T
+    distance = np.hypot(position - 1.0, height - 0.2)
+    goal = (distance <= tolerance[0]) & (np.abs(theta) <= tolerance[1])
+    return goal - (distance**2 + theta**2 + 0.1 * (x_dot**2 + z_dot**2 + theta_dot**2))
+
+
+def test_the_reward_is_the_docstring_cost_of_the_next_state_plus_its_goal_bonus() -> None:
+    """Every velocity weighted (θ̇ too), and the bonus of x' (not of x): from each state the next state is the other
+    side of the goal region's boundary."""
+    env = Quadrotor2DEnv()
+    x_next = np.array(
+        [[1.05, 0.3, 0.25, -0.2, 0.05, 1.5], [1.2, -0.1, 0.2, 0.1, 0.0, -0.5], [0.96, 0.0, 0.17, 0.4, -0.08, -2.0],
+         [0.0, 1.0, 1.0, -1.0, 0.3, 3.0]]
+    )  # fmt: skip
+    x = x_next[[1, 0, 3, 2]]  # in the goal region exactly where x_next is not
+    reward = env.reward(torch.as_tensor(x), torch.zeros(4, 2, dtype=torch.float64), torch.as_tensor(x_next))
+    np.testing.assert_allclose(reward.numpy(), reward_by_hand(x_next), rtol=0, atol=1e-14)
+    assert env.goal(torch.as_tensor(x_next)).tolist() == [True, False, True, False]
+
+
+def test_the_goal_tolerance_bounds_distance_and_angle_separately_boundary_included() -> None:
+    env = Quadrotor2DEnv(target=(0.5, 0.25), goal_tolerance=(0.25, 0.05))
+    x = np.array(
+        [[0.75, 0, 0.25, 0, 0.0, 0], [0.5, 0, 0.45, 0, 0.0, 0], [0.5, 0, 0.25, 0, 0.05, 0], [0.5, 0, 0.25, 0, 0.07, 0],
+         [0.5, 0, 0.51, 0, 0.0, 0]]
+    )  # fmt: skip
+    assert env.goal(torch.as_tensor(x)).tolist() == [True, True, True, False, False]
+
+
+def test_each_start_range_is_its_own_coordinate() -> None:
+    ranges = [(0.1, 0.2), (0.3, 0.4), (0.5, 0.6), (0.7, 0.8), (0.01, 0.02), (0.03, 0.04)]
+    names = ["start_x", "start_x_dot", "start_z", "start_z_dot", "start_theta", "start_theta_dot"]
+    env = Quadrotor2DEnv(**dict(zip(names, ranges, strict=True)))
+    np.testing.assert_array_equal(env.start_low, [low for low, _ in ranges])
+    np.testing.assert_array_equal(env.start_high, [high for _, high in ranges])
