@@ -201,3 +201,56 @@ def test_unsafe_visits_and_clipped_steps_are_counted_and_clipped_steps_never_sto
     assert (stats.unsafe_visits, stats.clipped, len(data)) == (unsafe, clipped, kept)
     ubar = torch.cat([torch.ones(len(data), 1, dtype=torch.float64), data.U], dim=1)
     assert torch.allclose(data.Xdot, (car.dynamics(data.X) @ ubar[..., None])[..., 0], atol=1e-12)
+
+
+class _Constant(Explorer):
+    """Always proposes the same action u (m = 1)."""
+
+    def __init__(self, u: float) -> None:
+        super().__init__([-1.0], [1.0])
+        self.u = u
+
+    def propose(self, x: torch.Tensor) -> Proposal:
+        return Proposal(torch.tensor([self.u], dtype=torch.float64))
+
+
+def test_the_stored_action_is_the_applied_clipped_one(car):
+    """A proposal just outside the box (a QP's tolerance) is clipped by the env; the data hold the applied u."""
+    x0 = np.array([-0.5, 0.0])
+    data, stats = explore_episode(
+        car, OracleModel(car), _Constant(1.001), CONSTRAINT, Exploration(3), seed=0, x0=x0
+    )
+    assert stats.applied == len(data) == 3
+    torch.testing.assert_close(data.U, torch.ones(3, 1, dtype=torch.float64), rtol=0, atol=0)
+    ubar = torch.cat([torch.ones(len(data), 1, dtype=torch.float64), data.U], dim=1)
+    assert torch.allclose(data.Xdot, (car.dynamics(data.X) @ ubar[..., None])[..., 0], atol=1e-12)
+
+
+def test_patience_counts_only_consecutive_unapplied_proposals(car, monkeypatch):
+    """Rejections alternating with applied steps never exhaust a patience of 2."""
+    from safelearn import loop
+
+    decisions = itertools.cycle([False, True])
+    monkeypatch.setattr(loop, "admitted", lambda *args: next(decisions))
+    settings = Exploration(10, patience=2)
+    _, stats = explore_episode(
+        car, OracleModel(car), _Constant(0.0), CONSTRAINT, settings, seed=0, x0=np.array([-0.5, 0.0])
+    )
+    assert (stats.attempts, stats.applied, stats.restarts) == (10, 5, 0)
+
+
+def test_the_episode_ends_at_the_goal(car):
+    """From x_1 = 0.44 at speed 0.05 one full push reaches the goal x_1 >= 0.45: one attempt, then the end."""
+    x0 = np.array([0.44, 0.05])
+    data, stats = explore_episode(
+        car, OracleModel(car), _Constant(1.0), CONSTRAINT, Exploration(20), seed=0, x0=x0
+    )
+    assert (stats.attempts, stats.applied, stats.goal, len(data)) == (1, 1, True, 1)
+
+
+def test_apply_on_infeasible_never_applies_an_action_whose_check_failed(car):
+    """on_infeasible="apply" applies a QP fallback, but not when the loop's own check is not computable."""
+    stub = _StubFilter("fallback")
+    settings = Exploration(5, "apply")
+    _, stats = explore_episode(car, _NaNModel(car), stub, CONSTRAINT, settings, seed=0)
+    assert (stats.applied, stats.rejected, stats.failed, stats.infeasible) == (0, 5, 5, 5)

@@ -608,3 +608,118 @@ def test_learns_quadrotor_dynamics_with_two_inputs():
     torch.testing.assert_close(post.M[:, 5, 1:].mean(0), torque, rtol=0.01, atol=0.0)
     ell = gp.lengthscale
     assert min(ell[0], ell[2]) > 5 * ell[4]  # x and z do not enter F; θ does (sin θ, cos θ)
+
+
+# ------------------------------------------------------------------------------------- mutation-found gaps
+def test_mean_in_chunks_matches_the_dense_reference_for_every_state():
+    """`mean` splits the batch into chunks (here one state each); every chunk must be returned."""
+    X, U, Xdot, hyper, Z = tiny_problem(3, 2)
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot, chunk_elements=7)
+    mean, _, _ = dense_joint(X, U, Xdot, Z, hyper)
+    torch.testing.assert_close(vec_cols(gp.mean(Z)), mean, rtol=1e-8, atol=1e-9)
+
+
+def test_many_states_by_the_blocked_gemm_match_the_dense_reference():
+    """More than _SMALL states take the cached GEMM in column blocks of L⁻ᵀ; k = 150 spans three blocks."""
+    X, U, Xdot, hyper, _ = tiny_problem(2, 2, k=150, seed=5)
+    Z = torch.rand(posterior._SMALL + 4, 2, dtype=DT, generator=torch.Generator().manual_seed(6)) * 2 - 1
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+    mean, cov, _ = dense_joint(X, U, Xdot, Z, hyper)
+    post, nc = gp.posterior(Z), 2 * 3
+    torch.testing.assert_close(vec_cols(post.M), mean, rtol=1e-8, atol=1e-9)
+    for p in range(len(Z)):
+        block = cov[p * nc : (p + 1) * nc, p * nc : (p + 1) * nc]
+        torch.testing.assert_close(torch.kron(post.B[p], post.A), block, rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(gp.jet(Z).B, post.B, rtol=1e-9, atol=1e-11)
+
+
+def test_from_hyperparameters_reads_m_from_bbar_not_from_a():
+    gp = MatrixVariateGP.from_hyperparameters([1.0, 1.0], torch.eye(2), torch.eye(3), 1e-2)
+    assert (gp.n, gp.m) == (2, 2)
+    assert gp.posterior(torch.zeros(1, 2, dtype=DT)).M.shape == (1, 2, 3)
+
+
+OTHER_HYPER = dict(BUDGET_HYPER, lengthscale=[1.0, 0.3], Bbar=torch.diag(torch.tensor([1.0, 0.5])))
+
+
+def test_new_hyperparameters_make_the_next_selection_among_all_rows():
+    """The rows kept under other hyperparameters are no longer the candidates of an incremental condition."""
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    gp = MatrixVariateGP.from_hyperparameters(
+        **BUDGET_HYPER, X=X[:150], U=U[:150], Xdot=Xdot[:150], max_points=40
+    )
+    gp.set_hyperparameters(**OTHER_HYPER).condition(X, U, Xdot)
+    fresh = MatrixVariateGP.from_hyperparameters(**OTHER_HYPER, X=X, U=U, Xdot=Xdot, max_points=40)
+    assert gp.kept_indices.tolist() == fresh.kept_indices.tolist()
+
+
+def test_one_appended_row_in_a_new_region_is_kept():
+    """The first appended row is a candidate: far from every kept row its variance is the largest."""
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    gp = MatrixVariateGP.from_hyperparameters(
+        **BUDGET_HYPER, X=X[:150], U=U[:150], Xdot=Xdot[:150], max_points=40
+    )
+    new = torch.tensor([[5.5, 0.0]], dtype=DT)
+    gp.condition(torch.cat([X[:150], new]), torch.cat([U[:150], U[:1]]), torch.cat([Xdot[:150], Xdot[:1]]))
+    assert 150 in gp.kept_indices.tolist() and gp.num_points == 40
+
+
+def test_a_condition_on_the_same_data_after_a_fit_keeps_the_fit_rows():
+    """No appended rows: the incremental selection is among the kept rows, so the model keeps its data."""
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    gp = MatrixVariateGP(2, 1, iterations=3, max_points=60).fit(X, U, Xdot)
+    kept, before = gp.kept_indices.clone(), gp.posterior(X[:5])
+    gp.condition(X, U, Xdot)
+    assert gp.kept_indices.tolist() == kept.tolist()
+    torch.testing.assert_close(gp.posterior(X[:5]).M, before.M, rtol=0, atol=0)
+
+
+def test_the_first_fit_selects_under_data_based_values_so_the_units_of_x_do_not_matter():
+    """Data-based starting values (ℓ from the spread of X) make the cold selection invariant to rescaling X;
+    the default ℓ = 1 would not be."""
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    kept = [
+        MatrixVariateGP(2, 1, iterations=0, max_points=40).fit(s * X, U, Xdot).kept_indices.tolist()
+        for s in (1.0, 100.0)
+    ]
+    assert kept[0] == kept[1] and (torch.tensor(kept[0]) < 30).sum() >= 5
+
+
+def test_a_warm_fit_without_iterations_keeps_the_prior_in_the_units_of_the_new_data():
+    """A warm start re-expresses the hyperparameters in the units of the new data, (B̄, A) → (B̄/c, cA): the
+    same ℓ and B̄ ⊗ A, with B̄'s scale tied to the new data, Σ_j B̄_jj·mean(ū_j²) = 1 (module docstring).
+    The first data have small actions, the grown data large ones, so the two scales differ."""
+    X, U, _, _ = seed_and_cluster(n_seed=30, n_new=200)
+    U = torch.cat([0.1 * U[:30], U[30:]])
+    Xdot = PendulumEnv().xdot(X, U)
+    gp = MatrixVariateGP(2, 1, iterations=0).fit(X[:30], U[:30], Xdot[:30])
+    before = (gp.lengthscale, torch.kron(gp.Bbar, gp.A))
+    gp.fit(X, U, Xdot)
+    torch.testing.assert_close(gp.lengthscale, before[0], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(torch.kron(gp.Bbar, gp.A), before[1], rtol=1e-10, atol=1e-12)
+    ubar = torch.cat([torch.ones(len(U), 1, dtype=DT), U], dim=1)
+    signal = float((gp.Bbar.diagonal() * ubar.square().mean(0)).sum())
+    assert signal == pytest.approx(1.0, rel=1e-10)
+
+
+def test_a_capped_fit_starts_from_and_reports_on_the_kept_data():
+    """B̄'s scale is tied to the kept rows, Σ_j B̄_jj·mean_kept(ū_j²) = 1, and fit_info's log p(Y) is per kept
+    datum, log p(Y_kept)/(k_kept·n)."""
+    X, U, Xdot, _ = seed_and_cluster(n_seed=30, n_new=200)
+    gp = MatrixVariateGP(2, 1, iterations=0, max_points=40).fit(X, U, Xdot)
+    ubar = torch.cat([torch.ones(40, 1, dtype=DT), gp.U_train], dim=1)
+    assert float((gp.Bbar.diagonal() * ubar.square().mean(0)).sum()) == pytest.approx(1.0, rel=1e-10)
+    per_datum = float(gp.log_marginal_likelihood()) / (40 * 2)
+    assert gp.fit_info.mll_initial == pytest.approx(per_datum, rel=1e-10)
+    assert gp.fit_info.mll_final == pytest.approx(per_datum, rel=1e-10)
+
+
+def test_a_constant_prior_mean_matches_the_dense_reference():
+    """M0 given as an (n, 1+m) tensor (not symmetric, so a transpose would show) is the prior mean everywhere."""
+    X, U, Xdot, hyper, Z = tiny_problem(2, 1)
+    M0 = torch.tensor([[0.5, -1.0], [2.0, 0.3]], dtype=DT)
+    hyper["prior_mean"] = M0
+    gp = MatrixVariateGP.from_hyperparameters(**hyper, X=X, U=U, Xdot=Xdot)
+    mean, _, _ = dense_joint(X, U, Xdot, Z, dict(hyper, prior_mean=lambda x: M0.expand(len(x), 2, 2)))
+    torch.testing.assert_close(vec_cols(gp.posterior(Z).M), mean, rtol=1e-8, atol=1e-9)
+    torch.testing.assert_close(vec_cols(gp.mean(Z)), mean, rtol=1e-8, atol=1e-9)

@@ -299,3 +299,73 @@ def test_horizon_zero_and_rollout_error_steps():
     assert roll.states.shape == (1, 5, 2) and roll.actions.shape == (0, 5, 1) and roll.alive.shape == (0, 5)
     with pytest.raises(ValueError, match="steps must be an int >= 1"):
         rollout_error(OracleModel(env), env, pump, MC_STARTS, steps=0)
+
+
+def test_steps_that_are_not_alive_record_no_action_and_no_reward():
+    env = MountainCarEnv()
+    x0 = torch.tensor([[-0.5, 0.0], [0.3, 0.06], [0.44, 0.05]], dtype=DT)
+    roll = model_rollout(CountingOracle(env, nan_above=0.35), env, pump, x0, 30)
+    assert roll.n_failed == 2 and (~roll.alive).any()
+    assert (roll.actions[~roll.alive] == 0).all() and (roll.rewards[~roll.alive] == 0).all()
+
+
+def test_rollout_error_is_the_mean_gap_over_the_steps_alive_in_both():
+    """Against the rollouts themselves: steps 1..T (not x_0), T = steps, only pairs alive in both; here the
+    true car reaches the goal before the (too slow) model's does, so the alive masks differ."""
+    env = MountainCarEnv()
+    slow = torch.tensor([0.5, 1.0], dtype=DT)  # the model believes the car moves at half its velocity
+    weak = type(
+        "Weak",
+        (),
+        {"n": env.n, "m": env.m, "drift": staticmethod(lambda x: slow * env.drift(x)), "gain": env.gain},
+    )()
+    model = OracleModel(weak)
+    x0 = torch.tensor([[0.4, 0.04], [-0.5, 0.0], [0.3, 0.06]], dtype=DT)
+    steps = 7
+    pred, true = model_rollout(model, env, pump, x0, steps), true_rollout(env, pump, x0, steps)
+    assert (pred.alive & ~true.alive).any()  # the masks differ
+    gaps = [
+        float((pred.states[t + 1, i] - true.states[t + 1, i]).norm())
+        for t in range(steps)
+        for i in range(len(x0))
+        if pred.alive[t, i] and true.alive[t, i]
+    ]
+    assert rollout_error(model, env, pump, x0, steps=steps) == pytest.approx(sum(gaps) / len(gaps), rel=1e-12)
+
+
+def test_a_non_finite_a_makes_every_draw_non_finite():
+    post = OracleModel(MountainCarEnv()).posterior(MC_STARTS)
+    A = post.A.clone()
+    A[0, 1] = math.nan
+    F = sample_dynamics(Posterior(post.M, post.B, A), torch.Generator().manual_seed(0))
+    assert torch.isnan(F).all()
+
+
+class _NaNRewardCar(MountainCarEnv):
+    """Mountain Car whose reward is NaN once the car is right of x_1 = 0.35."""
+
+    def reward(self, x, u, x_next):
+        return torch.where(x_next[:, 0] > 0.35, math.nan, super().reward(x, u, x_next))
+
+
+def test_a_non_finite_reward_fails_the_rollout():
+    env = _NaNRewardCar()
+    x0 = torch.tensor([[-0.5, 0.0], [0.3, 0.06]], dtype=DT)
+    roll = model_rollout(OracleModel(env), env, pump, x0, 10)
+    assert roll.failed.tolist() == [False, True] and not roll.alive[0, 1]
+    assert torch.isfinite(roll.rewards).all()
+
+
+def test_an_indexed_policy_receives_the_batch_rows_of_the_running_rollouts():
+    """Row 1 reaches the goal in its first step: later calls get the original rows 0 and 2."""
+    env = MountainCarEnv()
+    x0 = torch.tensor([[-0.5, 0.0], [0.44, 0.05], [-0.4, 0.0]], dtype=DT)
+    calls = []
+
+    def policy(x, rows):
+        calls.append(rows.tolist())
+        return pump(x)
+
+    roll = model_rollout(OracleModel(env), env, policy, x0, 3, indexed=True)
+    assert roll.terminated[0].tolist() == [False, True, False]
+    assert calls == [[0, 1, 2], [0, 2], [0, 2]]

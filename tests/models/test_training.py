@@ -175,3 +175,9 @@ def test_the_noise_floor_is_a_constructor_argument():
     assert gp.noise == pytest.approx(1e-4, rel=1e-6)
     with pytest.raises(ValueError, match=r"noise must be finite and > 0\.0001"):
         gp.set_hyperparameters(gp.lengthscale, gp.A, gp.Bbar, 1e-5)
+
+
+def test_a_fit_that_reaches_the_iteration_cap_is_not_converged():
+    _, X, U, Xdot = car_transitions(60, seed=2)
+    gp = MatrixVariateGP(2, 1, iterations=2).fit(X, U, Xdot)
+    assert gp.fit_info.iterations == 2 and not gp.fit_info.converged
