@@ -21,7 +21,7 @@ from experiments.app.config import check_command_line
 from experiments.app.schema import group_options
 from experiments.app.tracking import MemoryTracker
 from experiments.errors import ConfigError
-from experiments.tasks import safe_rl
+from experiments.tasks import checks, safe_rl, safe_rl_summary
 from safelearn.agents.networks import GaussianActor
 from safelearn.agents.optimizers.base import PolicyOptimizer
 from safelearn.agents.sources import DataSource, LearnedModel
@@ -342,3 +342,62 @@ def test_a_grid_or_batch_that_would_not_fit_in_memory_is_refused_up_front_with_o
     with pytest.raises(ConfigError, match=rf"{re.escape(key)}=.* would need .* GiB \(limit 4 GiB\)") as error:
         runner.build(cfg)  # the task's check runs as its objects are built, before any run exists
     assert "\n" not in str(error.value)
+
+
+def test_the_first_success_counts_the_policys_true_steps_and_explorations_not_exploration_alone():
+    """Experiment 2 spends true steps on the policy too: a first success records all of them (the evaluation's
+    steps are not data and are not counted)."""
+    record = SimpleNamespace(
+        source=SimpleNamespace(steps=700),
+        explore_steps=40,
+        eval_steps=5,
+        true_steps=740,
+        search_cpu=0.0,
+        rows=[],
+        first={"success": math.nan, "safe_success": math.nan},
+    )
+    tracker = MemoryTracker()
+    safe_rl.Session.log_episode(record, tracker, 3, {"eval/success": 1.0, "eval/safe_success": 0.0})
+    assert record.first["success"] == 740 == record.rows[-1]["true_steps"]
+    assert math.isnan(record.first["safe_success"])
+    assert record.rows[-1]["true_steps/policy"] == 700 and record.rows[-1]["true_steps/eval"] == 5
+
+
+@pytest.mark.parametrize("share", [1.2, 0.9])
+def test_the_evaluation_grid_is_refused_just_above_the_memory_its_rollouts_need(share):
+    """(T + 1)·(n + m + 4) float64 numbers per start (the cart-pole: n = 4, m = 1); a grid needing 1.2 times the
+    limit is refused, one needing 0.9 times it is built."""
+    horizon, per_start = 100, (100 + 1) * (4 + 1 + 4) * 8
+    starts = math.ceil(share * checks.MEMORY_LIMIT / per_start)
+    overrides = [
+        "+experiment=exp3_cma",
+        "env=cartpole",
+        f"horizon={horizon}",
+        f"task.eval_grid=[{starts},1,1,1]",
+    ]
+    (cfg,) = check_command_line(overrides)
+    if share > 1:
+        with pytest.raises(ConfigError, match=r"^task\.eval_grid="):
+            runner.build(cfg)
+    else:
+        runner.build(cfg)
+
+
+def test_the_oracle_check_counts_the_executed_steps_whose_constraint_value_is_at_least_zero():
+    """c = ζ − CBC under the oracle at the (state, action) pairs the evaluation executed (a state and the action
+    taken in it; dead steps left out): c ≥ 0 breaks the chance constraint, c = 0 included."""
+    env = build()[0].env
+    alive = torch.tensor([[True, True], [True, False]])  # (T, b): the second start ends after one step
+    states = torch.arange(3.0, dtype=torch.float64)[:, None, None].expand(3, 2, 2)  # state t at step t
+    c = torch.tensor([-0.5, -0.25, 0.0])
+    seen = []
+
+    def values(model, barriers, X, U):
+        seen.append((X[:, 0].tolist(), U.shape))
+        return c
+
+    ctx = SimpleNamespace(env=env, constraint=SimpleNamespace(values=values))
+    rollout = SimpleNamespace(states=states, actions=torch.zeros(2, 2, 1), alive=alive)
+    out = safe_rl_summary.oracle_check(ctx, SimpleNamespace(rollout=rollout))
+    assert seen == [([0.0, 0.0, 1.0], (3, 1))]
+    assert out == {"summary/eval_oracle_violations": 1.0, "summary/eval_oracle_max_c": 0.0}
