@@ -340,15 +340,10 @@ def _episodic_summary(
     totals: dict[str, int],
     points: int,
 ) -> dict[str, float]:
-    """episodes.csv, figure 4.6 (with the oracle model's share of safe pairs admitted as its ceiling) and the
-    run's ``summary/*`` metrics: the exploration's totals and the final verification."""
+    """episodes.csv, the run's ``summary/*`` metrics (the exploration's totals and the final verification) and
+    then figure 4.6 (with the oracle model's share of safe pairs admitted as its ceiling)."""
     frame = pd.DataFrame(rows)
     tracker.log_text(frame.to_csv(index=False), "episodes.csv")
-    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
-    knobs = f"p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}"
-    title = f"{type(ctx.env).__name__}, {type(ctx.explorer).__name__}: {knobs}"
-    figure = plots.confusion_curves(frame, title=title, reference=oracle[ratio("next", ADMIT_SAFE)])
-    tracker.log_figure(figure, "fig4_6.png")
     final = rows[-1]
     values = {
         DATA_POINTS: float(points),
@@ -366,5 +361,10 @@ def _episodic_summary(
         CALIBRATION: final[CALIBRATION_RATE],
     }
     summary = {f"summary/{name}": values[name] for name in SUMMARY}
-    tracker.log_metrics(summary)
+    tracker.log_metrics(summary)  # before the figure: a figure that fails loses no number
+    oracle, _ = evaluate(ctx, OracleModel(ctx.env), pairs, truth)
+    knobs = f"p = {ctx.constraint.p:g}, ζ = {ctx.constraint.zeta:g}"
+    title = f"{type(ctx.env).__name__}, {type(ctx.explorer).__name__}: {knobs}"
+    figure = plots.confusion_curves(frame, title=title, reference=oracle[ratio("next", ADMIT_SAFE)])
+    tracker.log_figure(figure, "fig4_6.png")
     return summary

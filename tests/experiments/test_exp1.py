@@ -402,10 +402,6 @@ def test_table_row_logs_every_metric_before_it_draws_the_pair_figure():
         assert key in tracker.metrics, key
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: episodic logs its summary/* metrics after drawing fig4_6.png (table_row: before)",
-)
 def test_episodic_logs_its_summary_before_it_draws_figure_4_6():
     ctx = context("+experiment=exp1_episodic", "model=oracle", "episodes=1", "horizon=15", *TINY)
     tracker = FigureFails()
