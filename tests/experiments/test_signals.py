@@ -98,7 +98,9 @@ def test_a_signal_ends_every_run_killed(tmp_path, store, launcher, signum, to_gr
 @pytest.mark.slow
 def test_sigterm_to_a_joblib_sweep_kills_its_workers_and_a_rerun_resumes(tmp_path, store):
     # SIGTERM to the launching process only: its loky workers get no signal, it must stop them itself.
-    sweep = [*ROLLOUT, "episodes=30", "seed=0,1,2", *JOBLIB]  # seed 2 runs alone for seconds: time to catch
+    # short and long jobs side by side: a short one is done while a long one still runs for seconds (seed 2
+    # alone after two equal jobs left a window so short that a fast machine finished the sweep before it)
+    sweep = [*ROLLOUT, "seed=0,1", "episodes=10,60", *JOBLIB]
     proc = start(tmp_path, *sweep)
 
     def some_done_some_running(kids):
@@ -117,7 +119,7 @@ def test_sigterm_to_a_joblib_sweep_kills_its_workers_and_a_rerun_resumes(tmp_pat
     assert rerun.returncode == 0, rerun.stderr
     (parent,) = [p for p in store.parents() if p.info.run_id != killed.info.run_id]
     children = store.children(parent)
-    assert parent.info.status == "FINISHED" and len(children) == 3
+    assert parent.info.status == "FINISHED" and len(children) == 4
     assert all(c.info.status == "FINISHED" and "rollout/mean_return" in c.data.metrics for c in children)
     reused = [c for c in children if "resumed_from" in c.data.tags]
     assert {c.data.tags["config_key"] for c in reused} == set(finished)  # the finished jobs are not redone
