@@ -46,13 +46,13 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import scipy.linalg
 import torch
 from torch import Tensor
 
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 from safelearn.exploration.qp_filter import QPFilter, QPResult
+from safelearn.lqr import equilibrium_input, riccati
 from safelearn.models.base import DynamicsModel
 
 KINDS = ("extremes", "lqr")
@@ -151,19 +151,14 @@ class Backups:
         jet = self.model.jet(self.references)
         for j in range(self.count):
             M = jet.M[j].numpy()
-            f, B = M[:, 0], M[:, 1:]
+            B = M[:, 1:]
             P = u_eq = None
             if np.isfinite(M).all():
                 low, high = (self.centre - self.half).numpy(), (self.centre + self.half).numpy()
-                u_eq = np.clip(np.linalg.lstsq(B, -f, rcond=None)[0], low, high)
+                u_eq = equilibrium_input(M, low, high)
                 A = jet.J[j].numpy() + self._input_jacobian(self.references[j], torch.as_tensor(u_eq))
-                try:
-                    P = scipy.linalg.solve_continuous_are(
-                        A, B, np.diag(self.rule.lqr_q), self.rule.lqr_r * np.eye(self.system.m)
-                    )
-                except (np.linalg.LinAlgError, ValueError):
-                    P = None
-            if P is None or not np.isfinite(P).all():  # no stabilising gain: the box's centre, no ellipsoid
+                P = riccati(A, B, self.rule.lqr_q, self.rule.lqr_r)
+            if P is None:  # no stabilising gain: the box's centre, no ellipsoid
                 self.gain[j], self.u_eq[j], self.level[j] = 0.0, self.centre, 0.0
                 continue
             self.gain[j] = torch.as_tensor(-(B.T @ P) / self.rule.lqr_r)

@@ -75,12 +75,13 @@ def comparison_rows(children: list, system: str, approach: str) -> list[tuple[st
     return out
 
 
-def committed_rows(path: Path, system: str, approach: str, optimiser: str) -> list[dict[str, Any]]:
-    """The rows of one sweep (its system, approach and optimiser) in the committed comparison table at ``path``
-    (none if there is no table)."""
-    if not path.is_file():
+def committed_rows(
+    table: pd.DataFrame | None, system: str, approach: str, optimiser: str
+) -> list[dict[str, Any]]:
+    """The rows of one sweep (its system, approach and optimiser) in the committed comparison table (none if
+    there is no table)."""
+    if table is None:
         return []
-    table = pd.read_csv(path)
     mine = (table["system"] == system) & (table["approach"] == approach)
     mine &= table["optimiser"].str.startswith(f"{optimiser}, ")
     return table[mine].to_dict("records")
@@ -90,7 +91,8 @@ def comparison_section(source: Source) -> list[str]:
     """True-system steps to the first (safe) success, model-free vs model-based and per optimiser, and the eval
     return against those steps. A sweep the store lacks keeps its committed rows (not its curves)."""
     rows, curves, sources, fresh = [], {}, [], False
-    committed = source.out / f"{source.stem}.csv"
+    path = source.out / f"{source.stem}.csv"
+    committed = pd.read_csv(path) if path.is_file() else None
     for system, approach, sweep, table, optimiser in COMPARISON:
         parent = find_parent(source.uri, sweep, sweep, table)
         if parent is None:
@@ -113,7 +115,7 @@ def comparison_section(source: Source) -> list[str]:
     if not fresh:
         return ["(no finished sweeps of Experiments 2 and 3 in the store)", ""]
     table = pd.DataFrame(rows)
-    table.to_csv(source.out / f"{source.stem}.csv", index=False)
+    table.to_csv(path, index=False)
     figure = _steps_figure(curves)
     figure.savefig(source.out / f"{source.stem}.png", dpi=120)
     text = io.StringIO()

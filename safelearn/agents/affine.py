@@ -27,7 +27,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.linalg
 import torch
 from torch import Tensor, nn
 from torch.distributions import Normal
@@ -35,6 +34,7 @@ from torch.distributions import Normal
 from safelearn.agents.features import DTYPE, RBFFeatures
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
+from safelearn.lqr import equilibrium_input, riccati
 from safelearn.models.base import DynamicsModel
 from safelearn.seeding import Streams
 
@@ -177,14 +177,14 @@ class AffineActor(nn.Module):
         x = self.reference[None]
         jet = model.jet(x)
         A, M = jet.J[0].numpy(), jet.M[0].numpy()  # (n, n) drift Jacobian, (n, 1+m)
-        f, B = M[:, 0], M[:, 1:]
+        B = M[:, 1:]
         try:  # a linearisation that cannot be solved (non-finite, uncontrollable) leaves K = 0 and the centre
-            u_eq = np.clip(np.linalg.lstsq(B, -f, rcond=None)[0], self.low.numpy(), self.high.numpy())
-            P = scipy.linalg.solve_continuous_are(A, B, np.diag(self.lqr_q), self.lqr_r * np.eye(self.m))
-            K = -(B.T @ P) / self.lqr_r
-        except (np.linalg.LinAlgError, ValueError):
-            K = u_eq = None
-        if K is None or u_eq is None or not np.all(np.isfinite(K)) or not np.all(np.isfinite(u_eq)):
+            u_eq = equilibrium_input(M, self.low.numpy(), self.high.numpy())
+        except np.linalg.LinAlgError:
+            return {"policy/init_lqr": 0.0}
+        P = riccati(A, B, self.lqr_q, self.lqr_r)
+        K = None if P is None else -(B.T @ P) / self.lqr_r
+        if K is None or not np.all(np.isfinite(K)) or not np.all(np.isfinite(u_eq)):
             return {"policy/init_lqr": 0.0}
         self.gain.copy_(torch.as_tensor(K))
         self.bias.copy_(torch.as_tensor(u_eq))
