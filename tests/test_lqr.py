@@ -21,6 +21,18 @@ def test_the_double_integrators_riccati_solution_is_its_closed_form():
     np.testing.assert_allclose(-(B.T @ P), [[-1.0, -math.sqrt(3)]], rtol=1e-10)
 
 
+def test_the_double_integrators_riccati_solution_weighs_each_state_and_the_input_as_asked():
+    """Q = diag(4, 1), R = 2: the Riccati equation's entries give p12 = √(q1 r) = 2√2, p22 = √(r (q2 + 2 p12)) and
+    p11 = p12 p22 / r, so the gain −BᵀP/r = −(p12, p22)/2 (a state weight read as 1 or R taken as 1 or 1/r is
+    another P)."""
+    A, B = DOUBLE_INTEGRATOR
+    p12 = math.sqrt(8.0)
+    p22 = math.sqrt(2.0 * (1.0 + 2.0 * p12))
+    P = riccati(A, B, (4.0, 1.0), 2.0)
+    np.testing.assert_allclose(P, [[p12 * p22 / 2.0, p12], [p12, p22]], rtol=1e-10)
+    np.testing.assert_allclose(-(B.T @ P) / 2.0, [[-p12 / 2.0, -p22 / 2.0]], rtol=1e-10)
+
+
 @pytest.mark.parametrize(
     ("A", "B"),
     [
