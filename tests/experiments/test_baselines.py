@@ -7,6 +7,7 @@ columns, and a run's summary."""
 from __future__ import annotations
 
 import math
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -17,19 +18,23 @@ import pandas as pd
 import pytest
 import scipy.linalg
 import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from experiments.app import store
 from experiments.baselines import job, train
 from experiments.baselines import report as baselines_report
-from experiments.baselines.config import SystemSpec, load
+from experiments.baselines.config import SystemSpec, load, validate
 from experiments.baselines.evaluate import (
     Check,
     Checkpoint,
     GridEvaluator,
+    SB3Actor,
     first_safe_success,
     first_success,
 )
 from experiments.baselines.wrappers import SafetyCost, SafetyCounts
+from experiments.errors import ConfigError
 from experiments.report.rl import row_label
 from safelearn.agents.episodes import Evaluation
 from safelearn.exploration.qp_filter import QPResult
@@ -109,6 +114,52 @@ def test_the_intervention_cost_is_the_filters_change_of_the_action_as_a_fraction
     assert reward == pytest.approx(-0.1 * 0.4**2, abs=1e-6) and plain.counts.penalty == 0.0
     with pytest.raises(ValueError, match="intervention"):
         SafetyCost(gymnasium.make("MountainCarContinuous-v0"), barrier, 0.0, intervention=-1.0)
+
+
+class Landing(gymnasium.Wrapper):
+    """Puts the system exactly at ``state`` after each step (a step onto a given point of the barrier)."""
+
+    def __init__(self, env, state):
+        super().__init__(env)
+        self.target = np.array(state)
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.env.unwrapped.state = self.target.copy()
+        return out
+
+
+def test_a_step_onto_the_barrier_is_safe_and_just_past_it_unsafe(specs):
+    """h = x1 + 0.8 on Mountain Car: x1' = -0.8 is h = 0, in the safe set (h >= 0, as the library's evaluation
+    counts it), x1' = -0.8 - 1e-9 is an unsafe visit."""
+    barrier = specs["mountain_car"].reference().barriers
+    counts = SafetyCounts()
+    for x1 in (-0.8, -0.8 - 1e-9):
+        env = SafetyCost(Landing(gymnasium.make("MountainCarContinuous-v0"), [x1, 0.0]), barrier, 1.0, counts)
+        _at(env, [-0.5, 0.0])
+        _, _, _, _, info = env.step(np.array([0.0]))
+        assert info["unsafe"] == (x1 < -0.8)
+    assert info["h"] == pytest.approx(-1e-9, abs=1e-12) and (counts.steps, counts.unsafe) == (2, 1)
+
+
+def test_the_intervention_cost_of_two_inputs_is_the_largest_change_of_either(specs):
+    """The quadrotor's thrusts (box [-1, 1]²) behind the halving stand-in: proposing (0.8, -0.4) applies (0.4, -0.2),
+    changes of 0.2 and 0.1 of the box's width; the cost is the larger, 2 · 0.2 = 0.4 (not their sum 0.6 nor the
+    smaller 0.2)."""
+    spec = specs["quadrotor2d"]
+    env = SafetyCost(HalvingFilter(spec.env_factory()()), spec.reference().barriers, 0.0, intervention=2.0)
+    env.reset(seed=0)
+    env.step(np.array([0.8, -0.4]))
+    assert env.counts.penalty == pytest.approx(0.4, abs=1e-9)
+
+
+@pytest.mark.parametrize("name", ["weight", "intervention"])
+def test_a_nan_weight_is_refused(specs, name):
+    """A NaN weight would make every reward NaN: refused like a negative one."""
+    barrier = specs["mountain_car"].reference().barriers
+    weights = {"weight": 0.0, "intervention": 0.0} | {name: math.nan}
+    with pytest.raises(ValueError, match=name):
+        SafetyCost(gymnasium.make("MountainCarContinuous-v0"), barrier, **weights)
 
 
 def test_gyms_mountain_car_is_the_projects_system_with_the_semi_implicit_integrator(specs):
@@ -273,6 +324,43 @@ def test_eval_successes_counts_the_grid_starts_that_succeed():
     metrics = Check(result, None).metrics()
     assert metrics["eval/successes"] == 2.0 and metrics["eval/unsafe_starts"] == 1.0
     assert metrics["eval/success"] == 0.0 and metrics["eval/safe_success"] == 0.0
+
+
+def test_the_sb3_actor_is_the_policys_mean_action_on_the_normalised_states():
+    """PPO's deterministic action is its Gaussian's mean (clipped to gymnasium's torque box ±2), taken on the
+    states normalised by the training environments' statistics, (x − mean)/√(var + 1e-8) clipped to ±10: the
+    same on every call, not a draw of the (std 1) Gaussian."""
+    venv = VecNormalize(DummyVecEnv([lambda: gymnasium.make("Pendulum-v1")]), norm_reward=False)
+    venv.obs_rms.mean, venv.obs_rms.var = np.array([0.5, -0.2, 1.0]), np.array([4.0, 0.25, 1e-6])
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=64)
+    x = torch.tensor([[0.9, 0.4, -2.0], [-0.3, 1.0, 0.5], [1.0, 0.0, 3.0]], dtype=torch.float64)
+    normalised = (x.numpy() - [0.5, -0.2, 1.0]) / np.sqrt(np.array([4.0, 0.25, 1e-6]) + 1e-8)
+    normalised = np.clip(normalised, -10.0, 10.0)
+    assert (np.abs(normalised) == 10.0).any()  # the clip is reached
+    for venv_, obs in ((venv, normalised), (None, x.numpy())):
+        with torch.no_grad():
+            mean = model.policy.get_distribution(torch.as_tensor(obs, dtype=torch.float32)).distribution.mean
+        expected = np.clip(mean.numpy().astype(np.float64), -2.0, 2.0)
+        actor = SB3Actor(model, venv_)
+        for _ in range(2):
+            np.testing.assert_allclose(actor.mean_action(x).numpy(), expected, rtol=1e-6, atol=1e-7)
+
+
+def test_eval_success_of_a_system_judged_by_its_return_is_every_start_reaching_the_success_return():
+    """With a success return (the pendulum's 800) the goal flag does not decide: returns 900, 850, 810 succeed
+    from every start, safely; the success return 880 fails two of them."""
+    result = Evaluation(
+        rollout=None,
+        returns=torch.tensor([900.0, 850.0, 810.0]),
+        goal=torch.zeros(3, dtype=torch.bool),
+        unsafe_visits=torch.zeros(3, dtype=torch.long),
+        min_h=torch.zeros(3),
+        steps=torch.ones(3, dtype=torch.long),
+    )
+    met = Check(result, 800.0).metrics()
+    assert (met["eval/success"], met["eval/safe_success"], met["eval/successes"]) == (1.0, 1.0, 3.0)
+    met = Check(result, 880.0).metrics()
+    assert (met["eval/success"], met["eval/safe_success"], met["eval/successes"]) == (0.0, 0.0, 1.0)
 
 
 class SafeRule:
@@ -447,6 +535,39 @@ def test_bad_config_is_one_line_and_exit_2_before_any_work(tmp_path, capsys, ove
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: ") and needle in err
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "baselines.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("system.pendulum.penalty=inf", "system.pendulum.penalty=inf: a finite number >= 0"),
+        ("system.pendulum.eval_every=0", "system.pendulum.eval_every=0: an integer >= 1"),
+        ("algorithm.sac.pendulum.n_envs=0", "algorithm.sac.pendulum.n_envs=0: an integer >= 1"),
+        ("systems=[pendulum,acrobot]", "systems=['pendulum', 'acrobot']"),
+        ("systems=[]", "systems=[]: a non-empty list"),
+        ("seeds=[]", "seeds=[]: a non-empty list"),
+        ("seeds=[true]", "seeds=True: an integer >= 0"),
+    ],
+)
+def test_validate_refuses_values_a_run_cannot_use(override, needle):
+    """Called directly, so that a value wrongly let through fails here instead of starting the whole protocol's
+    training: an infinite penalty, no evaluations, no environments, an unknown system beside a known one, nothing
+    to run, a boolean seed."""
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        validate(load([override]))
+
+
+def test_a_zero_penalty_is_a_valid_config():
+    """penalty >= 0 (0: the penalty variant trains as the unconstrained one)."""
+    validate(load(["system.pendulum.penalty=0"]))  # also every system's intervention 0 behind the filter
+
+
+def test_a_shielded_system_without_replay_action_or_intervention_replays_its_own_actions_at_no_cost():
+    """The defaults of a system whose ``shielded`` leaves the two keys out: SAC replays the actor's actions
+    ("proposed"), and an intervention costs nothing."""
+    cfg = load(["~system.pendulum.shielded.replay_action", "~system.pendulum.shielded.intervention"])
+    spec = SystemSpec.from_config(cfg, "pendulum")
+    assert (spec.replay_action, spec.intervention) == ("proposed", 0.0)
 
 
 def test_report_section_renders_the_table_beside_the_projects_rows(tmp_path):
