@@ -1,8 +1,8 @@
 """The SB3 baselines (issues 16, 27): the cost wrapper, the start-grid evaluation through the library's
 `evaluate_policy` (against gymnasium's own environments stepped by hand), the first safe success, tiny runs end to
-end (one behind the safety filter), the config checks, and the REPORT section: its table column by column from
-synthetic runs that succeed unsafely, safely or never, its sentences, the project's rows beside it, the filter's
-columns, and a run's summary."""
+end (one behind the safety filter), what each variant trains on, the evaluation schedule, the job order, the config
+checks, and the REPORT section: its table column by column from synthetic runs that succeed unsafely, safely or
+never, its sentences, the project's rows beside it, the filter's columns, and a run's summary and outcome line."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import re
 import shutil
 import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium
 import numpy as np
@@ -38,6 +39,7 @@ from experiments.errors import ConfigError
 from experiments.report.rl import row_label
 from safelearn.agents.episodes import Evaluation
 from safelearn.exploration.qp_filter import QPResult
+from safelearn.wrappers import SafetyFilter
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 SAFE = lambda o: np.where((o[:, 1] > 0) | (o[:, 0] < -0.65), 1.0, -1.0)[:, None]  # noqa: E731
@@ -430,6 +432,7 @@ def test_a_tiny_sac_and_ppo_run_writes_its_rows_and_mlflow_runs_with_the_same_nu
     assert frame["train_steps"].tolist() == [64, 64, 256, 60]  # PPO: 4 envs x 32 steps x 2 rollouts
     assert frame["grid_starts"].tolist() == [21, 21, 105, 105]
     assert (frame["penalty_weight"] == [1.0, 1.0, 200.0, 200.0]).all()
+    assert (frame["intervention_weight"] == 0.0).all()  # no filter, no intervention cost
     pend = frame[frame["system"] == "pendulum"]
     assert (pend["final_unsafe_states"] > 0).all() and (pend["final_success"] == 0).all()  # untrained
     assert (tmp_path / "baselines.png").is_file()
@@ -471,6 +474,26 @@ def test_a_tiny_shielded_run_trains_behind_the_filter_counts_it_and_evaluates_de
     assert "filter: " in capsys.readouterr().out
 
 
+@pytest.mark.slow
+def test_an_untrained_shielded_policy_unsafe_on_its_own_is_deployed_behind_its_filter(
+    tmp_path, migrated_store, monkeypatch
+):
+    """With learning stood in for (no training step), SAC's initial policy enters the pendulum's unsafe sector from
+    the grid on its own actions and not behind the filter it was built behind: the deployed evaluation is the
+    filter's, not a second copy of the final one."""
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+
+    def learn(model, total_timesteps, callback):
+        callback.init_callback(model)
+        return model
+
+    monkeypatch.setattr(job.SAC, "learn", learn)
+    train.main(_tiny(tmp_path, "systems=[pendulum]", "variants=[shielded]", "algorithms=[sac]"))
+    (row,) = pd.read_csv(tmp_path / "baselines.csv").to_dict("records")
+    assert row["train_steps"] == 0 and row["final_unsafe_states"] > 0
+    assert row["final_deployed_unsafe_states"] == 0
+
+
 class HalvingFilter(gymnasium.Wrapper):
     """A stand-in filter that applies half the proposed action and says so in ``info`` as SafetyFilter does."""
 
@@ -506,6 +529,110 @@ def test_a_shielded_sac_replays_the_action_the_filter_applied(cls, stored):
     expected = (0.5 * proposed if stored == "applied" else proposed) / 2.0
     np.testing.assert_allclose(buffer, expected, rtol=1e-6, atol=1e-7)
     assert np.abs(proposed).max() > 0.1
+
+
+@pytest.mark.parametrize(
+    ("variant", "weight", "intervention"),
+    [("unconstrained", 0.0, 0.0), ("penalty", 1.0, 0.0), ("shielded", 0.0, 3.0)],
+)
+def test_each_variant_trains_on_its_own_cost_and_only_the_shielded_one_behind_a_filter(
+    variant, weight, intervention
+):
+    """Mountain Car (penalty 1 in conf/baselines.yaml, here an intervention weight of 3): the penalty only for the
+    "penalty" variant, the intervention cost and the filter only for "shielded"."""
+    cfg = load(["system.mountain_car.shielded.intervention=3.0"])
+    spec = SystemSpec.from_config(cfg, "mountain_car")
+    _, venv, filters = job.build(cfg, spec, job.Job("mountain_car", "sac", variant, 0), SafetyCounts())
+    (env,) = venv.envs
+    assert isinstance(env, SafetyCost) and (env.weight, env.intervention) == (weight, intervention)
+    shielded = variant == "shielded"
+    assert isinstance(env.env, SafetyFilter) == shielded and len(filters) == int(shielded)
+
+
+def test_the_training_environments_are_vectorised_and_normalised_as_configured():
+    """conf/baselines.yaml: PPO on the pendulum in 4 environments, on Mountain Car in 1 behind VecNormalize; SAC in 1
+    without it."""
+    cfg = load([])
+    for system, algorithm, n_envs, normalised in (
+        ("pendulum", "ppo", 4, False),
+        ("mountain_car", "ppo", 1, True),
+    ):
+        spec = SystemSpec.from_config(cfg, system)
+        _, venv, _ = job.build(cfg, spec, job.Job(system, algorithm, "penalty", 0), SafetyCounts())
+        assert venv.num_envs == n_envs and isinstance(venv, VecNormalize) == normalised
+
+
+@pytest.mark.parametrize(("replay", "cls"), [("applied", job.AppliedActionSAC), ("proposed", job.SAC)])
+def test_a_shielded_sac_replays_what_the_config_says(replay, cls):
+    """``shielded.replay_action``: "applied" trains SAC on the filter's actions, "proposed" on the actor's own."""
+    cfg = load([f"system.mountain_car.shielded.replay_action={replay}"])
+    spec = SystemSpec.from_config(cfg, "mountain_car")
+    model, _, _ = job.build(cfg, spec, job.Job("mountain_car", "sac", "shielded", 0), SafetyCounts())
+    assert type(model) is cls
+
+
+def test_a_runs_seed_decides_its_initial_policy():
+    """The same seed builds the same initial actor, another seed another one."""
+    cfg = load([])
+    spec = SystemSpec.from_config(cfg, "pendulum")
+
+    def weights(seed: int) -> torch.Tensor:
+        model, _, _ = job.build(cfg, spec, job.Job("pendulum", "sac", "penalty", seed), SafetyCounts())
+        return torch.nn.utils.parameters_to_vector(model.actor.parameters()).detach()
+
+    first = weights(0)
+    assert torch.equal(first, weights(0)) and not torch.equal(first, weights(1))
+
+
+class FakeModel:
+    """What EvalCallback reads of an SB3 model: its training steps (advanced by hand) and its env."""
+
+    num_timesteps = 0
+
+    def get_env(self):
+        return None
+
+
+class FakeTracker:
+    def __init__(self):
+        self.logged = []
+
+    def log_metrics(self, metrics, step):
+        self.logged.append((step, metrics))
+
+
+def test_evaluations_fall_at_the_first_step_at_or_past_each_multiple_of_eval_every_and_log_the_counters():
+    """4 environments (4 steps a call), eval_every 30, 120 steps: evaluations at 32, 60, 92 and 120, each logged at
+    its step with the training counters as they are then."""
+    counts, tracker, model = SafetyCounts(), FakeTracker(), FakeModel()
+    callback = job.EvalCallback(lambda actor: _stub(True, 0), 30, counts, tracker, job.tqdm(disable=True))
+    callback.model = model
+    for _ in range(30):
+        model.num_timesteps += 4
+        counts.steps, counts.unsafe, counts.penalty = model.num_timesteps, model.num_timesteps // 10, 0.5
+        callback.on_step()
+    assert [c.steps for c in callback.checkpoints] == [32, 60, 92, 120]
+    assert [step for step, _ in tracker.logged] == [32, 60, 92, 120]
+    _, metrics = tracker.logged[1]
+    assert metrics["train/unsafe_visits"] == 6 and metrics["train/penalty"] == 0.5
+    assert metrics["eval/success"] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("variant", "budget", "penalty", "intervention"),
+    [("unconstrained", 50000, 0.0, 0.0), ("penalty", 50000, 200.0, 0.0), ("shielded", 10000, 0.0, 5.0)],
+)
+def test_a_runs_params_carry_its_budget_and_the_weights_of_its_variant_only(
+    variant, budget, penalty, intervention
+):
+    """PPO on the pendulum, from conf/baselines.yaml: budget 50000 (10000 behind the filter), penalty 200 for the
+    "penalty" variant only, the intervention weight 5 for "shielded" only."""
+    params = job.run_config(load([]), job.Job("pendulum", "ppo", variant, 0))
+    assert (params["budget"], params["penalty_weight"], params["intervention_weight"]) == (
+        budget,
+        penalty,
+        intervention,
+    )
 
 
 @pytest.mark.parametrize(
@@ -712,6 +839,73 @@ def test_the_table_has_a_row_per_run_sorted_with_the_commands_provenance_and_wal
     assert frame["make_wall_s"].tolist() == [42.0] * 3 and frame["wall_s"].tolist() == [10.0] * 3
     assert set(frame["parent_run_id"]) == {"PARENT"}
     assert set(frame["command"]) == {"python -m experiments.baselines.train seeds=[0,1] jobs=2"}
+
+
+def test_the_jobs_run_longest_first_by_budget_times_the_measured_cost_per_step():
+    """budget × ms_per_step of conf/baselines.yaml (behind the filter plus the filter's own ms_per_step), worked out
+    by hand: pendulum SAC shielded (18.6 + 20) · 8000 = 308800, Mountain Car SAC shielded (8.6 + 40) · 6000 = 291600,
+    Mountain Car PPO shielded 43.8 · 6000 = 262800, pendulum PPO shielded 21.3 · 10000 = 213000, pendulum SAC
+    penalty 18.6 · 8000 = 148800, Mountain Car SAC 8.6 · 15000 = 129000, PPO 3.8 · 20000 = 76000, pendulum PPO
+    1.3 · 50000 = 65000; every seed of each."""
+    cfg = load(["systems=[mountain_car,pendulum]", "variants=[penalty,shielded]", "seeds=[0,1]"])
+    order = [
+        ("pendulum", "sac", "shielded"),
+        ("mountain_car", "sac", "shielded"),
+        ("mountain_car", "ppo", "shielded"),
+        ("pendulum", "ppo", "shielded"),
+        ("pendulum", "sac", "penalty"),
+        ("mountain_car", "sac", "penalty"),
+        ("mountain_car", "ppo", "penalty"),
+        ("pendulum", "ppo", "penalty"),
+    ]
+    assert train.plan(cfg) == [job.Job(*key, seed) for key in order for seed in (0, 1)]
+
+
+def test_the_figure_dots_the_evaluations_that_succeed_safely_only():
+    """A run whose evaluations at 1000, 2000, 3000 steps succeed, the one at 2000 safely: one dot, at 2000."""
+    history = pd.DataFrame(
+        {"steps": [1000, 2000, 3000], "eval/return": [10.0, 50.0, 40.0], "eval/success": [1.0, 1.0, 1.0]}
+    ).assign(
+        **{"eval/safe_success": [0.0, 1.0, 0.0]},
+        system="pendulum",
+        algorithm="sac",
+        variant="penalty",
+        seed=0,
+    )
+    (ax,) = train.figure([{"history": history}]).axes
+    curve, dots = ax.lines
+    assert list(curve.get_xdata()) == [1000, 2000, 3000] and list(curve.get_ydata()) == [10.0, 50.0, 40.0]
+    assert list(dots.get_xdata()) == [2000] and list(dots.get_ydata()) == [50.0]
+
+
+def test_a_merging_command_writes_the_merged_table_and_leaves_the_tables_figure_alone(
+    tmp_path, migrated_store, monkeypatch
+):
+    """merge=true with the jobs stood in for (no training): the rerun row replaces its old row in ``csv``, the other
+    old row stays, the existing figure is not redrawn, and the parent run logs the command's one run."""
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    overrides = _tiny(tmp_path, "systems=[pendulum]", "algorithms=[sac]", "variants=[penalty]", "merge=true")
+    old = pd.DataFrame([_run("pendulum", "sac", "penalty", s, (NAN,) * 7) for s in (0, 1)])[train.COLUMNS]
+    old.to_csv(tmp_path / "baselines.csv", index=False)
+    (tmp_path / "baselines.png").write_bytes(b"the table's figure")
+    job_columns = set(train.COLUMNS) - {"parent_run_id", "command", "make_wall_s"}
+    row = {
+        k: v
+        for k, v in _run("pendulum", "sac", "penalty", 0, (NAN,) * 7, run_id="new").items()
+        if k in job_columns
+    }
+    history = pd.DataFrame({"steps": [1000], "eval/return": [1.0], "eval/safe_success": [0.0]})
+    result = {
+        "row": row,
+        "history": history.assign(system="pendulum", algorithm="sac", variant="penalty", seed=0),
+    }
+    monkeypatch.setattr(train, "run_all", lambda cfg, jobs, uri, parent: [result])
+    train.main(overrides)
+    frame = pd.read_csv(tmp_path / "baselines.csv")
+    assert frame["run_id"].tolist() == ["new", "r1"] and frame["parent_run_id"].tolist()[1] == "P"
+    assert (tmp_path / "baselines.png").read_bytes() == b"the table's figure"
+    client = store.open_client(f"sqlite:///{tmp_path}/mlflow.db")
+    assert client.get_run(frame["parent_run_id"][0]).data.metrics["summary/runs"] == 1.0
 
 
 def test_merge_refuses_a_csv_that_is_not_a_baselines_table_before_any_work(tmp_path, capsys):
@@ -953,3 +1147,74 @@ def test_a_runs_summary_takes_the_final_success_and_its_safety_from_the_last_eva
     assert summary["summary/train_steps"] == 4000.0 and summary["summary/train_unsafe_visits"] == 17.0
     assert summary["summary/train_penalty"] == 3.5
     assert all(math.isnan(summary[f"summary/{k}"]) for k in FILTERED)  # no filter
+
+
+def _evaluation(returns, unsafe, min_h, goal=True) -> Check:
+    k = len(returns)
+    result = Evaluation(
+        rollout=None,
+        returns=torch.tensor(returns),
+        goal=torch.full((k,), goal),
+        unsafe_visits=torch.tensor(unsafe),
+        min_h=torch.tensor(min_h),
+        steps=torch.ones(k, dtype=torch.long),
+    )
+    return Check(result, None)
+
+
+def test_a_runs_summary_sums_the_filters_counters_and_judges_the_deployed_evaluation_on_its_own():
+    """Two training environments' filters (3 + 4 repairs, 10 + 20 fallbacks of which 1 + 2 backups); the final
+    evaluation's return is the mean over the grid, its unsafe states the total, its min h the lowest; the deployed
+    evaluation (a success, with 2 + 1 unsafe states: not a safe one) is judged by its own numbers, not the final's."""
+    filters = [
+        SimpleNamespace(counts=SimpleNamespace(repairs=3, fallbacks=10, backups=1)),
+        SimpleNamespace(counts=SimpleNamespace(repairs=4, fallbacks=20, backups=2)),
+    ]
+    history = [
+        Checkpoint(100, _evaluation([1.0, 2.0, 3.0], [9, 9, 9], [-5.0, -5.0, -5.0], goal=False)),
+        Checkpoint(200, _evaluation([10.0, 20.0, 60.0], [0, 4, 1], [0.5, -0.25, 0.125])),
+    ]
+    deployed = _evaluation([1.0, 1.0, 1.0], [2, 0, 1], [0.1, 0.1, 0.1])
+    summary = job.summarise(history, SafetyCounts(200, 7, 0.0), 1.0, filters, deployed)
+    expected = {
+        "train_repairs": 7.0,
+        "train_fallbacks": 30.0,
+        "train_backups": 3.0,
+        "final_return": 30.0,
+        "final_unsafe_states": 5.0,
+        "final_min_h": -0.25,
+        "final_successes": 3.0,
+        "final_safe_success": 0.0,
+        "final_deployed_safe_success": 0.0,
+        "final_deployed_unsafe_states": 3.0,
+    }
+    assert {k: summary[f"summary/{k}"] for k in expected} == expected
+    safe = job.summarise(history, SafetyCounts(200, 7, 0.0), 1.0, filters, _evaluation([1.0], [0], [0.1]))
+    assert (
+        safe["summary/final_deployed_safe_success"] == 1.0
+        and safe["summary/final_deployed_unsafe_states"] == 0.0
+    )
+
+
+def _row(**numbers) -> dict:
+    row = {"steps_to_first_safe_success": NAN, "wall_s": 12.4, "train_unsafe_visits": 37.0, "grid_starts": 21}
+    row |= {"final_successes": 21.0, "final_success": 1.0, "final_safe_success": 0.0, "final_return": 88.31}
+    row |= {"final_unsafe_states": 40.0} | dict.fromkeys(FILTERED, NAN)
+    return row | numbers
+
+
+def test_a_runs_outcome_line_states_its_headline_numbers():
+    """A run that succeeds from every start through the unsafe set and never safely during training: "never", "no";
+    behind a filter, its counters and the deployed verdict."""
+    name = job.Job("mountain_car", "sac", "penalty", 0)
+    line = job.outcome_line(name, "abc", "sqlite:///x.db", "baselines", _row())
+    assert line == (
+        "run abc (mountain_car sac penalty seed=0) FINISHED [12 s]: first safe success never, training unsafe "
+        "visits 37; final: 21/21 starts succeed, safe success no, return 88.3, unsafe states 40 | store "
+        "sqlite:///x.db, experiment baselines"
+    )
+    filtered = _row(steps_to_first_safe_success=4000.0, final_safe_success=1.0, train_repairs=3.0)
+    filtered |= {"train_fallbacks": 5.0, "train_backups": 2.0, "final_deployed_safe_success": 0.0}
+    line = job.outcome_line(name, "abc", "sqlite:///x.db", "baselines", filtered)
+    assert "first safe success 4000," in line and "safe success yes, return" in line
+    assert "; filter: 3 repairs, 5 fallbacks (2 backup), deployed behind it: safe success no | store" in line
