@@ -655,7 +655,11 @@ def test_a_runs_params_carry_its_budget_and_the_weights_of_its_variant_only(
         ("seeds=[0", "overrides: "),
     ],
 )
-def test_bad_config_is_one_line_and_exit_2_before_any_work(tmp_path, capsys, override, needle):
+def test_bad_config_is_one_line_and_exit_2_before_any_work(tmp_path, capsys, monkeypatch, override, needle):
+    def no_work(*args, **kwargs):  # a value wrongly let through fails here, not after the protocol's training
+        raise AssertionError(f"{override} was let through: launch() started")
+
+    monkeypatch.setattr(train, "launch", no_work)
     with pytest.raises(SystemExit) as stop:
         train.main(_tiny(tmp_path, override))
     assert stop.value.code == 2
