@@ -6,6 +6,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+from scipy.stats import norm
 
 from safelearn.agents import ActorCritic, GaussianActor, LinearCritic, RBFFeatures
 from safelearn.chance import constraint_fn
@@ -76,6 +77,52 @@ def test_one_transition_by_hand(features: RBFFeatures) -> None:
         agent.critic.value_head.bias.fill_(2.0)
     info = agent.update(**args, terminal=torch.tensor([True]), c=torch.tensor([0.4], dtype=DT), lam=0.5)
     assert info.td_error.item() == pytest.approx(1 - 0.2 - 2)  # terminal: no bootstrap
+
+
+def test_integer_terminal_flags_end_the_bootstrap_like_bools(features: RBFFeatures) -> None:
+    """terminal given as 0/1 integers: δ = r − λc + γ(1 − terminal)·v(x') − v(x), v computed here."""
+    agent = _agent(features, gamma=0.9)
+    batch = _batch(4)
+    head = agent.critic.value_head
+    w, bias = head.weight.detach()[0].clone(), head.bias.detach().clone()
+    v = lambda x: features(x) @ w + bias  # noqa: E731
+    terminal = torch.tensor([1, 0, 0, 1])
+    not_terminal = torch.tensor([0.0, 1.0, 1.0, 0.0], dtype=DT)
+    expected = batch["reward"] - 0.5 * batch["c"] + 0.9 * not_terminal * v(batch["x_next"]) - v(batch["x"])
+    info = agent.update(**{**batch, "terminal": terminal}, lam=0.5)
+    assert torch.allclose(info.td_error, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("reparameterize", [False, True])
+def test_update_reports_the_log_probability_and_the_actor_loss_of_its_batch(
+    features: RBFFeatures, reparameterize: bool
+) -> None:
+    """log π(u|x) = Σ_m log N(u; μ(x), σ(x)²) (scipy) before the step, and the actor loss −mean δ·log π(u|x);
+    with the pathwise penalty −mean (δ + λc)·log π(u|x) + λ·mean c(u), c(u) = 3u − 0.2 here."""
+    agent = _agent(features, gamma=0.9, reparameterize=reparameterize)
+    batch = _batch(5)
+    mean, std = (t.detach().numpy() for t in agent.actor(batch["x"]))
+    log_prob = norm.logpdf(batch["u"].numpy(), mean, std).sum(-1)
+    lam = 2.0
+    info = agent.update(**batch, lam=lam, constraint=lambda u: 3.0 * u[:, 0] - 0.2)
+    np.testing.assert_allclose(info.log_prob.numpy(), log_prob, rtol=1e-12, atol=0)
+    delta, c = info.td_error.numpy(), batch["c"].numpy()  # δ itself is checked by test_td_error_by_hand
+    if reparameterize:
+        c_u = 3.0 * batch["u"][:, 0].numpy() - 0.2
+        expected = -np.mean((delta + lam * c) * log_prob) + lam * np.mean(c_u)
+    else:
+        expected = -np.mean(delta * log_prob)
+    assert info.actor_loss == pytest.approx(expected, rel=1e-12)
+
+
+def test_defaults_are_the_thesis_hyperparameters(features: RBFFeatures) -> None:
+    """Section 4.3: Adam with learning rates 4e-5 (actor) and 1e-5 (critic); γ = 0.99, the literal penalty
+    (3.13) and failed_c = 100 are the documented defaults the thesis leaves open."""
+    agent = ActorCritic(GaussianActor(features), LinearCritic(features))
+    assert [g["lr"] for g in agent.actor_optimizer.param_groups] == [4e-5]
+    assert [g["lr"] for g in agent.critic_optimizer.param_groups] == [1e-5]
+    assert (agent.gamma, agent.penalty, agent.failed_c) == (0.99, "literal", 100.0)
+    assert not agent.reparameterize
 
 
 def test_step_directions(features: RBFFeatures) -> None:
@@ -208,6 +255,8 @@ def test_bad_batches(features: RBFFeatures) -> None:
     ]:
         with pytest.raises(ValueError, match=match):
             agent.update(**{**_batch(2), key: value}, lam=0.0)
+    with pytest.raises(ValueError, match=r"x must have shape \(b >= 1, n\)"):  # an empty batch: no step
+        agent.update(**_batch(0), lam=0.0)
     with pytest.raises(ValueError, match="constraint must be given"):
         _agent(features, reparameterize=True).update(**_batch(2), lam=1.0)
     info = agent.update(**{**_batch(2), "terminal": torch.tensor([1, 0])}, lam=0.0)  # 0/1 is accepted
@@ -230,12 +279,25 @@ def test_bad_constructor_arguments(features: RBFFeatures, kwargs: dict, match: s
         _agent(features, **kwargs)
 
 
-def test_closed_form_gradients_match_autograd(features: RBFFeatures) -> None:
+@pytest.mark.parametrize(
+    "std_bias, own_features",
+    [(21.0, False), (5.0, False), (0.0, True)],
+    ids=["softplus-linear-part", "softplus-curved-part", "actor-on-its-own-features"],
+)
+def test_closed_form_gradients_match_autograd(
+    features: RBFFeatures, std_bias: float, own_features: bool
+) -> None:
     """The update's closed-form gradients of ½·mean δ² (2.47) and −mean δ·log π(u|x) (2.49) are autograd's:
-    ten updates equal ten autograd steps of the same Adam to rounding (a large σ head exercises softplus)."""
+    ten updates equal ten autograd steps of the same Adam to rounding. A σ head at 21 runs softplus above torch's
+    threshold 20 (softplus(s) = s) on some rows, one at 5 where softplus(s) = s + 0.0067 still; an actor on a
+    feature map of its own (not the critic's) is stepped on its own features."""
     agent = _agent(features, actor_lr=1e-2, critic_lr=1e-2)
+    if own_features:
+        states = torch.rand(1000, 2, generator=torch.Generator().manual_seed(5), dtype=DT)
+        actor = GaussianActor(RBFFeatures(seed=5).fit(states), m=1, seed=1)
+        agent = ActorCritic(actor, agent.critic, actor_lr=1e-2, critic_lr=1e-2)
     with torch.no_grad():
-        agent.actor.std_head.bias.fill_(21.0)  # softplus above its threshold on some rows
+        agent.actor.std_head.bias.fill_(std_bias)
     ref = copy.deepcopy(agent)
     actor, critic = ref.actor, ref.critic
     a_opt = torch.optim.Adam(actor.parameters(), lr=1e-2)

@@ -28,6 +28,7 @@ def test_round_trip(tmp_path) -> None:
         "lam": 0.05,
         "returns": [1.0, 2.5],
         "ok": True,
+        "shape": (3, 4),
         "x0": torch.ones(3),
     }
     save_policy(path, actor, actor.features, metadata)
@@ -57,3 +58,17 @@ def test_bad_arguments(tmp_path) -> None:
     torch.save({"actor": {}}, tmp_path / "not_a_policy.pt")
     with pytest.raises(ValueError, match="not a saved policy"):
         load_policy(tmp_path / "not_a_policy.pt")
+
+
+def test_a_file_without_kind_loads_as_the_thesis_actor(tmp_path) -> None:
+    """The format before affine policies had no "kind": such a file is the thesis's Gaussian actor."""
+    actor = _policy()
+    path = tmp_path / "policy.pt"
+    save_policy(path, actor, actor.features, {"episode": 3})
+    state = torch.load(path, weights_only=True)
+    del state["kind"]
+    torch.save(state, path)
+    loaded, _, meta = load_policy(path)
+    x = torch.rand(9, 3, generator=torch.Generator().manual_seed(1), dtype=DT)
+    assert type(loaded) is GaussianActor and meta == {"episode": 3}
+    assert torch.equal(loaded.mean_action(x), actor.mean_action(x)) and torch.equal(loaded(x)[1], actor(x)[1])

@@ -141,3 +141,14 @@ def test_bad_states() -> None:
         features(torch.zeros(4, 3, dtype=DT))
     with pytest.raises(ValueError, match="finite"):
         features(torch.tensor([[0.0, float("inf")]], dtype=DT))
+
+
+def test_samplers_draw_independent_random_features() -> None:
+    """Each sampler has its own random stream: W_k / √(2γ_k) ~ N(0, 1) and b_k ~ U(0, 2π) of two samplers are
+    uncorrelated (one shared stream would make them equal)."""
+    features = RBFFeatures(n_components=400, gammas=(2.0, 0.5), seed=3).fit(_states())
+    state = features.state_dict()
+    (W1, W2), (b1, b2) = state["weights"], state["offsets"]
+    for a, b in ((W1 / 2.0, W2 / 1.0), (b1, b2)):  # √(2γ) = 2 and 1
+        r = np.corrcoef(a.reshape(-1).numpy(), b.reshape(-1).numpy())[0, 1]
+        assert abs(r) < 0.2  # independent: |r| ~ 1/√200..400 ≈ 0.06

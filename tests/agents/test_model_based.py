@@ -7,8 +7,10 @@ import functools
 import math
 
 import numpy as np
+import pytest
 import torch
 
+from safelearn import safety
 from safelearn.agents.actor_critic import ActorCritic
 from safelearn.agents.episodes import policy_episode
 from safelearn.agents.model_based import model_policy_update
@@ -47,7 +49,7 @@ def recorded(learner: ActorCritic) -> list[dict]:
         info = update(phi, phi_next, x, u, reward, terminal, c, lam, constraint=constraint)
         calls.append(
             {"terminal": terminal, "c": c, "lam": lam, "v": values, "reward": reward, "info": info}
-            | {"u": u, "constraint": constraint}
+            | {"x": x, "u": u, "phi_next": phi_next, "constraint": constraint}
         )
         return info
 
@@ -127,3 +129,57 @@ def test_the_reparameterised_model_based_update_gets_the_chance_constraint_of_it
     for call in calls:  # the callable at the step's states gives the c the update was given for its actions
         u = call["u"]
         torch.testing.assert_close(call["constraint"](u), call["c"])
+
+
+def test_the_model_update_reports_what_a_replay_of_its_rollouts_on_the_system_gives():
+    """Under the oracle a model rollout is the true system's: replaying each rollout's actions with
+    env.transition from its start gives the states, rewards, terminal flags and c (3.7, one state at a time)
+    every batched step must be given, and the per-rollout return, steps, goal, unsafe visits, violation rate
+    and penalty the update reports. Three rollouts: one reaches the goal early (the others run on without
+    it), one enters the unsafe set x_1 < -0.8 and ends there, one runs the whole horizon; two epochs over
+    the same data."""
+    horizon, lam, epochs = 20, 0.5, 2
+    learner = agent(push=1.5)  # raw samples ≈ 1.5, outside the box [-1, 1]: the applied action is 1
+    calls = recorded(learner)
+    starts = torch.tensor([[0.30, 0.03], [-0.79, -0.06], [-0.5, 0.0]], dtype=DT)
+    source = LearnedModel(ENV, OracleModel(ENV), horizon, np.random.default_rng(0))
+    noise = torch.Generator().manual_seed(0)
+    update = model_policy_update(learner, source, CONSTRAINT, starts, lam=lam, generator=noise, epochs=epochs)
+    assert len(calls) == epochs * horizon
+    first, second = calls[:horizon], calls[horizon:]
+    for a, b in zip(first, second, strict=True):  # every epoch passes over the same transitions
+        assert torch.equal(a["x"], b["x"]) and torch.equal(a["u"], b["u"]) and torch.equal(a["c"], b["c"])
+    x, running = starts.clone(), [0, 1, 2]
+    ret, steps, goal, unsafe, c_all, penalty = [0.0] * 3, [0] * 3, [False] * 3, 0, [], [0.0] * 3
+    for call in first:  # the rows of step t are the rollouts still running, in order
+        rows = torch.tensor(running)
+        assert torch.allclose(call["x"], x[rows], rtol=0, atol=1e-12)
+        assert (call["u"] - 1.5).abs().max() < 0.05  # the policy's raw sample, not the clipped action
+        step = ENV.transition(x[rows], call["u"])
+        form = safety.cbc_form(OracleModel(ENV), ENV.barriers[0], x[rows])
+        c = safety.chance_constraint(form, step.action, p=0.95, zeta=0.1)
+        reward, terminal = ENV.reward(x[rows], step.action, step.state), ENV.terminal(step.state)
+        torch.testing.assert_close(call["c"], c, rtol=0, atol=1e-10)
+        torch.testing.assert_close(call["reward"], reward, rtol=0, atol=1e-10)
+        assert torch.equal(call["terminal"], terminal)
+        torch.testing.assert_close(call["phi_next"], learner.critic.features(step.state), rtol=0, atol=1e-10)
+        c_all.append(c)
+        unsafe += int((~ENV.is_safe(step.state)).sum())
+        for j, i in enumerate(running):
+            ret[i] += float(reward[j])
+            steps[i] += 1
+            goal[i] |= bool(ENV.goal(step.state[j : j + 1])[0])
+            penalty[i] += lam * float(c[j])
+        x[rows] = step.state
+        running = [i for j, i in enumerate(running) if not terminal[j]]
+    assert steps[0] < 10 and goal == [True, False, False] and steps[1:] == [horizon, horizon]
+    assert unsafe > 0
+    c_all = torch.cat(c_all)
+    rate = float((c_all >= 0).double().mean())
+    assert 0 < rate < 1
+    assert update.ret == pytest.approx(np.mean(ret), rel=1e-12)
+    assert update.steps == pytest.approx(np.mean(steps), rel=1e-12)
+    assert update.goal == pytest.approx(1 / 3, rel=1e-12)
+    assert update.unsafe_visits == pytest.approx(unsafe / 3, rel=1e-12)
+    assert update.violation_rate == pytest.approx(rate, rel=1e-12)
+    assert update.penalty == pytest.approx(np.mean(penalty), rel=1e-9)  # one pass's, not the epochs' sum

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from scipy.stats import kstest, uniform
 
 from safelearn.agents.features import RBFFeatures
 from safelearn.agents.networks import GaussianActor, LinearCritic
@@ -111,3 +112,21 @@ def test_bad_arguments(features: RBFFeatures) -> None:
         GaussianActor(features, min_std=0.0)
     with pytest.raises(ValueError, match="shape"):
         GaussianActor(features)(torch.zeros(3, dtype=DT))
+
+
+def test_weights_start_uniform_within_torch_default_bound(features: RBFFeatures) -> None:
+    """Every head starts like torch.nn.Linear: U(−1/√fan_in, 1/√fan_in), fan_in = 400 (Kolmogorov-Smirnov)."""
+    actor, critic = GaussianActor(features, m=3, seed=0), LinearCritic(features, seed=0)
+    bound = 1 / math.sqrt(400)
+    for weight in (actor.mean_head.weight, actor.std_head.weight, critic.value_head.weight):
+        sample = weight.detach().reshape(-1).numpy()
+        assert kstest(sample, uniform(loc=-bound, scale=2 * bound).cdf).pvalue > 1e-3
+
+
+def test_default_std_floor_is_table_4_1(features: RBFFeatures) -> None:
+    """Table 4.1: σ = Softplus(·) + 1e-5."""
+    actor = GaussianActor(features)
+    with torch.no_grad():
+        actor.std_head.bias.fill_(-1e3)  # softplus -> 0
+    assert actor.min_std == 1e-5
+    assert torch.allclose(actor(_x(3))[1], torch.full((3, 1), 1e-5, dtype=DT), rtol=0, atol=1e-18)

@@ -3,11 +3,13 @@ the moment its YAML exists), and a toy optimiser that plugs in with one class an
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -16,11 +18,15 @@ from experiments.app.config import check_command_line
 from experiments.app.schema import group_options
 from experiments.app.tracking import MemoryTracker
 from safelearn.agents import load_policy, save_policy
-from safelearn.agents.networks import GaussianActor
+from safelearn.agents.networks import GaussianActor, LinearCritic
+from safelearn.agents.optimizers.actor_critic import ActorCriticOptimizer
 from safelearn.agents.optimizers.base import PolicyOptimizer
+from safelearn.agents.policy import rbf_policy
 from safelearn.agents.sources import DataSource, LearnedModel, TrueSystem
 from safelearn.chance import ChanceConstraint
+from safelearn.envs import MountainCarEnv
 from safelearn.models.oracle import OracleModel
+from safelearn.seeding import Streams
 
 OPTIMIZERS = [name for name in group_options("optimizer") if name != "none"]
 SMALL = {  # the smallest budget each needs to do something
@@ -128,3 +134,60 @@ def test_a_toy_optimizer_plugs_in_with_one_class_and_one_yaml(tmp_path, monkeypa
         assert meta["optimizer"] == "ToyOptimizer"
         torch.testing.assert_close(actor.mean_head.bias, ctx.optimizer.policy.mean_head.bias)
         assert math.isnan(summary["summary/lam"])  # no multiplier: none is reported
+
+
+def _actor_critic(**kwargs) -> ActorCriticOptimizer:
+    env = MountainCarEnv()
+    policy = functools.partial(rbf_policy, low=[-1.2, -0.07], high=[0.6, 0.07], n_features=40)
+    return ActorCriticOptimizer(env, Streams(0), policy, actor_lr=1e-3, critic_lr=1e-2, **kwargs)
+
+
+def _spy_updates(optimizer: ActorCriticOptimizer) -> list[dict]:
+    calls, update = [], optimizer.agent.update_on_features
+
+    def spy(phi, phi_next, x, u, reward, terminal, c, lam, constraint=None):
+        calls.append({"b": x.shape[0], "c": c.clone(), "lam": lam})
+        return update(phi, phi_next, x, u, reward, terminal, c, lam, constraint=constraint)
+
+    optimizer.agent.update_on_features = spy
+    return calls
+
+
+def test_the_actor_critic_multiplier_ascends_on_the_share_of_violating_steps_of_each_source():
+    """multiplier="auto": after each improve λ ← max(0, λ + lr·(rate − budget)), rate the share of the
+    iteration's updated steps with c ≥ 0 (as the updates were given them), from the model (``rollouts``
+    rollouts, ``epochs`` passes) and from the true system; every update of an iteration is given that
+    iteration's λ, starting from ``lam``. ζ = 0.35 makes some steps of either source violate and some not."""
+    horizon, lr, budget = 10, 2.0, 0.1
+    optimizer = _actor_critic(
+        lam=0.3, multiplier="auto", multiplier_lr=lr, violation_budget=budget, rollouts=3, epochs=2
+    )
+    calls = _spy_updates(optimizer)
+    constraint = ChanceConstraint(0.95, 0.35)
+    env, expected = MountainCarEnv(), 0.3
+    sources = [
+        LearnedModel(env, OracleModel(env), horizon, np.random.default_rng(0)),
+        TrueSystem(env, OracleModel(env), 15, np.random.default_rng(1), reset_seeds=lambda e: 100 + e),
+    ]
+    for source in sources:
+        calls.clear()
+        metrics = optimizer.improve(source, constraint)
+        assert all(call["lam"] == pytest.approx(expected, abs=1e-12) for call in calls)
+        passed = calls
+        if isinstance(source, LearnedModel):  # 3 rollouts that run the horizon, two passes over them
+            assert [call["b"] for call in calls] == [3] * (2 * horizon)
+            passed = calls[:horizon]
+        c = torch.cat([call["c"] for call in passed])
+        rate = float((~(c < 0)).double().mean())
+        assert 0 < rate < 1
+        expected = max(0.0, expected + lr * (rate - budget))
+        assert optimizer.lam == pytest.approx(expected, abs=1e-12)
+        assert metrics["policy/lam"] == pytest.approx(expected, abs=1e-12)
+
+
+def test_the_actor_critic_draws_the_critic_from_its_own_stream():
+    """The critic's initial weights come from the run's "critic" stream, not a copy of the actor's."""
+    optimizer = _actor_critic()
+    critic = LinearCritic(optimizer.policy.features, seed=Streams(0).integer("critic"))
+    assert torch.equal(optimizer.agent.critic.value_head.weight, critic.value_head.weight)
+    assert not torch.equal(optimizer.agent.critic.value_head.weight, optimizer.policy.mean_head.weight)
