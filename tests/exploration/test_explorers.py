@@ -1,5 +1,6 @@
 """Tests of the explorers: the shared contract (every registered explorer), RandomExplorer, UCBExplorer."""
 
+import itertools
 from collections.abc import Callable
 
 import numpy as np
@@ -196,6 +197,42 @@ def test_random_hold_repeats_each_draw() -> None:
     assert explorer.stats == {"random/proposals": 13, "random/draws": 4}
 
 
+def test_policy_explorer_proposes_samples_of_the_policy() -> None:
+    """Monte Carlo at one state, inside a box too wide to clip: the proposals have mean μ(x) and standard
+    deviation σ(x) of the current policy, not its mean action alone."""
+    actor = _actor()
+    with torch.no_grad():
+        actor.std_head.bias.fill_(1.0)  # σ ≈ 1.3
+    explorer = PolicyExplorer(actor, -100.0, 100.0, seed=0)
+    x = torch.tensor([0.1, -0.2], dtype=DT)
+    U = torch.stack([explorer.propose(x).u for _ in range(2000)])[:, 0]
+    mean, std = (float(t.detach()[0, 0]) for t in actor(x[None]))
+    assert abs(float(U.mean()) - mean) < 4 * std / 2000**0.5
+    assert abs(float(U.std()) / std - 1) < 0.05
+
+
+def test_random_hold_hands_out_copies_of_the_held_action() -> None:
+    explorer = RandomExplorer(-1.0, 1.0, seed=0, hold=3)
+    x = torch.zeros(2, dtype=DT)
+    u = explorer.propose(x).u
+    held = u.clone()
+    u += 5.0  # a caller that works on its action in place
+    assert torch.equal(explorer.propose(x).u, held)
+
+
+def test_explorers_given_one_generator_draw_from_it_in_turn() -> None:
+    """A torch.Generator passed as the seed is used, not copied: two explorers sharing it take its draws in
+    turn, U(low, high) = low + (high − low)·rand."""
+    low, high = torch.tensor([-1.0, 0.0], dtype=DT), torch.tensor([1.0, 0.5], dtype=DT)
+    shared = torch.Generator().manual_seed(5)
+    a, b = RandomExplorer(low, high, seed=shared), RandomExplorer(low, high, seed=shared)
+    x = torch.zeros(2, dtype=DT)
+    got = [a.propose(x).u, b.propose(x).u, a.propose(x).u]
+    twin = torch.Generator().manual_seed(5)
+    expected = [low + (high - low) * torch.rand(2, generator=twin, dtype=DT) for _ in range(3)]
+    assert all(torch.equal(g, e) for g, e in zip(got, expected, strict=True))
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -276,6 +313,72 @@ def test_ucb_restricted_to_admitted(mountain_car: MountainCarEnv) -> None:
     )
     assert float(hopeless.propose(x).u[0]) == 1.0
     assert hopeless.stats["ucb/none_admitted"] == 1
+
+
+class Predicting(FixedModel):
+    """n = m = 1 with a given predict(u) -> (mean (N, 1), variance (N,)) (the state is ignored)."""
+
+    def __init__(self, predict: Callable[[Tensor], tuple[Tensor, Tensor]]) -> None:
+        super().__init__(torch.zeros(1, 2), torch.eye(2), torch.eye(1))
+        self._predict = predict
+
+    def predict(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        mean, var = self._predict(u)
+        return mean, var[:, None, None]
+
+
+class ScriptedConstraint:
+    """A chance constraint whose c(x, u) is given (enough for UCBExplorer's restriction)."""
+
+    def __init__(self, c: Callable[[Tensor], Tensor]) -> None:
+        self.c = c
+
+    def values(self, model, barriers, x: Tensor, u: Tensor) -> Tensor:
+        return self.c(u)
+
+
+def test_ucb_skips_candidates_the_model_cannot_predict() -> None:
+    """μ = u, σ = 0, but no prediction (NaN) for u > 0.5: the best finite candidate, u = −1, is chosen."""
+    model = Predicting(lambda u: (torch.where(u > 0.5, torch.nan, u), torch.zeros(u.shape[0], dtype=DT)))
+    explorer = UCBExplorer(model, -1.0, 1.0, beta=1.0, n_candidates=8, seed=0)
+    assert float(explorer.propose(torch.zeros(1, dtype=DT)).u[0]) == -1.0
+
+
+def test_ucb_counts_a_variance_rounded_below_zero_as_zero() -> None:
+    """A(u) = |0.5 + u| + β·σ with σ² = 0 except −1e-18 (rounding) at u = 1: u = 1 still scores 1.5, the best."""
+    model = Predicting(lambda u: (0.5 + u, torch.where(u[:, 0] == 1.0, -1e-18, 0.0).to(DT)))
+    explorer = UCBExplorer(model, -1.0, 1.0, beta=1.0, n_candidates=8, seed=0)
+    assert float(explorer.propose(torch.zeros(1, dtype=DT)).u[0]) == 1.0
+
+
+def test_ucb_does_not_admit_a_candidate_on_the_boundary_c_equal_zero() -> None:
+    """(3.7) admits c < 0: the best-scored candidate u = 1 has c = 0 exactly, every other c = −1, so the
+    choice is the best of the others (a brute-force arg max over the same candidates)."""
+    model = Predicting(lambda u: (0.5 + u, torch.zeros(u.shape[0], dtype=DT)))
+    constraint = ScriptedConstraint(lambda u: torch.where(u[:, 0] == 1.0, 0.0, -1.0).to(DT))
+    barrier = HalfSpaceBarrier(normal=(1.0,), offset=-1.0, k_alpha=(1.0,), relative_degree=1)
+
+    def make() -> UCBExplorer:
+        kwargs = dict(beta=0.0, n_candidates=8, seed=0, restrict_to_admitted=True)
+        return UCBExplorer(model, -1.0, 1.0, barriers=barrier, constraint=constraint, **kwargs)
+
+    candidates = make().candidates()[:, 0]
+    best_other = float(candidates[candidates < 1.0].max())
+    explorer = make()
+    assert float(explorer.propose(torch.zeros(1, dtype=DT)).u[0]) == best_other < 1.0
+    assert explorer.stats["ucb/none_admitted"] == 0
+
+
+@pytest.mark.parametrize("m", [6, 7])
+def test_ucb_scores_every_box_corner_up_to_six_inputs(m: int) -> None:
+    """Besides the random candidates, the 2^m corners of the box for m <= 6 (none beyond)."""
+    model = FixedModel(torch.zeros(1, m + 1), torch.eye(m + 1), torch.eye(1))
+    low, high = -torch.ones(m, dtype=DT), 2 * torch.ones(m, dtype=DT)
+    candidates = UCBExplorer(model, low, high, n_candidates=5, seed=0).candidates()
+    corners = torch.tensor(list(itertools.product([-1.0, 2.0], repeat=m)), dtype=DT)
+    assert candidates.shape == (5 + (len(corners) if m <= 6 else 0), m)
+    if m <= 6:
+        assert all((candidates == corner).all(1).any() for corner in corners)
 
 
 @pytest.mark.parametrize(
