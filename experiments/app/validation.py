@@ -128,17 +128,17 @@ def schema_error(error: OmegaConfBaseException, given: dict[str, str]) -> Config
 def unknown_keys(cfg: DictConfig) -> None:
     """Refuse a key that the schema of its node does not have (Hydra's ``+key=value`` adds them past the struct
     check): the top level and every typed node under it (tracking, paths, task)."""
-    nodes = [("", cfg)] + [(f"{k}.", cfg[k]) for k in cfg if isinstance(cfg[k], DictConfig)]
+    nodes = [("", cfg)] + [(f"{k}.", v) for k, v in cfg.items_ex(resolve=False) if isinstance(v, DictConfig)]
     for prefix, node in nodes:
         schema = OmegaConf.get_type(node)
         if not dataclasses.is_dataclass(schema):
             continue
         known = [f.name for f in dataclasses.fields(schema)]
-        for key in node:
+        for key, value in node.items_ex(resolve=False):  # unresolved: `_check_resolves` names what does not
             if key not in known:
                 where = prefix.rstrip(".") or "top-level"
                 allowed = f"no such config key; {where} keys: {', '.join(_fields(schema))}"
-                raise ConfigError(f"{prefix}{key}", node[key], allowed)
+                raise ConfigError(f"{prefix}{key}", value, allowed)
 
 
 def _finite(x: float) -> bool:

@@ -164,3 +164,19 @@ def test_a_config_file_that_is_not_yaml_is_refused_with_its_file_and_line(tmp_pa
         check_command_line(["env=broken"], typed=False)
     assert "\n" not in str(caught.value)
     check_command_line(["env=pendulum"], typed=False)  # the copied tree itself composes
+
+
+TOP_LEVEL = (
+    "seed, p, zeta, lam, episodes, horizon, bound, env, model, explorer, optimizer, task, tracking, paths"
+)
+
+
+@pytest.mark.parametrize("typed", [False, True])
+def test_a_top_level_interpolation_that_does_not_resolve_is_one_line_not_a_traceback(typed):
+    """The key check reads the top level unresolved: the interpolation is named by the resolution check."""
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["zeta=${nope}"], typed=typed)
+    assert str(info.value) == "zeta: its interpolation does not resolve (Interpolation key 'nope' not found)"
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["+typo_key=${nope}"], typed=typed)
+    assert str(info.value) == f"typo_key=${{nope}}: no such config key; top-level keys: {TOP_LEVEL}"

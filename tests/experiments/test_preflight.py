@@ -34,6 +34,10 @@ ROOT = Path(__file__).resolve().parents[2]
         (["+model.lr=-1"], "error: model: lr must be positive and finite; got -1"),
         (["bound=gaussian", "p=0.3"], "error: p=0.3: with bound=gaussian must be > 0.5"),
         (["tracking.experiment=''"], "error: tracking.experiment='': must be a non-empty name"),
+        (
+            ["zeta=${nope}"],
+            "error: zeta: its interpolation does not resolve (Interpolation key 'nope' not found)",
+        ),
         (["hydra.run.dir=/proc/forbidden"], "error: hydra.run.dir=/proc/forbidden: cannot write in /proc ("),
         (
             ["-m", "seed=0,1", "hydra.sweep.dir=/proc/forbidden"],
