@@ -166,9 +166,31 @@ def test_a_config_file_that_is_not_yaml_is_refused_with_its_file_and_line(tmp_pa
     check_command_line(["env=pendulum"], typed=False)  # the copied tree itself composes
 
 
+ENVS = ", ".join(group_options("env"))
 TOP_LEVEL = (
     "seed, p, zeta, lam, episodes, horizon, bound, env, model, explorer, optimizer, task, tracking, paths"
 )
+
+
+@pytest.mark.parametrize(
+    ("overrides", "line"),
+    [
+        (["horizon=0"], "horizon=0: must be null or an integer >= 1"),  # null is allowed: the env's own limit
+        (["tracking.experiment=' '"], "tracking.experiment=' ': must be a non-empty name"),  # blank is empty
+        (["typo_key=1"], f"typo_key=1: no such config key; top-level keys: {TOP_LEVEL}"),
+        (["~env"], f"env=None: needs a config with _target_; allowed: {ENVS}"),
+        # a list's value as written, not the element OmegaConf tripped over
+        (["+experiment=exp1", "task.start_low=[a,b]"], "task.start_low=[a,b]: must be a list of numbers"),
+        (
+            ["+experiment=exp1", "task.n_init=${nope}"],
+            "task.n_init: its interpolation does not resolve (Interpolation key 'nope' not found)",
+        ),
+    ],
+)
+def test_a_refusal_is_exactly_the_key_the_value_and_what_is_allowed(overrides, line):
+    with pytest.raises(ConfigError) as info:
+        check_command_line(overrides)
+    assert str(info.value) == line
 
 
 @pytest.mark.parametrize("typed", [False, True])
@@ -180,3 +202,53 @@ def test_a_top_level_interpolation_that_does_not_resolve_is_one_line_not_a_trace
     with pytest.raises(ConfigError) as info:
         check_command_line(["+typo_key=${nope}"], typed=typed)
     assert str(info.value) == f"typo_key=${{nope}}: no such config key; top-level keys: {TOP_LEVEL}"
+
+
+def test_a_system_node_without_a_target_is_refused_naming_the_systems():
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["~env._target_"], typed=False)
+    message = str(info.value)
+    assert message.startswith("env=") and message.endswith(f": needs a config with _target_; allowed: {ENVS}")
+
+
+def test_a_system_yaml_without_the_geometry_a_task_reads_is_refused_with_every_missing_key(
+    tmp_path, monkeypatch
+):
+    """A new system's YAML lacking keys of its ``geometry:`` node that the task interpolates: one line naming each
+    of them, in the task's order; a key the YAML leaves ``???`` is named too."""
+    conf = tmp_path / "conf"
+    shutil.copytree(config.CONF_DIR, conf)
+    pendulum = (conf / "env" / "pendulum.yaml").read_text()
+    lacking = "\n".join(
+        ln for ln in pendulum.splitlines() if not ln.lstrip().startswith(("segment:", "hold:"))
+    )
+    (conf / "env" / "lacking.yaml").write_text(lacking + "\n")
+    (conf / "env" / "unset.yaml").write_text(pendulum.replace("mass: 1.0", "mass: ???"))
+    monkeypatch.setattr(config, "CONF_DIR", conf)
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["+experiment=exp1", "env=lacking"], typed=False)
+    assert str(info.value) == (
+        "env=PendulumEnv: task exp1 needs env.geometry.pairs.segment, env.geometry.pairs.hold, which this "
+        "system's conf/env YAML does not define (add them under `geometry:`)"
+    )
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["env=unset"], typed=False)
+    assert str(info.value) == "env.mass: has no value (its YAML file must set it)"
+
+
+def test_a_runs_name_is_its_command_line_without_where_it_is_stored():
+    overrides = [
+        "+experiment=exp1",
+        "model=oracle",
+        "zeta=0.01,0.1",
+        "seed=0,1",
+        "tracking.uri=sqlite:///x.db",
+        "+tracking.run_name=mine",
+        "paths.root=/tmp/x",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+    ]
+    assert config.describe_overrides(overrides) == "exp1 model=oracle zeta=0.01,0.1 seed=0,1"
+    assert config.swept_keys(overrides) == ["zeta", "seed"]
+    assert config.describe_overrides(overrides, ["zeta", "seed"]) == "zeta=0.01,0.1 seed=0,1"
+    assert config.describe_overrides(["zeta=0.1", "seed=0"], []) == ""  # a sweep of one job: no swept key

@@ -80,6 +80,55 @@ def test_a_value_a_new_systems_constructor_trips_over_is_one_line(cli, tmp_path,
     assert not (tmp_path / "mlflow.db").exists()
 
 
+def test_an_output_directory_that_is_a_file_is_named(cli, tmp_path):
+    file = tmp_path / "taken"
+    file.write_text("not a folder\n")
+    for key in ("paths.root", "hydra.run.dir"):
+        code, lines = cli(f"{key}={file}")
+        assert code == 2 and lines == [f"error: {key}={file}: {file} is not a directory"]
+    code, lines = cli(f"hydra.run.dir={file}/run")  # its nearest existing ancestor is the file
+    assert code == 2 and lines == [f"error: hydra.run.dir={file}/run: {file} is not a directory"]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_every_job_of_a_sweep_is_built_before_any_run(cli, tmp_path):
+    """The second job's constructor refuses its value: nothing is launched and no store is created."""
+    code, lines = cli("-m", "+model.lr=0.1,-1")
+    assert code == 2 and lines == ["error: model: lr must be positive and finite; got -1"]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_multirun_launches_the_experiment_files_sweep_and_records_the_command_without_launcher_settings(
+    cli, store, monkeypatch
+):
+    """What the parent run is named and tagged by: every job of the experiment file's sweep (its
+    ``hydra.sweeper.params`` beside the command line's), and the command the report selects sweeps by."""
+    from experiments.app import sweep
+
+    launched = []
+
+    def launch(main, configs, overrides, command):
+        launched.append(([c.zeta for c in configs], overrides, command))
+        raise SystemExit(0)
+
+    monkeypatch.setattr(sweep, "launch", launch)
+    code, lines = cli("-m", "+experiment=exp1", "seed=0", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    assert code == 0 and lines == []
+    assert launched == [
+        (
+            [0.01, 0.1, 1.0, 10.0],
+            [
+                "+experiment=exp1",
+                "seed=0",
+                "hydra/launcher=joblib",
+                "hydra.launcher.n_jobs=2",
+                "zeta=0.01,0.1,1,10",
+            ],
+            "+experiment=exp1 seed=0",
+        )
+    ]
+
+
 @pytest.mark.parametrize("bad", ["lam=-1", "optimizer=nope", "optimizer.gamma=2"])
 def test_bad_policy_optimisation_input_is_one_line_and_no_run(cli, tmp_path, bad):
     code, lines = cli("+experiment=exp2", bad)
