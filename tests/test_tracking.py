@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -86,10 +87,11 @@ def test_uri_resolution_prefers_explicit_then_environment(monkeypatch, tmp_path)
 
 
 def test_flatten_nests_keys_and_stringifies():
-    assert tracking.flatten({"a": {"b": 1, "c": [1, 2]}, "d": None}) == {
+    assert tracking.flatten({"a": {"b": 1, "c": [1, 2]}, "d": None, "e": ["x", None]}) == {
         "a.b": "1",
         "a.c": "[1, 2]",
         "d": "None",
+        "e": '["x", null]',  # a list as JSON, which json.loads reads back
     }
 
 
@@ -112,6 +114,13 @@ def test_open_store_creates_a_fresh_store_once_and_names_what_is_wrong(tmp_path)
     (tmp_path / "junk.db").write_text("not a database")
     with pytest.raises(store.StoreError, match=r"junk.db is not an SQLite database"):
         store.open_store(f"sqlite:///{tmp_path / 'junk.db'}")
+    (tmp_path / "touched.db").touch()  # an empty file is a new database to sqlite: created here
+    store.open_store(f"sqlite:///{tmp_path / 'touched.db'}")
+    assert (tmp_path / "touched.db").read_bytes()[:16] == b"SQLite format 3\x00"
+    with pytest.raises(
+        store.StoreError, match=r"^tracking store sqlite:////proc/mlflow\.db: cannot write /proc/"
+    ):
+        store.open_store("sqlite:////proc/mlflow.db")  # a folder nothing can be created in
 
 
 def test_end_children_ends_only_the_running_ones(uri, tmp_path, monkeypatch):
@@ -119,12 +128,58 @@ def test_end_children_ends_only_the_running_ones(uri, tmp_path, monkeypatch):
     parent = tracking.start_parent(uri, "ends", "sweep", tmp_path, tags={})
     done = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)
     done.end()
+    failed = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)
+    failed.end("FAILED")  # a job that failed on its own stays FAILED
     left = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)  # as if its process had been killed
     assert store.end_children(uri, parent.run_id, "KILLED") == 1
+    later = tracking.Tracker(uri, "ends", parent_run_id=parent.run_id)
+    assert store.end_children(uri, parent.run_id, "FAILED") == 1  # a failed sweep's status
     parent.end("KILLED")
     client = MlflowClient(tracking_uri=uri)
-    assert client.get_run(done.run_id).info.status == "FINISHED"
-    assert client.get_run(left.run_id).info.status == "KILLED"
+    statuses = [client.get_run(r.run_id).info.status for r in (done, failed, left, later)]
+    assert statuses == ["FINISHED", "FAILED", "KILLED", "FAILED"]
+
+
+def test_a_run_ended_inside_its_block_keeps_its_status(uri, tmp_path):
+    with tracking.Tracker(uri, "t", artifact_root=tmp_path) as tr:
+        tr.end("KILLED")
+    assert MlflowClient(tracking_uri=uri).get_run(tr.run_id).info.status == "KILLED"
+
+
+def test_params_and_metrics_are_written_in_batches_a_tracking_server_accepts(uri, tmp_path, monkeypatch):
+    """A server refuses a log_batch of more than 100 params or 1000 metrics (the sqlite store takes them)."""
+    from mlflow.utils.validation import MAX_METRICS_PER_BATCH, MAX_PARAMS_TAGS_PER_BATCH
+
+    tr = tracking.Tracker(uri, "t", artifact_root=tmp_path, flush_every=10_000)
+    batches = []
+    log_batch = tr.client.log_batch
+
+    def counted(run_id, metrics=(), params=(), tags=()):
+        batches.append((len(metrics), len(params), len(tags)))
+        log_batch(run_id, metrics=metrics, params=params, tags=tags)
+
+    monkeypatch.setattr(tr.client, "log_batch", counted)
+    tr.log_params({f"k{i}": i for i in range(250)})
+    tr.set_tags({f"t{i}": i for i in range(150)})
+    for step in range(2500):
+        tr.log_metrics({"m": float(step)}, step=step)
+    tr.end()
+    assert max(m for m, _, _ in batches) <= MAX_METRICS_PER_BATCH
+    assert max(p + t for _, p, t in batches) <= MAX_PARAMS_TAGS_PER_BATCH
+    client = MlflowClient(tracking_uri=uri)
+    run = client.get_run(tr.run_id)
+    assert len(run.data.params) == 250 and run.data.params["k249"] == "249" and run.data.tags["t149"] == "149"
+    assert len(client.get_metric_history(tr.run_id, "m")) == 2500
+
+
+def test_bytes_are_stored_under_their_artifact_path(uri, tmp_path):
+    with tracking.Tracker(uri, "t", artifact_root=tmp_path) as tr:
+        tr.log_bytes(b"\x00policy", "policy.pt")
+        tr.log_bytes(b"\x01critic", "nets/critic.pt")
+    client = MlflowClient(tracking_uri=uri)
+    assert sorted(a.path for a in client.list_artifacts(tr.run_id)) == ["nets", "policy.pt"]
+    for path, data in (("policy.pt", b"\x00policy"), ("nets/critic.pt", b"\x01critic")):
+        assert Path(client.download_artifacts(tr.run_id, path, str(tmp_path))).read_bytes() == data
 
 
 def test_a_run_is_found_by_its_tags_and_copied_with_histories_and_artifacts(uri, tmp_path):
