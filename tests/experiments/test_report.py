@@ -97,10 +97,15 @@ def test_a_sweep_is_selected_by_its_experiment_file_without_other_overrides(tmp_
     newest = _parent(uri, "exp2", "exp2", "+experiment=exp2 seed=0,1,2 hydra/launcher=joblib")  # seeds aside
     _parent(uri, "exp2", "exp2", "+experiment=exp2 lam=0.05")  # another sweep of the same file
     _parent(uri, "exp2", "exp2", "+experiment=exp2", artifact=None)  # without the table
+    with tracking.Tracker(uri, "exp2", tags={EXPERIMENT_TAG: "exp2"}) as failed:
+        failed.log_params({"command": "+experiment=exp2"})
+        failed.log_text("table", "exp2.csv")
+        failed.end("FAILED")  # a sweep that did not finish, its table written
     shield = _parent(uri, "exp2", "exp2_shield", "+experiment=exp2_shield")
-    with tracking.Tracker(uri, "exp2", parent_run_id=shield, tags={EXPERIMENT_TAG: "exp2"}):
-        pass  # a child run is never a sweep
-    assert older != newest
+    with tracking.Tracker(uri, "exp2", parent_run_id=shield, tags={EXPERIMENT_TAG: "exp2"}) as child:
+        child.log_params({"command": "+experiment=exp2"})
+        child.log_text("table", "exp2.csv")  # a child run is never a sweep, whatever it holds
+    assert older != newest and child.status == "FINISHED"
     assert find_parent(uri, "exp2", "exp2", "exp2.csv").info.run_id == newest
     assert find_parent(uri, "exp2", "exp2_shield", "exp2.csv").info.run_id == shield
     assert find_parent(uri, "exp2", "exp3", "exp2.csv") is None
@@ -108,6 +113,39 @@ def test_a_sweep_is_selected_by_its_experiment_file_without_other_overrides(tmp_
     assert extra_overrides("model=oracle +experiment=exp1 seed=0,1 hydra.launcher.n_jobs=2") == (
         "model=oracle",
     )
+
+
+def test_a_sources_provenance_counts_its_finished_children_and_fetch_writes_where_the_section_says(
+    tmp_path, migrated_store
+):
+    """The line under a section's table: the parent run, its commit, a dirty tree said so, and the finished
+    children and their seeds (a failed job's seed is not among them)."""
+    shutil.copyfile(migrated_store, tmp_path / "mlflow.db")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    tags = {"git_commit": "0123456789abcdef", "git_dirty": "True"}
+    with tracking.Tracker(uri, "exp2", tags=tags) as parent:
+        parent.log_text("zeta,admit\n0.1,3\n", "exp2.csv")
+    for seed, status in ((1, "FINISHED"), (0, "FINISHED"), (2, "FAILED")):
+        with tracking.Tracker(uri, "exp2", parent_run_id=parent.run_id) as child:
+            child.log_params({"seed": seed})
+            child.end(status)
+    (run,) = store.iter_runs(uri, "exp2", f"attributes.run_id = '{parent.run_id}'")
+    out = tmp_path / "results"
+    out.mkdir()
+    source = report.Source(uri, run, out, "exp2", "exp2.csv")
+    assert sorted(c.data.params["seed"] for c in source.children()) == ["0", "1"]
+    assert source.provenance() == (
+        f"MLflow parent run `{parent.run_id}`, commit `0123456789` (work tree dirty: uncommitted changes), "
+        "2 finished child runs, seeds 0, 1."
+    )
+    assert source.fetch("exp2.csv", target="table.csv") == out / "table.csv"
+    assert (out / "table.csv").read_text() == "zeta,admit\n0.1,3\n" and not (out / "exp2.csv").exists()
+    tags = {"git_commit": "fedcba9876543210", "git_dirty": "False"}
+    with tracking.Tracker(uri, "exp2", tags=tags) as clean:
+        pass
+    (run,) = store.iter_runs(uri, "exp2", f"attributes.run_id = '{clean.run_id}'")
+    line = report.Source(uri, run, out, "exp2", "exp2.csv").provenance()
+    assert line.startswith(f"MLflow parent run `{clean.run_id}`, commit `fedcba9876`, 0 finished child runs")
 
 
 def test_outcome_sentence_reads_the_right_columns():
@@ -424,6 +462,54 @@ def test_a_section_whose_sweep_the_store_lacks_keeps_its_committed_text(tmp_path
         "",
     ]
     assert after == {title: block for title, block in committed.items() if title != one.title}
+
+
+def test_a_kept_section_keeps_every_line_to_the_next_section_and_a_new_folder_is_created(
+    tmp_path, monkeypatch
+):
+    """A committed section's sub-headings and lines starting with # are its text: kept whole, in order. A results
+    folder that does not exist yet is created for the sections written."""
+    kept = ["## Kept", "", "### Its details", "", "#1 of 3 seeds", "| a |", ""]
+    committed = tmp_path / "committed"
+    committed.mkdir()
+    (committed / "REPORT.md").write_text(
+        "\n".join(["# Results", "", "old header", "", *kept, "## Last", "x", ""])
+    )
+    run = SimpleNamespace(
+        info=SimpleNamespace(run_id="RUN"), data=SimpleNamespace(params={"command": "+experiment=a"})
+    )
+    monkeypatch.setattr(
+        report, "find_parent", lambda uri, experiment, sweep, artifact: run if sweep == "a" else None
+    )
+    monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
+    monkeypatch.setattr(
+        report,
+        "sections",
+        lambda: [
+            report.Section("e", "a", "a.csv", "a", "New", lambda source: ["NEW", ""]),
+            report.Section("e", "b", "b.csv", "b", "Kept", lambda source: ["never written"]),
+        ],
+    )
+    written = report.write_report("sqlite:///unused.db", committed)
+    assert written.wrote == {"New": "RUN"} and written.kept == {"Kept": "b"}
+    text = (committed / "REPORT.md").read_text().split("\n")
+    assert text[len(report.HEADER) :] == [
+        "## New",
+        "",
+        "`python run.py -m +experiment=a`",
+        "",
+        "NEW",
+        "",
+        "PROVENANCE",
+        "",
+        *kept,
+    ]
+    fresh = tmp_path / "new" / "results"
+    assert report.write_report("sqlite:///unused.db", fresh).report == fresh / "REPORT.md"
+    assert (
+        "(no finished sweep of `python run.py -m +experiment=b` found in the store)"
+        in (fresh / "REPORT.md").read_text()
+    )
 
 
 @pytest.mark.e2e
