@@ -91,6 +91,15 @@ def test_an_output_directory_that_is_a_file_is_named(cli, tmp_path):
     assert not (tmp_path / "mlflow.db").exists()
 
 
+def test_a_task_target_that_cannot_be_imported_is_refused_before_any_store_exists(cli, tmp_path):
+    code, lines = cli("task._target_=experiments.tasks.rollout.nope")
+    assert code == 2 and lines == [
+        "error: task._target_=experiments.tasks.rollout.nope: cannot be imported (ModuleNotFoundError: No "
+        "module named 'experiments.tasks.rollout.nope'; 'experiments.tasks.rollout' is not a package)"
+    ]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
 def test_every_job_of_a_sweep_is_built_before_any_run(cli, tmp_path):
     """The second job's constructor refuses its value: nothing is launched and no store is created."""
     code, lines = cli("-m", "+model.lr=0.1,-1")
