@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import subprocess
@@ -102,7 +103,7 @@ def test_memory_tracker_mirrors_the_interface():
     assert tr.status == "FAILED" and tr.metrics == {"a": [(1, 2.0)]}
 
 
-def test_open_store_creates_a_fresh_store_once_and_names_what_is_wrong(tmp_path):
+def test_open_store_creates_a_fresh_store_once_and_names_what_is_wrong(tmp_path, monkeypatch):
     db = tmp_path / "fresh.db"
     store.open_store(f"sqlite:///{db}")
     assert db.exists() and db.read_bytes()[:16] == b"SQLite format 3\x00"
@@ -117,10 +118,12 @@ def test_open_store_creates_a_fresh_store_once_and_names_what_is_wrong(tmp_path)
     (tmp_path / "touched.db").touch()  # an empty file is a new database to sqlite: created here
     store.open_store(f"sqlite:///{tmp_path / 'touched.db'}")
     assert (tmp_path / "touched.db").read_bytes()[:16] == b"SQLite format 3\x00"
+    # a folder nothing can be created in; were it not checked, the store lock there would wait for ever
+    monkeypatch.setattr(store, "FileLock", functools.partial(store.FileLock, timeout=5))
     with pytest.raises(
         store.StoreError, match=r"^tracking store sqlite:////proc/mlflow\.db: cannot write /proc/"
     ):
-        store.open_store("sqlite:////proc/mlflow.db")  # a folder nothing can be created in
+        store.open_store("sqlite:////proc/mlflow.db")
 
 
 def test_end_children_ends_only_the_running_ones(uri, tmp_path, monkeypatch):
