@@ -34,6 +34,10 @@ ROOT = Path(__file__).resolve().parents[2]
         (["+model.lr=-1"], "error: model: lr must be positive and finite; got -1"),
         (["bound=gaussian", "p=0.3"], "error: p=0.3: with bound=gaussian must be > 0.5"),
         (["tracking.experiment=''"], "error: tracking.experiment='': must be a non-empty name"),
+        (
+            ["zeta=${nope}"],
+            "error: zeta: its interpolation does not resolve (Interpolation key 'nope' not found)",
+        ),
         (["hydra.run.dir=/proc/forbidden"], "error: hydra.run.dir=/proc/forbidden: cannot write in /proc ("),
         (
             ["-m", "seed=0,1", "hydra.sweep.dir=/proc/forbidden"],
@@ -74,6 +78,64 @@ def test_a_value_a_new_systems_constructor_trips_over_is_one_line(cli, tmp_path,
     code, lines = cli("env=slope", "+env.k_alpha=[1,b]")
     assert code == 2 and lines[0].startswith("error: env.k_alpha=[1, 'b']: must be a list of numbers (slope:")
     assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_an_output_directory_that_is_a_file_is_named(cli, tmp_path):
+    file = tmp_path / "taken"
+    file.write_text("not a folder\n")
+    for key in ("paths.root", "hydra.run.dir"):
+        code, lines = cli(f"{key}={file}")
+        assert code == 2 and lines == [f"error: {key}={file}: {file} is not a directory"]
+    code, lines = cli(f"hydra.run.dir={file}/run")  # its nearest existing ancestor is the file
+    assert code == 2 and lines == [f"error: hydra.run.dir={file}/run: {file} is not a directory"]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_task_target_that_cannot_be_imported_is_refused_before_any_store_exists(cli, tmp_path):
+    code, lines = cli("task._target_=experiments.tasks.rollout.nope")
+    assert code == 2 and lines == [
+        "error: task._target_=experiments.tasks.rollout.nope: cannot be imported (ModuleNotFoundError: No "
+        "module named 'experiments.tasks.rollout.nope'; 'experiments.tasks.rollout' is not a package)"
+    ]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_every_job_of_a_sweep_is_built_before_any_run(cli, tmp_path):
+    """The second job's constructor refuses its value: nothing is launched and no store is created."""
+    code, lines = cli("-m", "+model.lr=0.1,-1")
+    assert code == 2 and lines == ["error: model: lr must be positive and finite; got -1"]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_multirun_launches_the_experiment_files_sweep_and_records_the_command_without_launcher_settings(
+    cli, store, monkeypatch
+):
+    """What the parent run is named and tagged by: every job of the experiment file's sweep (its
+    ``hydra.sweeper.params`` beside the command line's), and the command the report selects sweeps by."""
+    from experiments.app import sweep
+
+    launched = []
+
+    def launch(main, configs, overrides, command):
+        launched.append(([c.zeta for c in configs], overrides, command))
+        raise SystemExit(0)
+
+    monkeypatch.setattr(sweep, "launch", launch)
+    code, lines = cli("-m", "+experiment=exp1", "seed=0", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    assert code == 0 and lines == []
+    assert launched == [
+        (
+            [0.01, 0.1, 1.0, 10.0],
+            [
+                "+experiment=exp1",
+                "seed=0",
+                "hydra/launcher=joblib",
+                "hydra.launcher.n_jobs=2",
+                "zeta=0.01,0.1,1,10",
+            ],
+            "+experiment=exp1 seed=0",
+        )
+    ]
 
 
 @pytest.mark.parametrize("bad", ["lam=-1", "optimizer=nope", "optimizer.gamma=2"])
