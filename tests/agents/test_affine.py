@@ -32,7 +32,7 @@ def test_the_lqr_start_under_the_true_model_is_the_lqr_of_the_true_linearisation
     B = ENV.gain(x0[None])[0].numpy()
     P = scipy.linalg.solve_continuous_are(A, B, np.diag([1.0, 2.0, 30.0, 1.0]), 2.0 * np.eye(1))
     np.testing.assert_allclose(actor.gain.detach().numpy(), -(B.T @ P) / 2.0, rtol=1e-9)
-    assert abs(float(actor.bias)) < 1e-12
+    assert abs(float(actor.bias.detach())) < 1e-12
     assert actor.initialise(OracleModel(ENV)) == {}  # once: a later search keeps what it found
 
 
