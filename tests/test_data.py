@@ -52,3 +52,16 @@ def test_actions_are_drawn_from_the_policy_box_and_recorded_as_applied():
     assert torch.equal(wide.Xnext, ENV.next_state(wide.X, wide.U))
     upper = randomized_rollouts(ENV, 100, [-0.6, 0.0], [-0.4, 0.0], 10, 1, 0, policy_low=[0.5])
     assert (upper.U >= 0.5).all() and (upper.U <= 1.0).all() and upper.U.max() > 0.9
+
+
+def test_a_box_with_no_usable_transition_is_given_up_after_its_segment_budget_exactly():
+    """From a start box wholly in the unsafe set (x1 < −0.8) with safe_start nothing is usable: the rollouts
+    give up after 20·(n // segment + 1) whole segments, stepped in full (here 20·(10 // 5 + 1)·5 = 300 steps),
+    and say so, naming the count gathered and the budget."""
+    env = MountainCarEnv()
+    steps = []
+    transition = env.transition
+    env.transition = lambda x, u: steps.append(1) or transition(x, u)
+    with pytest.raises(RuntimeError, match="gathered only 0 of 10 usable transitions in 60 segments"):
+        randomized_rollouts(env, 10, [-1.0, 0.0], [-0.95, 0.0], 5, 1, 0, safe_start=True)
+    assert len(steps) == 300
