@@ -430,18 +430,23 @@ def test_the_report_on_an_empty_store_leaves_the_results_as_they_were(tmp_path, 
     assert _files(results) == before
 
 
+def _only_parent(monkeypatch, sweep: str) -> None:
+    """The store holds one finished sweep, ``sweep`` (its parent run "RUN", provenance "PROVENANCE")."""
+    run = SimpleNamespace(
+        info=SimpleNamespace(run_id="RUN"), data=SimpleNamespace(params={"command": f"+experiment={sweep}"})
+    )
+    monkeypatch.setattr(
+        report, "find_parent", lambda uri, experiment, name, artifact: run if name == sweep else None
+    )
+    monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
+
+
 def test_a_section_whose_sweep_the_store_lacks_keeps_its_committed_text(tmp_path, monkeypatch):
     results = _committed_results(tmp_path)
     committed = report.committed_sections(results / "REPORT.md")
     every = sections()
     (one,) = [s for s in every if s.sweep == "exp1_p"]
-    run = SimpleNamespace(
-        info=SimpleNamespace(run_id="RUN"), data=SimpleNamespace(params={"command": "+experiment=exp1_p"})
-    )
-    monkeypatch.setattr(
-        report, "find_parent", lambda uri, experiment, sweep, artifact: run if sweep == "exp1_p" else None
-    )
-    monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
+    _only_parent(monkeypatch, "exp1_p")
     monkeypatch.setattr(
         report,
         "sections",
@@ -475,13 +480,7 @@ def test_a_kept_section_keeps_every_line_to_the_next_section_and_a_new_folder_is
     (committed / "REPORT.md").write_text(
         "\n".join(["# Results", "", "old header", "", *kept, "## Last", "x", ""])
     )
-    run = SimpleNamespace(
-        info=SimpleNamespace(run_id="RUN"), data=SimpleNamespace(params={"command": "+experiment=a"})
-    )
-    monkeypatch.setattr(
-        report, "find_parent", lambda uri, experiment, sweep, artifact: run if sweep == "a" else None
-    )
-    monkeypatch.setattr(report.Source, "provenance", lambda self: "PROVENANCE")
+    _only_parent(monkeypatch, "a")
     monkeypatch.setattr(
         report,
         "sections",
