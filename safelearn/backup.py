@@ -52,7 +52,7 @@ from torch import Tensor
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
 from safelearn.exploration.qp_filter import QPFilter, QPResult
-from safelearn.lqr import equilibrium_input, riccati
+from safelearn.lqr import equilibrium_input, input_jacobian, riccati
 from safelearn.models.base import DynamicsModel
 
 KINDS = ("extremes", "lqr")
@@ -156,7 +156,7 @@ class Backups:
             if np.isfinite(M).all():
                 low, high = (self.centre - self.half).numpy(), (self.centre + self.half).numpy()
                 u_eq = equilibrium_input(M, low, high)
-                A = jet.J[j].numpy() + self._input_jacobian(self.references[j], torch.as_tensor(u_eq))
+                A = jet.J[j].numpy() + input_jacobian(self.model, self.references[j], u_eq)
                 P = riccati(A, B, self.rule.lqr_q, self.rule.lqr_r)
             if P is None:  # no stabilising gain: the box's centre, no ellipsoid
                 self.gain[j], self.u_eq[j], self.level[j] = 0.0, self.centre, 0.0
@@ -165,18 +165,6 @@ class Backups:
             self.u_eq[j] = torch.as_tensor(u_eq)
             self.P[j] = torch.as_tensor(P)
             self.level[j] = self._level(j)
-
-    def _input_jacobian(self, r: Tensor, u_eq: Tensor) -> np.ndarray:
-        """∂(G(x)u_eq)/∂x at the reference r, (n, n), G the mean's input columns: with the drift's Jacobian the
-        linearisation at the equilibrium input (the thrust that tilts with the quadrotor is half of it; zero at
-        u_eq = 0), by central differences of the model's mean (the oracle's mean carries no autograd graph)."""
-        n = self.system.n
-        if not bool(u_eq.any()):
-            return np.zeros((n, n))
-        step = 1e-6 * torch.clamp(r.abs(), min=1.0)  # (n,)
-        probes = torch.cat([r + torch.diag(step), r - torch.diag(step)])  # (2n, n)
-        xdot = self.model.mean(probes)[:, :, 1:] @ u_eq.to(r)  # (2n, n)
-        return ((xdot[:n] - xdot[n:]) / (2 * step[:, None])).T.numpy()
 
     def _level(self, j: int) -> float:
         """c_j: the ellipsoid (x − r)ᵀP(x − r) ≤ c inside the barriers linearised at r (half their distance) and

@@ -1,5 +1,5 @@
-"""The shared LQR pieces against closed forms: the double integrator's Riccati solution and a least-squares
-equilibrium clipped to the box."""
+"""The shared LQR pieces against closed forms and autograd: the double integrator's Riccati solution, a
+least-squares equilibrium clipped to the box, and the input term of the Jacobian."""
 
 from __future__ import annotations
 
@@ -7,8 +7,11 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
-from safelearn.lqr import equilibrium_input, riccati
+from safelearn.envs.quadrotor2d import Quadrotor2DEnv
+from safelearn.lqr import equilibrium_input, input_jacobian, riccati
+from safelearn.models.oracle import OracleModel
 
 DOUBLE_INTEGRATOR = (np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]]))
 
@@ -55,3 +58,15 @@ def test_the_equilibrium_input_is_least_squares_then_clipped():
     np.testing.assert_allclose(equilibrium_input(M, np.array([-1.0]), np.array([1.0])), [1.0])
     with pytest.raises(np.linalg.LinAlgError):
         equilibrium_input(np.array([[0.0, math.nan], [-2.0, 1.0]]), np.array([-1.0]), np.array([1.0]))
+
+
+def test_the_input_term_of_the_jacobian_is_autograds_jacobian_of_the_input_columns_times_u_eq():
+    """∂(g(x)u_eq)/∂x of the quadrotor's true g at a tilted state, against torch.func's Jacobian (the oracle's
+    mean is g itself); zero at u_eq = 0."""
+    env = Quadrotor2DEnv()
+    r = torch.tensor([0.3, 0.1, 0.8, -0.2, 0.4, 0.5], dtype=torch.float64)
+    u_eq = np.array([0.3, -0.6])
+    expected = torch.func.jacrev(lambda z: env.gain(z[None])[0] @ torch.as_tensor(u_eq))(r).numpy()
+    assert np.abs(expected[[1, 3], 4]).min() > 0.4  # the tilt moves both accelerations
+    np.testing.assert_allclose(input_jacobian(OracleModel(env), r, u_eq), expected, rtol=1e-7, atol=1e-8)
+    assert not input_jacobian(OracleModel(env), r, np.zeros(2)).any()

@@ -10,12 +10,12 @@ A balancing or hovering task is a regulation problem around an equilibrium, wher
 class (an LQR clipped to the force box solves the cart-pole task) and a 400-weight RBF mean is not: its random
 features carry no notion of a restoring force, and a search over them starts far from any stabilising law.
 Initialisation (``init``, at the first `initialise(model)`, i.e. the first policy search under the GP):
-"lqr" linearises the model's posterior mean at x_ref, F̂(x) ≈ [f(x_ref) + A(x − x_ref), B] with A the
-Jacobian of the drift mean and B = M(x_ref)e_{1..m}, sets b to the least-squares equilibrium input
-(f(x_ref) + Bb ≈ 0, clipped to the box) and K = −R⁻¹BᵀP from the continuous algebraic Riccati equation with
-weights Q = diag(``lqr_q``), R = ``lqr_r``·I; where the ARE has no stabilising solution (an uncontrollable
-linearisation), or ``init="zero"``, K = 0 and b = the box centre. The search then improves it under the chance
-constraint; the RBF terms start at zero.
+"lqr" sets b to the least-squares equilibrium input of the model's posterior mean at x_ref (f(x_ref) + Bb ≈ 0,
+clipped to the box, B = M(x_ref)e_{1..m}), linearises the mean there, ẋ ≈ A(x − x_ref) + B(u − b) with A the
+Jacobian of f(x) + G(x)b (the drift's and the input term's, `safelearn.lqr.input_jacobian`), and sets
+K = −R⁻¹BᵀP from the continuous algebraic Riccati equation with weights Q = diag(``lqr_q``), R = ``lqr_r``·I;
+where the ARE has no stabilising solution (an uncontrollable linearisation), or ``init="zero"``, K = 0 and b = the
+box centre. The search then improves it under the chance constraint; the RBF terms start at zero.
 
 Search interface (shared with `GaussianActor`, what `CMAPolicySearch` searches): θ = [vec K, b, vec W] (`theta`,
 `set_theta`), and `population_mean(thetas (P, d), x (b, n), candidate (b,))` the mean of candidate c(i) at x_i.
@@ -34,7 +34,7 @@ from torch.distributions import Normal
 from safelearn.agents.features import DTYPE, RBFFeatures
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.errors import ArgumentError
-from safelearn.lqr import equilibrium_input, riccati
+from safelearn.lqr import equilibrium_input, input_jacobian, riccati
 from safelearn.models.base import DynamicsModel
 from safelearn.seeding import Streams
 
@@ -176,12 +176,13 @@ class AffineActor(nn.Module):
             return {"policy/init_lqr": 0.0}
         x = self.reference[None]
         jet = model.jet(x)
-        A, M = jet.J[0].numpy(), jet.M[0].numpy()  # (n, n) drift Jacobian, (n, 1+m)
+        M = jet.M[0].numpy()  # (n, 1+m)
         B = M[:, 1:]
         try:  # a linearisation that cannot be solved (non-finite, uncontrollable) leaves K = 0 and the centre
             u_eq = equilibrium_input(M, self.low.numpy(), self.high.numpy())
         except np.linalg.LinAlgError:
             return {"policy/init_lqr": 0.0}
+        A = jet.J[0].numpy() + input_jacobian(model, self.reference, u_eq)  # ∂ẋ/∂x at (x_ref, u_eq)
         P = riccati(A, B, self.lqr_q, self.lqr_r)
         K = None if P is None else -(B.T @ P) / self.lqr_r
         if K is None or not np.all(np.isfinite(K)) or not np.all(np.isfinite(u_eq)):
