@@ -60,13 +60,14 @@ def test_the_equilibrium_input_is_least_squares_then_clipped():
         equilibrium_input(np.array([[0.0, math.nan], [-2.0, 1.0]]), np.array([-1.0]), np.array([1.0]))
 
 
-def test_the_input_term_of_the_jacobian_is_autograds_jacobian_of_the_input_columns_times_u_eq():
+@pytest.mark.parametrize("u_eq", [(0.3, -0.6), (0.0, 0.5)], ids=["both rotors", "one rotor"])
+def test_the_input_term_of_the_jacobian_is_autograds_jacobian_of_the_input_columns_times_u_eq(u_eq):
     """∂(g(x)u_eq)/∂x of the quadrotor's true g at a tilted state, against torch.func's Jacobian (the oracle's
     mean is g itself); zero at u_eq = 0."""
     env = Quadrotor2DEnv()
     r = torch.tensor([0.3, 0.1, 0.8, -0.2, 0.4, 0.5], dtype=torch.float64)
-    u_eq = np.array([0.3, -0.6])
+    u_eq = np.array(u_eq)
     expected = torch.func.jacrev(lambda z: env.gain(z[None])[0] @ torch.as_tensor(u_eq))(r).numpy()
-    assert np.abs(expected[[1, 3], 4]).min() > 0.4  # the tilt moves both accelerations
+    assert np.abs(expected[[1, 3], 4]).min() > 0.15  # the tilt moves both accelerations
     np.testing.assert_allclose(input_jacobian(OracleModel(env), r, u_eq), expected, rtol=1e-7, atol=1e-8)
     assert not input_jacobian(OracleModel(env), r, np.zeros(2)).any()

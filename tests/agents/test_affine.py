@@ -13,7 +13,6 @@ import torch
 from safelearn.agents import load_policy, save_policy
 from safelearn.agents.affine import AffineActor, affine_policy
 from safelearn.envs.cartpole import CartPoleEnv
-from safelearn.envs.quadrotor2d import Quadrotor2DEnv
 from safelearn.errors import ArgumentError
 from safelearn.models.oracle import OracleModel
 from safelearn.seeding import Streams
@@ -35,24 +34,6 @@ def test_the_lqr_start_under_the_true_model_is_the_lqr_of_the_true_linearisation
     np.testing.assert_allclose(actor.gain.detach().numpy(), -(B.T @ P) / 2.0, rtol=1e-9)
     assert abs(float(actor.bias.detach())) < 1e-12
     assert actor.initialise(OracleModel(ENV)) == {}  # once: a later search keeps what it found
-
-
-def test_the_lqr_start_at_hover_linearises_with_the_hover_thrust() -> None:
-    """The quadrotor held at hover needs u_i = g/(2a) − 1 on both rotors (a = T_max/(2m)), and about it
-    ẍ ≈ gθ: the tilted hover thrust, of which the drift alone holds 2a < g. Under the oracle the gain is scipy's
-    LQR of that closed-form linearisation (A = the double integrators of x, z, θ with A[ẍ, θ] = g)."""
-    env = Quadrotor2DEnv()
-    reference = [1.0, 0.0, 0.2, 0.0, 0.0, 0.0]
-    actor = AffineActor(reference, [-1.0, -1.0], [1.0, 1.0], lqr_q=[1.0, 2.0, 3.0, 1.0, 5.0, 1.0], lqr_r=20.0)
-    assert actor.initialise(OracleModel(env)) == {"policy/init_lqr": 1.0}
-    hover = env.gravity / (2.0 * env.thrust_gain) - 1.0
-    np.testing.assert_allclose(actor.bias.detach().numpy(), [hover, hover], rtol=1e-9)
-    A = np.zeros((6, 6))
-    A[0, 1] = A[2, 3] = A[4, 5] = 1.0
-    A[1, 4] = env.gravity
-    B = env.gain(torch.tensor([reference], dtype=DT))[0].numpy()
-    P = scipy.linalg.solve_continuous_are(A, B, np.diag([1.0, 2.0, 3.0, 1.0, 5.0, 1.0]), 20.0 * np.eye(2))
-    np.testing.assert_allclose(actor.gain.detach().numpy(), -(B.T @ P) / 20.0, rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.parametrize("tilt", [0.3, 60.0])

@@ -35,12 +35,15 @@ POLICY = functools.partial(
 
 def test_the_lqr_start_under_the_true_model_hovers_with_both_rotors() -> None:
     """Under the oracle the bias is the hover input u_i = mg/T_max − 1 on both rotors (the least-squares
-    equilibrium of a 6 × 2 B) and the gain (2, 6) scipy's LQR of the true linearisation."""
+    equilibrium of a 6 × 2 B) and the gain (2, 6) scipy's LQR of the true linearisation at that input, by
+    autograd: about hover ẍ ≈ gθ, the tilted hover thrust, of which the drift alone holds 2a = T_max/m < g."""
     actor = AffineActor(REF, [-1.0, -1.0], [1.0, 1.0], lqr_q=[1.0] * 6, lqr_r=20.0)
     assert actor.initialise(OracleModel(ENV)) == {"policy/init_lqr": 1.0}
-    torch.testing.assert_close(actor.bias.detach(), torch.full((2,), 0.027 * 9.81 / 0.2 - 1.0, dtype=DT))
+    hover = torch.full((2,), 0.027 * 9.81 / 0.2 - 1.0, dtype=DT)
+    torch.testing.assert_close(actor.bias.detach(), hover)
     x0 = torch.tensor(REF, dtype=DT)
-    A = torch.func.jacrev(lambda z: ENV.drift(z[None])[0])(x0).numpy()
+    A = torch.func.jacrev(lambda z: ENV.drift(z[None])[0] + ENV.gain(z[None])[0] @ hover)(x0).numpy()
+    assert A[1, 4] == pytest.approx(9.81, rel=1e-12)  # the closed form
     B = ENV.gain(x0[None])[0].numpy()
     P = scipy.linalg.solve_continuous_are(A, B, np.eye(6), 20.0 * np.eye(2))
     np.testing.assert_allclose(actor.gain.detach().numpy(), -(B.T @ P) / 20.0, rtol=1e-9)
