@@ -65,7 +65,7 @@ def test_the_bias_starts_at_the_equilibrium_input_where_the_reference_needs_one(
 def test_zero_init_and_an_uncontrollable_linearisation_leave_the_centre_of_the_box() -> None:
     zero = AffineActor(REF, [-1.0], [3.0], init="zero")
     assert zero.initialise(OracleModel(ENV)) == {"policy/init_lqr": 0.0}
-    assert float(zero.bias) == 1.0 and not zero.gain.detach().any()
+    assert float(zero.bias.detach()) == 1.0 and not zero.gain.detach().any()
 
     class Powerless(OracleModel):
         def jet(self, x):
@@ -100,7 +100,7 @@ def test_a_non_finite_linearisation_leaves_the_zero_gain_and_the_centre_of_the_b
 
     actor = AffineActor(REF, [-1.0], [3.0])
     assert actor.initialise(Lost(ENV)) == {"policy/init_lqr": 0.0}
-    assert float(actor.bias) == 1.0 and not actor.gain.detach().any()
+    assert float(actor.bias.detach()) == 1.0 and not actor.gain.detach().any()
 
 
 def test_sigma_starts_at_std_and_never_falls_below_min_std() -> None:
