@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,6 +43,9 @@ SEARCH_CPU, LAM = (
     "summary/search_cpu",
     "summary/lam",
 )  # CPU seconds of a policy search; the final λ (NaN: none)
+# The final policy's ``policy/feasible`` from its optimiser's last search (CMA-ES: no violation of the constraint
+# from any training start on the model; 1/0, NaN where the optimiser reports no such flag).
+POLICY_FEASIBLE = "summary/policy_feasible"
 # The final policy deployed behind the CBF-QP filter (``task.shield=qp_filter`` only).
 SHIELDED_EVAL_RETURN, SHIELDED_EVAL_GOAL = "summary/shielded_eval_return", "summary/shielded_eval_goal"
 SHIELDED_EVAL_SUCCESS = "summary/shielded_eval_success"
@@ -94,6 +98,7 @@ def finish(record: Record, tracker: Recorder, title: str) -> dict[str, float]:
     shielded = deployed(record, tracker) if record.shield is not None else {}  # counts its eval steps too
     summary = _summary(record, lam) | oracle_check(ctx, record.last_eval) | shielded
     tracker.log_metrics(summary)  # before any figure is drawn
+    warn_if_infeasible(record.rows)
     geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
     curves = plots.return_curves({"eval (mean action)": [frame]}, "eval/return", title)
     tracker.log_figure(curves, "returns.png")
@@ -125,7 +130,29 @@ def _summary(record: Record, lam: float | None) -> dict[str, float]:
         EVAL_STEPS: float(record.eval_steps),
         SEARCH_CPU: record.search_cpu,
         LAM: math.nan if lam is None else lam,
+        POLICY_FEASIBLE: _last_search(record.rows).get("policy/feasible", math.nan),
     }
+
+
+def _last_search(rows: list[dict[str, float]]) -> dict[str, float]:
+    """The row of the last iteration whose optimiser reported ``policy/feasible`` (a search ran), or {}."""
+    return next((row for row in reversed(rows) if "policy/feasible" in row), {})
+
+
+def warn_if_infeasible(rows: list[dict[str, float]]) -> None:
+    """Warn when the last policy search found no candidate that kept the constraint from every training start on
+    the model: the final policy is then the least-violating candidate, which the model does not certify."""
+    last = _last_search(rows)
+    if last.get("policy/feasible", 1.0) != 0.0:
+        return
+    warnings.warn(
+        f"the policy search of iteration {last['episode']:g} found no candidate that keeps its constraint "
+        f"(optimizer.constraint) from every training start on the model (violation "
+        f"{last.get('policy/violation', math.nan):.3g}): the final policy is the least-violating one, not one the "
+        "model certifies (summary/policy_feasible=0; a regulation task may need the affine policy class, README "
+        "'A new system')",
+        stacklevel=2,
+    )
 
 
 def oracle_check(ctx: Context, evaluation: Evaluation) -> dict[str, float]:

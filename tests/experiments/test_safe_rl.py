@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import math
 import re
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -401,3 +402,52 @@ def test_the_oracle_check_counts_the_executed_steps_whose_constraint_value_is_at
     out = safe_rl_summary.oracle_check(ctx, SimpleNamespace(rollout=rollout))
     assert seen == [([0.0, 0.0, 1.0], (3, 1))]
     assert out == {"summary/eval_oracle_violations": 1.0, "summary/eval_oracle_max_c": 0.0}
+
+
+class Reports(PolicyOptimizer):
+    """Moves the policy's bias every iteration and reports the given ``policy/feasible`` flags in turn (None: an
+    iteration off the search schedule, which reports none)."""
+
+    def __init__(self, policy: GaussianActor, flags: list[float | None]) -> None:
+        super().__init__(policy)
+        self.flags = iter(flags)
+
+    def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
+        with torch.no_grad():
+            self.policy.mean_head.bias.add_(0.1)
+        flag = next(self.flags)
+        return {} if flag is None else {"policy/feasible": flag, "policy/violation": 3.5 * (1 - flag)}
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [([1.0, 0.0, None], 0.0), ([0.0, 1.0, None], 1.0), ([None, None, None], math.nan)],
+    ids=["the last search infeasible", "an earlier one infeasible", "no search reports it"],
+)
+def test_the_final_policys_feasibility_is_its_last_searchs_and_an_infeasible_one_is_warned_of(flags, expected):
+    """summary/policy_feasible is the flag of the last iteration that searched (an iteration off the schedule
+    keeps its policy); only a last search without a feasible candidate warns, naming its iteration and violation."""
+    ctx, params = build("episodes=3", experiment="exp3")
+    ctx.optimizer = Reports(ctx.optimizer.policy, flags)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = safe_rl.train(ctx, MemoryTracker(), **params)
+    infeasible = [w for w in caught if "least-violating" in str(w.message)]
+    if math.isnan(expected):
+        assert math.isnan(summary["summary/policy_feasible"]) and not infeasible
+    else:
+        assert summary["summary/policy_feasible"] == expected
+        assert len(infeasible) == (expected == 0.0)
+    if infeasible:
+        assert "iteration 2" in str(infeasible[0].message) and "violation 3.5" in str(infeasible[0].message)
+
+
+def test_a_cma_search_that_no_candidate_can_satisfy_ends_infeasible_and_says_so():
+    """With ζ = 1000 no action in the box meets the chance constraint (the CBC stays far below ζ): CMA-ES returns
+    its least-violating candidate, and the run records and warns that the model certifies none."""
+    ctx, params = build(
+        "episodes=1", "optimizer.generations=2", "optimizer.popsize=4", "zeta=1000", experiment="exp3_cma"
+    )
+    with pytest.warns(UserWarning, match="iteration 1 found no candidate .* least-violating"):
+        summary = safe_rl.train(ctx, MemoryTracker(), **params)
+    assert summary["summary/policy_feasible"] == 0.0
