@@ -424,7 +424,9 @@ class Reports(PolicyOptimizer):
     [([1.0, 0.0, None], 0.0), ([0.0, 1.0, None], 1.0), ([None, None, None], math.nan)],
     ids=["the last search infeasible", "an earlier one infeasible", "no search reports it"],
 )
-def test_the_final_policys_feasibility_is_its_last_searchs_and_an_infeasible_one_is_warned_of(flags, expected):
+def test_the_final_policys_feasibility_is_its_last_searchs_and_an_infeasible_one_is_warned_of(
+    flags, expected
+):
     """summary/policy_feasible is the flag of the last iteration that searched (an iteration off the schedule
     keeps its policy); only a last search without a feasible candidate warns, naming its iteration and violation."""
     ctx, params = build("episodes=3", experiment="exp3")
