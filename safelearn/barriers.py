@@ -56,7 +56,9 @@ def _routh_first_column(coefficients: np.ndarray) -> np.ndarray:
     return np.asarray(column[: degree + 1])
 
 
-def check_k_alpha(k_alpha: Sequence[float] | Tensor | np.ndarray, relative_degree: int | None = None) -> None:
+def check_k_alpha(
+    k_alpha: Sequence[float] | Tensor | np.ndarray, relative_degree: int | None = None, name: str = "k_alpha"
+) -> None:
     """Check the ECBF gains k_alpha = (k_1, ..., k_r) (Definition 4, (2.24)).
 
     k_alpha is valid iff s^r + k_r s^{r-1} + ... + k_1 is Hurwitz (every root has a negative real part),
@@ -66,6 +68,7 @@ def check_k_alpha(k_alpha: Sequence[float] | Tensor | np.ndarray, relative_degre
     Args:
         k_alpha: (r,) gains; k_1 multiplies h, k_r multiplies L_f^{r-1} h.
         relative_degree: if given, the required length r.
+        name: what the messages call it (a system's constructor argument, e.g. ``pole_k_alpha``).
 
     Raises:
         ArgumentError: wrong shape or length, non-finite entries, or a non-Hurwitz polynomial.
@@ -73,23 +76,33 @@ def check_k_alpha(k_alpha: Sequence[float] | Tensor | np.ndarray, relative_degre
     try:
         k = np.asarray(k_alpha.detach().cpu() if isinstance(k_alpha, Tensor) else k_alpha, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ArgumentError(f"k_alpha must be a sequence of numbers, got {k_alpha!r}") from None
+        raise ArgumentError(f"{name} must be a sequence of numbers, got {k_alpha!r}") from None
     if k.ndim != 1 or k.size == 0:
-        raise ArgumentError(f"k_alpha must be a non-empty 1-D sequence, got shape {k.shape} ({k_alpha!r})")
+        raise ArgumentError(f"{name} must be a non-empty 1-D sequence, got shape {k.shape} ({k_alpha!r})")
     if relative_degree is not None and k.size != relative_degree:
         raise ArgumentError(
-            f"k_alpha={k.tolist()} has length {k.size}, but relative_degree={relative_degree} needs exactly "
+            f"{name}={k.tolist()} has length {k.size}, but relative_degree={relative_degree} needs exactly "
             f"{relative_degree} gains"
         )
     if not np.all(np.isfinite(k)):
-        raise ArgumentError(f"k_alpha={k.tolist()} must be finite")
+        raise ArgumentError(f"{name}={k.tolist()} must be finite")
     coefficients = np.concatenate(([1.0], k[::-1]))  # s^r + k_r s^{r-1} + ... + k_1
     if not np.all(_routh_first_column(coefficients) > 0.0):
-        roots = np.roots(coefficients)
+        r, roots = k.size, np.roots(coefficients)
+        example = tuple(math.comb(r, i) for i in range(r))  # (s + 1)^r
         raise ArgumentError(
-            f"k_alpha={k.tolist()} is not Hurwitz: s^{k.size} + k_r s^(r-1) + ... + k_1 has roots "
-            f"{np.round(roots, 6).tolist()}; all real parts must be < 0 (e.g. k_alpha=(1, 2) for r=2)"
+            f"{name}={k.tolist()} is not Hurwitz: {_polynomial(r)} has roots {np.round(roots, 6).tolist()}; "
+            f"all real parts must be < 0 (e.g. {name}={list(example)}, the gains of (s + 1)^{r})"
         )
+
+
+def _polynomial(r: int) -> str:
+    """s^r + k_r s^(r-1) + ... + k_1 written out for this r ("s + k_1", "s^2 + k_2 s + k_1", ...)."""
+    power = {0: "", 1: " s"}
+    terms = ["s" if r == 1 else f"s^{r}"] + [
+        f"k_{i}{power.get(i - 1, f' s^{i - 1}')}" for i in range(r, 0, -1)
+    ]
+    return " + ".join(terms)
 
 
 class Barrier:

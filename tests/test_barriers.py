@@ -141,6 +141,21 @@ def test_check_k_alpha_rejects(k_alpha: tuple, relative_degree: int | None, matc
         check_k_alpha(k_alpha, relative_degree)
 
 
+@pytest.mark.parametrize(
+    ("r", "polynomial"), [(1, "s + k_1"), (2, "s^2 + k_2 s + k_1"), (3, "s^3 + k_3 s^2 + k_2 s + k_1")]
+)
+def test_a_refusal_writes_out_its_polynomial_and_suggests_gains_that_pass(r, polynomial) -> None:
+    """The message names the argument, writes s^r + k_r s^(r-1) + ... + k_1 for this r and suggests the gains of
+    (s + 1)^r, which pass the check and whose roots are all −1."""
+    with pytest.raises(ValueError, match=r"^speed_k_alpha=") as refused:
+        check_k_alpha((-1.0,) * r, r, name="speed_k_alpha")
+    message = str(refused.value)
+    assert f": {polynomial} has roots" in message
+    suggested = [float(v) for v in message.split("speed_k_alpha=[")[-1].split("]")[0].split(",")]
+    check_k_alpha(suggested, r)
+    np.testing.assert_allclose(np.roots([1.0, *suggested[::-1]]), -1.0, atol=1e-4)
+
+
 def test_check_k_alpha_agrees_with_roots() -> None:
     rng = np.random.default_rng(0)
     n_accepted = 0

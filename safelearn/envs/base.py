@@ -34,7 +34,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from safelearn.barriers import Barrier, BarrierSet
+from safelearn.barriers import Barrier, BarrierSet, check_k_alpha
 from safelearn.errors import ArgumentError
 
 INTEGRATORS = ("euler", "semi_implicit")
@@ -86,6 +86,20 @@ def check_nonnegative(name: str, value: float) -> float:
     return value
 
 
+def check_bool(name: str, value: Any) -> bool:
+    """Return value if it is a bool (numpy's too), else raise an ArgumentError naming it (no truthy strings)."""
+    if not isinstance(value, bool | np.bool_):
+        raise ArgumentError(f"{name} must be true or false, got {value!r}")
+    return bool(value)
+
+
+def check_gains(name: str, value: Any, relative_degree: int) -> tuple[float, ...]:
+    """Return the ECBF gains (k_1, ..., k_r) as a tuple if they are r finite Hurwitz gains
+    (`safelearn.barriers.check_k_alpha`), else raise an ArgumentError naming the argument."""
+    check_k_alpha(value, relative_degree, name=name)
+    return tuple(float(v) for v in value)
+
+
 def check_range(name: str, value: Any, strict: bool = False) -> tuple[float, float]:
     """Return (low, high) if value is a finite pair with low <= high (low < high if strict), else raise."""
     try:
@@ -103,10 +117,11 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
 
     Subclasses implement `drift`, `gain` and `reward`, and optionally `task_terminal` (default: `goal`),
     `goal` (default: none) and `_clip_state` (default: no limits); they validate their own constructor
-    arguments (with `check_finite`, `check_positive`, `check_nonnegative`, `check_range`) and pass the rest
-    here. The base owns the render-mode check, the integrator, `terminate_unsafe` (`terminal`) and the start
-    box (`sample_initial_state`). All torch methods take batched float64 tensors: x (b, n), u (b, m).
-    A subclass becomes a registered system with `safelearn.envs.registry.register_system`.
+    arguments (with `check_finite`, `check_positive`, `check_nonnegative`, `check_range`, `check_bool`,
+    `check_gains`) and pass the rest here. The base owns the render-mode check, the integrator,
+    `terminate_unsafe` (`terminal`) and the start box (`sample_initial_state`; refused where it reaches into the
+    unsafe set). All torch methods take batched float64 tensors: x (b, n), u (b, m). A subclass becomes a
+    registered system with `safelearn.envs.registry.register_system`.
 
     Args:
         n: state dimension.
@@ -175,7 +190,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
         self.m = m
         self.integrator = integrator
         self.barriers = BarrierSet(barriers)
-        self.terminate_unsafe = bool(terminate_unsafe)
+        self.terminate_unsafe = check_bool("terminate_unsafe", terminate_unsafe)
         self.action_low = low
         self.action_high = high
         self._u_low = torch.as_tensor(low)
@@ -188,6 +203,7 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
             dtype=np.float64,
         )
         self.start_low, self.start_high = self._start_box(start)
+        self._check_start_safe(start)
         self.state: np.ndarray | None = None
 
     @staticmethod
@@ -220,6 +236,20 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
                     f"coordinate {i}, got {value!r}"
                 )
         return low, high
+
+    def _check_start_safe(self, start: Mapping[str, Sequence[float]]) -> None:
+        """Refuse a start box reaching into the unsafe set, on a grid of 3 values per coordinate (2 and the centre
+        where 3ⁿ > 6561; the corners decide it for half-space barriers, a convex safe set). NaN h is unsafe."""
+        h = self.barriers.h(grid := self.start_grid([3 if 3**self.n <= 6561 else 2] * self.n, centre=True))
+        bad = ~(h >= 0).all(1)
+        if bool(bad.any()):
+            i = int(bad.nonzero()[0, 0])
+            j = int(torch.nan_to_num(h[i], nan=-math.inf).argmin())
+            raise ArgumentError(
+                f"the start box ({', '.join(start)}) must lie in the safe set; it holds the state "
+                f"{[round(v, 6) for v in grid[i].tolist()]}, where barrier {self.barriers.names[j]!r} has "
+                f"h = {float(h[i, j]):.3g} < 0"
+            )
 
     # ---- true dynamics (batched, torch) -------------------------------------------------------------
 

@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from safelearn.barriers import HalfSpaceBarrier
-from safelearn.envs.base import ControlAffineEnv, check_nonnegative, check_positive
+from safelearn.envs.base import ControlAffineEnv, check_gains, check_nonnegative, check_positive
 from safelearn.envs.registry import register_system
 from safelearn.errors import ArgumentError
 
@@ -57,8 +57,8 @@ def limits(
 ) -> dict[str, HalfSpaceBarrier]:
     """gymnasium's failure thresholds as four half-space barriers of relative degree 2 (module docstring)."""
     track, pole = (
-        {"k_alpha": track_k_alpha, "relative_degree": 2},
-        {"k_alpha": pole_k_alpha, "relative_degree": 2},
+        {"k_alpha": check_gains("track_k_alpha", track_k_alpha, 2), "relative_degree": 2},
+        {"k_alpha": check_gains("pole_k_alpha", pole_k_alpha, 2), "relative_degree": 2},
     )
     return {
         "track_left": HalfSpaceBarrier((1.0, 0.0, 0.0, 0.0), -x_limit, **track),

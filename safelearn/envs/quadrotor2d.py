@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from safelearn.barriers import HalfSpaceBarrier
-from safelearn.envs.base import ControlAffineEnv, check_nonnegative, check_positive
+from safelearn.envs.base import ControlAffineEnv, check_gains, check_nonnegative, check_positive
 from safelearn.envs.registry import register_system
 from safelearn.errors import ArgumentError
 
@@ -54,7 +54,8 @@ def limits(
     floor: float, tilt_limit: float, floor_k_alpha: Sequence[float], tilt_k_alpha: Sequence[float]
 ) -> dict[str, HalfSpaceBarrier]:
     """The floor z >= floor and the tilt |θ| <= tilt_limit as three half-space barriers of relative degree 2."""
-    low, tilt = {"k_alpha": floor_k_alpha}, {"k_alpha": tilt_k_alpha}
+    low = {"k_alpha": check_gains("floor_k_alpha", floor_k_alpha, 2)}
+    tilt = {"k_alpha": check_gains("tilt_k_alpha", tilt_k_alpha, 2)}
     return {
         "floor": HalfSpaceBarrier((0.0, 0.0, 1.0, 0.0, 0.0, 0.0), floor, **low, relative_degree=2),
         "tilt_left": HalfSpaceBarrier((0.0, 0.0, 0.0, 0.0, 1.0, 0.0), -tilt_limit, **tilt, relative_degree=2),

@@ -265,6 +265,7 @@ def check_bad_input(cls: System) -> None:
             ({"integrator": "rk4"}, "integrator"),
             ({"k_alpha": (-1.0,) * env.barriers[0].relative_degree}, "Hurwitz"),
             ({"k_alpha": (1.0, 3.0, 3.0, 1.0)}, "length"),
+            ({"terminate_unsafe": "no"}, "terminate_unsafe must be true or false"),  # a string is not False
         )
         if accepts(cls, next(iter(kwargs)))
     ]

@@ -322,3 +322,31 @@ def test_the_argument_checks_accept_zero_where_allowed_and_refuse_booleans() -> 
             check("dt", True)
     with pytest.raises(ValueError, match="weight must be finite and >= 0"):
         check_nonnegative("weight", -1e-12)
+
+
+def test_a_start_box_reaching_into_the_unsafe_set_is_refused_naming_the_barrier() -> None:
+    """Mountain Car's wall h = x₁ + 0.8: a box touching it (h = 0) is safe, one reaching past it is refused. The
+    pendulum's unsafe sector |θ − π/4| < π/8 lies inside the box θ ∈ [0, 1.6] whose corners are all safe: the grid
+    finds it at the box's centre."""
+    MountainCarEnv(start_position=(-0.8, -0.79))
+    with pytest.raises(
+        ValueError, match=r"start box \(start_position, start_velocity\).*'left' has h = -0.01"
+    ):
+        MountainCarEnv(start_position=(-0.81, -0.79))
+    with pytest.raises(ValueError, match=r"start box.*\[0\.8, 0\.0\]"):
+        PendulumEnv(start_theta=(0.0, 1.6), start_omega=(0.0, 0.0))
+    PendulumEnv(start_theta=(1.2, 1.6), start_omega=(0.0, 0.0))
+
+
+def test_a_systems_ecbf_gains_are_refused_under_its_own_argument_name() -> None:
+    from safelearn.envs import CartPoleEnv, Quadrotor2DEnv
+
+    with pytest.raises(ValueError, match=r"^pole_k_alpha=\[1\.0, -1\.0\] is not Hurwitz"):
+        CartPoleEnv(pole_k_alpha=(1.0, -1.0))
+    with pytest.raises(ValueError, match=r"^track_k_alpha=\[1\.0\] has length 1"):
+        CartPoleEnv(track_k_alpha=(1.0,))
+    with pytest.raises(ValueError, match=r"^tilt_k_alpha=\[0\.0, 1\.0\] is not Hurwitz"):
+        Quadrotor2DEnv(tilt_k_alpha=(0.0, 1.0))
+    with pytest.raises(ValueError, match="terminate_unsafe must be true or false, got 'maybe'"):
+        Quadrotor2DEnv(terminate_unsafe="maybe")
+    assert Quadrotor2DEnv(terminate_unsafe=np.bool_(False)).terminate_unsafe is False
