@@ -2,13 +2,13 @@
 
 Before Hydra launches anything, the command line is checked in two steps. First, before torch and MLflow are
 imported (a second, not the imports' five to ten): every job's config is composed and its knobs, keys, groups and
-interpolations are checked (`check_command_line` with ``typed=False``, the task schemas left out); ``--help`` and
-``--cfg`` answer from this step too. Then, with the libraries loaded, the task schemas, the objects built once,
-the output directories and the tracking store (`preflight.check`, which creates and migrates a new store). A bad
-key, value, directory or store exits 2 with one line and no MLflow run. A multirun (``-m``) gets one parent run
-with one child run per job (`experiments.app.sweep`); afterwards the task's ``assemble`` step writes the sweep's
-tables into the parent. SIGINT and SIGTERM end every run KILLED and exit 128 + the signal number
-(`experiments.app.signals`).
+interpolations are checked (`check_command_line` with ``typed=False``, the task schemas left out); ``--help``
+answers from this step too, and ``--cfg`` and ``--info`` after its check. Then, with the libraries loaded, the
+task schemas, the objects built once, the output directories and the tracking store (`preflight.check`, which
+creates and migrates a new store). A bad key, value, directory or store exits 2 with one line and no MLflow run.
+A multirun (``-m``) gets one parent run with one child run per job (`experiments.app.sweep`); afterwards the
+task's ``assemble`` step writes the sweep's tables into the parent. SIGINT and SIGTERM end every run KILLED and
+exit 128 + the signal number (`experiments.app.signals`).
 """
 
 from __future__ import annotations
@@ -30,6 +30,10 @@ from experiments.app.schema import CONF_DIR, register_schema
 from experiments.errors import ConfigError
 
 HYDRA_FLAGS = ("-h", "--help", "--hydra-help", "--info", "-c", "--cfg", "--resolve")
+HELP_FLAGS = ("-h", "--help", "--hydra-help")
+# Hydra's flags that take a value (--info only one of these), which is not an override.
+VALUE_FLAGS = ("-c", "--cfg", "-p", "--package")
+INFO_VALUES = ("all", "config", "defaults", "defaults-tree", "plugins", "searchpath")
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
@@ -40,8 +44,14 @@ def main(cfg: DictConfig) -> float:
 
 
 def _user_overrides(argv: list[str]) -> tuple[list[str], bool]:
+    """The overrides of a command line (flags and their values left out) and whether it is a multirun."""
     multirun = any(a in ("-m", "--multirun") for a in argv)
-    overrides = [a for a in argv if not a.startswith("-")]
+    values = {
+        i + 1
+        for i, a in enumerate(argv[:-1])
+        if a in VALUE_FLAGS or (a == "--info" and argv[i + 1] in INFO_VALUES)
+    }
+    overrides = [a for i, a in enumerate(argv) if not a.startswith("-") and i not in values]
     return overrides, multirun
 
 
@@ -52,11 +62,20 @@ def _refuse(error: Exception) -> NoReturn:
 
 def cli(argv: list[str]) -> None:
     register_schema(typed=False)  # the command line is read before torch and MLflow load
+    overrides, multirun = _user_overrides(argv)
     if any(a in HYDRA_FLAGS for a in argv):
+        if not any(a in HELP_FLAGS for a in argv):  # --cfg, --info: of a command line that composes
+            if multirun:
+                _refuse(
+                    ConfigError("-m", ..., "Hydra takes one of -m/--multirun, --cfg and --info at a time")
+                )
+            try:
+                check_command_line(sweep_overrides(overrides) if multirun else overrides, typed=False)
+            except ConfigError as error:
+                _refuse(error)
         main()
         return
     signals.raise_on_signals()
-    overrides, multirun = _user_overrides(argv)
     command = " ".join(o for o in overrides if not o.startswith("hydra"))  # what the report selects sweeps by
     try:
         if multirun:

@@ -252,3 +252,33 @@ def test_a_runs_name_is_its_command_line_without_where_it_is_stored():
     assert config.swept_keys(overrides) == ["zeta", "seed"]
     assert config.describe_overrides(overrides, ["zeta", "seed"]) == "zeta=0.01,0.1 seed=0,1"
     assert config.describe_overrides(["zeta=0.1", "seed=0"], []) == ""  # a sweep of one job: no swept key
+
+
+AFFINE = "{_target_:safelearn.agents.affine.affine_policy,_partial_:true,reference:[0.45,0.0]}"
+
+
+def test_a_dict_that_would_merge_a_new_key_into_a_policy_names_the_key_and_how_to_replace_the_node():
+    """A dict override merges into the existing node, so another policy class's arguments are unknown keys there:
+    the refusal names the key it wrote, the override it came in, and the replacement that works (which then
+    builds the other class); a typo in a system's own keys gets no such advice."""
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["+experiment=exp3_cma", f"env.geometry.policy={AFFINE}"])
+    message = str(info.value)
+    assert message.startswith(
+        "env.geometry.policy.reference: no such config key (written in env.geometry.policy="
+    )
+    assert message.endswith(
+        "; to replace the node: '~env.geometry.policy' '+env.geometry.policy={_target_: ..., ...}'"
+    )
+    (cfg,) = check_command_line(
+        ["+experiment=exp3_cma", "~env.geometry.policy", f"+env.geometry.policy={AFFINE}"]
+    )
+    from experiments.app import runner
+    from safelearn.agents.affine import AffineActor
+
+    assert isinstance(runner.build(cfg).optimizer.policy, AffineActor)
+    with pytest.raises(ConfigError) as info:
+        check_command_line(["env.dampin=3"])
+    assert "replace" not in str(info.value) and str(info.value).startswith(
+        "env.dampin=3: no such config key;"
+    )

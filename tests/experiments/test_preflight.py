@@ -213,11 +213,20 @@ HEAVY = (
         (["--help"], 0, None),
         (["--cfg", "job"], 0, None),
         (["+experiment=exp3", "--cfg", "job"], 0, None),
+        (
+            ["+experiment=exp3_cma", "env.geometry.polcy=3", "--cfg", "job"],
+            2,
+            "error: env.geometry.polcy=3: no such config key; env.geometry keys: pairs,",
+        ),
+        (["--info", "defaults", "+experiment=exp1", "zeta=-1"], 2, "error: zeta=-1.0: must be a finite"),
+        (["--info", "defaults", "+experiment=exp1"], 0, None),
+        (["-m", "+experiment=exp1", "--cfg", "job"], 2, "error: -m: Hydra takes one of -m/--multirun, --cfg"),
     ],
 )
 def test_the_command_line_is_checked_and_answered_before_torch_and_mlflow_load(tmp_path, args, code, first):
     """A refusal, --help and --cfg come from Hydra and the schema alone: none of the libraries that take seconds
-    to import is imported (python -X importtime lists every module a process imports)."""
+    to import is imported (python -X importtime lists every module a process imports). --cfg and --info check
+    the command line first (a flag's value, such as --info's ``defaults``, is not an override)."""
     command = run_command(*args)
     out = subprocess.run(
         [command[0], "-X", "importtime", *command[1:]],
