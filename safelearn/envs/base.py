@@ -1,8 +1,7 @@
 """Control-affine environments ẋ = f(x) + g(x)u = F(x)ū, F = [f g], ū = [1; u] (thesis (2.2), 3.5).
 
-`ControlAffineEnv` is a gymnasium.Env whose true dynamics are also exposed as batched float64 torch functions
-(`drift`, `gain`, `dynamics`, `xdot`), so that the oracle model and the exact CBC (`safelearn.barriers`)
-use the same equations the simulator integrates.
+`ControlAffineEnv` is a gymnasium.Env whose true dynamics are also batched float64 torch functions (`drift`,
+`gain`, `dynamics`, `xdot`): the oracle model and the exact CBC use the equations the simulator integrates.
 
 Integrators (one step of length dt, after clipping the action to the box):
 - "euler" (default): x' = x + dt·F(x)ū. The finite difference (x' - x)/dt equals F(x)ū exactly (up to
@@ -94,8 +93,7 @@ def check_bool(name: str, value: Any) -> bool:
 
 
 def check_gains(name: str, value: Any, relative_degree: int) -> tuple[float, ...]:
-    """Return the ECBF gains (k_1, ..., k_r) as a tuple if they are r finite Hurwitz gains
-    (`safelearn.barriers.check_k_alpha`), else raise an ArgumentError naming the argument."""
+    """Return ECBF gains (k_1, ..., k_r) as a tuple if they pass `safelearn.barriers.check_k_alpha`, else raise."""
     check_k_alpha(value, relative_degree, name=name)
     return tuple(float(v) for v in value)
 
@@ -239,8 +237,10 @@ class ControlAffineEnv(gymnasium.Env[np.ndarray, np.ndarray], ABC):
 
     def _check_start_safe(self, start: Mapping[str, Sequence[float]]) -> None:
         """Refuse a start box reaching into the unsafe set, on a grid of 3 values per coordinate (2 and the centre
-        where 3ⁿ > 6561; the corners decide it for half-space barriers, a convex safe set). NaN h is unsafe."""
-        h = self.barriers.h(grid := self.start_grid([3 if 3**self.n <= 6561 else 2] * self.n, centre=True))
+        where 3ⁿ > 6561: the corners decide it for half-space barriers, a convex safe set). NaN h is unsafe."""
+        levels = 3 if 3**self.n <= 6561 else 2 if self.n <= 16 else 1  # at most 2^16 states
+        grid = self.start_grid([levels] * self.n, centre=True)
+        h = self.barriers.h(grid)
         bad = ~(h >= 0).all(1)
         if bool(bad.any()):
             i = int(bad.nonzero()[0, 0])
