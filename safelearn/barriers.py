@@ -354,6 +354,12 @@ class BarrierSet:
                 )
             gains = list(k_alpha)
         else:
+            degrees = {name: b.relative_degree for name, b in zip(self.names, self.barriers, strict=True)}
+            if len(set(degrees.values())) > 1:
+                raise ArgumentError(
+                    f"k_alpha={k_alpha!r}: one gain vector for every barrier needs one relative degree; these "
+                    f"have {degrees}: give a mapping name -> gains (or one vector per barrier)"
+                )
             gains = [k_alpha] * len(self)
         barriers = [b if g is None else b.with_gains(g) for b, g in zip(self.barriers, gains, strict=True)]
         return type(self)(dict(zip(self.names, barriers, strict=True)))

@@ -159,6 +159,31 @@ def _count(name: str, value: Any, low: int, optional: bool = False) -> int | Non
     return int(value)
 
 
+def _seed_box(value: Any) -> SeedBox:
+    """A `SeedBox` (or a mapping of exactly its fields) with counts >= 1 and a finite box low <= high."""
+    fields = SeedBox._fields
+    if isinstance(value, Mapping) and set(value) == set(fields):
+        value = SeedBox(**value)
+    if not isinstance(value, SeedBox):
+        raise ArgumentError(
+            f"seed_data={value!r}: must be a SeedBox, a mapping of its fields {fields} or None"
+        )
+    size, segment, hold = (
+        _count(f"seed_data.{k}", getattr(value, k), 1) for k in ("size", "segment", "hold")
+    )
+    try:
+        low, high = (np.asarray(v, dtype=np.float64) for v in (value.low, value.high))
+    except (TypeError, ValueError):
+        low = high = np.array([math.nan])
+    if not (low.ndim == 1 and low.shape == high.shape and np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ArgumentError(
+            f"seed_data low/high={value.low!r}, {value.high!r}: must be finite lists of n numbers"
+        )
+    if not (low <= high).all():
+        raise ArgumentError(f"seed_data low/high={value.low!r}, {value.high!r}: must have low <= high")
+    return SeedBox(size, tuple(low.tolist()), tuple(high.tolist()), segment, hold)
+
+
 class SafetyFilter(gymnasium.Wrapper):
     """The CBF-QP safety filter (3.17) of a learned GP, with the backup rule, in front of any agent (module).
 
@@ -190,6 +215,10 @@ class SafetyFilter(gymnasium.Wrapper):
         self.seed = settings["seed"]
         defaults = DEFAULTS.get(getattr(system, "system_name", ""))
         box = settings["seed_data"] or self._seed_box(defaults)
+        if len(box.low) != system.n:
+            raise ArgumentError(
+                f"seed_data low/high={box.low!r}, {box.high!r}: must hold n={system.n} numbers"
+            )
         rule = settings["backup"]
         if rule == "auto":
             rule = defaults.backup if defaults is not None else None
@@ -232,14 +261,9 @@ class SafetyFilter(gymnasium.Wrapper):
         a bad value, a TypeError for an unknown name; returns them normalised (``constraint`` for p, ζ, bound)."""
         if method not in METHODS:
             raise ArgumentError(f"method={method!r}: must be one of {METHODS}")
-        if not (isinstance(margin, int | float) and 0 <= margin < math.inf):
+        if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0 <= margin < math.inf):
             raise ArgumentError(f"margin={margin!r}: must be a finite number >= 0")
-        if isinstance(seed_data, Mapping):
-            seed_data = SeedBox(**seed_data)
-        if seed_data is not None and not isinstance(seed_data, SeedBox):
-            raise ArgumentError(
-                f"seed_data={seed_data!r}: must be a SeedBox, a mapping of its fields or None"
-            )
+        seed_data = None if seed_data is None else _seed_box(seed_data)
         if isinstance(backup, Mapping):
             backup = BackupRule(**backup)
         if not (backup is None or backup == "auto" or isinstance(backup, BackupRule)):

@@ -236,7 +236,9 @@ def test_with_gains_sets_one_vector_per_barrier_or_by_name_and_keeps_the_functio
     assert [b.k_alpha.tolist() for b in two] == [[16.0, 8.0], [16.0, 8.0]]
     with pytest.raises(ValueError, match="no barriers named"):
         barriers.with_gains({"middle": (1.0, 2.0)})
-    with pytest.raises(ValueError, match="length"):
+    with pytest.raises(
+        ValueError, match=r"these have \{'left': 2, 'right': 2, 'sector': 1\}: give a mapping"
+    ):
         barriers.with_gains((1.0, 2.0))  # the sector has relative degree 1
 
 

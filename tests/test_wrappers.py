@@ -484,3 +484,31 @@ def test_an_action_of_the_wrong_size_is_a_one_line_error():
     with pytest.raises(ArgumentError, match=r"must hold 1 values") as error:
         env.step(np.array([1.0, 2.0]))
     assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"margin": True}, "margin=True: must be a finite number >= 0"),
+        (
+            {"seed_data": {"size": 0, "low": (2.5, -0.3), "high": (3.5, 0.3), "segment": 20, "hold": 2}},
+            "seed_data.size=0: must be an integer >= 1",
+        ),
+        ({"seed_data": {"size": 10, "low": (2.5, -0.3), "high": (3.5, 0.3)}}, "seed_data={'size': 10,"),
+        (
+            {"seed_data": {"size": 10, "low": (3.5, -0.3), "high": (2.5, 0.3), "segment": 20, "hold": 2}},
+            "must have low <= high",
+        ),
+        (
+            {"seed_data": {"size": 10, "low": (3.0,), "high": (3.5,), "segment": 20, "hold": 2}},
+            "must hold n=2 numbers",
+        ),
+        (
+            {"seed_data": {"size": 10, "low": ("a", 0.0), "high": (3.5, 0.3), "segment": 20, "hold": 2}},
+            "must be finite lists of n numbers",
+        ),
+    ],
+)
+def test_a_bad_seed_box_or_margin_is_refused_naming_it_before_any_data_is_gathered(kwargs, message):
+    with pytest.raises(ArgumentError, match=re.escape(message)):
+        SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), **kwargs)

@@ -36,11 +36,16 @@ REPLAY_ACTIONS = ("applied", "proposed")
 
 def load(overrides: Sequence[str]) -> DictConfig:
     """``conf/baselines.yaml`` with the overrides applied, resolved; a bad override is a `ConfigError` (also one
-    that adds a key, ``+key=value``: nothing would read it)."""
+    that adds a key, ``+key=value``: what the runner reads is the file's blocks)."""
     for override in overrides:
         if override.startswith("+"):
             key, _, value = override.partition("=")
-            raise ConfigError(key, value, "adds a key that nothing in conf/baselines.yaml reads")
+            raise ConfigError(
+                key,
+                value,
+                "a key cannot be added on the command line; a new system or algorithm setting is a "
+                "block in conf/baselines.yaml (docs/operations.md, 'make baselines')",
+            )
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             cfg = compose("baselines", overrides=list(overrides))

@@ -651,7 +651,7 @@ def test_a_runs_params_carry_its_budget_and_the_weights_of_its_variant_only(
         ("seeds=[-1]", "seeds=-1"),
         ("jobs=0", "jobs=0"),
         ("budget=3", "Could not override 'budget': no such key in conf/baselines.yaml"),
-        ("+budget=3", "+budget=3: adds a key"),
+        ("+budget=3", "+budget=3: a key cannot be added on the command line; a new system"),
         ("seeds=[0", "overrides: "),
     ],
 )
