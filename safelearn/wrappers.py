@@ -159,6 +159,14 @@ def _count(name: str, value: Any, low: int, optional: bool = False) -> int | Non
     return int(value)
 
 
+def _chain(env: gymnasium.Env) -> list[gymnasium.Env]:
+    """env and every environment it wraps, outermost first."""
+    chain = [env]
+    while isinstance(chain[-1], gymnasium.Wrapper):
+        chain.append(chain[-1].env)
+    return chain
+
+
 def _seed_box(value: Any) -> SeedBox:
     """A `SeedBox` (or a mapping of exactly its fields) with counts >= 1 and a finite box low <= high."""
     fields = SeedBox._fields
@@ -184,7 +192,7 @@ def _seed_box(value: Any) -> SeedBox:
     return SeedBox(size, tuple(low.tolist()), tuple(high.tolist()), segment, hold)
 
 
-class SafetyFilter(gymnasium.Wrapper):
+class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """The CBF-QP safety filter (3.17) of a learned GP, with the backup rule, in front of any agent (module).
 
     Args:
@@ -208,7 +216,10 @@ class SafetyFilter(gymnasium.Wrapper):
     """
 
     def __init__(self, env: gymnasium.Env, **kwargs: Any) -> None:
-        super().__init__(env)
+        if any(isinstance(e, SafetyFilter) for e in _chain(env)):
+            raise ArgumentError("env is already behind a SafetyFilter: one filter, one GP")
+        gymnasium.utils.RecordConstructorArgs.__init__(self, **kwargs)  # env.spec recreates it (check_env)
+        gymnasium.Wrapper.__init__(self, env)
         settings = self.check_arguments(**kwargs)
         self.system = system = system_of(env)
         self.condition_every, self.refit_every = settings["condition_every"], settings["refit_every"]

@@ -512,3 +512,30 @@ def test_an_action_of_the_wrong_size_is_a_one_line_error():
 def test_a_bad_seed_box_or_margin_is_refused_naming_it_before_any_data_is_gathered(kwargs, message):
     with pytest.raises(ArgumentError, match=re.escape(message)):
         SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), **kwargs)
+
+
+@pytest.mark.filterwarnings("ignore:.*(symmetric and normalized|infinity|is different from the unwrapped):UserWarning")
+def test_gymnasiums_env_checker_passes_and_the_spec_recreates_the_filter_with_its_arguments():
+    """gymnasium's check_env recreates the environment from its spec, wrappers included."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), zeta=0.2, refit_every=None)
+    check_env(env, skip_render_check=True)
+    (spec,) = env.spec.additional_wrappers
+    assert spec.entry_point == "safelearn.wrappers:SafetyFilter" and spec.kwargs == {
+        "zeta": 0.2,
+        "refit_every": None,
+    }
+    again = gymnasium.make(env.spec)
+    assert (
+        isinstance(again, SafetyFilter)
+        and again.shield.qp.constraint.zeta == 0.2
+        and again.refit_every is None
+    )
+
+
+def test_a_second_filter_over_the_first_is_refused():
+    with pytest.raises(ArgumentError, match="already behind a SafetyFilter"):
+        SafetyFilter(
+            gymnasium.wrappers.TimeAwareObservation(SafetyFilter(gymnasium.make("safelearn/Pendulum-v0")))
+        )
