@@ -514,7 +514,9 @@ def test_a_bad_seed_box_or_margin_is_refused_naming_it_before_any_data_is_gather
         SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), **kwargs)
 
 
-@pytest.mark.filterwarnings("ignore:.*(symmetric and normalized|infinity|is different from the unwrapped):UserWarning")
+@pytest.mark.filterwarnings(
+    "ignore:.*(symmetric and normalized|infinity|is different from the unwrapped):UserWarning"
+)
 def test_gymnasiums_env_checker_passes_and_the_spec_recreates_the_filter_with_its_arguments():
     """gymnasium's check_env recreates the environment from its spec, wrappers included."""
     from gymnasium.utils.env_checker import check_env
