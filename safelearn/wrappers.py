@@ -26,6 +26,7 @@ model that cannot be evaluated by the action nearest zero; the environment alway
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -249,6 +250,7 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         self.data = seed_data_of(system, box, self.seed)
         self.model.fit(*self.data)
         self.shield = Shield(qp, Backups(system, self.model, rule) if rule is not None else None)
+        self._warn_if_never_viable()
         self.counts = FilterCounts()
         self._pending: list[Tensor] = []  # (1, n + m + n) rows of the transitions since the last update
 
@@ -293,6 +295,18 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             "max_points": _count("max_points", max_points, 1, optional=True),
             "seed": _count("seed", seed, 0),
         }
+
+    def _warn_if_never_viable(self) -> None:
+        """Warn when no backup is viable from any seed state: the rule would then override every action."""
+        backups = self.shield.backups
+        if backups is None or bool(backups.check(self.data[0]).viable.any()):
+            return
+        warnings.warn(
+            f"SafetyFilter: no backup of the rule {backups.rule.kind!r} (horizon {backups.rule.horizon}) keeps "
+            f"{type(self.system).__name__} safe from any of its {len(self.data[0])} seed states on the GP's mean: "
+            "every action would be overridden; pass another backup= (or backup=None for the filter alone)",
+            stacklevel=3,
+        )
 
     def _seed_box(self, defaults: SystemDefaults | None) -> SeedBox:
         if defaults is not None:

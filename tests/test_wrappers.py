@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import warnings
 from pathlib import Path
 
 import gymnasium
@@ -541,3 +542,17 @@ def test_a_second_filter_over_the_first_is_refused():
         SafetyFilter(
             gymnasium.wrappers.TimeAwareObservation(SafetyFilter(gymnasium.make("safelearn/Pendulum-v0")))
         )
+
+
+def test_a_backup_rule_viable_from_no_seed_state_is_warned_of_and_the_default_rules_are_not():
+    """Full force either way cannot hold the cart-pole's pole within 12° for 1.2 s from any of its seed states, so
+    the rule would override every action: the filter says so when it is built. The LQR backups it has by default
+    are viable there (no warning), as the pendulum's and Mountain Car's full-torque backups are."""
+    with pytest.warns(
+        UserWarning, match=r"no backup of the rule 'extremes' \(horizon 60\) keeps CartPoleEnv safe"
+    ):
+        SafetyFilter(gymnasium.make("safelearn/CartPole-v0"), backup={"kind": "extremes", "horizon": 60})
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="SafetyFilter: no backup")
+        for gym_id in ("safelearn/CartPole-v0", "safelearn/Pendulum-v0", "safelearn/MountainCar-v0"):
+            SafetyFilter(gymnasium.make(gym_id))
