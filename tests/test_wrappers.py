@@ -556,3 +556,10 @@ def test_a_backup_rule_viable_from_no_seed_state_is_warned_of_and_the_default_ru
         warnings.filterwarnings("error", message="SafetyFilter: no backup")
         for gym_id in ("safelearn/CartPole-v0", "safelearn/Pendulum-v0", "safelearn/MountainCar-v0"):
             SafetyFilter(gymnasium.make(gym_id))
+
+
+def test_a_seed_box_may_hold_a_coordinate_fixed():
+    """low == high on a coordinate (every seed segment starts at rest) is a box, as a start box may be."""
+    box = {"size": 40, "low": (2.9, 0.0), "high": (3.3, 0.0), "segment": 20, "hold": 2}
+    env = SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), seed_data=box)
+    assert len(env.data[0]) == 40

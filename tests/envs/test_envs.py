@@ -336,6 +336,14 @@ def test_a_start_box_reaching_into_the_unsafe_set_is_refused_naming_the_barrier(
     with pytest.raises(ValueError, match=r"start box.*\[0\.8, 0\.0\]"):
         PendulumEnv(start_theta=(0.0, 1.6), start_omega=(0.0, 0.0))
     PendulumEnv(start_theta=(1.2, 1.6), start_omega=(0.0, 0.0))
+    from safelearn.envs import (
+        CartPoleEnv,
+    )  # four barriers: the one broken is named, the other three hold there
+
+    with pytest.raises(
+        ValueError, match=r"\[-0\.05, -0\.05, 0\.3, -0\.05\], where barrier 'pole_right' has h = -0\.0906"
+    ):
+        CartPoleEnv(start_theta=(0.1, 0.3))
 
 
 def test_a_systems_ecbf_gains_are_refused_under_its_own_argument_name() -> None:
