@@ -168,7 +168,7 @@ def _chain(env: gymnasium.Env) -> list[gymnasium.Env]:
     return chain
 
 
-def _seed_box(value: Any) -> SeedBox:
+def _checked_seed_box(value: Any) -> SeedBox:
     """A `SeedBox` (or a mapping of exactly its fields) with counts >= 1 and a finite box low <= high."""
     fields = SeedBox._fields
     if isinstance(value, Mapping) and set(value) == set(fields):
@@ -276,7 +276,7 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             raise ArgumentError(f"method={method!r}: must be one of {METHODS}")
         if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0 <= margin < math.inf):
             raise ArgumentError(f"margin={margin!r}: must be a finite number >= 0")
-        seed_data = None if seed_data is None else _seed_box(seed_data)
+        seed_data = None if seed_data is None else _checked_seed_box(seed_data)
         if isinstance(backup, Mapping):
             backup = BackupRule(**backup)
         if not (backup is None or backup == "auto" or isinstance(backup, BackupRule)):

@@ -114,15 +114,15 @@ def schema_error(error: OmegaConfBaseException, given: dict[str, str]) -> Config
     if isinstance(error, ConfigKeyError | ConfigAttributeError):
         node = key.rpartition(".")[0]
         known = _fields(error.object_type) if dataclasses.is_dataclass(error.object_type) else None
-        constructor = isinstance(error.parent_node, DictConfig) and "_target_" in error.parent_node
-        if known is None and isinstance(error.parent_node, DictConfig):  # a constructor node: its YAML's keys
-            known = [str(k) for k in error.parent_node if not str(k).startswith("_")]
+        parent = error.parent_node if isinstance(error.parent_node, DictConfig) else {}
+        if known is None and parent:  # a constructor node: its YAML's keys
+            known = [str(k) for k in parent if not str(k).startswith("_")]
         where = f"; {node or 'top-level'} keys: {', '.join(known)}" if known else ""
         merged = next((k for k in sorted(given, key=len, reverse=True) if key.startswith(f"{k}.")), None)
         if merged is not None:  # a key inside a dict override: that override merges into the existing node
             where = f" (written in {merged}={given[merged]}, which merges into the node){where}"
             value = ...
-        if constructor and "." in node:  # another class has other arguments: replace the node, not merge
+        if "_target_" in parent and "." in node:  # another class has other arguments: replace, not merge
             where += f"; to replace the node: '~{node}' '+{node}={{_target_: ..., ...}}'"
         return ConfigError(key, value, f"no such config key{where}")
     if isinstance(error, ValidationError):
