@@ -516,6 +516,7 @@ def test_a_shielded_sac_replays_the_action_the_filter_applied(cls, stored):
     model = cls(
         "MlpPolicy", HalvingFilter(gymnasium.make("Pendulum-v1")), seed=0, learning_starts=50, device="cpu"
     )
+    model.set_logger(job.Logger(folder=None, output_formats=[]))  # no /tmp/SB3-<time> per test run
     proposed = []
 
     class Record(job.BaseCallback):
