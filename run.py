@@ -24,7 +24,7 @@ os.environ.update(numerics.pinned(os.environ))  # before torch loads: threads, M
 import hydra
 from omegaconf import DictConfig
 
-from experiments.app import signals
+from experiments.app import signals, warning_lines
 from experiments.app.config import check_command_line, sweep_overrides
 from experiments.app.schema import CONF_DIR, register_schema
 from experiments.errors import ConfigError
@@ -76,6 +76,7 @@ def cli(argv: list[str]) -> None:
         main()
         return
     signals.raise_on_signals()
+    warning_lines.install()
     command = " ".join(o for o in overrides if not o.startswith("hydra"))  # what the report selects sweeps by
     try:
         if multirun:

@@ -340,5 +340,47 @@ def test_the_authority_warning_names_the_state_where_the_control_term_vanishes()
     grid = checks.box_grid(np.array([0.0, -0.1, -0.05, -0.1]), np.array([2.1, 0.1, 0.05, 0.1]))
     term = control_term(quadratic, env.drift, env.gain, grid)[:, 0]
     assert float(term.max()) == 0.0 and float(term.min()) < 0.0  # vanishes at x = 0, one sign elsewhere
-    with pytest.warns(UserWarning, match=r"smallest \|L_g L_f\^\(r-1\) h\| = 0 at \[0\.0, "):
+    with pytest.warns(UserWarning, match=r"smallest \|L_g L_f\^\(r-1\) h\| = 0 at \[0, "):
         checks.control_authority(env, "track", quadratic, grid, "task.explore_low/explore_high")
+
+
+class _Unicycle:
+    """ẋ = v cos θ, ẏ = v sin θ, θ̇ = ω (v = 0.5 u₁, ω = 2 u₂): a wall y ≤ 1 has ∇hᵀg = (−0.5 sin θ, 0)."""
+
+    m = 2
+
+    def drift(self, x):
+        return torch.zeros_like(x)
+
+    def gain(self, x):
+        zero = torch.zeros_like(x[:, 2])
+        first = torch.stack((0.5 * torch.cos(x[:, 2]), 0.5 * torch.sin(x[:, 2]), zero), dim=-1)
+        return torch.stack((first, torch.stack((zero, zero, zero + 2.0), dim=-1)), dim=-1)
+
+
+@pytest.mark.parametrize(("theta", "warns"), [((-0.5, 0.4), True), ((-0.5, 0.5), True), ((0.1, 0.5), False)])
+def test_the_authority_warning_finds_a_zero_between_the_grid_points_with_two_inputs(theta, warns):
+    """The wall's term (−0.5 sin θ, 0) vanishes at θ = 0 (closed form). The grid over θ ∈ [−0.5, 0.4] misses 0,
+    but u₂ acts nowhere and u₁'s entry takes both signs: the check warns. On θ ∈ [0.1, 0.5] it is −0.5 sin θ < 0
+    everywhere, and it does not."""
+    import warnings
+
+    from experiments.tasks import checks
+
+    wall = HalfSpaceBarrier((0.0, -1.0, 0.0), 1.0, k_alpha=(2.0,), relative_degree=1)
+    grid = checks.box_grid(np.array([-0.1, -0.5, theta[0]]), np.array([2.1, 0.5, theta[1]]))
+    assert not bool((grid[:, 2] == 0.0).any()) or theta == (-0.5, 0.5)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        checks.control_authority(_Unicycle(), "upper", wall, grid, "task.explore_low/explore_high")
+    assert [str(w.message).split(": ")[0] for w in caught] == (
+        ["task.explore_low/explore_high"] if warns else []
+    )
+    if warns:
+        message = str(caught[0].message)
+        assert "barrier 'upper' of _Unicycle vanishes" in message
+        if theta[1] == 0.4:  # no grid point at θ = 0: u₁'s entry changes sign between two
+            assert (
+                "its entry for u1 changes sign in the box; smallest |L_g L_f^(r-1) h| on the grid 0.025"
+                in message
+            )

@@ -34,7 +34,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import get_method, instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from experiments.app import numerics, signals, store, tracking
+from experiments.app import numerics, signals, store, tracking, warning_lines
 from experiments.app.config import describe_overrides, to_container
 from experiments.app.validation import describe, fits, validate
 from experiments.errors import ConfigError
@@ -282,6 +282,7 @@ def run(cfg: DictConfig) -> float:
         The task's objective metric (what a sweep would optimise), NaN if it has none.
     """
     signals.raise_on_signals()
+    warning_lines.install()
     numerics.pin_threads()
     try:
         ctx = build(cfg)
