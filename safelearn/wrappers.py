@@ -64,8 +64,8 @@ class SeedBox(NamedTuple):
     size: int
     low: tuple[float, ...]
     high: tuple[float, ...]
-    segment: int
-    hold: int
+    segment: int = 20
+    hold: int = 2
 
 
 class SystemDefaults(NamedTuple):
@@ -169,9 +169,15 @@ def _chain(env: gymnasium.Env) -> list[gymnasium.Env]:
 
 
 def _checked_seed_box(value: Any) -> SeedBox:
-    """A `SeedBox` (or a mapping of exactly its fields) with counts >= 1 and a finite box low <= high."""
+    """A `SeedBox` (or a mapping of its fields, `segment` and `hold` optional) with counts >= 1 and a finite box
+    low <= high."""
     fields = SeedBox._fields
-    if isinstance(value, Mapping) and set(value) == set(fields):
+    if isinstance(value, Mapping):
+        missing = [k for k in fields if k not in value and k not in SeedBox._field_defaults]
+        unknown = [str(k) for k in value if k not in fields]
+        if missing or unknown:
+            wrong = ", ".join([f"missing {missing}"] * bool(missing) + [f"unknown {unknown}"] * bool(unknown))
+            raise ArgumentError(f"seed_data={dict(value)!r}: {wrong}; the fields are {fields}")
         value = SeedBox(**value)
     if not isinstance(value, SeedBox):
         raise ArgumentError(
@@ -312,7 +318,7 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         if defaults is not None:
             return defaults.seed_data
         low, high = self.system.start_low, self.system.start_high
-        return SeedBox(100, tuple(map(float, low)), tuple(map(float, high)), 20, 2)
+        return SeedBox(100, tuple(map(float, low)), tuple(map(float, high)))
 
     def _state(self) -> Tensor:
         state = self.env.unwrapped.state

@@ -495,7 +495,10 @@ def test_an_action_of_the_wrong_size_is_a_one_line_error():
             {"seed_data": {"size": 0, "low": (2.5, -0.3), "high": (3.5, 0.3), "segment": 20, "hold": 2}},
             "seed_data.size=0: must be an integer >= 1",
         ),
-        ({"seed_data": {"size": 10, "low": (2.5, -0.3), "high": (3.5, 0.3)}}, "seed_data={'size': 10,"),
+        (
+            {"seed_data": {"low": (2.5, -0.3), "high": (3.5, 0.3), "segments": 20}},
+            "missing ['size'], unknown ['segments']; the fields are ('size', 'low', 'high', 'segment', 'hold')",
+        ),
         (
             {"seed_data": {"size": 10, "low": (3.5, -0.3), "high": (2.5, 0.3), "segment": 20, "hold": 2}},
             "must have low <= high",
@@ -556,6 +559,16 @@ def test_a_backup_rule_viable_from_no_seed_state_is_warned_of_and_the_default_ru
         warnings.filterwarnings("error", message="SafetyFilter: no backup")
         for gym_id in ("safelearn/CartPole-v0", "safelearn/Pendulum-v0", "safelearn/MountainCar-v0"):
             SafetyFilter(gymnasium.make(gym_id))
+
+
+def test_a_systems_yaml_seed_box_is_a_seed_box_as_the_readme_says():
+    """geometry.seed_data of conf/env/pendulum.yaml (size, low, high) is accepted as it is (segments of 20 steps,
+    actions held 2, as for the start box)."""
+    box = yaml.safe_load((CONF / "pendulum.yaml").read_text())["geometry"]["seed_data"]
+    assert set(box) == {"size", "low", "high"}
+    env = SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), seed_data=box, refit_every=None)
+    assert len(env.data[0]) == box["size"] == 80
+    assert SeedBox(80, (1.6, -0.5), (3.6, 0.5)) == SeedBox(80, (1.6, -0.5), (3.6, 0.5), 20, 2)
 
 
 def test_a_seed_box_may_hold_a_coordinate_fixed():
