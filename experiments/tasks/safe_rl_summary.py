@@ -46,6 +46,8 @@ SEARCH_CPU, LAM = (
 # The final policy's ``policy/feasible`` from its optimiser's last search (CMA-ES: no violation of the constraint
 # from any training start on the model; 1/0, NaN where the optimiser reports no such flag).
 POLICY_FEASIBLE = "summary/policy_feasible"
+POLICY_BEYOND_DATA = "summary/policy_beyond_data"
+BEYOND_DATA_WARNING = 0.2  # a search whose policy spends more of its model steps beyond the data is warned of
 # The final policy deployed behind the CBF-QP filter (``task.shield=qp_filter`` only).
 SHIELDED_EVAL_RETURN, SHIELDED_EVAL_GOAL = "summary/shielded_eval_return", "summary/shielded_eval_goal"
 SHIELDED_EVAL_SUCCESS = "summary/shielded_eval_success"
@@ -99,6 +101,7 @@ def finish(record: Record, tracker: Recorder, title: str) -> dict[str, float]:
     summary = _summary(record, lam) | oracle_check(ctx, record.last_eval) | shielded
     tracker.log_metrics(summary)  # before any figure is drawn
     warn_if_infeasible(record.rows)
+    warn_if_beyond_data(record.rows)
     geometry = ctx.config["env"].get("geometry", {}).get("trajectory", {})
     curves = plots.return_curves({"eval (mean action)": [frame]}, "eval/return", title)
     tracker.log_figure(curves, "returns.png")
@@ -131,6 +134,7 @@ def _summary(record: Record, lam: float | None) -> dict[str, float]:
         SEARCH_CPU: record.search_cpu,
         LAM: math.nan if lam is None else lam,
         POLICY_FEASIBLE: _last_search(record.rows).get("policy/feasible", math.nan),
+        POLICY_BEYOND_DATA: _last_search(record.rows).get("policy/beyond_data", math.nan),
     }
 
 
@@ -151,6 +155,23 @@ def warn_if_infeasible(rows: list[dict[str, float]]) -> None:
         f"{last.get('policy/violation', math.nan):.3g}): the final policy is the least-violating one, not one the "
         "model certifies (summary/policy_feasible=0; a regulation task may need the affine policy class, README "
         "'A new system')",
+        stacklevel=2,
+    )
+
+
+def warn_if_beyond_data(rows: list[dict[str, float]]) -> None:
+    """Warn when the last search's policy spent more than `BEYOND_DATA_WARNING` of its model steps beyond the GP's
+    data: there the model's mean is the prior mean (ẋ = 0 by default), and what the search found feasible there
+    was extrapolation."""
+    share = _last_search(rows).get("policy/beyond_data", math.nan)
+    if not share > BEYOND_DATA_WARNING:
+        return
+    warnings.warn(
+        f"the last policy search's policy spent {share:.0%} of its model steps beyond the GP's data (the "
+        "posterior keeps over half of the prior's variance there, and its mean is the prior mean, by default "
+        "ẋ = 0): the model cannot judge it there, so feasibility on the model may not hold on the system "
+        "(summary/policy_beyond_data; more seed data or exploration where the policy goes, or a state the data "
+        "cover, e.g. an angle kept in range)",
         stacklevel=2,
     )
 

@@ -351,6 +351,12 @@ class MatrixVariateGP(DynamicsModel):
         """M_k(x) (b, n, 1+m) and B_k(x, x) (b, 1+m, 1+m), (2.37)-(2.38), for states x (b, n)."""
         return self._conditioned.posterior(check_states(x, self.n, "x"))
 
+    def prior_share(self, x: Tensor) -> Tensor:
+        """tr B_k(x, x) / tr B̄ for states x (b, n) -> (b,): the share of the prior's column variance (2.38) the
+        posterior keeps, near 0 at the data, 1 far from it, where M_k is the prior mean."""
+        B = self.posterior(x).B
+        return torch.diagonal(B, dim1=-2, dim2=-1).sum(-1) / torch.trace(self._conditioned.Bbar)
+
     def mean(self, x: Tensor) -> Tensor:
         """M_k(x) (b, n, 1+m) alone, without the covariance (model rollouts)."""
         return self._conditioned.mean(check_states(x, self.n, "x"))

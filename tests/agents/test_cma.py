@@ -512,3 +512,46 @@ def test_each_candidates_goal_share_steps_and_unsafe_states_are_those_of_its_own
     assert s.goal.tolist() == [1.0, 0.0] and s.unsafe.tolist() == [0.0, 1.0]
     steps = [float(true_rollout(env, law, x0, 100).alive.sum(0).double().mean()) for law in (threshold, pump)]
     assert s.steps.tolist() == steps and max(steps) < 100  # every rollout ends before the horizon
+
+
+def gp_on(X: torch.Tensor, lengthscale: float):
+    """A Mountain Car GP with the given lengthscale in both coordinates, conditioned on transitions at X (k, 2),
+    each under u = −1, 0 and 1 (the data inform both columns of F, f and g)."""
+    from safelearn.models.mvgp import MatrixVariateGP
+
+    X = X.repeat_interleave(3, 0)
+    U = torch.tensor([[-1.0], [0.0], [1.0]], dtype=DT).repeat(len(X) // 3, 1)
+    Xdot = ENV.xdot(X, U)
+    return MatrixVariateGP.from_hyperparameters(
+        [lengthscale * 1.8, lengthscale * 0.14], torch.eye(2), torch.eye(2), 1e-4, X=X, U=U, Xdot=Xdot
+    )
+
+
+@pytest.mark.parametrize(("lengthscale", "far", "expected"), [(100.0, False, 0.0), (1e-3, True, 1.0)])
+def test_the_share_of_model_steps_beyond_the_data_is_0_inside_it_and_1_far_from_it(
+    lengthscale, far, expected
+):
+    """A GP whose lengthscales dwarf the state space has seen every state its data are near (prior share ≈ 0);
+    one with lengthscales of a thousandth, conditioned far from the valley, has seen none (≈ 1)."""
+    corner = torch.tensor([[0.5, 0.06]], dtype=DT) if far else torch.tensor([[-0.5, 0.0]], dtype=DT)
+    src = LearnedModel(ENV, gp_on(corner, lengthscale), 40, Streams(0).numpy("rollout_starts"))
+    opt = search()
+    x0 = src.starts(3)
+    assert opt._beyond_data(src, opt.theta(), x0) == {"policy/beyond_data": expected}
+    assert "policy/beyond_data" in opt.improve(src, CONSTRAINT)
+
+
+def test_the_share_beyond_the_data_is_not_reported_where_it_has_no_meaning():
+    """Not for the true system, an oracle (no prior to compare with) or rollouts of draws of F (a rollout would
+    take from the run's stream of draws)."""
+    from safelearn.agents.sources import TrueSystem
+
+    opt = search()
+    x0 = torch.tensor([[-0.5, 0.0]], dtype=DT)
+    gp = gp_on(x0, 1.0)
+    sampled = LearnedModel(
+        ENV, gp, 40, Streams(0).numpy("rollout_starts"), mode="sample", generator=torch.Generator()
+    )
+    true = TrueSystem(ENV, gp, 40, Streams(0).numpy("rollout_starts"), reset_seeds=lambda i: i)
+    for src in (true, source(), sampled):
+        assert opt._beyond_data(src, opt.theta(), x0) == {}

@@ -453,3 +453,35 @@ def test_a_cma_search_that_no_candidate_can_satisfy_ends_infeasible_and_says_so(
     with pytest.warns(UserWarning, match="iteration 1 found no candidate .* least-violating"):
         summary = safe_rl.train(ctx, MemoryTracker(), **params)
     assert summary["summary/policy_feasible"] == 0.0
+
+
+class ReportsBeyond(Reports):
+    """As `Reports`, with each search's share of model steps beyond the GP's data."""
+
+    def __init__(self, policy: GaussianActor, shares: list[float | None]) -> None:
+        super().__init__(policy, [None if s is None else 1.0 for s in shares])
+        self.shares = iter(shares)
+
+    def improve(self, source: DataSource, constraint: ChanceConstraint) -> dict[str, float]:
+        share = next(self.shares)
+        return super().improve(source, constraint) | ({} if share is None else {"policy/beyond_data": share})
+
+
+@pytest.mark.parametrize(
+    ("shares", "warns"),
+    [([0.9, 0.15, None], False), ([0.0, 0.45, None], True), ([0.2, None, None], False)],
+    ids=["an earlier search beyond", "the last search beyond", "at the threshold"],
+)
+def test_a_final_policy_that_the_model_judged_beyond_its_data_is_warned_of(shares, warns):
+    """summary/policy_beyond_data is the last search's share; only a share above 0.2 warns, with the share."""
+    ctx, params = build("episodes=3", experiment="exp3")
+    ctx.optimizer = ReportsBeyond(ctx.optimizer.policy, shares)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = safe_rl.train(ctx, MemoryTracker(), **params)
+    last = [s for s in shares if s is not None][-1]
+    assert summary["summary/policy_beyond_data"] == last
+    beyond = [str(w.message) for w in caught if "beyond the GP's data" in str(w.message)]
+    assert len(beyond) == warns
+    if warns:
+        assert beyond[0].startswith("the last policy search's policy spent 45% of its model steps beyond")

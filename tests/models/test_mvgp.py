@@ -723,3 +723,25 @@ def test_a_constant_prior_mean_matches_the_dense_reference():
     mean, _, _ = dense_joint(X, U, Xdot, Z, dict(hyper, prior_mean=lambda x: M0.expand(len(x), 2, 2)))
     torch.testing.assert_close(vec_cols(gp.posterior(Z).M), mean, rtol=1e-8, atol=1e-9)
     torch.testing.assert_close(vec_cols(gp.mean(Z)), mean, rtol=1e-8, atol=1e-9)
+
+
+def test_the_prior_share_of_one_transition_is_its_closed_form():
+    """One transition (x₀, ū₀): K = ū₀ᵀB̄ū₀ + σ², C(x) = κ(x, x₀) ū₀ᵀB̄, so
+    tr B_k(x, x) / tr B̄ = 1 − κ(x, x₀)² ‖B̄ū₀‖² / ((ū₀ᵀB̄ū₀ + σ²) tr B̄): near 0 is not reached by one u, and it
+    tends to 1 far from x₀."""
+    g = torch.Generator().manual_seed(3)
+    n, m = 2, 2
+    R = torch.randn(1 + m, 1 + m, generator=g, dtype=DT)
+    Bbar, ell, noise = R @ R.T + 0.5 * torch.eye(1 + m, dtype=DT), torch.tensor([0.7, 1.3], dtype=DT), 0.05
+    x0, u0 = torch.tensor([[0.2, -0.4]], dtype=DT), torch.tensor([[0.5, -1.0]], dtype=DT)
+    gp = MatrixVariateGP.from_hyperparameters(
+        ell, torch.eye(n, dtype=DT), Bbar, noise, X=x0, U=u0, Xdot=torch.tensor([[0.3, 0.1]], dtype=DT)
+    )
+    x = torch.cat([x0, x0 + torch.tensor([[0.5, 0.9]], dtype=DT), torch.tensor([[40.0, -40.0]], dtype=DT)])
+    ubar = torch.cat([torch.ones(1, dtype=DT), u0[0]])
+    kappa = torch.exp(-0.5 * (((x - x0) / ell) ** 2).sum(-1))
+    expected = 1 - kappa**2 * (Bbar @ ubar).square().sum() / (
+        (ubar @ Bbar @ ubar + noise) * torch.trace(Bbar)
+    )
+    torch.testing.assert_close(gp.prior_share(x), expected, rtol=1e-10, atol=1e-12)
+    assert float(gp.prior_share(x)[-1]) == pytest.approx(1.0, abs=1e-12)

@@ -20,7 +20,11 @@ standing still is the best safe policy), and its violation V, by ``constraint``:
 over every barrier j of the system's set (the joint chance constraint of `safelearn.chance`; one margin for every
 barrier, or one per barrier).
 
-A non-finite c counts as c = ``failed_c`` and a failed rollout as V = ∞ (fail safe). Ranking (lexicographic,
+A non-finite c counts as c = ``failed_c`` and a failed rollout as V = ∞ (fail safe). Both rest on the model's
+rollouts: where they leave the GP's data its mean is the prior mean (ẋ = 0 by default), so the search also
+reports the share of the chosen policy's model steps beyond the data, ``policy/beyond_data`` (states where the
+posterior keeps more than ``BEYOND`` of the prior's variance, `MatrixVariateGP.prior_share`; not reported on the
+true system, for rollouts of draws of F or for a belief without it). Ranking (lexicographic,
 no multiplier to tune): the feasible candidates (no violation from any start) first, by J; then the infeasible
 ones by V. CMA-ES is told the ranks.
 
@@ -61,6 +65,7 @@ from safelearn.models.rollout import Rollout
 from safelearn.seeding import Streams
 
 CONSTRAINTS = ("chance", "state")
+BEYOND = 0.5  # a state keeping more than half of the prior's variance is beyond the GP's data
 
 
 class Scores(NamedTuple):
@@ -236,7 +241,22 @@ class CMAPolicySearch(PolicyOptimizer):
             "search/sigma": float(self._es.sigma),
             "time/search": time.perf_counter() - start,
             "time/search_cpu": time.process_time() - cpu,
-        } | initialised
+        } | initialised | self._beyond_data(source, best_theta, x0)
+
+    @torch.no_grad()
+    def _beyond_data(self, source: DataSource, theta: Tensor, x0: Tensor) -> dict[str, float]:
+        """``policy/beyond_data``: the share of the steps of θ's rollouts from x0 at states beyond the belief's
+        data (module docstring); {} where it has no meaning."""
+        share = getattr(source.belief, "prior_share", None)
+        if source.true_system or share is None or getattr(source, "mode", "mean") != "mean":
+            return {}  # a rollout of draws would take from the run's stream of them
+
+        def policy(x: Tensor, rows: Tensor) -> Tensor:
+            return self.policy.population_mean(theta[None], x, torch.zeros_like(rows))
+
+        roll = source.rollout(policy, x0, indexed=True, horizon=self.horizon)
+        states = roll.states[:-1][roll.alive]  # the states an action was taken at
+        return {"policy/beyond_data": float((share(states) > BEYOND).double().mean())} if len(states) else {}
 
     def _fresh(self, theta: Tensor) -> cma.CMAEvolutionStrategy:
         """A new CMA-ES at θ with step size σ₀: the run's first draws from the search stream, its k-th restart
