@@ -227,21 +227,25 @@ class CMAPolicySearch(PolicyOptimizer):
                 self._es, stale, restarts = self._fresh(incumbent), 0, restarts + 1
         self._es = best_es  # the next warm start continues the search that found the policy
         self.set_theta(best_theta)
-        return {
-            "policy/return": float(best.ret[0]),
-            "policy/objective": float(best.objective[0]),
-            "policy/violation": float(best.violation[0]),
-            "policy/feasible": float(best.feasible[0]),
-            "policy/goal": float(best.goal[0]),
-            "policy/steps": float(best.steps[0]),
-            "policy/unsafe_visits": float(best.unsafe[0]),
-            "search/generations": float(budget),
-            "search/evaluations": float(evaluations),
-            "search/restarts": float(restarts),
-            "search/sigma": float(self._es.sigma),
-            "time/search": time.perf_counter() - start,
-            "time/search_cpu": time.process_time() - cpu,
-        } | initialised | self._beyond_data(source, best_theta, x0)
+        return (
+            {
+                "policy/return": float(best.ret[0]),
+                "policy/objective": float(best.objective[0]),
+                "policy/violation": float(best.violation[0]),
+                "policy/feasible": float(best.feasible[0]),
+                "policy/goal": float(best.goal[0]),
+                "policy/steps": float(best.steps[0]),
+                "policy/unsafe_visits": float(best.unsafe[0]),
+                "search/generations": float(budget),
+                "search/evaluations": float(evaluations),
+                "search/restarts": float(restarts),
+                "search/sigma": float(self._es.sigma),
+                "time/search": time.perf_counter() - start,
+                "time/search_cpu": time.process_time() - cpu,
+            }
+            | initialised
+            | self._beyond_data(source, best_theta, x0)
+        )
 
     @torch.no_grad()
     def _beyond_data(self, source: DataSource, theta: Tensor, x0: Tensor) -> dict[str, float]:
