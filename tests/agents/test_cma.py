@@ -555,3 +555,14 @@ def test_the_share_beyond_the_data_is_not_reported_where_it_has_no_meaning():
     true = TrueSystem(ENV, gp, 40, Streams(0).numpy("rollout_starts"), reset_seeds=lambda i: i)
     for src in (true, source(), sampled):
         assert opt._beyond_data(src, opt.theta(), x0) == {}
+
+
+def test_the_restarts_reported_are_this_searchs_not_the_runs():
+    """A first search restarts once (stuck after generation 2 of 4); the warm search after it improves at every
+    generation and reports 0 restarts of its own (a count over the run would say 1)."""
+    opt = search(generations=4, warm_generations=3, patience=2, warm_every=1, constraint="state")
+    flat_scores(opt)
+    assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 1
+    flat_scores(opt, improving=True)
+    assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0
+    assert opt._searches == 2  # the first search and its restart; the second iteration's is warm, not fresh

@@ -358,3 +358,16 @@ def test_a_systems_ecbf_gains_are_refused_under_its_own_argument_name() -> None:
     with pytest.raises(ValueError, match="terminate_unsafe must be true or false, got 'maybe'"):
         Quadrotor2DEnv(terminate_unsafe="maybe")
     assert Quadrotor2DEnv(terminate_unsafe=np.bool_(False)).terminate_unsafe is False
+
+
+@pytest.mark.parametrize("counts", [[2, 2], [2, 3], [3, 2], [3, 3]])
+def test_the_centre_joins_the_start_grid_unless_a_grid_point_is_the_centre(counts) -> None:
+    """Mountain Car's start box is x ∈ [−0.6, −0.4], v = 0: every grid point shares v with the centre
+    (−0.5, 0), but only an odd count of x holds the centre itself; the centre is added exactly then."""
+    env = MountainCarEnv()
+    grid = env.start_grid(counts, centre=True)
+    xs = np.linspace(-0.6, -0.4, counts[0])
+    expected = [[x, 0.0] for x in xs for _ in range(counts[1])]  # v's range is a point: every value is 0
+    if counts[0] % 2 == 0:
+        expected.append([-0.5, 0.0])
+    np.testing.assert_allclose(grid.numpy(), np.array(expected), rtol=0, atol=1e-15)

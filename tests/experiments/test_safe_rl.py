@@ -485,3 +485,44 @@ def test_a_final_policy_that_the_model_judged_beyond_its_data_is_warned_of(share
     assert len(beyond) == warns
     if warns:
         assert beyond[0].startswith("the last policy search's policy spent 45% of its model steps beyond")
+
+
+def unsafe_starts_of(env, law, starts, horizon):
+    """(starts with an unsafe state, unsafe states) of the law on the true system, counted here from h."""
+    from safelearn.models.rollout import true_rollout
+
+    roll = true_rollout(env, lambda x: env.clip_action(law(x)), starts, horizon)
+    valid = torch.cat([torch.ones_like(roll.alive[:1]), roll.alive], 0)
+    unsafe = ~env.is_safe(roll.states.reshape(-1, env.n)).reshape(valid.shape) & valid
+    return int(unsafe.any(0).sum()), int(unsafe.sum())
+
+
+@pytest.mark.parametrize("hold", [None, 5])
+def test_an_unsafe_or_unheld_success_is_no_safe_success_in_the_loop_and_behind_the_shield(monkeypatch, hold):
+    """The energy pump reaches Mountain Car's goal from every start, through the unsafe set. Without a hold rule
+    it succeeds, not safely, in the loop's evaluation and behind a shield that passes every action; with
+    ``task.success_hold=5`` it does not succeed at all, since reaching the goal ends the episode before any
+    5 goal states are held. The unsafe starts and states are the ones the pump's own rollout has."""
+    extra = [] if hold is None else [f"task.success_hold={hold}"]
+    ctx, params = build("episodes=1", "horizon=200", "task.shield=qp_filter", *extra, experiment="exp3")
+    monkeypatch.setattr(safe_rl, "shield_for", lambda ctx, params: PassThrough())
+    ctx.optimizer = Staged(ctx.optimizer.policy, (idle, pump), [1])
+    summary = safe_rl.train(ctx, MemoryTracker(), **params)
+    success = 1.0 if hold is None else 0.0
+    assert summary["summary/eval_goal"] == summary["summary/shielded_eval_goal"] == 1.0
+    assert summary["summary/eval_success"] == summary["summary/shielded_eval_success"] == success
+    assert summary["summary/eval_safe_success"] == summary["summary/shielded_eval_safe_success"] == 0.0
+    starts, states = unsafe_starts_of(ctx.env, pump, ctx.env.start_grid([21, 1]), 200)
+    assert 0 < starts < states
+    assert summary["summary/eval_unsafe_starts"] == starts and summary["summary/eval_unsafe_visits"] == states
+
+
+@pytest.mark.parametrize(("hold", "refused"), [(60, False), (61, True)])
+def test_a_hold_as_long_as_the_horizon_is_allowed_and_a_longer_one_refused(hold, refused):
+    """The last `hold` states of a `horizon`-step episode: hold = horizon (60 here) is every state after the start."""
+    if refused:
+        with pytest.raises(ConfigError, match=r"task.success_hold=61: must be <= the horizon 60"):
+            build(f"task.success_hold={hold}", experiment="exp3")
+    else:
+        _, params = build(f"task.success_hold={hold}", experiment="exp3")
+        assert params["success_hold"] == 60
