@@ -202,6 +202,31 @@ def test_the_backup_check_is_cheap_where_a_backup_ends_the_episode_safely():
     assert check.margin[1].max() < 0
 
 
+@pytest.mark.parametrize("name", LQR_BACKUPS)
+def test_a_state_in_an_lqr_backups_certified_ellipsoid_is_viable_without_a_rollout(name):
+    """Inside its ellipsoid an LQR backup has settled: the check proves it viable with no model step, while a safe
+    state outside every ellipsoid needs a rollout."""
+    system = SYSTEMS[name]()
+    backups = Backups(system, OracleModel(system), DEFAULTS[name].backup)
+    steps = []
+    predict = backups.predict
+    backups.predict = lambda x, u: steps.append(len(x)) or predict(x, u)
+    r, P, level = backups.references[0], backups.P[0], float(backups.level[0])
+    v = torch.ones(system.n, dtype=torch.float64)
+    inside = r + 0.5 * v * math.sqrt(level / float(v @ P @ v))  # a quarter of the level: well inside
+    check = backups.check(inside[None])
+    assert bool(check.viable[0, 0]) and steps == []
+    far = (r + 2.0 * v * math.sqrt(level / float(v @ P @ v)))[None]  # 4 times the level of the first
+    forms = [
+        float((far[0] - r_j) @ P_j @ (far[0] - r_j))
+        for r_j, P_j in zip(backups.references, backups.P, strict=True)
+    ]
+    assert all(f > c for f, c in zip(forms, backups.level.tolist(), strict=True))
+    assert bool(system.is_safe(far)[0])
+    backups.check(far)
+    assert steps
+
+
 def test_gymnasiums_mountain_car_is_the_adapters_system_step_for_step():
     gym = gymnasium.make("MountainCarContinuous-v0")
     system = system_of(gym)
@@ -358,6 +383,34 @@ def test_an_override_without_a_plan_is_the_backup_closest_to_safe_with_the_whole
         x, u = torch.tensor([state], dtype=torch.float64), torch.as_tensor(info["applied_action"])[None]
         c = env.shield.qp.constraint.values(env.model, env.shield.qp.barriers, x, u)
         assert info["c_value"] == pytest.approx(float(c[0]), abs=1e-9)
+
+
+def test_without_a_plan_an_override_takes_a_backup_viable_from_the_state_itself():
+    """At (2, 2) (rising towards upright) the true pendulum under 90 % torque forwards stays safe until it leaves
+    the cone, a safe end, while backwards it falls back into the sector: `_best` picks the viable backup, not the
+    other (whose margin is finite), and at (1.25, −1), where neither is viable, the one coming closest."""
+    system = PendulumEnv()
+    model = OracleModel(system)
+    qp = QPFilter(model, system.barriers, system.action_low, system.action_high, ChanceConstraint(0.95, 0.1))
+    shield = Shield(qp, Backups(system, model, DEFAULTS["pendulum"].backup))
+    torques = (0.9 * shield.backups.vertices * 7.5)[:, 0].tolist()  # the backups' checked actions
+
+    def safe_until_the_end(state: list[float], u: float) -> bool:
+        x = torch.tensor([state], dtype=torch.float64)
+        for _ in range(DEFAULTS["pendulum"].backup.horizon):
+            x = system.next_state(x, torch.tensor([[u]], dtype=torch.float64))
+            if not bool(system.is_safe(x)[0]):
+                return False
+            if bool(system.task_terminal(x)[0]):
+                return True
+        return True
+
+    viable = [safe_until_the_end([2.0, 2.0], u) for u in torques]
+    assert viable.count(True) == 1
+    assert shield._best(torch.tensor([[2.0, 2.0]], dtype=torch.float64)) == [viable.index(True)]
+    margins = [first_unsafe_h(system, [1.25, -1.0], u) for u in torques]
+    assert max(margins) < 0
+    assert shield._best(torch.tensor([[1.25, -1.0]], dtype=torch.float64)) == [int(np.argmax(margins))]
 
 
 def test_a_reset_forgets_the_plan_of_the_previous_episode():

@@ -91,3 +91,22 @@ def test_intervals_that_miss_each_other_by_a_hair_fall_back_and_overlapping_ones
     else:
         assert res.status == "solved" and res.c_value <= -MARGIN
         assert abs(u - (0.3 - MARGIN)) <= tol
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_cone_whose_slope_equals_its_spread_exactly_is_monotone_and_minimised_at_a_box_end(
+    sign: float,
+) -> None:
+    """κ = 2, L with Q11 = 1 and c₁ = ±2 = ±κ√Q11: G(u) = 2√(0.25 + u²) ∓ 2u + const is monotone (the boundary
+    case |c₁| = κ√Q11 of the closed form, where the stationary-point formula would divide by zero). Its box
+    minimiser is the end G decreases towards, as a grid says, and the projection is exact there too."""
+    cone = Cone1D(0.5, 2.0 * sign, 0.5, 0.0, 0.0, 1.0, 2.0, 0.1, 0.0)  # ‖Lᵀū‖ = hypot(0.5, u)
+    grid = np.linspace(-1.0, 1.0, 2001)
+    g = np.array([cone(u) for u in grid])
+    assert np.all(np.diff(g) * sign < 0)  # strictly decreasing towards the end c₁ points to
+    end = 1.0 if sign > 0 else -1.0
+    assert cone.argmin(-1.0, 1.0, 0.0) == end == grid[np.argmin(g)]
+    u, status = cone.solve(-1.0, 1.0, -end)  # G(±1) = √5 − 2.4 < 0: the root nearest −end is the projection
+    admitted = grid[g <= 0]
+    assert status == "solved" and cone(u) <= 0.0
+    assert u == pytest.approx(admitted.min() if sign > 0 else admitted.max(), abs=1e-3)

@@ -177,6 +177,25 @@ def test_several_cones_count_one_status_per_call_and_a_non_finite_reference_fail
     assert stats["qp/fallbacks"] == statuses.count("fallback")
 
 
+@pytest.mark.parametrize("method", ["closed_form", "clarabel"])
+@pytest.mark.parametrize(("r", "expected"), [(0.25, 0.3), (0.75, 0.7), (0.5, 0.5)])
+def test_a_reference_inside_every_cone_but_within_the_margin_of_one_is_moved_out_by_the_margin(
+    method, r, expected
+):
+    """m = 1, two deterministic cones c₁(u) = ζ − u and c₂(u) = u − 1 + ζ (ζ = 0.1) with margin 0.2: the
+    admitted set c_j ≤ −0.2 is [0.3, 0.7]. At r = 0.25, c₁ = −0.15 < 0 but > −0.2, so r is repaired to 0.3
+    (and 0.75 to 0.7); r = 0.5 is left unchanged. The nearest admitted point is checked on a grid too."""
+    c = np.array([[0.0, 1.0], [1.0, -1.0]])  # E[CBC_j] = c_jᵀū, and with L = 0, c_j(u) = ζ − c_jᵀū
+    L = np.zeros((2, 2, 2))
+    res = solve_qp_filter(c, L, KAPPA, 0.1, LOW[1], HIGH[1], np.array([r]), 0.2, method)
+    grid = np.linspace(-1.0, 1.0, 200_001)
+    worst = np.maximum(0.1 - grid, grid - 1.0 + 0.1)
+    nearest = grid[worst <= -0.2][np.argmin(np.abs(grid[worst <= -0.2] - r))]
+    assert nearest == pytest.approx(expected, abs=1e-5)
+    assert float(res.u[0]) == pytest.approx(expected, abs=1e-6)
+    assert res.status == ("unchanged" if r == 0.5 else "solved") and res.c_value <= -0.2 + 1e-6
+
+
 # ------------------------------------------------------------------------------ QPFilter with real models
 
 
