@@ -1,4 +1,6 @@
-import io
+import subprocess
+import sys
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -7,45 +9,45 @@ import numpy as np
 import safelearn
 from experiments.app import warning_lines
 
+OWN = str(Path(safelearn.__file__).parent / "envs" / "base.py")
 
-def test_the_projects_warnings_print_as_one_line_and_other_libraries_keep_pythons_format(monkeypatch):
+
+def test_the_projects_warnings_print_as_one_line_once_and_other_libraries_keep_pythons_format(monkeypatch):
     monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    monkeypatch.setattr(warning_lines, "_printed", set())
     python_format = warnings.formatwarning
     warning_lines.install()
-    own = str(Path(safelearn.__file__).parent / "envs" / "base.py")
-    other = np.__file__
-    text = warnings.formatwarning(
-        UserWarning("the box is wide"), UserWarning, own, 12, "    warnings.warn(...)"
-    )
-    assert text == "warning: the box is wide\n"
-    text = warnings.formatwarning(UserWarning("deprecated"), UserWarning, other, 7, "    warnings.warn(...)")
-    assert text == python_format(UserWarning("deprecated"), UserWarning, other, 7, "    warnings.warn(...)")
-    assert text.startswith(f"{other}:7: UserWarning: deprecated")
-
-
-def test_the_projects_warnings_are_printed_once_per_text_and_others_each_time(monkeypatch):
-    """A sweep checks every job, and each job checks again: the same text is printed once per process."""
-    out = io.StringIO()
-
-    def python_show(message, category, filename, lineno, file=None, line=None):  # as Python's, to ``out``
-        out.write(warnings.formatwarning(message, category, filename, lineno, line))
-
-    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)
-    monkeypatch.setattr(warnings, "showwarning", python_show)
-    monkeypatch.setattr(warning_lines, "_shown", set())
-    monkeypatch.setattr(warning_lines, "_shows", [])
-    warning_lines.install()
-    own = str(Path(safelearn.__file__).parent / "envs" / "base.py")
-    for text in ("barrier 'upper' has no authority", "barrier 'lower' has no authority") * 3:
-        warnings.showwarning(UserWarning(text), UserWarning, own, 12)
-    for _ in range(2):
-        warnings.showwarning(UserWarning("deprecated"), UserWarning, np.__file__, 7, line="    warn(...)")
-    lines = out.getvalue().splitlines()
-    assert lines[:2] == [
-        "warning: barrier 'upper' has no authority",
-        "warning: barrier 'lower' has no authority",
+    texts = [
+        warnings.formatwarning(UserWarning("the box is wide"), UserWarning, OWN, 12, "  w()") for _ in "abc"
     ]
+    assert texts == ["warning: the box is wide\n", "", ""]
+    other = np.__file__
+    for _ in range(2):
+        text = warnings.formatwarning(UserWarning("deprecated"), UserWarning, other, 7, "  w()")
+        assert text == python_format(UserWarning("deprecated"), UserWarning, other, 7, "  w()")
+        assert text.startswith(f"{other}:7: UserWarning: deprecated")
+
+
+def test_a_warning_raised_again_after_the_filters_changed_is_printed_once():
+    """As in a sweep: a check in experiments/tasks/checks.py warns for three jobs, with a catch_warnings between
+    them (which resets Python's own registries): one line on stderr. Another library's warning, each time."""
+    code = textwrap.dedent(
+        """
+        import warnings
+        from experiments.app import warning_lines
+        from experiments.tasks import checks
+
+        warning_lines.install()
+        for job in range(3):
+            registry = vars(checks).setdefault("__warningregistry__", {})
+            warnings.warn_explicit("the box is wide", UserWarning, checks.__file__, 149, checks.__name__, registry)
+            warnings.warn_explicit("deprecated", UserWarning, "/elsewhere/lib.py", 7, "lib", {})
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+        """
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert (
-        lines[2:] == [f"{np.__file__}:7: UserWarning: deprecated", "  warn(...)"] * 2
-    )  # each time, as Python
+        done.stderr.splitlines()
+        == ["warning: the box is wide"] + ["/elsewhere/lib.py:7: UserWarning: deprecated"] * 3
+    )
