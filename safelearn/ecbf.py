@@ -101,6 +101,56 @@ def control_term(
     return (a.unsqueeze(-1) * g).sum(-2)
 
 
+class Authority(NamedTuple):
+    """Where a barrier's control term vanishes on a grid of states, see `vanishing_control_term`.
+
+    Attributes:
+        state: (n,) the grid state with the smallest |L_g L_f^{r-1} h|.
+        size: that smallest |L_g L_f^{r-1} h|.
+        input: None where the term vanishes at a grid state; else the input (0-based) whose entry changes sign
+            over the grid (the others acting nowhere on it), so that the term vanishes between grid states.
+    """
+
+    state: Tensor
+    size: float
+    input: int | None
+
+
+def vanishing_control_term(
+    barrier: Barrier, drift: Callable[[Tensor], Tensor], gain: Callable[[Tensor], Tensor], grid: Tensor
+) -> Authority | None:
+    """Whether the control term L_g L_f^{r-1} h (`control_term`) vanishes on a grid over a box (b, n), or between
+    its states: there no action can repair the barrier's condition. None where the input acts everywhere.
+
+    Between states: the inputs whose entry is zero on the whole grid are set aside; if one input is left and its
+    entry takes both signs, it vanishes in the (connected) box, by the intermediate value theorem. So the wall
+    y ≤ 1 of a unicycle, ∇hᵀg = (−v sin θ, 0), is found on θ ∈ [−0.5, 0.4], whose grid misses θ = 0.
+    """
+    term = control_term(barrier, drift, gain, grid)  # (b, m)
+    size = term.norm(dim=-1)
+    tol = 1e-9 * max(float(size.max()) if size.numel() else 0.0, 1e-300)
+    acts = (term.abs() > tol).any(dim=0)  # (m,) the inputs that act somewhere on the grid
+    acting = term[:, acts]
+    i = int(torch.argmin(size)) if size.numel() else 0
+    if bool((size <= tol).any()):
+        return Authority(grid[i], float(size[i]), None)
+    if acting.shape[1] == 1 and bool((acting < 0).any()) and bool((acting > 0).any()):
+        return Authority(grid[i], float(size[i]), int(acts.nonzero()[0]))
+    return None
+
+
+def authority_text(found: Authority) -> str:
+    """Where it vanishes, for a message: "smallest |L_g L_f^(r-1) h| = 0 at [..]" or, between grid states, "its
+    entry for u1 changes sign in the box; smallest |L_g L_f^(r-1) h| on the grid 0.025 at [..]"."""
+    x = "[" + ", ".join(f"{v:.4g}" for v in found.state.tolist()) + "]"
+    if found.input is None:
+        return f"smallest |L_g L_f^(r-1) h| = 0 at {x}"
+    return (
+        f"its entry for u{found.input + 1} changes sign in the box; smallest |L_g L_f^(r-1) h| on the grid "
+        f"{found.size:.3g} at {x}"
+    )
+
+
 def _h_single(barrier: Barrier) -> Callable[[Tensor], Tensor]:
     """h of one state (n,) -> (), for torch.func."""
     return lambda x1: barrier.h(x1.unsqueeze(0)).squeeze(0)

@@ -39,6 +39,7 @@ from torch import Tensor
 from safelearn.backup import BackupRule, Backups, Shield, ShieldResult
 from safelearn.chance import ChanceConstraint
 from safelearn.data import Transitions, seed_data
+from safelearn.ecbf import authority_text, vanishing_control_term
 from safelearn.envs.base import ControlAffineEnv
 from safelearn.envs.mountain_car import MountainCarEnv
 from safelearn.errors import ArgumentError
@@ -257,6 +258,7 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         self.model.fit(*self.data)
         self.shield = Shield(qp, Backups(system, self.model, rule) if rule is not None else None)
         self._warn_if_never_viable()
+        self._warn_if_no_authority()
         self.counts = FilterCounts()
         self._pending: list[Tensor] = []  # (1, n + m + n) rows of the transitions since the last update
 
@@ -301,6 +303,26 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             "max_points": _count("max_points", max_points, 1, optional=True),
             "seed": _count("seed", seed, 0),
         }
+
+    def _warn_if_no_authority(self) -> None:
+        """Warn where a barrier's control term vanishes in the start box (`vanishing_control_term`, on a grid of
+        5 values per coordinate, 3 above n = 4): no action repairs that barrier's condition there."""
+        system = self.system
+        per = 5 if system.n <= 4 else 3
+        axes = [
+            torch.linspace(float(lo), float(hi), per, dtype=torch.float64)
+            for lo, hi in zip(system.start_low, system.start_high, strict=True)
+        ]
+        grid = torch.cartesian_prod(*axes).reshape(-1, system.n)
+        for name, barrier in zip(system.barriers.names, system.barriers, strict=True):
+            found = vanishing_control_term(barrier, system.drift, system.gain, grid)
+            if found is not None:
+                warnings.warn(
+                    f"SafetyFilter: the control term L_g L_f^(r-1) h of barrier {name!r} of "
+                    f"{type(system).__name__} vanishes in its start box ({authority_text(found)}): no action "
+                    "repairs that barrier's condition there, so the filter falls back where it is broken",
+                    stacklevel=3,
+                )
 
     def _warn_if_never_viable(self) -> None:
         """Warn when no backup is viable from any seed state: the rule would then override every action."""

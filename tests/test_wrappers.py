@@ -24,6 +24,7 @@ import yaml
 import safelearn  # noqa: F401  (registers the systems)
 from safelearn.backup import BackupRule, Backups, Shield
 from safelearn.chance import ChanceConstraint
+from safelearn.envs.base import ControlAffineEnv
 from safelearn.envs.mountain_car import MountainCarEnv
 from safelearn.envs.pendulum import PendulumEnv
 from safelearn.envs.registry import SYSTEMS
@@ -629,3 +630,56 @@ def test_a_seed_box_may_hold_a_coordinate_fixed():
     box = {"size": 40, "low": (2.9, 0.0), "high": (3.3, 0.0), "segment": 20, "hold": 2}
     env = SafetyFilter(gymnasium.make("safelearn/Pendulum-v0"), seed_data=box)
     assert len(env.data[0]) == 40
+
+
+class Unicycle(ControlAffineEnv):
+    """ẋ = 0.5u₁ cos θ, ẏ = 0.5u₁ sin θ, θ̇ = 2u₂ between walls y = ±1 (relative degree 1): the walls' control term
+    ∇hᵀg = (∓0.5 sin θ, 0) vanishes at θ = 0 (closed form)."""
+
+    def __init__(self, start_theta=(-0.05, 0.05)) -> None:
+        from safelearn.barriers import HalfSpaceBarrier
+
+        walls = {
+            "upper": HalfSpaceBarrier((0.0, -1.0, 0.0), -1.0, k_alpha=(2.0,), relative_degree=1),
+            "lower": HalfSpaceBarrier((0.0, 1.0, 0.0), -1.0, k_alpha=(2.0,), relative_degree=1),
+        }
+        box = {"start_x": (-0.05, 0.05), "start_y": (-0.05, 0.05), "start_theta": start_theta}
+        action = np.array([1.0, 1.0])
+        super().__init__(
+            n=3,
+            m=2,
+            dt=0.05,
+            action_low=-action,
+            action_high=action,
+            barriers=walls,
+            integrator="euler",
+            start=box,
+        )
+
+    def drift(self, x):
+        return torch.zeros_like(x)
+
+    def gain(self, x):
+        zero = torch.zeros_like(x[..., 2])
+        first = torch.stack((0.5 * torch.cos(x[..., 2]), 0.5 * torch.sin(x[..., 2]), zero), dim=-1)
+        return torch.stack((first, torch.stack((zero, zero, zero + 2.0), dim=-1)), dim=-1)
+
+    def reward(self, x, u, x_next):
+        return -((x_next[..., 0] - 2.0) ** 2)
+
+
+@pytest.mark.parametrize(("start_theta", "warns"), [((-0.05, 0.04), True), ((0.1, 0.3), False)])
+def test_the_filter_warns_where_a_barriers_control_term_vanishes_in_the_start_box(start_theta, warns):
+    """A unicycle starting at θ ∈ [−0.05, 0.04] (no grid value is 0, but sin θ changes sign) has no authority over
+    either wall there: the filter says so, naming each wall; from θ ∈ [0.1, 0.3] it has, and says nothing."""
+    seed = {"size": 60, "low": (-0.5, -0.5, -1.0), "high": (0.5, 0.5, 1.0)}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        SafetyFilter(Unicycle(start_theta), seed_data=seed, refit_every=None)
+    found = [str(w.message) for w in caught if "start box" in str(w.message)]
+    if not warns:
+        assert found == []
+        return
+    assert [m.split("'")[1] for m in found] == ["upper", "lower"]
+    assert "control term L_g L_f^(r-1) h of barrier 'upper' of Unicycle vanishes in its start box" in found[0]
+    assert "its entry for u1 changes sign in the box" in found[0]

@@ -18,7 +18,7 @@ import torch
 
 from experiments.errors import ConfigError
 from safelearn.barriers import Barrier
-from safelearn.ecbf import control_term, ecbf_invariant
+from safelearn.ecbf import authority_text, ecbf_invariant, vanishing_control_term
 from safelearn.envs.base import ControlAffineEnv
 
 
@@ -123,33 +123,14 @@ def invariant_box(
 def control_authority(
     env: ControlAffineEnv, name: str, barrier: Barrier, grid: torch.Tensor, where: str
 ) -> None:
-    """Warn where a barrier's control term L_g L_f^{r-1} h vanishes on the grid, or between its points: there the
-    filter has no authority over that barrier's condition.
-
-    Between points: the inputs whose entry of the term is zero on the whole grid are set aside; if one input is
-    left and its entry takes both signs, it vanishes in the (connected) box, by the intermediate value theorem.
-    So ∇hᵀg = (−v sin θ, 0) of a wall of a unicycle warns on θ ∈ [−0.5, 0.4], whose grid misses θ = 0.
-    """
-    term = control_term(barrier, env.drift, env.gain, grid)  # (b, m)
-    size = term.norm(dim=-1)
-    tol = 1e-9 * max(float(size.max()) if size.numel() else 0.0, 1e-300)
-    flat = size <= tol
-    acts = (term.abs() > tol).any(dim=0)  # (m,) the inputs that act somewhere on the grid
-    acting = term[:, acts]
-    sign_change = acting.shape[1] == 1 and bool((acting < 0).any()) and bool((acting > 0).any())
-    if bool(flat.any()) or sign_change:
-        i = int(torch.argmin(size))
-        x = "[" + ", ".join(f"{v:.4g}" for v in grid[i].tolist()) + "]"
-        where_zero = f"= 0 at {x}" if bool(flat.any()) else f"on the grid {float(size[i]):.3g} at {x}"
-        how = (
-            ""
-            if bool(flat.any())
-            else f"its entry for u{int(acts.nonzero()[0]) + 1} changes sign in the box; "
-        )
+    """Warn where a barrier's control term L_g L_f^{r-1} h vanishes on the grid, or between its points
+    (`safelearn.ecbf.vanishing_control_term`): there the filter has no authority over that barrier's condition."""
+    found = vanishing_control_term(barrier, env.drift, env.gain, grid)
+    if found is not None:
         warnings.warn(
             f"{where}: the control term L_g L_f^(r-1) h of barrier {name!r} of {type(env).__name__} vanishes in "
-            f"the box ({how}smallest |L_g L_f^(r-1) h| {where_zero}): no action can repair the barrier's "
-            f"condition where it does (choose a barrier whose control term keeps its sign over the box, e.g. two "
-            f"half-spaces for a quadratic one, or a box clear of where it vanishes)",
+            f"the box ({authority_text(found)}): no action can repair the barrier's condition where it does "
+            "(choose a barrier whose control term keeps its sign over the box, e.g. two half-spaces for a "
+            "quadratic one, or a box clear of where it vanishes)",
             stacklevel=2,
         )
