@@ -21,3 +21,4 @@ progress_index: ${env.geometry.policy_search.progress.index}
 progress_weight: ${env.geometry.policy_search.progress.weight}
 failed_c: 100.0         # c of a pair whose verification failed (a violation, fail safe)
 patience: ${env.geometry.policy_search.patience}     # restart after this many generations without a better candidate (null: never)
+trust: ${oc.select:env.geometry.policy_search.trust,null}   # null: off | in (0, 1]: a model step where the GP keeps more than this share of its prior variance breaks the constraint

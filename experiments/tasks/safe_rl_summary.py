@@ -170,8 +170,8 @@ def warn_if_beyond_data(rows: list[dict[str, float]]) -> None:
         f"the last policy search's policy spent {share:.0%} of its model steps beyond the GP's data (the "
         "posterior keeps over half of the prior's variance there, and its mean is the prior mean, by default "
         "ẋ = 0): the model cannot judge it there, so feasibility on the model may not hold on the system "
-        "(summary/policy_beyond_data; more seed data or exploration where the policy goes, or a state the data "
-        "cover, e.g. an angle kept in range)",
+        "(summary/policy_beyond_data; optimizer.trust=0.5 keeps the search's rollouts where the GP has data, or "
+        "give more seed data where the policy goes, or a state the data cover, e.g. an angle kept in range)",
         stacklevel=2,
     )
 

@@ -136,7 +136,17 @@ def test_an_improvement_never_ranks_below_the_incumbent_and_warm_starts_follow_t
     assert after.key(0) <= before.key(0)
 
 
-@pytest.mark.parametrize(("name", "value"), [("popsize", 1), ("constraint", "soft"), ("sigma0", 0.0)])
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [
+        ("popsize", 1),
+        ("constraint", "soft"),
+        ("sigma0", 0.0),
+        ("trust", 0.0),
+        ("trust", 1.5),
+        ("trust", True),
+    ],
+)
 def test_bad_settings_are_refused(name, value):
     with pytest.raises(ValueError, match=name):
         search(**{name: value})
@@ -566,3 +576,28 @@ def test_the_restarts_reported_are_this_searchs_not_the_runs():
     flat_scores(opt, improving=True)
     assert opt.improve(source(), CONSTRAINT)["search/restarts"] == 0
     assert opt._searches == 2  # the first search and its restart; the second iteration's is warm, not fresh
+
+
+@pytest.mark.parametrize("trust", [None, 0.5])
+def test_with_a_trust_level_a_rollout_beyond_the_gps_data_breaks_the_constraint_by_its_excess(trust):
+    """A GP with lengthscales of a thousandth, conditioned far from the valley, keeps its prior everywhere the car
+    goes (share ≈ 1) and predicts ẋ = 0: the car stands still and keeps h ≥ margin 0, feasible without a trust
+    level. With trust 0.5 every model step breaks it, by 1 − 0.5 each: the violation is 0.5 per step and start."""
+    far = torch.tensor([[0.5, 0.06]], dtype=DT)
+    src = LearnedModel(ENV, gp_on(far, 1e-3), 40, Streams(0).numpy("rollout_starts"))
+    opt = search(constraint="state", margin=0.0, trust=trust)
+    x0 = src.starts(3)
+    scores = opt._scores(src, CONSTRAINT, opt.theta()[None], x0)
+    if trust is None:
+        assert bool(scores.feasible[0]) and float(scores.violation[0]) == 0.0
+    else:
+        assert not bool(scores.feasible[0])
+        assert float(scores.violation[0]) == pytest.approx(0.5 * 40 * 3, rel=1e-9)
+    oracle = opt._scores(
+        source(horizon=40), CONSTRAINT, opt.theta()[None], x0
+    )  # no prior share: no trust region
+    assert float(oracle.violation[0]) == float(
+        search(constraint="state", margin=0.0)
+        ._scores(source(horizon=40), CONSTRAINT, opt.theta()[None], x0)
+        .violation[0]
+    )

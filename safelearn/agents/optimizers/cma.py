@@ -24,7 +24,9 @@ A non-finite c counts as c = ``failed_c`` and a failed rollout as V = ∞ (fail 
 rollouts: where they leave the GP's data its mean is the prior mean (ẋ = 0 by default), so the search also
 reports the share of the chosen policy's model steps beyond the data, ``policy/beyond_data`` (states where the
 posterior keeps more than ``BEYOND`` of the prior's variance, `MatrixVariateGP.prior_share`; not reported on the
-true system, for rollouts of draws of F or for a belief without it). Ranking (lexicographic,
+true system, for rollouts of draws of F or for a belief without it). With ``trust`` (off by default) the search
+keeps its rollouts there: a model step at a state whose prior share exceeds ``trust`` breaks the constraint, and
+the excess joins V. Ranking (lexicographic,
 no multiplier to tune): the feasible candidates (no violation from any start) first, by J; then the infeasible
 ones by V. CMA-ES is told the ranks.
 
@@ -136,6 +138,9 @@ class CMAPolicySearch(PolicyOptimizer):
         progress_weight: its weight w >= 0.
         failed_c: the value a non-finite c counts as (> 0).
         patience: generations without a better candidate before a restart (None: no restarts).
+        trust: keep the model's rollouts where it has data: a model step at a state whose prior share
+            (`MatrixVariateGP.prior_share`) exceeds ``trust`` in (0, 1] breaks the constraint, its excess added to
+            the violation (None: off; ignored on the true system and for a belief without a prior share).
     """
 
     def __init__(
@@ -157,6 +162,7 @@ class CMAPolicySearch(PolicyOptimizer):
         progress_weight: float = 0.0,
         failed_c: float = 100.0,
         patience: int | None = None,
+        trust: float | None = None,
     ) -> None:
         super().__init__(policy(env=env, streams=streams))
         integers = {"popsize": (popsize, 2), "generations": (generations, 0), "starts": (starts, 1)}
@@ -174,6 +180,9 @@ class CMAPolicySearch(PolicyOptimizer):
         _check(integers, numbers | {f"margin[{j}]": (v, False) for j, v in enumerate(margins)})
         if constraint not in CONSTRAINTS:
             raise ArgumentError(f"constraint={constraint!r}: allowed: {', '.join(CONSTRAINTS)}")
+        ok = isinstance(trust, int | float) and not isinstance(trust, bool) and 0 < trust <= 1
+        if trust is not None and not ok:
+            raise ArgumentError(f"trust={trust!r}: must be None or a number in (0, 1]")
         if progress_index is not None and not 0 <= progress_index < env.n:
             raise ArgumentError(f"progress_index={progress_index!r}: must be None or in [0, {env.n})")
         self.env = env
@@ -184,7 +193,7 @@ class CMAPolicySearch(PolicyOptimizer):
         self.constraint, self.failed_c = constraint, float(failed_c)
         self.margin = torch.tensor(margins, dtype=torch.float64)  # (J,) one per barrier
         self.progress_index, self.progress_weight = progress_index, float(progress_weight)
-        self.patience = patience
+        self.patience, self.trust = patience, None if trust is None else float(trust)
         self._streams = streams
         self._es: cma.CMAEvolutionStrategy | None = None
         self._iteration = 0
@@ -335,6 +344,12 @@ class CMAPolicySearch(PolicyOptimizer):
             c = torch.where(torch.isfinite(c), c, self.failed_c)
             excess = torch.where(alive, c.clamp_min(0.0).sum(-1), 0.0)
             broken = alive & (c >= 0).any(-1)
+        share = getattr(source.belief, "prior_share", None)
+        if self.trust is not None and share is not None and not source.true_system:
+            kept = torch.zeros(T, b, dtype=torch.float64)
+            kept[alive] = share(roll.states[:-1][alive])  # at the states an action was taken at
+            excess = excess + torch.where(alive, (kept - self.trust).clamp_min(0.0), 0.0)
+            broken = broken | (alive & (kept > self.trust))
         violation = torch.where(roll.failed, torch.inf, excess.sum(0))
         feasible = ~broken.any(0) & ~roll.failed
         goal = (env.goal(roll.states[1:].reshape(-1, env.n)).reshape(T, b) & alive).any(0)
