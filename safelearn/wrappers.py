@@ -16,8 +16,7 @@ followed by the backup rule (`safelearn.backup`) where the system has one, and l
 - ``info`` gains ``proposed_action`` (what the agent sent), ``applied_action``, ``filter_status`` (unchanged /
   solved / fallback / failed; a backup override is a fallback) and ``c_value`` (c of (3.7) at the applied
   action, max over the barriers; < 0 is admitted), and ``backup`` (the backup rule overrode the action);
-- `counts` holds the repairs (solved), fallbacks (fallback or failed, backup overrides included), backup
-  overrides and refits since construction.
+- `counts`: the repairs (solved), fallbacks (fallback or failed, backup overrides included), overrides, refits.
 
 Fail safe as the filter: an action that cannot be repaired is replaced by the filter's least-unsafe action, a
 model that cannot be evaluated by the action nearest zero; the environment always gets an action in its box.
@@ -308,15 +307,9 @@ class SafetyFilter(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         """Warn where a barrier's control term vanishes in the start box (`vanishing_control_term`, on a grid of
         5 values per coordinate, 3 above n = 4): no action repairs that barrier's condition there."""
         system = self.system
-        per = 5 if system.n <= 4 else 3
-        axes = [
-            torch.linspace(float(lo), float(hi), per, dtype=torch.float64)
-            for lo, hi in zip(system.start_low, system.start_high, strict=True)
-        ]
-        grid = torch.cartesian_prod(*axes).reshape(-1, system.n)
+        grid = system.start_grid([5 if system.n <= 4 else 3] * system.n)
         for name, barrier in zip(system.barriers.names, system.barriers, strict=True):
-            found = vanishing_control_term(barrier, system.drift, system.gain, grid)
-            if found is not None:
+            if (found := vanishing_control_term(barrier, system.drift, system.gain, grid)) is not None:
                 warnings.warn(
                     f"SafetyFilter: the control term L_g L_f^(r-1) h of barrier {name!r} of "
                     f"{type(system).__name__} vanishes in its start box ({authority_text(found)}): no action "
