@@ -113,7 +113,7 @@ def finish(record: Record, tracker: Recorder, title: str) -> dict[str, float]:
 
 def _summary(record: Record, lam: float | None) -> dict[str, float]:
     """The final evaluation's row and the run's counters as ``summary/*`` metrics."""
-    final = record.rows[-1]
+    final, last = record.rows[-1], _last_search(record.rows)
     return {
         EVAL_RETURN: final["eval/return"],
         EVAL_WORST_RETURN: final["eval/worst_return"],
@@ -133,8 +133,8 @@ def _summary(record: Record, lam: float | None) -> dict[str, float]:
         EVAL_STEPS: float(record.eval_steps),
         SEARCH_CPU: record.search_cpu,
         LAM: math.nan if lam is None else lam,
-        POLICY_FEASIBLE: _last_search(record.rows).get("policy/feasible", math.nan),
-        POLICY_BEYOND_DATA: _last_search(record.rows).get("policy/beyond_data", math.nan),
+        POLICY_FEASIBLE: last.get("policy/feasible", math.nan),
+        POLICY_BEYOND_DATA: last.get("policy/beyond_data", math.nan),
     }
 
 

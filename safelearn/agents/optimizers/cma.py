@@ -109,6 +109,18 @@ def _check(integers: dict[str, tuple[Any, int]], numbers: dict[str, tuple[Any, b
             raise ArgumentError(f"{name}={value!r}: must be a finite number {'> 0' if positive else '>= 0'}")
 
 
+def _prior_share(source: DataSource) -> Callable[[Tensor], Tensor] | None:
+    """The belief's `MatrixVariateGP.prior_share` on a model source; None on the true system or without one."""
+    return None if source.true_system else getattr(source.belief, "prior_share", None)
+
+
+def _kept_share(source: DataSource, roll: Rollout) -> Tensor:
+    """(T, b) the prior share at each state of ``roll`` an action was taken at, 0 after the rollout ended."""
+    kept = torch.zeros(roll.alive.shape, dtype=torch.float64)
+    kept[roll.alive] = _prior_share(source)(roll.states[:-1][roll.alive])
+    return kept
+
+
 def _margins(margin: float | list[float], J: int) -> list[float]:
     """The state margin of each of J barriers: one number for all, or one per barrier."""
     margins = list(margin) if isinstance(margin, list | tuple) else [margin]
@@ -260,16 +272,17 @@ class CMAPolicySearch(PolicyOptimizer):
     def _beyond_data(self, source: DataSource, theta: Tensor, x0: Tensor) -> dict[str, float]:
         """``policy/beyond_data``: the share of the steps of θ's rollouts from x0 at states beyond the belief's
         data (module docstring); {} where it has no meaning."""
-        share = getattr(source.belief, "prior_share", None)
-        if source.true_system or share is None or getattr(source, "mode", "mean") != "mean":
+        if _prior_share(source) is None or getattr(source, "mode", "mean") != "mean":
             return {}  # a rollout of draws would take from the run's stream of them
 
         def policy(x: Tensor, rows: Tensor) -> Tensor:
             return self.policy.population_mean(theta[None], x, torch.zeros_like(rows))
 
         roll = source.rollout(policy, x0, indexed=True, horizon=self.horizon)
-        states = roll.states[:-1][roll.alive]  # the states an action was taken at
-        return {"policy/beyond_data": float((share(states) > BEYOND).double().mean())} if len(states) else {}
+        if not bool(roll.alive.any()):
+            return {}
+        kept = _kept_share(source, roll)[roll.alive]
+        return {"policy/beyond_data": float((kept > BEYOND).double().mean())}
 
     def _fresh(self, theta: Tensor) -> cma.CMAEvolutionStrategy:
         """A new CMA-ES at θ with step size σ₀: the run's first draws from the search stream, its k-th restart
@@ -344,10 +357,8 @@ class CMAPolicySearch(PolicyOptimizer):
             c = torch.where(torch.isfinite(c), c, self.failed_c)
             excess = torch.where(alive, c.clamp_min(0.0).sum(-1), 0.0)
             broken = alive & (c >= 0).any(-1)
-        share = getattr(source.belief, "prior_share", None)
-        if self.trust is not None and share is not None and not source.true_system:
-            kept = torch.zeros(T, b, dtype=torch.float64)
-            kept[alive] = share(roll.states[:-1][alive])  # at the states an action was taken at
+        if self.trust is not None and _prior_share(source) is not None:
+            kept = _kept_share(source, roll)
             excess = excess + torch.where(alive, (kept - self.trust).clamp_min(0.0), 0.0)
             broken = broken | (alive & (kept > self.trust))
         violation = torch.where(roll.failed, torch.inf, excess.sum(0))
